@@ -1,0 +1,65 @@
+# motoekf on the bike: the motoekf DBC on SocketCAN can0.
+# Relative paths are relative to this file. Angles in degrees here, SI inside.
+bus:
+  interface: socketcan          # any python-can interface (socketcan, virtual, pcan, kvaser, ...)
+  channel: can0
+  options: {}                   # extra keyword arguments for can.Bus (bitrate, fd, ...)
+
+dbc: ../dbc/motoekf.dbc
+
+# Which message and signal feeds each input. Units come from the DBC unit
+# strings (deg/s, rad/s, m/s^2, g, m/s, km/h); an unknown unit needs
+# {signal: MSG.SIG, scale: FACTOR_TO_SI}.
+inputs:
+  gyro_x: IMU_GYRO.GyroX
+  gyro_y: IMU_GYRO.GyroY
+  gyro_z: IMU_GYRO.GyroZ
+  accel_x: IMU_ACCEL.AccelX
+  accel_y: IMU_ACCEL.AccelY
+  accel_z: IMU_ACCEL.AccelZ
+  front_wheel:
+    tooth_count: WHEEL_FRONT.FrontToothCount   # cumulative, wraps at 2^16
+    edge_time: WHEEL_FRONT.FrontEdgeTime       # latest tooth edge, us, wraps at 2^32
+  rear_wheel:
+    tooth_count: WHEEL_REAR.RearToothCount
+    edge_time: WHEEL_REAR.RearEdgeTime
+  # a wheel may give a ready speed instead:  front_wheel: {speed: ABS_SPEED.Front}
+
+# How the IMU is mounted: each body axis (x forward, y left, z up) as a signed sensor axis.
+imu_mounting: {x: +x, y: +y, z: +z}
+
+trigger: IMU_ACCEL              # the message that completes a sample and steps the estimator
+
+stale_after_s:
+  imu: 0.05
+  wheels: 0.10
+
+outputs:
+  attitude: MOTOEKF_ATTITUDE
+  diagnostics: MOTOEKF_DIAG
+  diagnostics_period_s: 1.0
+
+estimator:
+  preset: experimental          # Table 4.1: simulation (q 1e-3, r 100) or experimental (q 1e-6, r 375)
+  # q: 1.0e-6                   # (rad/s)^2, overrides the preset
+  # r: 375.0                    # (m/s^2)^2
+  # kq: 1.0
+  # kr: 1.0
+  initial_roll_deg: 0.0
+  initial_pitch_deg: 0.0
+  initial_roll_std_deg: 30.0
+  initial_pitch_std_deg: 10.0
+  max_gap_s: 0.1                # a longer gap between samples re-initialises the filter
+  settle_s: 3.0                 # 'converging' (not valid) this long after each (re)initialisation
+  gravity_mps2: 9.80665
+
+baseline:
+  crossover_hz: 0.1             # frequency-separation baseline (reported beside the EKF)
+
+vehicle:
+  speed_source: front           # the other wheel is the fallback
+  front: {teeth: 48, radius_m: 0.30}
+  rear: {teeth: 48, radius_m: 0.31}
+  standstill_s: 1.0             # no tooth edge for this long -> V = 0
+  disagree_rel: 0.15            # flag |Vf - Vr| > max(disagree_abs_mps, disagree_rel * V)
+  disagree_abs_mps: 1.5

@@ -1,0 +1,366 @@
+"""The attitude EKF of Boniolo, Corbetta & Savaresi, in closed form.
+
+State x = [roll phi, pitch theta] (rad). Inputs u = [wx, wy, wz, g, dV/dt, V]
+(rad/s, m/s^2, m/s^2, m/s). Outputs y = [ax, ay, az] (specific force, m/s^2).
+Body frame x forward, y left, z up; Euler ZXY; roll positive with the right side
+down, pitch positive nose down (see ../shared/paper/ERRATA.md).
+
+f is eq. (9) with the corrected first row of eq. (5):
+    phi_dot   = cos(theta) wx + sin(theta) wz
+    theta_dot = tan(phi) sin(theta) wx + wy - tan(phi) cos(theta) wz
+g is eq. (6)/(9). Prediction is Euler forward (eq. 11-12), the transition is the
+second-order truncation A = I + Ac Ts + (Ac Ts)^2 / 2 (eq. 14), Q = q diag(1, Kq),
+R = r diag(1, Kr, 1) (eq. 18).
+
+The update (eq. 15) is computed in information form, which for a diagonal R is
+algebraically the same as the printed gain form:
+    P+ = (P-^-1 + C^T R^-1 C)^-1,  x+ = x- + P+ C^T R^-1 e,
+and the normalised innovation squared NIS = e^T S^-1 e follows from Woodbury's
+identity as sum(e_i^2 / r_i) - b^T P+ b with b = C^T R^-1 e. P+ is the inverse of a
+symmetric positive definite 2x2 matrix built symmetrically, so it stays symmetric
+positive definite by construction (no Joseph form needed), and the whole step is a
+few hundred float operations with no numpy call.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+STANDARD_GRAVITY = 9.80665  # m/s^2
+
+#: Named parameter sets of the paper's Table 4.1 (q in (rad/s)^2, r in (m/s^2)^2).
+PRESETS: dict[str, dict[str, float]] = {
+    "simulation": {"q": 1e-3, "r": 100.0, "kq": 1.0, "kr": 1.0},
+    "experimental": {"q": 1e-6, "r": 375.0, "kq": 1.0, "kr": 1.0},
+}
+
+
+@dataclass(frozen=True)
+class EkfParams:
+    """Tuning and safety limits of the attitude EKF (SI units, angles in rad)."""
+
+    q: float = PRESETS["experimental"]["q"]
+    r: float = PRESETS["experimental"]["r"]
+    kq: float = 1.0
+    kr: float = 1.0
+    initial_roll: float = 0.0
+    initial_pitch: float = 0.0
+    initial_roll_std: float = math.radians(30.0)
+    initial_pitch_std: float = math.radians(10.0)
+    max_gap_s: float = 0.1  # a longer interval between samples re-initialises
+    max_abs_roll: float = math.radians(80.0)  # keeps tan(phi) and 1/cos(phi) finite
+    max_abs_pitch: float = math.radians(45.0)
+
+    @classmethod
+    def preset(cls, name: str, **overrides: float) -> EkfParams:
+        """Parameters of a Table 4.1 preset ("simulation", "experimental"), with overrides."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown EKF preset {name!r}; known: {', '.join(sorted(PRESETS))}")
+        return cls(**{**PRESETS[name], **overrides})
+
+    def __post_init__(self) -> None:
+        for key in ("q", "r", "kq", "kr", "initial_roll_std", "initial_pitch_std", "max_gap_s"):
+            value = getattr(self, key)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{key} must be a positive finite number, got {value!r}")
+        if not 0.0 < self.max_abs_roll < math.pi / 2:
+            raise ValueError("max_abs_roll must lie in (0, pi/2)")
+        if not 0.0 < self.max_abs_pitch < math.pi / 2:
+            raise ValueError("max_abs_pitch must lie in (0, pi/2)")
+
+
+# --- the model, eq. (3), (5), (6), (9) -------------------------------------------------
+
+
+def euler_rates(phi: float, theta: float, wx: float, wy: float, wz: float) -> tuple[float, float, float]:
+    """Euler ZXY rates (phi_dot, theta_dot, psi_dot) from body rates: eq. (5), corrected first row."""
+    sp, cp = math.sin(phi), math.cos(phi)
+    st, ct = math.sin(theta), math.cos(theta)
+    tp = sp / cp
+    return (
+        ct * wx + st * wz,
+        tp * st * wx + wy - tp * ct * wz,
+        (-st * wx + ct * wz) / cp,
+    )
+
+
+def body_rates(
+    phi: float, theta: float, phi_dot: float, theta_dot: float, psi_dot: float
+) -> tuple[float, float, float]:
+    """Body rates (wx, wy, wz) from Euler ZXY rates: eq. (3)."""
+    sp, cp = math.sin(phi), math.cos(phi)
+    st, ct = math.sin(theta), math.cos(theta)
+    return (
+        ct * phi_dot - st * cp * psi_dot,
+        theta_dot + sp * psi_dot,
+        st * phi_dot + cp * ct * psi_dot,
+    )
+
+
+def state_derivative(x: Sequence[float], u: Sequence[float]) -> np.ndarray:
+    """f(x, u) of eq. (9) with the corrected first row: [phi_dot, theta_dot] in rad/s."""
+    phi_dot, theta_dot, _ = euler_rates(x[0], x[1], u[0], u[1], u[2])
+    return np.array([phi_dot, theta_dot])
+
+
+def output_model(x: Sequence[float], u: Sequence[float]) -> np.ndarray:
+    """g(x, u) of eq. (6)/(9): predicted specific force [ax, ay, az] in m/s^2."""
+    phi, theta = x[0], x[1]
+    wx, _, wz, grav, vdot, v = u
+    sp, cp = math.sin(phi), math.cos(phi)
+    st, ct = math.sin(theta), math.cos(theta)
+    hv = (-st * wx + ct * wz) * v  # = cos(phi) * psi_dot * V
+    tp = sp / cp
+    return np.array(
+        [
+            -cp * st * grav + ct * vdot + tp * st * hv,
+            sp * grav + hv,
+            cp * ct * grav + st * vdot - tp * ct * hv,
+        ]
+    )
+
+
+def state_jacobian(x: Sequence[float], u: Sequence[float]) -> np.ndarray:
+    """Ac = df/dx (2x2), analytic."""
+    phi, theta = x[0], x[1]
+    wx, _, wz = u[0], u[1], u[2]
+    cp = math.cos(phi)
+    tp = math.tan(phi)
+    st, ct = math.sin(theta), math.cos(theta)
+    return np.array(
+        [
+            [0.0, -st * wx + ct * wz],
+            [(st * wx - ct * wz) / (cp * cp), tp * (ct * wx + st * wz)],
+        ]
+    )
+
+
+def output_jacobian(x: Sequence[float], u: Sequence[float]) -> np.ndarray:
+    """C = dg/dx (3x2), analytic."""
+    phi, theta = x[0], x[1]
+    wx, _, wz, grav, vdot, v = u
+    sp, cp = math.sin(phi), math.cos(phi)
+    st, ct = math.sin(theta), math.cos(theta)
+    tp = sp / cp
+    sec2 = 1.0 / (cp * cp)
+    hv = (-st * wx + ct * wz) * v
+    hv_t = (-ct * wx - st * wz) * v  # d(hv)/dtheta
+    return np.array(
+        [
+            [sp * st * grav + sec2 * st * hv, -cp * ct * grav - st * vdot + tp * (ct * hv + st * hv_t)],
+            [cp * grav, hv_t],
+            [-sp * ct * grav - sec2 * ct * hv, -cp * st * grav + ct * vdot - tp * (-st * hv + ct * hv_t)],
+        ]
+    )
+
+
+# --- the filter ------------------------------------------------------------------------
+
+
+class AttitudeEKF:
+    """Roll/pitch EKF with a filterpy-like predict/update split.
+
+    Attributes are plain: ``x`` (roll, pitch in rad), ``P`` (2x2 covariance, rad^2),
+    ``y`` (last innovation, m/s^2), ``nis`` (last normalised innovation squared).
+    ``step(t, gyro, accel, speed, accel_long)`` is what the pipeline calls once per
+    sample: it predicts with the previous sample's inputs over the measured interval,
+    then updates with this sample.
+    """
+
+    def __init__(self, params: EkfParams | None = None, gravity: float = STANDARD_GRAVITY) -> None:
+        self.params = params or EkfParams()
+        self.gravity = float(gravity)
+        p = self.params
+        self._q11, self._q22 = p.q, p.q * p.kq
+        self._ir1, self._ir2, self._ir3 = 1.0 / p.r, 1.0 / (p.r * p.kr), 1.0 / p.r
+        self.resets = 0
+        self.rejected = 0
+        self.reset()
+
+    # plain attributes as numpy views for users; the hot path keeps floats
+    @property
+    def x(self) -> np.ndarray:
+        return np.array([self._phi, self._theta])
+
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802 (filterpy's name)
+        return np.array([[self._p11, self._p12], [self._p12, self._p22]])
+
+    @property
+    def y(self) -> np.ndarray:
+        return np.array(self._innovation)
+
+    @property
+    def roll(self) -> float:
+        """Roll estimate, rad."""
+        return self._phi
+
+    @property
+    def pitch(self) -> float:
+        """Pitch estimate, rad."""
+        return self._theta
+
+    @property
+    def roll_std(self) -> float:
+        """Posterior standard deviation of roll, rad."""
+        return math.sqrt(self._p11)
+
+    @property
+    def pitch_std(self) -> float:
+        """Posterior standard deviation of pitch, rad."""
+        return math.sqrt(self._p22)
+
+    def reset(self, roll: float | None = None, pitch: float | None = None) -> None:
+        """Back to the configured initial state and covariance (or the given angles)."""
+        p = self.params
+        self._phi = p.initial_roll if roll is None else float(roll)
+        self._theta = p.initial_pitch if pitch is None else float(pitch)
+        self._p11 = p.initial_roll_std**2
+        self._p12 = 0.0
+        self._p22 = p.initial_pitch_std**2
+        self._innovation = (0.0, 0.0, 0.0)
+        self.nis = 0.0
+        self._prev_t: float | None = None
+        self._prev_u: tuple[float, float, float] | None = None
+        self.start_time: float | None = None  # time of the first sample since the last (re)start
+
+    def set_state(self, x: Sequence[float], P: Sequence[Sequence[float]]) -> None:  # noqa: N803
+        """Set state and covariance directly (tests, benchmarks)."""
+        self._phi, self._theta = float(x[0]), float(x[1])
+        self._p11, self._p12, self._p22 = float(P[0][0]), 0.5 * (float(P[0][1]) + float(P[1][0])), float(P[1][1])
+
+    def predict(self, wx: float, wy: float, wz: float, ts: float) -> None:
+        """A priori step over ts seconds with the body rates of the previous sample (eq. 12, 14, 15)."""
+        phi, theta = self._phi, self._theta
+        sp, cp = math.sin(phi), math.cos(phi)
+        st, ct = math.sin(theta), math.cos(theta)
+        tp = sp / cp
+        h = -st * wx + ct * wz
+        # Ac = [[0, a12], [a21, a22]]
+        a12 = h
+        a21 = -h / (cp * cp)
+        a22 = tp * (ct * wx + st * wz)
+        # Euler forward on the state
+        phi = phi + (ct * wx + st * wz) * ts
+        theta = theta + (tp * st * wx + wy - tp * ct * wz) * ts
+        lim = self.params.max_abs_roll
+        self._phi = lim if phi > lim else (-lim if phi < -lim else phi)
+        lim = self.params.max_abs_pitch
+        self._theta = lim if theta > lim else (-lim if theta < -lim else theta)
+        # A = I + M + M^2/2 with M = Ac ts
+        m12, m21, m22 = a12 * ts, a21 * ts, a22 * ts
+        b = 0.5 * m12 * m21
+        A11 = 1.0 + b  # noqa: N806
+        A12 = m12 + 0.5 * m12 * m22  # noqa: N806
+        A21 = m21 + 0.5 * m22 * m21  # noqa: N806
+        A22 = 1.0 + m22 + b + 0.5 * m22 * m22  # noqa: N806
+        p11, p12, p22 = self._p11, self._p12, self._p22
+        # P = A P A^T + Q
+        t11 = A11 * p11 + A12 * p12
+        t12 = A11 * p12 + A12 * p22
+        t21 = A21 * p11 + A22 * p12
+        t22 = A21 * p12 + A22 * p22
+        self._p11 = t11 * A11 + t12 * A12 + self._q11
+        self._p12 = t11 * A21 + t12 * A22
+        self._p22 = t21 * A21 + t22 * A22 + self._q22
+
+    def update(
+        self, ax: float, ay: float, az: float, wx: float, wz: float, vdot: float, v: float
+    ) -> None:
+        """A posteriori step with the measured specific force and this sample's inputs (eq. 12, 13, 15)."""
+        phi, theta, grav = self._phi, self._theta, self.gravity
+        sp, cp = math.sin(phi), math.cos(phi)
+        st, ct = math.sin(theta), math.cos(theta)
+        tp = sp / cp
+        sec2 = 1.0 / (cp * cp)
+        hv = (-st * wx + ct * wz) * v
+        hv_t = (-ct * wx - st * wz) * v
+        cpg = cp * grav
+        # innovation e = y - g(x-, u)
+        e1 = ax - (-cpg * st + ct * vdot + tp * st * hv)
+        e2 = ay - (sp * grav + hv)
+        e3 = az - (cpg * ct + st * vdot - tp * ct * hv)
+        # C (3x2)
+        c11 = sp * st * grav + sec2 * st * hv
+        c12 = -cpg * ct - st * vdot + tp * (ct * hv + st * hv_t)
+        c21 = cpg
+        c22 = hv_t
+        c31 = -sp * ct * grav - sec2 * ct * hv
+        c32 = -cpg * st + ct * vdot - tp * (-st * hv + ct * hv_t)
+        ir1, ir2, ir3 = self._ir1, self._ir2, self._ir3
+        # information matrix: P-^-1 + C^T R^-1 C
+        p11, p12, p22 = self._p11, self._p12, self._p22
+        idet = 1.0 / (p11 * p22 - p12 * p12)
+        i11 = p22 * idet + c11 * c11 * ir1 + c21 * c21 * ir2 + c31 * c31 * ir3
+        i12 = -p12 * idet + c11 * c12 * ir1 + c21 * c22 * ir2 + c31 * c32 * ir3
+        i22 = p11 * idet + c12 * c12 * ir1 + c22 * c22 * ir2 + c32 * c32 * ir3
+        jdet = 1.0 / (i11 * i22 - i12 * i12)
+        n11, n12, n22 = i22 * jdet, -i12 * jdet, i11 * jdet
+        # b = C^T R^-1 e ; dx = P+ b
+        w1, w2, w3 = e1 * ir1, e2 * ir2, e3 * ir3
+        b1 = c11 * w1 + c21 * w2 + c31 * w3
+        b2 = c12 * w1 + c22 * w2 + c32 * w3
+        d1 = n11 * b1 + n12 * b2
+        d2 = n12 * b1 + n22 * b2
+        phi = phi + d1
+        theta = theta + d2
+        lim = self.params.max_abs_roll
+        self._phi = lim if phi > lim else (-lim if phi < -lim else phi)
+        lim = self.params.max_abs_pitch
+        self._theta = lim if theta > lim else (-lim if theta < -lim else theta)
+        self._p11, self._p12, self._p22 = n11, n12, n22
+        self._innovation = (e1, e2, e3)
+        self.nis = e1 * w1 + e2 * w2 + e3 * w3 - (b1 * d1 + b2 * d2)
+
+    def step(
+        self,
+        t: float,
+        gyro: Sequence[float],
+        accel: Sequence[float],
+        speed: float,
+        accel_long: float,
+        measure: bool = True,
+    ) -> bool:
+        """One sample at time t (s): gyro (rad/s), accel (m/s^2), V (m/s), dV/dt (m/s^2), body axes.
+
+        Predicts with the previous sample's gyro over the actual interval, then updates
+        (``measure=False``: predicts only, for a sample without a valid speed; V and
+        dV/dt are then ignored).
+        Returns False (and counts it in ``rejected``) when the sample is refused: a
+        non-finite input, or a time that does not advance. An interval longer than
+        ``params.max_gap_s`` re-initialises the filter (counted in ``resets``) instead of
+        integrating blindly across the gap.
+        """
+        wx, wy, wz = gyro[0], gyro[1], gyro[2]
+        ax, ay, az = accel[0], accel[1], accel[2]
+        total = wx + wy + wz + ax + ay + az + t + ((speed + accel_long) if measure else 0.0)
+        if not math.isfinite(total):
+            self.rejected += 1
+            return False
+        prev_t = self._prev_t
+        if prev_t is not None:
+            ts = t - prev_t
+            if ts <= 0.0:
+                self.rejected += 1
+                return False
+            if ts > self.params.max_gap_s:
+                self.reinitialise()
+            else:
+                pwx, pwy, pwz = self._prev_u  # type: ignore[misc]
+                self.predict(pwx, pwy, pwz, ts)
+        if measure:
+            self.update(ax, ay, az, wx, wz, accel_long, speed)
+        if self._prev_t is None:
+            self.start_time = t
+        self._prev_t = t
+        self._prev_u = (wx, wy, wz)
+        return True
+
+    def reinitialise(self) -> None:
+        """Re-initialise after a gap or on request; counted in ``resets``."""
+        self.resets += 1
+        self.reset()

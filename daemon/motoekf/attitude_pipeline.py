@@ -1,0 +1,132 @@
+"""The one pipeline: CAN frame -> decoded inputs -> sample -> EKF + baseline -> result.
+
+Plain objects, no I/O. ``motoekf run`` feeds it from a python-can bus, ``motoekf
+replay`` from a log file; the same frames give the same results.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .attitude_ekf import AttitudeEKF
+from .config import Config
+from .frame_decoder import FrameDecoder
+from .frequency_separation import FrequencySeparationRoll
+from .sample_assembler import Sample, SampleAssembler
+
+# status bits, in the order of the DBC's 1-bit signals of MOTOEKF_ATTITUDE
+VALID = 1 << 0
+IMU_STALE = 1 << 1
+SPEED_STALE = 1 << 2
+CONVERGING = 1 << 3
+WHEEL_DISAGREE = 1 << 4
+STANDSTILL = 1 << 5
+INPUT_REJECTED = 1 << 6
+STATUS_BITS = {
+    "Valid": VALID,
+    "ImuStale": IMU_STALE,
+    "SpeedStale": SPEED_STALE,
+    "Converging": CONVERGING,
+    "WheelDisagree": WHEEL_DISAGREE,
+    "Standstill": STANDSTILL,
+    "InputRejected": INPUT_REJECTED,
+}
+
+
+@dataclass(frozen=True)
+class AttitudeResult:
+    """One estimator step. Angles in rad, speed in m/s, dV/dt in m/s^2, t in s (host time)."""
+
+    t: float
+    roll: float
+    pitch: float
+    roll_std: float
+    pitch_std: float
+    speed: float
+    accel: float
+    baseline_roll: float
+    status: int
+    nis: float
+
+    @property
+    def valid(self) -> bool:
+        return bool(self.status & VALID)
+
+
+@dataclass
+class PipelineStats:
+    samples: int = 0
+    rejected_samples: int = 0
+    stale_events: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+class AttitudePipeline:
+    """Frames in, one ``AttitudeResult`` per trigger frame out."""
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self.decoder = FrameDecoder(config)
+        self.assembler = SampleAssembler(config)
+        self.ekf = AttitudeEKF(config.ekf, gravity=config.gravity)
+        self.baseline = FrequencySeparationRoll(
+            config.baseline_crossover_hz, gravity=config.gravity, max_gap_s=config.ekf.max_gap_s
+        )
+        self.stats = PipelineStats()
+        self._was_stale = {"imu": False, "speed": False}
+        self._settle_s = config.settle_s
+
+    @property
+    def resets(self) -> int:
+        return self.ekf.resets
+
+    def process(self, t: float, frame_id: int, data: bytes, is_extended: bool = False) -> AttitudeResult | None:
+        """Take one frame received at host time t (s); returns a result on the trigger frame."""
+        values = self.decoder.decode(frame_id, data, is_extended)
+        if values is None:
+            return None
+        sample = self.assembler.add(t, frame_id, values)
+        if sample is None:
+            return None
+        return self.step(sample)
+
+    def step(self, sample: Sample) -> AttitudeResult:
+        """Run the estimators on one sample and build its status."""
+        self.stats.samples += 1
+        status = 0
+        ekf = self.ekf
+        speed = sample.speed
+        if sample.imu_stale:
+            status |= IMU_STALE
+        if sample.speed_stale:
+            status |= SPEED_STALE
+        for name, stale in (("imu", sample.imu_stale), ("speed", sample.speed_stale)):
+            if stale and not self._was_stale[name]:
+                self.stats.stale_events += 1
+            self._was_stale[name] = stale
+        if speed.wheel_disagree:
+            status |= WHEEL_DISAGREE
+        if speed.standstill:
+            status |= STANDSTILL
+        baseline_roll = self.baseline.roll
+        if not sample.imu_stale:
+            measure = not sample.speed_stale
+            if ekf.step(sample.t, sample.gyro, sample.accel, speed.speed_mps, speed.accel_mps2, measure):
+                if measure:
+                    baseline_roll = self.baseline.step(sample.t, sample.gyro[0], sample.gyro[2], speed.speed_mps)
+            else:
+                status |= INPUT_REJECTED
+                self.stats.rejected_samples += 1
+        roll_std = ekf.roll_std
+        if ekf.start_time is None or sample.t - ekf.start_time < self._settle_s:
+            status |= CONVERGING
+        if not status & (IMU_STALE | SPEED_STALE | CONVERGING | INPUT_REJECTED):
+            status |= VALID
+        return AttitudeResult(
+            sample.t, ekf.roll, ekf.pitch, roll_std, ekf.pitch_std,
+            speed.speed_mps if math.isfinite(speed.speed_mps) else math.nan,
+            speed.accel_mps2, baseline_roll, status, ekf.nis,
+        )

@@ -1,0 +1,389 @@
+"""Configuration: YAML file -> validated, immutable settings.
+
+Every error names the file, the key and the reason (ConfigError). Paths inside a
+config file are relative to the file. Units of input signals come from the DBC's
+unit strings; an unknown unit needs an explicit ``scale`` (to SI).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cantools
+import yaml
+
+from .attitude_ekf import PRESETS, STANDARD_GRAVITY, EkfParams
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_CONFIG = REPO_ROOT / "config" / "motoekf.yaml"
+DEFAULT_DBC = REPO_ROOT / "dbc" / "motoekf.dbc"
+EX_CONFIG = 78  # sysexits.h: configuration error
+
+IMU_INPUTS = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
+WHEELS = ("front", "rear")
+
+# unit string (lower case, spaces removed) -> factor to SI, per physical kind
+_UNITS: dict[str, dict[str, float]] = {
+    "rate": {
+        "deg/s": math.pi / 180.0, "°/s": math.pi / 180.0, "dps": math.pi / 180.0,
+        "degree/s": math.pi / 180.0, "rad/s": 1.0,
+    },
+    "accel": {
+        "m/s^2": 1.0, "m/s²": 1.0, "m/s2": 1.0, "m/s/s": 1.0, "g": STANDARD_GRAVITY,
+    },
+    "speed": {"m/s": 1.0, "km/h": 1.0 / 3.6, "kph": 1.0 / 3.6, "kmh": 1.0 / 3.6, "mph": 0.44704},
+    "count": {"": 1.0, "tooth": 1.0, "teeth": 1.0, "count": 1.0, "counts": 1.0, "edges": 1.0},
+    "time_us": {"us": 1.0, "µs": 1.0, "μs": 1.0, "usec": 1.0},
+}
+_KIND_WORDS = {
+    "rate": "an angular rate (deg/s, °/s, rad/s)",
+    "accel": "an acceleration (m/s^2, m/s², g)",
+    "speed": "a speed (m/s, km/h, mph)",
+    "count": "a tooth count (no unit, tooth, counts)",
+    "time_us": "a time in microseconds (us, µs)",
+}
+
+
+class ConfigError(ValueError):
+    """A refused configuration: file, key and reason."""
+
+    def __init__(self, file: str | Path, key: str, reason: str) -> None:
+        self.file, self.key, self.reason = str(file), key, reason
+        super().__init__(f"{file}: {key}: {reason}" if key else f"{file}: {reason}")
+
+
+@dataclass(frozen=True)
+class SignalRef:
+    """One DBC signal feeding one estimator input; ``factor`` converts its physical value to SI."""
+
+    message: str
+    signal: str
+    frame_id: int
+    factor: float
+
+
+@dataclass(frozen=True)
+class WheelInput:
+    """Either (tooth_count, edge_time) or a ready speed signal, plus the wheel geometry."""
+
+    tooth_count: SignalRef | None
+    edge_time: SignalRef | None
+    speed: SignalRef | None
+    teeth: int
+    radius_m: float
+
+
+@dataclass(frozen=True)
+class Config:
+    path: Path
+    interface: str
+    channel: str
+    bus_options: dict[str, Any]
+    dbc_path: Path
+    db: Any = field(repr=False, compare=False)
+    imu: dict[str, SignalRef]  # keys IMU_INPUTS, sensor axes
+    mounting: tuple[tuple[int, float], tuple[int, float], tuple[int, float]]  # body axis -> (sensor idx, sign)
+    wheels: dict[str, WheelInput | None]
+    trigger: str
+    trigger_id: int
+    stale_imu_s: float
+    stale_wheel_s: float
+    attitude_message: str
+    diagnostics_message: str
+    diagnostics_period_s: float
+    ekf: EkfParams
+    gravity: float
+    settle_s: float  # 'converging' (not valid) this long after each (re)initialisation
+    baseline_crossover_hz: float
+    speed_source: str
+    standstill_s: float
+    disagree_rel: float
+    disagree_abs_mps: float
+
+    @property
+    def input_ids(self) -> list[int]:
+        """Frame IDs the service must receive (for kernel filters)."""
+        ids = {ref.frame_id for ref in self.imu.values()}
+        for wheel in self.wheels.values():
+            if wheel is not None:
+                ids.update(r.frame_id for r in (wheel.tooth_count, wheel.edge_time, wheel.speed) if r)
+        ids.add(self.trigger_id)
+        return sorted(ids)
+
+
+class _Reader:
+    """Walks the YAML mapping and raises ConfigError with dotted keys."""
+
+    def __init__(self, path: Path, data: Any) -> None:
+        self.path = path
+        self.data = data
+        self.used: set[str] = set()
+
+    def fail(self, key: str, reason: str) -> ConfigError:
+        return ConfigError(self.path, key, reason)
+
+    def get(self, key: str, default: Any = ..., kind: type | tuple[type, ...] | None = None) -> Any:
+        node: Any = self.data
+        parts = key.split(".")
+        for i, part in enumerate(parts):
+            if not isinstance(node, dict):
+                raise self.fail(".".join(parts[:i]), "must be a mapping")
+            if part not in node:
+                if default is ...:
+                    raise self.fail(key, "is required")
+                return default
+            node = node[part]
+        self.used.add(key)
+        if kind is not None and not isinstance(node, kind) or isinstance(node, bool) and kind in (int, float):
+            raise self.fail(key, f"must be {_kind_name(kind)}, got {node!r}")
+        return node
+
+    def number(self, key: str, default: float, positive: bool = True, allow_zero: bool = False) -> float:
+        value = self.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise self.fail(key, f"must be a finite number, got {value!r}")
+        if positive and (value < 0 or (value == 0 and not allow_zero)):
+            raise self.fail(key, f"must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+        return float(value)
+
+
+def _kind_name(kind: Any) -> str:
+    names = {str: "a string", dict: "a mapping", int: "an integer", float: "a number", list: "a list"}
+    if isinstance(kind, tuple):
+        return " or ".join(names.get(k, k.__name__) for k in kind)
+    return names.get(kind, getattr(kind, "__name__", str(kind)))
+
+
+_KNOWN_TOP = {
+    "bus", "dbc", "inputs", "imu_mounting", "trigger", "stale_after_s", "outputs", "estimator",
+    "baseline", "vehicle",
+}
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a config file (and its DBC). Raises ConfigError."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(path, "", f"cannot read: {exc.strerror or exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError(path, "", f"not valid YAML{where}: {getattr(exc, 'problem', exc)}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(path, "", "must be a YAML mapping at the top level")
+    for key in data:
+        if key not in _KNOWN_TOP:
+            raise ConfigError(path, str(key), f"unknown key (known: {', '.join(sorted(_KNOWN_TOP))})")
+    reader = _Reader(path, data)
+    config = _build(reader)
+    _refuse_unknown_keys(reader)
+    return config
+
+
+def _refuse_unknown_keys(rd: _Reader) -> None:
+    """Every leaf key under the sections must have been read: a typo is an error, not a default."""
+
+    def walk(node: Any, prefix: str) -> None:
+        if prefix in rd.used:
+            return
+        if not isinstance(node, dict):
+            raise rd.fail(prefix, "unknown key")
+        for key, value in node.items():
+            walk(value, f"{prefix}.{key}")
+
+    for section in ("bus", "imu_mounting", "stale_after_s", "outputs", "estimator", "baseline", "vehicle"):
+        if section in rd.data:
+            if not isinstance(rd.data[section], dict):
+                raise rd.fail(section, "must be a mapping")
+            walk(rd.data[section], section)
+
+
+def _build(rd: _Reader) -> Config:
+    base = rd.path.parent
+    interface = rd.get("bus.interface", "socketcan", str)
+    channel = rd.get("bus.channel", "can0", (str, int))
+    bus_options = rd.get("bus.options", {}, dict)
+
+    dbc_value = rd.get("dbc", str(DEFAULT_DBC), str)
+    dbc_path = Path(dbc_value) if Path(dbc_value).is_absolute() else (base / dbc_value)
+    try:
+        db = cantools.database.load_file(str(dbc_path), strict=True)
+    except FileNotFoundError:
+        raise rd.fail("dbc", f"file not found: {dbc_path}") from None
+    except Exception as exc:  # cantools raises several kinds on a bad file
+        raise rd.fail("dbc", f"cannot load {dbc_path}: {exc}") from None
+
+    def signal(key: str, kind: str, node: Any) -> SignalRef:
+        scale = None
+        if isinstance(node, dict):
+            unknown = set(node) - {"signal", "scale"}
+            if unknown:
+                raise rd.fail(key, f"unknown key {sorted(unknown)[0]!r} (known: signal, scale)")
+            scale = node.get("scale")
+            node = node.get("signal")
+            skey = f"{key}.signal"
+        else:
+            skey = key
+        if not isinstance(node, str) or "." not in node:
+            raise rd.fail(skey, f"must be 'MESSAGE.SIGNAL', got {node!r}")
+        msg_name, sig_name = node.split(".", 1)
+        try:
+            message = db.get_message_by_name(msg_name)
+        except KeyError:
+            raise rd.fail(skey, f"message {msg_name!r} is not in {dbc_path.name}") from None
+        try:
+            sig = message.get_signal_by_name(sig_name)
+        except KeyError:
+            raise rd.fail(skey, f"message {msg_name} has no signal {sig_name!r}") from None
+        if scale is not None:
+            if isinstance(scale, bool) or not isinstance(scale, int | float) or not math.isfinite(scale) \
+                    or scale == 0:
+                raise rd.fail(f"{key}.scale", f"must be a non-zero finite number, got {scale!r}")
+            factor = float(scale)
+        else:
+            unit = (sig.unit or "").strip().lower().replace(" ", "")
+            table = _UNITS[kind]
+            if unit not in table:
+                raise rd.fail(
+                    skey,
+                    f"unit {sig.unit!r} of {node} is not {_KIND_WORDS[kind]}; "
+                    f"give an explicit 'scale' (factor to SI)",
+                )
+            factor = table[unit]
+        return SignalRef(msg_name, sig_name, message.frame_id, factor)
+
+    inputs = rd.get("inputs", kind=dict)
+    imu = {}
+    for name in IMU_INPUTS:
+        if name not in inputs:
+            raise rd.fail(f"inputs.{name}", "is required")
+        imu[name] = signal(f"inputs.{name}", "rate" if name.startswith("gyro") else "accel", inputs[name])
+
+    wheels: dict[str, WheelInput | None] = {}
+    for wheel in WHEELS:
+        key = f"inputs.{wheel}_wheel"
+        node = inputs.get(f"{wheel}_wheel")
+        teeth = rd.get(f"vehicle.{wheel}.teeth", 48, int)
+        if teeth <= 0:
+            raise rd.fail(f"vehicle.{wheel}.teeth", f"must be > 0, got {teeth}")
+        radius = rd.number(f"vehicle.{wheel}.radius_m", 0.30 if wheel == "front" else 0.31)
+        if node is None:
+            wheels[wheel] = None
+            continue
+        if not isinstance(node, dict):
+            raise rd.fail(key, "must be a mapping with tooth_count and edge_time, or speed")
+        unknown = set(node) - {"tooth_count", "edge_time", "speed"}
+        if unknown:
+            raise rd.fail(key, f"unknown key {sorted(unknown)[0]!r} (known: tooth_count, edge_time, speed)")
+        if "speed" in node:
+            if "tooth_count" in node or "edge_time" in node:
+                raise rd.fail(key, "give either speed or tooth_count + edge_time, not both")
+            wheels[wheel] = WheelInput(None, None, signal(f"{key}.speed", "speed", node["speed"]), teeth, radius)
+        else:
+            for part in ("tooth_count", "edge_time"):
+                if part not in node:
+                    raise rd.fail(f"{key}.{part}", "is required (or give speed instead)")
+            wheels[wheel] = WheelInput(
+                signal(f"{key}.tooth_count", "count", node["tooth_count"]),
+                signal(f"{key}.edge_time", "time_us", node["edge_time"]),
+                None, teeth, radius,
+            )
+    if wheels["front"] is None and wheels["rear"] is None:
+        raise rd.fail("inputs", "needs front_wheel or rear_wheel (or both)")
+    for key in inputs:
+        if key not in IMU_INPUTS and key not in ("front_wheel", "rear_wheel"):
+            raise rd.fail(f"inputs.{key}", "unknown input (known: " + ", ".join(IMU_INPUTS)
+                          + ", front_wheel, rear_wheel)")
+
+    mounting = []
+    axes = {"x": 0, "y": 1, "z": 2}
+    for body in ("x", "y", "z"):
+        spec = str(rd.get(f"imu_mounting.{body}", f"+{body}")).strip().lower()
+        sign = -1.0 if spec.startswith("-") else 1.0
+        axis = spec.lstrip("+-")
+        if axis not in axes:
+            raise rd.fail(f"imu_mounting.{body}", f"must be one of +x -x +y -y +z -z, got {spec!r}")
+        mounting.append((axes[axis], sign))
+    if sorted(m[0] for m in mounting) != [0, 1, 2]:
+        raise rd.fail("imu_mounting", "must use each sensor axis exactly once")
+    x_, y_, z_ = (mounting[i] for i in range(3))
+    # a proper rotation: the body axes built from sensor axes must be right-handed
+    mat = [[0.0] * 3 for _ in range(3)]
+    for row, (col, sign) in enumerate(mounting):
+        mat[row][col] = sign
+    det = (mat[0][0] * (mat[1][1] * mat[2][2] - mat[1][2] * mat[2][1])
+           - mat[0][1] * (mat[1][0] * mat[2][2] - mat[1][2] * mat[2][0])
+           + mat[0][2] * (mat[1][0] * mat[2][1] - mat[1][1] * mat[2][0]))
+    if det < 0:
+        raise rd.fail("imu_mounting", "is a reflection, not a rotation (flip one sign)")
+
+    trigger = rd.get("trigger", imu["accel_z"].message, str)
+    try:
+        trigger_id = db.get_message_by_name(trigger).frame_id
+    except KeyError:
+        raise rd.fail("trigger", f"message {trigger!r} is not in {dbc_path.name}") from None
+
+    outputs = {}
+    for key, default in (("attitude", "MOTOEKF_ATTITUDE"), ("diagnostics", "MOTOEKF_DIAG")):
+        name = rd.get(f"outputs.{key}", default, str)
+        try:
+            db.get_message_by_name(name)
+        except KeyError:
+            raise rd.fail(f"outputs.{key}", f"message {name!r} is not in {dbc_path.name}") from None
+        outputs[key] = name
+
+    preset = rd.get("estimator.preset", "experimental", str)
+    if preset not in PRESETS:
+        raise rd.fail("estimator.preset", f"unknown preset {preset!r} (known: {', '.join(sorted(PRESETS))})")
+    tuning = {k: rd.number(f"estimator.{k}", PRESETS[preset][k]) for k in ("q", "r", "kq", "kr")}
+    deg = math.radians
+    try:
+        ekf = EkfParams(
+            **tuning,
+            initial_roll=deg(rd.number("estimator.initial_roll_deg", 0.0, positive=False)),
+            initial_pitch=deg(rd.number("estimator.initial_pitch_deg", 0.0, positive=False)),
+            initial_roll_std=deg(rd.number("estimator.initial_roll_std_deg", 30.0)),
+            initial_pitch_std=deg(rd.number("estimator.initial_pitch_std_deg", 10.0)),
+            max_gap_s=rd.number("estimator.max_gap_s", 0.1),
+            max_abs_roll=deg(rd.number("estimator.max_abs_roll_deg", 80.0)),
+        )
+    except ValueError as exc:
+        raise rd.fail("estimator", str(exc)) from None
+
+    speed_source = rd.get("vehicle.speed_source", "front", str)
+    if speed_source not in WHEELS:
+        raise rd.fail("vehicle.speed_source", f"must be front or rear, got {speed_source!r}")
+
+    return Config(
+        path=rd.path,
+        interface=interface,
+        channel=str(channel),
+        bus_options=bus_options,
+        dbc_path=dbc_path,
+        db=db,
+        imu=imu,
+        mounting=(x_, y_, z_),
+        wheels=wheels,
+        trigger=trigger,
+        trigger_id=trigger_id,
+        stale_imu_s=rd.number("stale_after_s.imu", 0.05),
+        stale_wheel_s=rd.number("stale_after_s.wheels", 0.10),
+        attitude_message=outputs["attitude"],
+        diagnostics_message=outputs["diagnostics"],
+        diagnostics_period_s=rd.number("outputs.diagnostics_period_s", 1.0),
+        ekf=ekf,
+        gravity=rd.number("estimator.gravity_mps2", STANDARD_GRAVITY),
+        settle_s=rd.number("estimator.settle_s", 3.0, allow_zero=True),
+        baseline_crossover_hz=rd.number("baseline.crossover_hz", 0.1),
+        speed_source=speed_source,
+        standstill_s=rd.number("vehicle.standstill_s", 1.0),
+        disagree_rel=rd.number("vehicle.disagree_rel", 0.15),
+        disagree_abs_mps=rd.number("vehicle.disagree_abs_mps", 1.5),
+    )
