@@ -1,0 +1,196 @@
+"""Config loading: the shipped files load; every kind of error names file, key and reason."""
+
+import math
+from pathlib import Path
+
+import pytest
+import yaml
+
+from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, ConfigError, load_config
+
+
+def write(tmp_path: Path, data, name="bad.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(data if isinstance(data, str) else yaml.safe_dump(data))
+    return p
+
+
+def default_data() -> dict:
+    data = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    data["dbc"] = str(REPO_ROOT / "dbc" / "motoekf.dbc")
+    return data
+
+
+def test_default_config_loads():
+    c = load_config(DEFAULT_CONFIG)
+    assert c.interface == "socketcan" and c.channel == "can0"
+    assert c.input_ids == [0x100, 0x101, 0x110, 0x111]
+    assert c.imu["gyro_x"].factor == pytest.approx(math.pi / 180)
+    assert c.imu["accel_x"].factor == 1.0
+    assert c.ekf.q == 1e-6 and c.ekf.r == 375.0
+    assert c.wheels["front"].teeth == 48
+
+
+@pytest.mark.parametrize("path", sorted((REPO_ROOT / "config").glob("*.yaml")))
+def test_every_shipped_config_loads(path):
+    load_config(path)
+
+
+def refused(tmp_path, data, key_fragment, reason_fragment):
+    p = write(tmp_path, data)
+    with pytest.raises(ConfigError) as info:
+        load_config(p)
+    err = info.value
+    assert err.file == str(p)
+    assert key_fragment in err.key, str(err)
+    assert reason_fragment in err.reason, str(err)
+    assert str(p) in str(err)
+    return err
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "nope.yaml")
+
+
+def test_not_yaml(tmp_path):
+    p = write(tmp_path, "bus: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML at line"):
+        load_config(p)
+
+
+def test_top_level_not_a_mapping(tmp_path):
+    refused(tmp_path, "- a\n- b\n", "", "mapping at the top level")
+
+
+def test_unknown_top_level_key(tmp_path):
+    d = default_data()
+    d["estimater"] = {}
+    refused(tmp_path, d, "estimater", "unknown key")
+
+
+def test_unknown_nested_key_is_a_typo_not_a_default(tmp_path):
+    d = default_data()
+    d["estimator"]["qq"] = 1e-3
+    refused(tmp_path, d, "estimator.qq", "unknown key")
+
+
+def test_dbc_not_found(tmp_path):
+    d = default_data()
+    d["dbc"] = "missing.dbc"
+    refused(tmp_path, d, "dbc", "file not found")
+
+
+def test_dbc_broken(tmp_path):
+    (tmp_path / "broken.dbc").write_text("BO_ nonsense\n")
+    d = default_data()
+    d["dbc"] = "broken.dbc"
+    refused(tmp_path, d, "dbc", "cannot load")
+
+
+def test_unknown_message(tmp_path):
+    d = default_data()
+    d["inputs"]["gyro_x"] = "IMU_GYR.GyroX"
+    refused(tmp_path, d, "inputs.gyro_x", "message 'IMU_GYR' is not in")
+
+
+def test_unknown_signal(tmp_path):
+    d = default_data()
+    d["inputs"]["gyro_x"] = "IMU_GYRO.GyroQ"
+    refused(tmp_path, d, "inputs.gyro_x", "has no signal 'GyroQ'")
+
+
+def test_wrong_unit_for_input(tmp_path):
+    d = default_data()
+    d["inputs"]["gyro_x"] = "IMU_ACCEL.AccelX"
+    refused(tmp_path, d, "inputs.gyro_x", "is not an angular rate")
+
+
+def test_explicit_scale_accepts_an_unknown_unit(tmp_path):
+    d = default_data()
+    d["inputs"]["gyro_x"] = {"signal": "IMU_ACCEL.AccelX", "scale": 0.5}
+    assert load_config(write(tmp_path, d)).imu["gyro_x"].factor == 0.5
+
+
+def test_bad_scale(tmp_path):
+    d = default_data()
+    d["inputs"]["gyro_x"] = {"signal": "IMU_GYRO.GyroX", "scale": 0}
+    refused(tmp_path, d, "inputs.gyro_x.scale", "non-zero")
+
+
+def test_missing_input(tmp_path):
+    d = default_data()
+    del d["inputs"]["accel_z"]
+    refused(tmp_path, d, "inputs.accel_z", "is required")
+
+
+def test_no_wheel(tmp_path):
+    d = default_data()
+    del d["inputs"]["front_wheel"], d["inputs"]["rear_wheel"]
+    refused(tmp_path, d, "inputs", "front_wheel or rear_wheel")
+
+
+def test_wheel_half_given(tmp_path):
+    d = default_data()
+    del d["inputs"]["front_wheel"]["edge_time"]
+    refused(tmp_path, d, "inputs.front_wheel.edge_time", "is required")
+
+
+def test_wheel_both_kinds(tmp_path):
+    d = default_data()
+    d["inputs"]["front_wheel"]["speed"] = "IMU_GYRO.GyroX"
+    refused(tmp_path, d, "inputs.front_wheel", "not both")
+
+
+def test_bad_mounting(tmp_path):
+    d = default_data()
+    d["imu_mounting"] = {"x": "+x", "y": "+x", "z": "+z"}
+    refused(tmp_path, d, "imu_mounting", "exactly once")
+
+
+def test_mounting_reflection(tmp_path):
+    d = default_data()
+    d["imu_mounting"] = {"x": "+x", "y": "-y", "z": "+z"}
+    refused(tmp_path, d, "imu_mounting", "reflection")
+
+
+def test_mounting_rotation_is_applied_as_given(tmp_path):
+    d = default_data()
+    d["imu_mounting"] = {"x": "-x", "y": "-y", "z": "+z"}  # sensor turned 180 deg about z
+    assert load_config(write(tmp_path, d)).mounting == ((0, -1.0), (1, -1.0), (2, 1.0))
+
+
+def test_unknown_trigger(tmp_path):
+    d = default_data()
+    d["trigger"] = "NOPE"
+    refused(tmp_path, d, "trigger", "not in")
+
+
+def test_unknown_preset(tmp_path):
+    d = default_data()
+    d["estimator"]["preset"] = "racing"
+    refused(tmp_path, d, "estimator.preset", "unknown preset")
+
+
+def test_negative_q(tmp_path):
+    d = default_data()
+    d["estimator"]["q"] = -1.0
+    refused(tmp_path, d, "estimator.q", "> 0")
+
+
+def test_number_of_wrong_type(tmp_path):
+    d = default_data()
+    d["stale_after_s"]["imu"] = "fast"
+    refused(tmp_path, d, "stale_after_s.imu", "finite number")
+
+
+def test_bus_options_must_be_a_mapping(tmp_path):
+    d = default_data()
+    d["bus"]["options"] = [1, 2]
+    refused(tmp_path, d, "bus.options", "mapping")
+
+
+def test_bad_speed_source(tmp_path):
+    d = default_data()
+    d["vehicle"]["speed_source"] = "middle"
+    refused(tmp_path, d, "vehicle.speed_source", "front or rear")

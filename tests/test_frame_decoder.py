@@ -1,0 +1,72 @@
+"""Decoding and output encoding at the bus edge: SI values out, every bad frame counted."""
+
+import math
+
+import pytest
+
+from motoekf.attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
+from motoekf.attitude_pipeline import CONVERGING, IMU_STALE, VALID, AttitudeResult
+from motoekf.config import DEFAULT_CONFIG, load_config
+from motoekf.frame_decoder import FrameDecoder
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config(DEFAULT_CONFIG)
+
+
+def test_decodes_to_si(config):
+    dec = FrameDecoder(config)
+    gyro = config.db.get_message_by_name("IMU_GYRO")
+    data = gyro.encode({"GyroX": 10.0, "GyroY": -20.0, "GyroZ": 30.0, "GyroCounter": 3})
+    values = dec.decode(0x100, data)
+    assert values["gyro_x"] == pytest.approx(math.radians(10.0))
+    assert values["gyro_z"] == pytest.approx(math.radians(30.0))
+    wheel = config.db.get_message_by_name("WHEEL_FRONT")
+    data = wheel.encode({"FrontToothCount": 65535, "FrontEdgeTime": 2**32 - 1, "FrontCounter": 0})
+    assert dec.decode(0x110, data) == {"front.tooth_count": 65535, "front.edge_time": 2**32 - 1}
+
+
+def test_bad_frames_are_counted_by_kind(config):
+    dec = FrameDecoder(config)
+    assert dec.decode(0x555, b"\x00" * 8) is None  # not an input
+    assert dec.decode(0x100, b"\x00" * 7) is None  # wrong length
+    assert dec.decode(0x100, b"\x00" * 8, is_extended=True) is None  # same number, 29-bit
+    assert dec.decode(0x100, b"\x00" * 8) is not None
+    c = dec.counters
+    assert (c.received, c.ignored, c.wrong_length, c.decoded) == (4, 2, 1, 1)
+    assert c.decode_errors == 1
+    assert "expected 8" in dec.last_error
+
+
+def test_attitude_frame_round_trip_and_saturation(config):
+    enc = AttitudeFrameEncoder(config.db, "MOTOEKF_ATTITUDE")
+    msg = config.db.get_message_by_name("MOTOEKF_ATTITUDE")
+    r = AttitudeResult(0.0, math.radians(-47.123), math.radians(2.5), math.radians(0.4), math.radians(9.0),
+                       20.0, 1.0, 0.0, VALID, 1.0)
+    d = msg.decode(enc.encode(r), decode_choices=False)
+    assert d["Roll"] == pytest.approx(-47.12, abs=0.005)
+    assert d["Pitch"] == pytest.approx(2.5, abs=0.005)
+    assert d["RollStd"] == pytest.approx(0.4, abs=0.01)
+    assert d["PitchStd"] == pytest.approx(5.1)  # saturated
+    assert (d["Valid"], d["ImuStale"], d["AttitudeCounter"]) == (1, 0, 0)
+    r2 = AttitudeResult(0.0, math.radians(120), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, IMU_STALE | CONVERGING, 0.0)
+    d = msg.decode(enc.encode(r2), decode_choices=False)
+    assert d["Roll"] == 90 and d["Valid"] == 0 and d["ImuStale"] == 1 and d["Converging"] == 1
+    assert d["AttitudeCounter"] == 1
+
+
+def test_non_finite_result_is_never_sent_as_valid(config):
+    enc = AttitudeFrameEncoder(config.db, "MOTOEKF_ATTITUDE")
+    msg = config.db.get_message_by_name("MOTOEKF_ATTITUDE")
+    r = AttitudeResult(0.0, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, VALID, 0.0)
+    d = msg.decode(enc.encode(r), decode_choices=False)
+    assert d["Valid"] == 0 and math.isfinite(d["Roll"])
+
+
+def test_diagnostics_frame(config):
+    enc = DiagnosticsFrameEncoder(config.db, "MOTOEKF_DIAG")
+    msg = config.db.get_message_by_name("MOTOEKF_DIAG")
+    d = msg.decode(enc.encode({"FramesReceived": 2**32 + 5, "DecodeErrors": 10**6, "StaleEvents": 3,
+                               "Resets": 1}))
+    assert d == {"FramesReceived": 5, "DecodeErrors": 65535, "StaleEvents": 3, "Resets": 1}
