@@ -10,6 +10,8 @@ from . import __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .config import DEFAULT_CONFIG
+    from .live_service import add_run_arguments, run_command
     from .replay import add_replay_arguments, replay_command
     from .ride_simulator import add_simulate_arguments, simulate_command
 
@@ -24,7 +26,35 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("replay", help="run a recorded log through the estimator")
     add_replay_arguments(p)
     p.set_defaults(func=replay_command)
+
+    p = sub.add_parser("run", help="the live service: CAN in, roll and pitch out")
+    add_run_arguments(p)
+    p.set_defaults(func=run_command)
+
+    p = sub.add_parser("check-config", help="validate a config file and its DBC (exit 78 if bad)")
+    p.add_argument("config", nargs="?", default=str(DEFAULT_CONFIG))
+    p.set_defaults(func=check_config_command)
     return parser
+
+
+def check_config_command(args: argparse.Namespace) -> int:
+    from .config import EX_CONFIG, ConfigError, load_config
+
+    try:
+        c = load_config(args.config)
+    except ConfigError as exc:
+        print(f"motoekf: {exc}", file=sys.stderr)
+        return EX_CONFIG
+    wheels = ", ".join(
+        f"{name}: {'speed ' + w.speed.message + '.' + w.speed.signal if w.speed else f'{w.teeth} teeth'}"
+        for name, w in c.wheels.items() if w is not None
+    )
+    print(f"{c.path}: OK")
+    print(f"  bus {c.interface} {c.channel}; DBC {c.dbc_path}")
+    print(f"  inputs 0x{', 0x'.join(f'{i:X}' for i in c.input_ids)}; trigger {c.trigger}; wheels {wheels}")
+    print(f"  EKF q={c.ekf.q:g} r={c.ekf.r:g} Kq={c.ekf.kq:g} Kr={c.ekf.kr:g}; outputs {c.attitude_message}, "
+          f"{c.diagnostics_message}")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
