@@ -33,9 +33,10 @@ def make_vehicle_speed(config: Config) -> VehicleSpeed:
         if spec is None:
             wheels[name] = None
         elif spec.speed is not None:
-            wheels[name] = SpeedSignalWheel()
+            wheels[name] = SpeedSignalWheel(stale_s=config.stale_wheel_s)
         else:
-            wheels[name] = EncoderWheel(teeth=spec.teeth, radius_m=spec.radius_m, standstill_s=config.standstill_s)
+            wheels[name] = EncoderWheel(teeth=spec.teeth, radius_m=spec.radius_m, standstill_s=config.standstill_s,
+                                        stale_s=config.stale_wheel_s)
     return VehicleSpeed(
         wheels["front"],
         wheels["rear"],
