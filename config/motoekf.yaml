@@ -60,6 +60,6 @@ vehicle:
   speed_source: front           # the other wheel is the fallback
   front: {teeth: 48, radius_m: 0.30}
   rear: {teeth: 48, radius_m: 0.31}
-  standstill_s: 1.0             # no tooth edge for this long -> V = 0
-  disagree_rel: 0.15            # flag |Vf - Vr| > max(disagree_abs_mps, disagree_rel * V)
+  standstill_s: 0.5             # no tooth edge for this long -> V = 0
+  disagree_rel: 0.20            # flag |Vf - Vr| > max(disagree_abs_mps, disagree_rel * V)
   disagree_abs_mps: 1.5

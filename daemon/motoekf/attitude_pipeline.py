@@ -76,7 +76,7 @@ class AttitudePipeline:
             config.baseline_crossover_hz, gravity=config.gravity, max_gap_s=config.ekf.max_gap_s
         )
         self.stats = PipelineStats()
-        self._was_stale = {"imu": False, "speed": False}
+        self._was_stale = {"imu": True, "speed": True}  # not yet fresh at start is no event
         self._settle_s = config.settle_s
 
     @property

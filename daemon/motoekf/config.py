@@ -383,7 +383,7 @@ def _build(rd: _Reader) -> Config:
         settle_s=rd.number("estimator.settle_s", 3.0, allow_zero=True),
         baseline_crossover_hz=rd.number("baseline.crossover_hz", 0.1),
         speed_source=speed_source,
-        standstill_s=rd.number("vehicle.standstill_s", 1.0),
-        disagree_rel=rd.number("vehicle.disagree_rel", 0.15),
+        standstill_s=rd.number("vehicle.standstill_s", 0.5),
+        disagree_rel=rd.number("vehicle.disagree_rel", 0.2),
         disagree_abs_mps=rd.number("vehicle.disagree_abs_mps", 1.5),
     )

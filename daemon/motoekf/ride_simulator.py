@@ -1,0 +1,543 @@
+"""Motorcycle ride simulator with ground truth (the project has no bike).
+
+Frames and signs as in the paper (ERRATA.md): inertial X, Y horizontal, Z up; body x forward,
+y left, z up; R = Rz(psi) Rx(phi) Ry(theta) body -> inertial (Euler ZXY); roll phi > 0 with
+the right side down, pitch theta > 0 nose down; the accelerometer reads the specific force
+R^T (a_inertial + [0, 0, g]).
+
+The simulator does NOT replay the estimator's model (paper eq. 4/6). It builds a 3-D trajectory
+of the tyre contact point on a road with curvature, grade and bank, a body attitude
+R = R_road(psi_path, grade, bank) Rz(sideslip) Rx(lean_rel_road) Ry(pitch_suspension), with the
+lean from the steady-turn balance of a tyre of finite width plus a 2nd-order roll lag, and the
+position of the IMU on the tank; the accelerations are differentiated numerically from the
+IMU position at 1 kHz. They therefore contain what eq. (6) neglects: sideslip (lateral
+translation), heave, lever-arm (omega_dot x r, omega x omega x r), tyre-width offset, grade
+and bank. Then the sensor chain: causal 2nd-order 7 Hz Butterworth, 100 Hz sampling, noise,
+bias and engine vibration; 48-tooth wheel encoders with wrapping counters and edge times;
+two optical telemeters (paper eq. 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .ride_tracks import TRACKS, Track
+
+SCENARIOS: tuple[str, ...] = ("circuit", "banked", "slalom", "urban")
+DEFAULT_DURATION_S = {"circuit": 150.0, "banked": 150.0, "slalom": 60.0, "urban": 180.0}
+DEFAULT_DBC = Path(__file__).resolve().parents[2] / "dbc" / "motoekf.dbc"
+G = 9.80665
+FS_SIM = 1000.0  # internal simulation rate, Hz
+FS_OUT = 100.0  # ECU sampling rate, Hz
+_DEC = int(FS_SIM / FS_OUT)
+_TWO_PI = 2.0 * math.pi
+# per 10 ms cycle: frame order and nominal transport latency (us) after the sample instant
+FRAME_ORDER = ("WHEEL_FRONT", "WHEEL_REAR", "OPTICAL_TELEMETER", "IMU_GYRO", "IMU_ACCEL")
+_LATENCY_US = (200, 400, 600, 800, 1000)
+_JITTER_MAX_US = 90
+
+
+@dataclass
+class SimOptions:
+    """Simulator options (SI units; distances in m, angles as noted)."""
+
+    noise: bool = True  # gyro/accel noise, bias and engine vibration; telemeter noise
+    lowpass: bool = True  # the ECU's causal 7 Hz 2nd-order Butterworth on the six IMU signals
+    lowpass_hz: float = 7.0
+    tyre_t: float = 0.07  # tyre cross-section radius used for the lean balance, m
+    cog_h: float = 0.60  # CoG height above ground when upright, m
+    imu_pos: tuple[float, float, float] = (0.20, 0.0, 0.80)  # IMU from the crown point under the CoG, body
+    lean_hz: float = 2.0  # roll lag natural frequency, Hz
+    lean_zeta: float = 0.75
+    sideslip_per_alat: float = 0.003  # rad of sideslip per m/s^2 of lateral acceleration
+    pitch_per_accel: float = math.radians(0.4)  # rad of suspension pitch per m/s^2 (nose down braking)
+    pitch_hz: float = 1.5
+    pitch_zeta: float = 0.6
+    heave_m: float = 0.008  # amplitude of the largest heave component, m (scaled with speed)
+    wheelbase: float = 1.42  # m (front contact path is a little longer in corners)
+    front_radius: float = 0.30  # m, upright rolling radius
+    rear_radius: float = 0.31
+    front_tyre_t: float = 0.06  # m, tyre profile radius for the rolling radius at lean
+    rear_tyre_t: float = 0.08
+    teeth: int = 48
+    encoder_clock_start_us: int = 2**32 - 60_000_000  # encoder clock at t = 0 (wraps 60 s in)
+    encoder_clock_ppm: float = 20.0  # encoder clock rate error
+    rear_slip_accel: float = 0.006  # rear slip per m/s^2 of acceleration (+3 % at 5 m/s^2)
+    rear_slip_brake: float = 0.0012  # rear slip per m/s^2 of braking (negative slip)
+    front_slip_brake: float = 0.0012
+    front_lock_slip: float = 0.04  # extra front slip at the hardest braking (> 8 m/s^2)
+    telemeter_pos: tuple[float, float] = (0.05, 0.30)  # x, height of the telemeters in body, m
+    telemeter_l: float = 0.40  # lateral spacing L, m
+    telemeter_noise_m: float = 0.002
+    gyro_noise_dps: float = 0.3
+    gyro_bias_dps: tuple[float, float] = (0.2, 0.5)
+    accel_noise: float = 0.15
+    accel_bias: tuple[float, float] = (0.05, 0.1)
+    vibration_accel: float = 2.0  # m/s^2 engine vibration amplitude at speed (before the low-pass)
+    start_still_s: float = 2.0  # standstill at the start, s
+
+
+@dataclass
+class SimulatedRide:
+    """A simulated ride sampled at 100 Hz. Angles rad, body axes x fwd / y left / z up."""
+
+    scenario: str
+    seed: int
+    t: np.ndarray  # s, sample instants (100 Hz) from 0.0
+    roll: np.ndarray  # rad, true Euler ZXY roll (gravity-referenced)
+    pitch: np.ndarray  # rad, true Euler ZXY pitch (nose down > 0)
+    yaw: np.ndarray  # rad, true Euler ZXY yaw, wrapped to [-pi, pi)
+    roll_road: np.ndarray  # rad, lean relative to the road surface (telemeters)
+    speed: np.ndarray  # m/s, true forward speed V of the contact point
+    accel: np.ndarray  # m/s^2, dV/dt
+    gyro: np.ndarray  # (N, 3) rad/s as measured (filtered, noisy, biased)
+    accel_meas: np.ndarray  # (N, 3) m/s^2 specific force as measured
+    front_count: np.ndarray  # uint16 cumulative tooth count (wraps)
+    front_edge_us: np.ndarray  # uint32 encoder-clock time of the latest tooth edge, us (wraps)
+    rear_count: np.ndarray
+    rear_edge_us: np.ndarray
+    dist_left: np.ndarray  # m, telemeter d1 (left)
+    dist_right: np.ndarray  # m, telemeter d2 (right)
+    gyro_true: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # rad/s, ideal, eq. (3)
+    accel_true: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # m/s^2, ideal specific force
+    yaw_rate: np.ndarray = field(default_factory=lambda: np.zeros(0))  # rad/s, true psi_dot
+    bank: np.ndarray = field(default_factory=lambda: np.zeros(0))  # rad, road bank under the bike
+    grade: np.ndarray = field(default_factory=lambda: np.zeros(0))  # dz/ds of the road
+    gyro_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))  # rad/s
+    accel_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m/s^2
+    options: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# signal helpers (numpy only)
+
+
+def _lowpass2_coeffs(fc: float, zeta: float, fs: float) -> tuple[np.ndarray, np.ndarray]:
+    """Digital 2nd-order low-pass (bilinear with pre-warp); zeta = 1/sqrt(2) is Butterworth."""
+    k = math.tan(math.pi * fc / fs)
+    a0 = 1.0 + 2.0 * zeta * k + k * k
+    b = np.array([k * k, 2 * k * k, k * k]) / a0
+    a = np.array([1.0, 2.0 * (k * k - 1.0) / a0, (1.0 - 2.0 * zeta * k + k * k) / a0])
+    return b, a
+
+
+def _impulse(b: np.ndarray, a: np.ndarray, n: int) -> np.ndarray:
+    h = np.zeros(n)
+    y1 = y2 = 0.0
+    for i in range(n):
+        x0 = 1.0 if i == 0 else 0.0
+        x1 = 1.0 if i == 1 else 0.0
+        x2 = 1.0 if i == 2 else 0.0
+        y = b[0] * x0 + b[1] * x1 + b[2] * x2 - a[1] * y1 - a[2] * y2
+        h[i] = y
+        y2, y1 = y1, y
+    return h
+
+
+def _causal_filter(x: np.ndarray, fc: float, zeta: float, fs: float = FS_SIM) -> np.ndarray:
+    """Causal 2nd-order IIR along axis 0 via FFT convolution of its (truncated) impulse response.
+
+    The signal is taken as constant at x[0] before t = 0 (filter at steady state).
+    """
+    b, a = _lowpass2_coeffs(fc, zeta, fs)
+    n_taps = int(min(len(x), math.ceil(40.0 / (zeta * _TWO_PI * fc) * fs) + 8))
+    h = _impulse(b, a, n_taps)
+    x0 = x[:1]
+    xx = x - x0
+    n = len(x)
+    nfft = 1 << int(math.ceil(math.log2(n + n_taps)))
+    hf = np.fft.rfft(h, nfft)
+    if xx.ndim == 2:
+        hf = hf[:, None]
+    y = np.fft.irfft(np.fft.rfft(xx, nfft, axis=0) * hf, nfft, axis=0)[:n]
+    return y + x0 * h.sum()
+
+
+def _smooth(x: np.ndarray, width_s: float, fs: float = FS_SIM) -> np.ndarray:
+    """Zero-phase triangular smoothing (two centred boxcars of width_s/2), edges held."""
+    w = max(1, int(round(width_s * fs / 2)) | 1)
+    half = w // 2
+    y = x
+    for _ in range(2):
+        p = np.concatenate([np.full(half + 1, y[0]), y, np.full(half, y[-1])])
+        c = np.cumsum(p)
+        y = (c[w:] - c[:-w]) / w
+    return y
+
+
+def _rot(axis: str, ang: np.ndarray) -> np.ndarray:
+    c, s = np.cos(ang), np.sin(ang)
+    o, z = np.ones_like(ang), np.zeros_like(ang)
+    if axis == "x":
+        m = [[o, z, z], [z, c, -s], [z, s, c]]
+    elif axis == "y":
+        m = [[c, z, s], [z, o, z], [-s, z, c]]
+    else:
+        m = [[c, -s, z], [s, c, z], [z, z, o]]
+    return np.moveaxis(np.array(m), (0, 1), (-2, -1))
+
+
+def euler_zxy_rates_to_body(phi: np.ndarray, theta: np.ndarray, dphi: np.ndarray, dtheta: np.ndarray,
+                            dpsi: np.ndarray) -> np.ndarray:
+    """Paper eq. (3): body angular velocity (N, 3) rad/s from ZXY Euler angles and rates."""
+    cp, sp, ct, st = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta)
+    return np.stack([ct * dphi - st * cp * dpsi, dtheta + sp * dpsi, st * dphi + cp * ct * dpsi], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# speed profile
+
+
+def _speed_profile(track: Track, n_laps: int, ds: float, start_still: float):
+    """Forward-backward speed over n_laps on an s grid: lateral limit, friction ellipse.
+
+    Returns s grid (m), horizontal speed (m/s) and dwell (s) at each grid node.
+    """
+    lap = track.length
+    n_lap = int(round(lap / ds))
+    s_lap = np.arange(n_lap) * (lap / n_lap)
+    k_lap = np.interp(s_lap, track.s, track.kappa)
+    s = (np.arange(n_lap * n_laps + 1) * (lap / n_lap))
+    kap = np.abs(np.concatenate([np.tile(k_lap, n_laps), k_lap[:1]]))
+    vmax = np.minimum(track.v_top, np.sqrt(track.a_lat_max / np.maximum(kap, 1e-9)))
+    dwell = np.zeros_like(s)
+    dwell[0] = start_still
+    vmax[0] = 0.0
+    for s_stop, d in track.stops:
+        idx = int(round(s_stop / lap * n_lap)) + n_lap * np.arange(n_laps)
+        vmax[idx] = 0.0
+        dwell[idx] = d
+    a_lim = 1.0 / (track.a_lat_max * track.a_lat_max)
+    v = vmax.tolist()
+    kl = kap.tolist()
+    step = s[1] - s[0]
+    vt2 = track.v_top**2
+    acc, brk = track.a_acc_max, track.a_brk_max
+    for i in range(len(v) - 1):
+        vi = v[i]
+        lat = vi * vi * kl[i]
+        ell = max(0.2, math.sqrt(max(0.0, 1.0 - lat * lat * a_lim)))
+        a = acc * ell * max(0.05, 1.0 - vi * vi / vt2)
+        cand = math.sqrt(vi * vi + 2.0 * a * step)
+        if cand < v[i + 1]:
+            v[i + 1] = cand
+    for i in range(len(v) - 2, -1, -1):
+        vn = v[i + 1]
+        lat = vn * vn * kl[i]
+        ell = max(0.2, math.sqrt(max(0.0, 1.0 - lat * lat * a_lim)))
+        cand = math.sqrt(vn * vn + 2.0 * brk * ell * step)
+        if cand < v[i]:
+            v[i] = cand
+    return s, np.asarray(v), dwell
+
+
+# ---------------------------------------------------------------------------------------------
+# the simulation
+
+
+def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: int = 1,
+             **options) -> SimulatedRide:
+    """Simulate a ride of duration_s seconds (default per scenario) with seed; see SimOptions."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; known scenarios: {', '.join(SCENARIOS)}")
+    try:
+        opt = SimOptions(**options)
+    except TypeError as exc:
+        raise ValueError(f"bad simulator option: {exc}") from None
+    duration = DEFAULT_DURATION_S[scenario] if duration_s is None else float(duration_s)
+    if not duration > 0:
+        raise ValueError("duration_s must be positive")
+    rng = np.random.default_rng(seed)
+    track = TRACKS[scenario]()
+    dt = 1.0 / FS_SIM
+
+    # --- speed profile along the tiled track, then time parametrisation ----------------------
+    ds = 0.5
+    lap_time_vmax = float(np.sum(np.diff(track.s) / np.minimum(
+        track.v_top, np.sqrt(track.a_lat_max / np.maximum(np.abs(track.kappa[1:]), 1e-9)))))
+    n_laps = int(math.ceil((duration + 5.0) / max(lap_time_vmax, 1.0))) + 1
+    s_grid, v_grid, dwell = _speed_profile(track, n_laps, ds, opt.start_still_s)
+    dtn = 2.0 * np.diff(s_grid) / (v_grid[1:] + v_grid[:-1])
+    t_arr = np.concatenate([[0.0], np.cumsum(dtn)]) + np.concatenate([[0.0], np.cumsum(dwell[:-1])])
+    t_dep = t_arr + dwell
+    a_seg = (v_grid[1:] ** 2 - v_grid[:-1] ** 2) / (2.0 * np.diff(s_grid))  # constant per interval
+    n_out = int(round(duration * FS_OUT)) + 1
+    n = (n_out - 1) * _DEC + 1
+    t = np.arange(n) * dt
+    # pad so that the zero-phase smoothing has data on both ends; v(t) exact within intervals
+    pad = 1000
+    tp = np.arange(-pad, n + pad) * dt
+    seg = np.clip(np.searchsorted(t_dep, tp, side="right") - 1, 0, len(dtn) - 1)
+    tau = np.clip(tp - t_dep[seg], 0.0, dtn[seg])
+    vh = _smooth(v_grid[seg] + a_seg[seg] * tau, 0.4)
+    vh[vh < 1e-6] = 0.0
+    sh = np.concatenate([[0.0], np.cumsum(0.5 * (vh[1:] + vh[:-1]) * dt)])
+    sh = np.maximum((sh - sh[pad])[pad:pad + n], 0.0)
+    vh = vh[pad:pad + n]
+
+    # --- road geometry under the bike (time domain, smoothed: the wheel filters the road) ----
+    lap = track.length
+    s_lap = np.mod(sh, lap)
+    kap = _smooth(np.interp(s_lap, track.s, track.kappa), 0.15)
+    bank = _smooth(np.interp(s_lap, track.s, track.bank), 0.4)
+    grade = _smooth(np.interp(s_lap, track.grade_s, track.grade), 0.4)
+    psi_p = np.concatenate([[0.0], np.cumsum(0.5 * (kap[1:] * vh[1:] + kap[:-1] * vh[:-1]) * dt)])
+    vc = np.stack([vh * np.cos(psi_p), vh * np.sin(psi_p), vh * grade], axis=1)  # contact velocity
+    ac = np.gradient(vc, dt, axis=0)
+    speed = np.linalg.norm(vc, axis=1)
+    v_dot = np.gradient(speed, dt)
+
+    # --- attitude relative to the road -----------------------------------------------------
+    a_lat = kap * vh * vh  # horizontal centripetal acceleration, left > 0
+    t_tyre, h = opt.tyre_t, opt.cog_h
+    phi_thin_rel = -np.arctan2(a_lat, G + ac[:, 2]) - bank
+    phi_qs = phi_thin_rel + np.arcsin(np.clip(t_tyre * np.sin(phi_thin_rel) / (h - t_tyre), -1, 1))
+    phi_rel = _causal_filter(phi_qs, opt.lean_hz, opt.lean_zeta)
+    beta = _causal_filter(opt.sideslip_per_alat * a_lat, opt.lean_hz, opt.lean_zeta)
+    # speed-scaled road excitation (heave and a little pitch), seeded
+    m = np.tanh(speed / 8.0)
+    heave = np.zeros(n)
+    pitch_road = np.zeros(n)
+    for k, (f, amp) in enumerate(((1.1, 1.0), (1.7, 0.6), (2.6, 0.35), (3.9, 0.15))):
+        f_k = f * (1.0 + 0.15 * rng.uniform(-1, 1))
+        heave += opt.heave_m * amp * np.sin(_TWO_PI * f_k * t + rng.uniform(0, _TWO_PI))
+        if k < 2:
+            pitch_road += math.radians(0.15) * amp * np.sin(_TWO_PI * 1.3 * f_k * t + rng.uniform(0, _TWO_PI))
+    heave *= m
+    pitch_road *= m
+    theta_s = _causal_filter(-opt.pitch_per_accel * v_dot, opt.pitch_hz, opt.pitch_zeta) + pitch_road
+
+    theta_g = -np.arctan(grade)
+    r_road = _rot("z", psi_p) @ _rot("y", theta_g) @ _rot("x", bank)
+    r_body = r_road @ _rot("z", beta) @ _rot("x", phi_rel) @ _rot("y", theta_s)
+    phi = np.arcsin(np.clip(r_body[:, 2, 1], -1, 1))
+    theta = np.arctan2(-r_body[:, 2, 0], r_body[:, 2, 2])
+    psi = np.unwrap(np.arctan2(-r_body[:, 0, 1], r_body[:, 1, 1]))
+    nrm = r_road[:, :, 2]
+    zb = r_body[:, :, 2]
+    # lean relative to the road as the telemeters see it: atan((n . y_b) / (n . z_b)), eq. (1)
+    roll_road = np.arctan2(np.einsum("ni,ni->n", nrm, r_body[:, :, 1]), np.einsum("ni,ni->n", nrm, zb))
+    del r_road
+
+    # --- IMU point: contact + t n + (heave - t) z_b + R r_imu; a = a_contact + d2/dt2 offset
+    off = t_tyre * nrm + (heave - t_tyre)[:, None] * zb + r_body @ np.asarray(opt.imu_pos, float)
+    a_imu = ac + np.gradient(np.gradient(off, dt, axis=0), dt, axis=0)
+    f_inertial = a_imu + np.array([0.0, 0.0, G])
+    f_body = np.einsum("nji,nj->ni", r_body, f_inertial)  # R^T f
+    dphi, dtheta, dpsi = (np.gradient(x, dt) for x in (phi, theta, psi))
+    omega = euler_zxy_rates_to_body(phi, theta, dphi, dtheta, dpsi)
+
+    # --- telemeters: distance along -z_b to the road plane (through the contact point) -----
+    tx, tz = opt.telemeter_pos
+    n_dot_zb = np.einsum("ni,ni->n", nrm, zb)
+    base = t_tyre + (heave - t_tyre) * n_dot_zb
+    dists = []
+    for side in (1.0, -1.0):
+        p = r_body @ np.array([tx, side * opt.telemeter_l / 2, tz])
+        dists.append((base + np.einsum("ni,ni->n", nrm, p)) / n_dot_zb)
+    del r_body
+
+    # --- decimate to 100 Hz -----------------------------------------------------------------
+    idx = np.arange(n_out) * _DEC
+    out_t = idx * dt
+    gyro_true, accel_true = omega[idx], f_body[idx]
+
+    # --- IMU sensor chain --------------------------------------------------------------------
+    gyro_1k, acc_1k = omega, f_body
+    gyro_bias = np.zeros(3)
+    accel_bias = np.zeros(3)
+    if opt.noise:
+        f_eng = 20.0 + 1.5 * speed
+        ph = np.cumsum(_TWO_PI * f_eng * dt)
+        amp = opt.vibration_accel * (0.25 + 0.75 * np.tanh(speed / 20.0))
+        vib = np.stack([0.5 * np.sin(ph + 0.3), 0.3 * np.sin(2 * ph + 1.1), np.sin(ph)], axis=1) * amp[:, None]
+        acc_1k = f_body + vib
+        gyro_1k = omega + math.radians(0.5) * np.stack(
+            [np.sin(ph + 2.0), 0.5 * np.sin(ph), 0.3 * np.sin(2 * ph)], axis=1)
+    if opt.lowpass:
+        both = _causal_filter(np.concatenate([gyro_1k, acc_1k], axis=1), opt.lowpass_hz, 1 / math.sqrt(2))
+        gyro_1k, acc_1k = both[:, :3], both[:, 3:]
+    gyro = gyro_1k[idx].copy()
+    accel_meas = acc_1k[idx].copy()
+    del gyro_1k, acc_1k, omega, f_body
+    dist_left, dist_right = dists[0][idx].copy(), dists[1][idx].copy()
+    if opt.noise:
+        lo, hi = opt.gyro_bias_dps
+        gyro_bias = np.radians(rng.uniform(lo, hi, 3) * rng.choice([-1.0, 1.0], 3))
+        lo, hi = opt.accel_bias
+        accel_bias = rng.uniform(lo, hi, 3) * rng.choice([-1.0, 1.0], 3)
+        gyro += gyro_bias + math.radians(opt.gyro_noise_dps) * rng.standard_normal((n_out, 3))
+        accel_meas += accel_bias + opt.accel_noise * rng.standard_normal((n_out, 3))
+        dist_left += opt.telemeter_noise_m * rng.standard_normal(n_out)
+        dist_right += opt.telemeter_noise_m * rng.standard_normal(n_out)
+
+    # --- wheel encoders ------------------------------------------------------------------
+    acc_pos = np.clip(v_dot, 0.0, None)
+    brk = np.clip(-v_dot, 0.0, None)
+    lock = np.clip((brk - 8.0) / 1.0, 0.0, 1.0)
+    slip_r = opt.rear_slip_accel * acc_pos - opt.rear_slip_brake * brk
+    slip_f = -opt.front_slip_brake * brk - opt.front_lock_slip * lock * lock * (3 - 2 * lock)
+    v_front = speed * np.sqrt(1.0 + (kap * opt.wheelbase) ** 2)
+    wheels = []
+    start_counts = rng.integers(0, 2**16, 2)
+    for v_w, slip, r0, tt, c0 in ((v_front, slip_f, opt.front_radius, opt.front_tyre_t, start_counts[0]),
+                                  (speed, slip_r, opt.rear_radius, opt.rear_tyre_t, start_counts[1])):
+        r_eff = r0 - tt * (1.0 - np.cos(phi_rel))
+        w = v_w * (1.0 + slip) / r_eff
+        ang = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
+        wheels.append(_encoder(ang, t, idx, opt, int(c0)))
+    (front_count, front_edge), (rear_count, rear_edge) = wheels
+
+    yaw_out = np.mod(psi[idx] + math.pi, _TWO_PI) - math.pi
+    return SimulatedRide(
+        scenario=scenario, seed=seed, t=out_t, roll=phi[idx], pitch=theta[idx], yaw=yaw_out,
+        roll_road=roll_road[idx], speed=speed[idx], accel=v_dot[idx], gyro=gyro, accel_meas=accel_meas,
+        front_count=front_count, front_edge_us=front_edge, rear_count=rear_count, rear_edge_us=rear_edge,
+        dist_left=dist_left, dist_right=dist_right, gyro_true=gyro_true, accel_true=accel_true,
+        yaw_rate=dpsi[idx], bank=bank[idx], grade=grade[idx], gyro_bias=gyro_bias, accel_bias=accel_bias,
+        options=asdict(opt))
+
+
+def _encoder(ang: np.ndarray, t: np.ndarray, idx: np.ndarray, opt: SimOptions, c0: int):
+    """Tooth count (uint16, wraps) and latest edge time (uint32 us, wraps) at the samples idx."""
+    pitch = _TWO_PI / opt.teeth
+    n_edges = int(ang[-1] // pitch)
+    levels = np.arange(1, n_edges + 1) * pitch
+    j = np.searchsorted(ang, levels, side="left")
+    j = np.clip(j, 1, len(ang) - 1)
+    a0, a1 = ang[j - 1], ang[j]
+    frac = np.clip((levels - a0) / np.maximum(a1 - a0, 1e-300), 0.0, 1.0)
+    t_edge = t[j - 1] + frac * (t[1] - t[0])
+    clock = lambda tt: opt.encoder_clock_start_us + np.floor(tt * 1e6 * (1 + 1e-6 * opt.encoder_clock_ppm))  # noqa: E731
+    edge_us = np.concatenate([[opt.encoder_clock_start_us], clock(t_edge)]).astype(np.int64)
+    count = np.searchsorted(levels, ang[idx], side="right")
+    out_count = ((count + c0) % 2**16).astype(np.uint16)
+    out_edge = (edge_us[count] % 2**32).astype(np.uint32)
+    return out_count, out_edge
+
+
+# ---------------------------------------------------------------------------------------------
+# output: candump log and truth CSV
+
+
+def _frame_times_us(ride: SimulatedRide, t0: float) -> np.ndarray:
+    """(K, 5) integer log timestamps (us) of the frames of each cycle, in FRAME_ORDER."""
+    rng = np.random.default_rng([ride.seed, 0x5CA1AB1E])
+    k = len(ride.t)
+    base = int(round(t0 * 1e6)) + np.round(ride.t * 1e6).astype(np.int64)
+    jitter = rng.integers(0, _JITTER_MAX_US, size=(k, len(FRAME_ORDER)))
+    return base[:, None] + np.asarray(_LATENCY_US, np.int64)[None, :] + jitter
+
+
+def _fmt_ts(us: int) -> str:
+    return f"{us // 1_000_000}.{us % 1_000_000:06d}"
+
+
+def _pack(msg, values: dict[str, np.ndarray], k: int) -> list[str]:
+    """Vectorised encoding of k frames of a little-endian integer DBC message; hex strings."""
+    payload = np.zeros(k, dtype=np.uint64)
+    for sig in msg.signals:
+        if sig.byte_order != "little_endian" or sig.is_float:
+            raise NotImplementedError(f"{msg.name}.{sig.name}: only little-endian integer signals")
+        v = np.asarray(values[sig.name], dtype=float)
+        if sig.minimum is not None or sig.maximum is not None:
+            v = np.clip(v, sig.minimum, sig.maximum)
+        raw = np.round((v - sig.offset) / sig.scale).astype(np.int64)
+        if sig.is_signed:
+            raw = np.clip(raw, -(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1)
+        else:
+            raw = np.clip(raw, 0, (1 << sig.length) - 1)
+        raw = raw.astype(np.uint64) & np.uint64((1 << sig.length) - 1)
+        payload |= raw << np.uint64(sig.start)
+    data = payload.astype("<u8").view(np.uint8).reshape(k, 8)[:, : msg.length]
+    h = data.tobytes().hex().upper()
+    w = 2 * msg.length
+    return [h[i * w:(i + 1) * w] for i in range(k)]
+
+
+def _signal_values(ride: SimulatedRide) -> dict[str, dict[str, np.ndarray]]:
+    k = len(ride.t)
+    ctr = np.arange(k) % 16
+    gyro = np.degrees(ride.gyro)
+    return {
+        "WHEEL_FRONT": {"FrontToothCount": ride.front_count, "FrontEdgeTime": ride.front_edge_us,
+                        "FrontCounter": ctr},
+        "WHEEL_REAR": {"RearToothCount": ride.rear_count, "RearEdgeTime": ride.rear_edge_us,
+                       "RearCounter": ctr},
+        "OPTICAL_TELEMETER": {"DistLeft": ride.dist_left, "DistRight": ride.dist_right},
+        "IMU_GYRO": {"GyroX": gyro[:, 0], "GyroY": gyro[:, 1], "GyroZ": gyro[:, 2], "GyroCounter": ctr},
+        "IMU_ACCEL": {"AccelX": ride.accel_meas[:, 0], "AccelY": ride.accel_meas[:, 1],
+                      "AccelZ": ride.accel_meas[:, 2], "AccelCounter": ctr},
+    }
+
+
+def write_candump(ride: SimulatedRide, path: str | Path, dbc_path: str | Path = DEFAULT_DBC,
+                  channel: str = "can0", t0: float = 1_700_000_000.0) -> int:
+    """Write the ride as a `candump -L` log (frames encoded per the DBC); returns the frame count."""
+    import cantools
+
+    db = cantools.database.load_file(str(dbc_path))
+    k = len(ride.t)
+    values = _signal_values(ride)
+    ts = _frame_times_us(ride, t0)
+    cols = []
+    for j, name in enumerate(FRAME_ORDER):
+        msg = db.get_message_by_name(name)
+        hexes = _pack(msg, values[name], k)
+        prefix = f") {channel} {msg.frame_id:03X}#"
+        cols.append([f"({_fmt_ts(int(us))}{prefix}{hx}\n" for us, hx in zip(ts[:, j].tolist(), hexes,
+                                                                                  strict=True)])
+    with open(path, "w", encoding="ascii", newline="\n") as fh:
+        for start in range(0, k, 20000):
+            fh.write("".join(line for row in zip(*(c[start:start + 20000] for c in cols), strict=True)
+                             for line in row))
+    return k * len(FRAME_ORDER)
+
+
+def write_truth_csv(ride: SimulatedRide, path: str | Path, t0: float = 1_700_000_000.0) -> None:
+    """Truth per cycle; t is exactly the log timestamp string of that cycle's IMU_ACCEL frame."""
+    ts = _frame_times_us(ride, t0)[:, FRAME_ORDER.index("IMU_ACCEL")]
+    cols = np.column_stack([np.degrees(ride.roll), np.degrees(ride.pitch), np.degrees(ride.yaw),
+                            np.degrees(ride.roll_road), ride.speed, ride.accel])
+    lines = ["t,roll_deg,pitch_deg,yaw_deg,roll_road_deg,speed_mps,accel_mps2\n"]
+    for us, row in zip(ts.tolist(), cols.tolist(), strict=True):
+        lines.append(f"{_fmt_ts(us)},{row[0]:.5f},{row[1]:.5f},{row[2]:.5f},{row[3]:.5f},"
+                     f"{row[4]:.5f},{row[5]:.5f}\n")
+    with open(path, "w", encoding="ascii", newline="\n") as fh:
+        fh.write("".join(lines))
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+
+
+def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `motoekf simulate`."""
+    parser.add_argument("--scenario", choices=SCENARIOS, default="circuit", help="ride scenario")
+    parser.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+                        help="ride duration in s (default per scenario; the track loops)")
+    parser.add_argument("--seed", type=int, default=1, metavar="N", help="random seed (default 1)")
+    parser.add_argument("--out", default="ride.log", metavar="LOG", help="candump -L log to write")
+    parser.add_argument("--truth", default=None, metavar="CSV",
+                        help="truth CSV to write (default: LOG with .truth.csv)")
+    parser.add_argument("--dbc", default=str(DEFAULT_DBC), metavar="PATH", help="DBC file")
+
+
+def simulate_command(args: argparse.Namespace) -> int:
+    """Run `motoekf simulate`: simulate, write log and truth, print a one-line summary."""
+    t_start = time.perf_counter()
+    ride = simulate(args.scenario, args.duration, args.seed)
+    out = Path(args.out)
+    truth = Path(args.truth) if args.truth else out.with_suffix(".truth.csv")
+    frames = write_candump(ride, out, args.dbc)
+    write_truth_csv(ride, truth)
+    print(f"{args.scenario}: {frames} frames, {ride.t[-1]:.2f} s, max |roll| "
+          f"{np.degrees(np.abs(ride.roll)).max():.1f} deg, max speed {ride.speed.max():.1f} m/s -> {out}, "
+          f"{truth} ({time.perf_counter() - t_start:.1f} s)")
+    return 0

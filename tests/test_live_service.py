@@ -1,0 +1,287 @@
+"""The live service on fake and python-can `virtual` buses: outputs, bad input, dropouts, bus trouble."""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import math
+import random
+import socket
+import threading
+import time
+
+import can
+import pytest
+from synthetic_frames import steady_turn_frames
+
+from motoekf.attitude_pipeline import IMU_STALE, SPEED_STALE, VALID
+from motoekf.config import DEFAULT_CONFIG, load_config
+from motoekf.live_service import AttitudeService, bus_filters
+from motoekf.sd_notify import SystemdNotifier
+
+
+@pytest.fixture(scope="module")
+def config():
+    return dataclasses.replace(load_config(DEFAULT_CONFIG), settle_s=1.0)
+
+
+class FakeBus:
+    """Scripted bus: recv pops messages (None = timeout, exception = raised); send records."""
+
+    def __init__(self, items=(), send_error: Exception | None = None):
+        self.items = list(items)
+        self.sent: list[can.Message] = []
+        self.send_error = send_error
+        self.closed = False
+
+    def recv(self, timeout=None):
+        if not self.items:
+            return None
+        item = self.items.pop(0)
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def send(self, msg, timeout=None):
+        if self.send_error is not None:
+            raise self.send_error
+        self.sent.append(msg)
+
+    def shutdown(self):
+        self.closed = True
+
+
+class FakeClock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
+def decode_attitude(config, msgs):
+    m = config.db.get_message_by_name("MOTOEKF_ATTITUDE")
+    return [m.decode(x.data, decode_choices=False) for x in msgs if x.arbitration_id == m.frame_id]
+
+
+def drive(service, clock, n_steps, dt=0.001):
+    for _ in range(n_steps):
+        service.step()
+        clock.now += dt
+
+
+def test_steady_turn_gives_valid_attitude_frames(config):
+    frames = steady_turn_frames(config.db, 4.0, roll_deg=30.0)
+    bus = FakeBus(frames)
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock)
+    drive(service, clock, len(frames))
+    out = decode_attitude(config, bus.sent)
+    assert len(out) == 400  # one per trigger frame
+    assert [d["AttitudeCounter"] for d in out[:300]] == [k % 256 for k in range(300)]
+    last = out[-1]
+    assert last["Valid"] == 1 and last["ImuStale"] == 0 and last["SpeedStale"] == 0
+    assert last["Roll"] == pytest.approx(30.0, abs=1.0)  # experimental preset: 29.4 after 4 s
+    assert out[10]["Valid"] == 0 and out[10]["Converging"] == 1  # settling after start
+
+
+@pytest.mark.parametrize("dropped,bit", [({"IMU_GYRO"}, IMU_STALE), ({"WHEEL_FRONT", "WHEEL_REAR"}, SPEED_STALE)])
+def test_dropout_sets_status_and_recovers(config, dropped, bit):
+    frames = steady_turn_frames(config.db, 6.0, drop=frozenset(dropped), drop_from=3.0, drop_until=3.5)
+    results = []
+    bus = FakeBus(frames)
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock, on_result=results.append)
+    drive(service, clock, len(frames))
+    during = [r for r in results if 3.1 <= r.t - 1000.0 < 3.5]
+    before = [r for r in results if 2.5 <= r.t - 1000.0 < 3.0]
+    after = [r for r in results if r.t - 1000.0 >= 5.0]
+    assert during and all(r.status & bit and not r.status & VALID for r in during)
+    assert all(r.status & VALID for r in before)
+    assert after and all(r.status & VALID and not r.status & bit for r in after)
+    assert service.pipeline.stats.stale_events == 1
+
+
+def test_fuzz_ten_thousand_random_and_malformed_frames(config):
+    """Random IDs (including the inputs), lengths and payloads: nothing escapes, nothing non-finite sent."""
+    rnd = random.Random(1234)
+    ids = config.input_ids
+    msgs = []
+    good = steady_turn_frames(config.db, 2.0)
+    for k in range(12_000):
+        r = rnd.random()
+        if r < 0.25:
+            m = good[k % len(good)]
+            m = can.Message(timestamp=1000 + k * 0.0025, arbitration_id=m.arbitration_id, data=m.data,
+                            is_extended_id=False)
+        else:
+            fid = rnd.choice(ids) if r < 0.7 else rnd.randrange(0x800)
+            ext = rnd.random() < 0.05
+            if ext:
+                fid = rnd.randrange(1 << 29)
+            length = 8 if rnd.random() < 0.6 else rnd.randrange(9)
+            data = bytes(rnd.randrange(256) for _ in range(length))
+            m = can.Message(timestamp=1000 + k * 0.0025 + rnd.uniform(-0.5, 0.5) * (rnd.random() < 0.05),
+                            arbitration_id=fid, data=data, is_extended_id=ext,
+                            is_remote_frame=rnd.random() < 0.01)
+        msgs.append(m)
+    bus = FakeBus(msgs)
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock)
+    drive(service, clock, len(msgs), dt=0.0025)
+    c = service.pipeline.decoder.counters
+    assert c.received == len(msgs)
+    assert c.received == c.ignored + c.decoded + c.decode_errors
+    assert c.decode_errors > 1000 and c.decoded > 1000
+    out = decode_attitude(config, bus.sent)
+    assert len(out) >= 1000
+    for d in out:
+        assert all(math.isfinite(v) for v in d.values())
+    diag = config.db.get_message_by_name("MOTOEKF_DIAG")
+    diags = [diag.decode(x.data) for x in bus.sent if x.arbitration_id == diag.frame_id]
+    assert diags and diags[-1]["FramesReceived"] <= len(msgs)
+
+
+def test_link_down_is_survived_and_logged_once(config, caplog):
+    frames = steady_turn_frames(config.db, 1.0)
+    down = can.CanOperationError("Failed to receive: Network is down", errno.ENETDOWN)
+    buses = [FakeBus(frames[:100] + [down]), FakeBus([down]), FakeBus(frames[100:])]
+    opened = []
+
+    def factory(c):
+        if len(opened) == 1:
+            opened.append("fail")
+            raise OSError(errno.ENODEV, "No such device")
+        bus = buses.pop(0)
+        opened.append(bus)
+        return bus
+
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=factory, clock=clock)
+    service.backoff_initial_s = 0.0
+    with caplog.at_level("INFO", logger="motoekf"):
+        drive(service, clock, 400)
+    warnings = [r for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "ENETDOWN" in warnings[0].getMessage()
+    assert any("bus back" in r.getMessage() for r in caplog.records)
+    assert service.counters.reconnects >= 1
+    sent = sum(len(b.sent) for b in opened if isinstance(b, FakeBus))
+    assert sent >= 90  # published before and after the episode
+
+
+def test_transmit_buffer_full_is_counted_not_fatal(config, caplog):
+    frames = steady_turn_frames(config.db, 0.5)
+    bus = FakeBus(frames, send_error=can.CanOperationError("Transmit buffer full"))
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock)
+    with caplog.at_level("WARNING", logger="motoekf"):
+        drive(service, clock, len(frames))
+    assert service.counters.tx_errors >= 50
+    assert len([r for r in caplog.records if "cannot transmit" in r.getMessage()]) == 1
+    assert service.pipeline.stats.samples == 50
+
+
+def test_heartbeat_says_not_valid_when_trigger_stops(config):
+    frames = steady_turn_frames(config.db, 2.0)
+    bus = FakeBus(frames + [None] * 50)
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock)
+    drive(service, clock, len(frames) + 50, dt=0.01)
+    out = decode_attitude(config, bus.sent)
+    assert service.counters.heartbeats_sent >= 3
+    assert out[-1]["Valid"] == 0 and out[-1]["ImuStale"] == 1
+
+
+def test_reload_keeps_old_config_when_new_one_is_bad(tmp_path, config, caplog):
+    path = tmp_path / "c.yaml"
+    text = DEFAULT_CONFIG.read_text().replace("../dbc/motoekf.dbc", str(config.dbc_path))
+    path.write_text(text)
+    cfg = load_config(path)
+    bus = FakeBus([None] * 10)
+    clock = FakeClock()
+    service = AttitudeService(cfg, bus_factory=lambda c: bus, clock=clock)
+    path.write_text(text.replace("preset: experimental", "preset: simulation"))
+    service.request_reload()
+    drive(service, clock, 2)
+    assert service.config.ekf.q == 1e-3 and service.counters.reloads == 1
+    path.write_text(text.replace("preset: experimental", "preset: nonsense"))
+    service.request_reload()
+    with caplog.at_level("ERROR", logger="motoekf"):
+        drive(service, clock, 2)
+    assert service.config.ekf.q == 1e-3 and service.counters.reloads_refused == 1
+    assert any("estimator.preset" in r.getMessage() for r in caplog.records)
+
+
+def test_sd_notify_messages_reach_a_stub_socket(tmp_path, config):
+    path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.settimeout(2.0)
+    notifier = SystemdNotifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "200000"})
+    assert notifier.watchdog_interval_s == pytest.approx(0.1)
+    frames = steady_turn_frames(config.db, 0.3)
+    bus = FakeBus(frames)
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock, notifier=notifier)
+    drive(service, clock, len(frames), dt=0.005)
+    service.request_stop()
+    service.run(install_signals=False)
+    got = []
+    sock.settimeout(0.2)
+    try:
+        while True:
+            got.append(sock.recv(4096).decode())
+    except TimeoutError:
+        pass
+    sock.close()
+    assert got[0].startswith("READY=1")
+    assert any(m.startswith("STATUS=") for m in got)
+    assert sum(m == "WATCHDOG=1" for m in got) >= 5
+    assert got[-1] == "STOPPING=1"
+
+
+def test_abstract_notify_socket_and_no_socket():
+    assert not SystemdNotifier({}).notify("READY=1")
+    name = f"motoekf-test-{time.time_ns()}"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind("\0" + name)
+    sock.settimeout(1.0)
+    assert SystemdNotifier({"NOTIFY_SOCKET": "@" + name}).notify("READY=1")
+    assert sock.recv(100) == b"READY=1"
+    sock.close()
+
+
+def test_filters_are_the_input_ids(config):
+    assert [f["can_id"] for f in bus_filters(config)] == [0x100, 0x101, 0x110, 0x111]
+    assert all(f["can_mask"] == 0x7FF and not f["extended"] for f in bus_filters(config))
+
+
+def test_virtual_bus_service_in_a_thread(config):
+    """The real python-can virtual interface: frames from another bus object, replies on the bus."""
+    channel = f"motoekf-{time.time_ns()}"
+    cfg = dataclasses.replace(config, interface="virtual", channel=channel)
+    bike = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    service = AttitudeService(cfg)
+    thread = threading.Thread(target=service.run, kwargs={"install_signals": False})
+    thread.start()
+    try:
+        deadline = time.monotonic() + 5
+        while service.bus is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        frames = steady_turn_frames(cfg.db, 1.0)
+        for m in frames:
+            bike.send(m)
+        bike.send(can.Message(arbitration_id=0x7AB, data=b"\x01"))  # filtered out
+        received = []
+        deadline = time.monotonic() + 5
+        while len(received) < 100 and time.monotonic() < deadline:
+            m = bike.recv(0.1)
+            if m is not None and m.arbitration_id == 0x300:
+                received.append(m)
+    finally:
+        service.request_stop()
+        thread.join(5)
+        bike.shutdown()
+    assert len(received) == 100
+    assert service.pipeline.decoder.counters.ignored == 0  # 0x7AB never reached the decoder
+    assert not thread.is_alive()
