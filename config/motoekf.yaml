@@ -52,14 +52,19 @@ estimator:
   max_gap_s: 0.1                # a longer gap between samples re-initialises the filter
   settle_s: 3.0                 # 'converging' (not valid) this long after each (re)initialisation
   gravity_mps2: 9.80665
+  gyro_bias_at_standstill: true # re-estimate the gyro bias whenever the bike stands still
+  gyro_bias_min_s: 0.5          # ... from at least this long of the middle of a standstill
+  initial_gyro_bias_dps: [0.0, 0.0, 0.0]  # body axes, until the first standstill
 
 baseline:
-  crossover_hz: 0.1             # frequency-separation baseline (reported beside the EKF)
+  crossover_hz: 0.02            # frequency-separation baseline; 0.02 Hz was its best on the simulated rides
 
 vehicle:
   speed_source: front           # the other wheel is the fallback
-  front: {teeth: 48, radius_m: 0.30}
-  rear: {teeth: 48, radius_m: 0.31}
+  # radius_m: upright rolling radius; crown_radius_m: tyre cross-section radius, so that the
+  # rolling radius at lean is radius_m - crown_radius_m * (1 - cos(roll)) (0 switches it off)
+  front: {teeth: 48, radius_m: 0.30, crown_radius_m: 0.06}
+  rear: {teeth: 48, radius_m: 0.31, crown_radius_m: 0.08}
   standstill_s: 0.5             # no tooth edge for this long -> V = 0
   disagree_rel: 0.20            # flag |Vf - Vr| > max(disagree_abs_mps, disagree_rel * V)
   disagree_abs_mps: 1.5

@@ -13,6 +13,7 @@ from .attitude_ekf import AttitudeEKF
 from .config import Config
 from .frame_decoder import FrameDecoder
 from .frequency_separation import FrequencySeparationRoll
+from .gyro_bias import StandstillGyroBias
 from .sample_assembler import Sample, SampleAssembler
 
 # status bits, in the order of the DBC's 1-bit signals of MOTOEKF_ATTITUDE
@@ -78,6 +79,10 @@ class AttitudePipeline:
         self.stats = PipelineStats()
         self._was_stale = {"imu": True, "speed": True}  # not yet fresh at start is no event
         self._settle_s = config.settle_s
+        self.gyro_bias = StandstillGyroBias(config.initial_gyro_bias, config.gyro_bias_min_s,
+                                            enabled=config.gyro_bias_at_standstill)
+        # rolling radius shrinks with lean: V_true = V_wheel * (1 - crown/radius * (1 - cos(roll)))
+        self._crown_ratio = {name: (w.crown_radius_m / w.radius_m if w else 0.0) for name, w in config.wheels.items()}
 
     @property
     def resets(self) -> int:
@@ -112,11 +117,18 @@ class AttitudePipeline:
         if speed.standstill:
             status |= STANDSTILL
         baseline_roll = self.baseline.roll
+        v, vdot = speed.speed_mps, speed.accel_mps2
         if not sample.imu_stale:
             measure = not sample.speed_stale
-            if ekf.step(sample.t, sample.gyro, sample.accel, speed.speed_mps, speed.accel_mps2, measure):
+            g = sample.gyro
+            b = self.gyro_bias.update(sample.t, g, measure and speed.standstill)
+            gyro = (g[0] - b[0], g[1] - b[1], g[2] - b[2])
+            if measure:
+                k = 1.0 - self._crown_ratio.get(speed.source, 0.0) * (1.0 - math.cos(ekf.roll))
+                v, vdot = v * k, vdot * k
+            if ekf.step(sample.t, gyro, sample.accel, v, vdot, measure):
                 if measure:
-                    baseline_roll = self.baseline.step(sample.t, sample.gyro[0], sample.gyro[2], speed.speed_mps)
+                    baseline_roll = self.baseline.step(sample.t, gyro[0], gyro[2], v)
             else:
                 status |= INPUT_REJECTED
                 self.stats.rejected_samples += 1
@@ -127,6 +139,5 @@ class AttitudePipeline:
             status |= VALID
         return AttitudeResult(
             sample.t, ekf.roll, ekf.pitch, roll_std, ekf.pitch_std,
-            speed.speed_mps if math.isfinite(speed.speed_mps) else math.nan,
-            speed.accel_mps2, baseline_roll, status, ekf.nis,
+            v, vdot, baseline_roll, status, ekf.nis,
         )

@@ -16,6 +16,7 @@ import cantools
 import yaml
 
 from .attitude_ekf import PRESETS, STANDARD_GRAVITY, EkfParams
+from .frequency_separation import DEFAULT_CROSSOVER_HZ
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CONFIG = REPO_ROOT / "config" / "motoekf.yaml"
@@ -74,6 +75,7 @@ class WheelInput:
     speed: SignalRef | None
     teeth: int
     radius_m: float
+    crown_radius_m: float  # tyre cross-section (crown) radius: rolling radius shrinks with lean
 
 
 @dataclass(frozen=True)
@@ -96,6 +98,9 @@ class Config:
     diagnostics_period_s: float
     ekf: EkfParams
     gravity: float
+    gyro_bias_at_standstill: bool
+    gyro_bias_min_s: float
+    initial_gyro_bias: tuple[float, float, float]  # rad/s, body axes
     settle_s: float  # 'converging' (not valid) this long after each (re)initialisation
     baseline_crossover_hz: float
     speed_source: str
@@ -274,6 +279,9 @@ def _build(rd: _Reader) -> Config:
         if teeth <= 0:
             raise rd.fail(f"vehicle.{wheel}.teeth", f"must be > 0, got {teeth}")
         radius = rd.number(f"vehicle.{wheel}.radius_m", 0.30 if wheel == "front" else 0.31)
+        crown = rd.number(f"vehicle.{wheel}.crown_radius_m", 0.06 if wheel == "front" else 0.08, allow_zero=True)
+        if crown >= radius:
+            raise rd.fail(f"vehicle.{wheel}.crown_radius_m", f"must be smaller than radius_m ({radius})")
         if node is None:
             wheels[wheel] = None
             continue
@@ -285,7 +293,8 @@ def _build(rd: _Reader) -> Config:
         if "speed" in node:
             if "tooth_count" in node or "edge_time" in node:
                 raise rd.fail(key, "give either speed or tooth_count + edge_time, not both")
-            wheels[wheel] = WheelInput(None, None, signal(f"{key}.speed", "speed", node["speed"]), teeth, radius)
+            wheels[wheel] = WheelInput(None, None, signal(f"{key}.speed", "speed", node["speed"]), teeth, radius,
+                                       crown)
         else:
             for part in ("tooth_count", "edge_time"):
                 if part not in node:
@@ -293,7 +302,7 @@ def _build(rd: _Reader) -> Config:
             wheels[wheel] = WheelInput(
                 signal(f"{key}.tooth_count", "count", node["tooth_count"]),
                 signal(f"{key}.edge_time", "time_us", node["edge_time"]),
-                None, teeth, radius,
+                None, teeth, radius, crown,
             )
     if wheels["front"] is None and wheels["rear"] is None:
         raise rd.fail("inputs", "needs front_wheel or rear_wheel (or both)")
@@ -357,6 +366,11 @@ def _build(rd: _Reader) -> Config:
     except ValueError as exc:
         raise rd.fail("estimator", str(exc)) from None
 
+    bias = rd.get("estimator.initial_gyro_bias_dps", [0.0, 0.0, 0.0], list)
+    if len(bias) != 3 or not all(isinstance(b, int | float) and not isinstance(b, bool) and math.isfinite(b)
+                                 for b in bias):
+        raise rd.fail("estimator.initial_gyro_bias_dps", f"must be three numbers [x, y, z], got {bias!r}")
+
     speed_source = rd.get("vehicle.speed_source", "front", str)
     if speed_source not in WHEELS:
         raise rd.fail("vehicle.speed_source", f"must be front or rear, got {speed_source!r}")
@@ -380,8 +394,11 @@ def _build(rd: _Reader) -> Config:
         diagnostics_period_s=rd.number("outputs.diagnostics_period_s", 1.0),
         ekf=ekf,
         gravity=rd.number("estimator.gravity_mps2", STANDARD_GRAVITY),
+        gyro_bias_at_standstill=rd.get("estimator.gyro_bias_at_standstill", True, bool),
+        gyro_bias_min_s=rd.number("estimator.gyro_bias_min_s", 0.5),
+        initial_gyro_bias=tuple(math.radians(b) for b in bias),  # type: ignore[arg-type]
         settle_s=rd.number("estimator.settle_s", 3.0, allow_zero=True),
-        baseline_crossover_hz=rd.number("baseline.crossover_hz", 0.1),
+        baseline_crossover_hz=rd.number("baseline.crossover_hz", DEFAULT_CROSSOVER_HZ),
         speed_source=speed_source,
         standstill_s=rd.number("vehicle.standstill_s", 0.5),
         disagree_rel=rd.number("vehicle.disagree_rel", 0.2),

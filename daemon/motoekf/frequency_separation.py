@@ -17,7 +17,7 @@ import math
 
 from .attitude_ekf import STANDARD_GRAVITY
 
-DEFAULT_CROSSOVER_HZ = 0.1
+DEFAULT_CROSSOVER_HZ = 0.02
 
 
 def kinematic_roll(speed: float, yaw_rate: float, gravity: float = STANDARD_GRAVITY) -> float:
