@@ -12,12 +12,12 @@ import time
 
 import can
 import pytest
-from synthetic_frames import steady_turn_frames
 
 from motoekf.attitude_pipeline import IMU_STALE, SPEED_STALE, VALID
 from motoekf.config import DEFAULT_CONFIG, load_config
 from motoekf.live_service import AttitudeService, bus_filters
 from motoekf.sd_notify import SystemdNotifier
+from synthetic_frames import steady_turn_frames
 
 
 @pytest.fixture(scope="module")
