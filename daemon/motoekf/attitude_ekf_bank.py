@@ -23,7 +23,7 @@ import numpy as np
 
 from .attitude_ekf import STANDARD_GRAVITY, EkfParams
 
-ChunkCallback = Callable[[int, int, np.ndarray], None]
+ChunkCallback = Callable[[int, int, np.ndarray, np.ndarray], None]
 
 
 def _member_array(name: str, value: float | Sequence[float] | np.ndarray, m: int | None) -> np.ndarray:
@@ -290,9 +290,9 @@ class AttitudeEKFBank:
         give the filter at all (the pipeline skips IMU-stale samples; default all).
 
         After each sample the states are recorded; every ``chunk`` samples (and at the end)
-        ``on_chunk(start, stop, states)`` gets the states of samples start..stop-1 as an array
-        (stop - start, 2, M) (roll row 0, pitch row 1; a reused buffer). Returns a bool (N,)
-        array: True where the sample was fed and accepted.
+        ``on_chunk(start, stop, states, accepted)`` gets the states of samples start..stop-1 as
+        an array (stop - start, 2, M) (roll row 0, pitch row 1; a reused buffer) and their
+        acceptance flags. Returns a bool (N,) array: True where the sample was fed and accepted.
         """
         n = len(t)
         tl = np.asarray(t, dtype=float).tolist()
@@ -314,9 +314,9 @@ class AttitudeEKFBank:
             k += 1
             if k == len(buf):
                 if on_chunk is not None:
-                    on_chunk(start, i + 1, buf)
+                    on_chunk(start, i + 1, buf, accepted[start:i + 1])
                 start = i + 1
                 k = 0
         if k and on_chunk is not None:
-            on_chunk(start, n, buf[:k])
+            on_chunk(start, n, buf[:k], accepted[start:n])
         return accepted

@@ -326,6 +326,11 @@ class SpeedSignalWheel:
         return self._v
 
 
+_SLOPE_TAU_S = 0.05  # smoothing of each wheel's own slope for the braking test, s
+_LOCK_MARGIN = 0.02  # under braking, the other wheel drives V when it reads this much faster
+_LOCK_MARGIN_MPS = 0.3  # ... and by this much more (tooth quantisation at low speed)
+
+
 class VehicleSpeed:
     """Combines front and rear wheels; front drives V by default, rear as fallback; smooths dV/dt.
 
@@ -336,6 +341,13 @@ class VehicleSpeed:
     disagree_hold_s (s).
     accel_cutoff_hz: cutoff of the 2nd-order Butterworth low-pass whose
     derivative is dV/dt (Hz).
+    braking_mps2: while both wheels decelerate harder than this (each wheel's own
+    smoothed slope), the faster of the two drives V, as an ABS reference speed
+    does: under braking both tyres slip backwards and the slower one is locking.
+    (A front wheel braked in a wheelie does not count: the rear is not slowing.)
+    max_accel_mps2: dV/dt is clipped to +-this (about 1.5 g: more than any
+    motorcycle brakes or accelerates) so a locking or spinning wheel cannot put a
+    non-physical spike into the estimator.
     max_extrapolate_s: while the selected wheel repeats the same value (>= 3 m/s)
     (no new frame/edge, e.g. lost frames), V is extrapolated from it with the
     smoothed dV/dt for up to this long (s), clipped at 0; this avoids a flat-then-
@@ -362,6 +374,9 @@ class VehicleSpeed:
         "max_extrapolate_s",
         "_v_raw",
         "_t_new",
+        "braking_mps2",
+        "_slopes",
+        "max_accel_mps2",
     )
 
     def __init__(
@@ -375,6 +390,8 @@ class VehicleSpeed:
         accel_cutoff_hz: float = 8.0,
         *,
         max_extrapolate_s: float = 0.1,
+        braking_mps2: float = 2.0,
+        max_accel_mps2: float = 15.0,
     ) -> None:
         if source not in ("front", "rear"):
             raise ValueError("source must be 'front' or 'rear'")
@@ -390,6 +407,8 @@ class VehicleSpeed:
         self.disagree_hold_s = float(disagree_hold_s)
         self.accel_cutoff_hz = float(accel_cutoff_hz)
         self.max_extrapolate_s = float(max_extrapolate_s)
+        self.braking_mps2 = float(braking_mps2)
+        self.max_accel_mps2 = float(max_accel_mps2)
         self._wn = 2.0 * math.pi * self.accel_cutoff_hz
         self._dt_c = _NAN
         self._p = (1.0, 0.0, 0.0, 1.0)
@@ -405,6 +424,7 @@ class VehicleSpeed:
         self._dis_since = _NAN
         self._v_raw = _NAN  # last raw V of the selected wheel, m/s
         self._t_new = _NAN  # time it last changed, s
+        self._slopes = [_NAN, _NAN, _NAN, 0.0, 0.0]  # t, vf, vr of the last update; smoothed slopes (m/s^2)
 
     def _phi(self, dt: float) -> tuple[float, float, float, float]:
         """State transition of the 2nd-order low-pass over dt (s), exact, cached for repeated dt."""
@@ -433,6 +453,25 @@ class VehicleSpeed:
             src, v = ("front", vf) if f_ok else (("rear", vr) if r_ok else ("none", _NAN))
         else:
             src, v = ("rear", vr) if r_ok else (("front", vf) if f_ok else ("none", _NAN))
+        if f_ok and r_ok:
+            sl = self._slopes
+            dt = t - sl[0]
+            if 0.0 < dt < 0.2 and sl[1] == sl[1] and sl[2] == sl[2]:
+                a = dt / (dt + _SLOPE_TAU_S)
+                sl[3] += a * ((vf - sl[1]) / dt - sl[3])
+                sl[4] += a * ((vr - sl[2]) / dt - sl[4])
+            else:
+                sl[3] = sl[4] = 0.0
+            sl[0], sl[1], sl[2] = t, vf, vr
+            if sl[3] < -self.braking_mps2 and sl[4] < -self.braking_mps2:  # braking: the slower one locks
+                # hysteresis: take the other wheel only when it is clearly faster, so that two
+                # wheels reading alike do not alternate from sample to sample
+                other, vo = ("rear", vr) if src == "front" else ("front", vf)
+                margin = _LOCK_MARGIN * (0.5 if self._src == other else 1.0)
+                if vo > v * (1.0 + margin) + _LOCK_MARGIN_MPS:
+                    src, v = other, vo
+        else:
+            self._slopes[0] = _NAN
 
         # front/rear disagreement, held for disagree_hold_s
         disagree = False
@@ -497,4 +536,8 @@ class VehicleSpeed:
             self._u = v
         else:
             self._x1 = x1
-        return SpeedEstimate(v, self._x2, vf, vr, src, disagree, standstill)
+        # no motorcycle changes speed faster than max_accel_mps2: a wheel that locks or spins up
+        # faster than that is not the vehicle, so dV/dt is clipped to the physical range
+        a, amax = self._x2, self.max_accel_mps2
+        a = -amax if a < -amax else (amax if a > amax else a)
+        return SpeedEstimate(v, a, vf, vr, src, disagree, standstill)

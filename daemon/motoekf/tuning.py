@@ -1,0 +1,697 @@
+"""``motoekf tune``: the paper's two-stage tuning of the EKF (section 4, eq. 16-18, Fig. 6).
+
+Each RUN is a recorded log and a reference roll: ``LOG:TRUTH.csv`` (a simulator truth CSV,
+joined on the sample times) or just ``LOG``, in which case the reference is the optical
+telemeter roll of eq. (1), phi = atan((d1 - d2) / L), decoded from the same log.
+
+Stage 1: a log grid over q ((rad/s)^2) and r ((m/s^2)^2) with Kq = Kr = 1 (eq. 16).
+Stage 2: q, r fixed at the stage-1 optimum, a log grid over Kq and Kr (eq. 18).
+Objective: the mean over runs of the roll MSE in deg^2 (``--pitch``: plus the pitch MSE for
+runs whose reference has pitch), over the samples the filter accepted, at least ``--skip``
+seconds after the run's first sample, where the reference is finite.
+
+The estimator inputs come from the live pipeline's decoder and sample assembler, once per
+run; every grid point of a stage is then one member of an ``AttitudeEKFBank`` and all of them
+advance together through the samples. Runs (and slices of the grid) go to ``--jobs`` processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from .accuracy import load_csv_columns, match_times
+from .attitude_ekf import STANDARD_GRAVITY, EkfParams
+from .attitude_ekf_bank import AttitudeEKFBank
+from .can_log import LogStats, read_log
+from .config import DEFAULT_CONFIG, ConfigError, load_config
+
+EX_USAGE = 64
+EX_DATAERR = 65
+EX_NOINPUT = 66
+EX_CONFIG = 78
+DEFAULT_TELEMETER_LEFT = "OPTICAL_TELEMETER.DistLeft"
+DEFAULT_TELEMETER_RIGHT = "OPTICAL_TELEMETER.DistRight"
+DEFAULT_TELEMETER_SPACING_M = 0.40
+_DEG = 180.0 / math.pi
+_LENGTH_UNITS = {"m": 1.0, "": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+class RunArgumentError(ValueError):
+    """A RUN argument that cannot be used (syntax, missing file, no reference)."""
+
+    def __init__(self, message: str, exit_code: int = EX_USAGE) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One tuning run: a CAN log and optionally a truth CSV (else the telemeter reference)."""
+
+    log: Path
+    truth: Path | None = None
+
+    @property
+    def name(self) -> str:
+        return self.log.name
+
+
+def parse_run(text: str) -> RunSpec:
+    """``LOG`` or ``LOG:TRUTH.csv`` -> RunSpec; RunArgumentError if malformed or a file is missing."""
+    if not text:
+        raise RunArgumentError("empty RUN argument (expected LOG or LOG:TRUTH.csv)")
+    if Path(text).is_file():
+        log, truth = text, ""
+    elif ":" in text:
+        log, _, truth = text.rpartition(":")
+        if not log or not truth:
+            raise RunArgumentError(f"RUN {text!r}: expected LOG or LOG:TRUTH.csv (empty part around ':')")
+    else:
+        log, truth = text, ""
+    if not Path(log).is_file():
+        raise RunArgumentError(f"RUN {text!r}: {log}: no such log file", EX_NOINPUT)
+    if truth and not Path(truth).is_file():
+        raise RunArgumentError(f"RUN {text!r}: {truth}: no such truth CSV", EX_NOINPUT)
+    return RunSpec(Path(log), Path(truth) if truth else None)
+
+
+# --- reference roll -------------------------------------------------------------------------
+
+
+def telemeter_roll(d1: np.ndarray | float, d2: np.ndarray | float, spacing_m: float = DEFAULT_TELEMETER_SPACING_M
+                   ) -> np.ndarray:
+    """Roll (rad) from the left/right telemeter distances d1, d2 (m) L apart (m): eq. (1)."""
+    if not spacing_m > 0:
+        raise ValueError(f"telemeter spacing must be > 0 m, got {spacing_m!r}")
+    return np.arctan((np.asarray(d1, dtype=float) - np.asarray(d2, dtype=float)) / spacing_m)
+
+
+@dataclass
+class RunData:
+    """The estimator inputs of one run (as the live pipeline builds them) and its reference."""
+
+    name: str
+    t: np.ndarray  # (N,) s, host time of each sample
+    gyro: np.ndarray  # (N, 3) rad/s, body axes
+    accel: np.ndarray  # (N, 3) m/s^2, specific force, body axes
+    speed: np.ndarray  # (N,) m/s
+    accel_long: np.ndarray  # (N,) m/s^2
+    imu_stale: np.ndarray  # (N,) bool
+    speed_stale: np.ndarray  # (N,) bool
+    ref_roll: np.ndarray  # (N,) rad, NaN where no reference
+    ref_pitch: np.ndarray | None  # (N,) rad or None (telemeter reference)
+    reference: str  # "truth" or "telemeter"
+
+    @property
+    def n(self) -> int:
+        return len(self.t)
+
+
+def _signal_spec(db: Any, text: str, what: str) -> tuple[int, str, float]:
+    msg_name, sep, sig_name = text.partition(".")
+    if not sep:
+        raise RunArgumentError(f"{what}: expected MESSAGE.SIGNAL, got {text!r}")
+    try:
+        msg = db.get_message_by_name(msg_name)
+        sig = msg.get_signal_by_name(sig_name)
+    except KeyError:
+        raise RunArgumentError(f"{what}: {text} is not in the DBC") from None
+    unit = (sig.unit or "").strip().lower()
+    if unit not in _LENGTH_UNITS:
+        raise RunArgumentError(f"{what}: unit {sig.unit!r} of {text} is not a length (m, cm, mm)")
+    return msg.frame_id, sig_name, _LENGTH_UNITS[unit]
+
+
+def extract_run(
+    spec: RunSpec,
+    config_path: str | Path = DEFAULT_CONFIG,
+    telemeter_left: str = DEFAULT_TELEMETER_LEFT,
+    telemeter_right: str = DEFAULT_TELEMETER_RIGHT,
+    telemeter_spacing_m: float = DEFAULT_TELEMETER_SPACING_M,
+) -> RunData:
+    """Decode one log through the pipeline's decoder and assembler and attach its reference roll."""
+    from .attitude_pipeline import AttitudePipeline
+
+    config = load_config(config_path)
+    pipeline = AttitudePipeline(config)
+    decode, add = pipeline.decoder.decode, pipeline.assembler.add
+    want_tel = spec.truth is None
+    if want_tel:
+        db = config.db
+        left = _signal_spec(db, telemeter_left, "telemeter left")
+        right = _signal_spec(db, telemeter_right, "telemeter right")
+        tel_msgs = {fid: db.get_message_by_frame_id(fid) for fid in {left[0], right[0]}}
+    d_latest = {"l": math.nan, "r": math.nan}
+    rows: list[tuple[float, float, float, float, float, float, float, float, float, bool, bool]] = []
+    tel: list[tuple[float, float]] = []
+    stats = LogStats()
+    for t, arb, data, ext in read_log(spec.log, stats):
+        if want_tel and arb in tel_msgs:
+            try:
+                values = tel_msgs[arb].decode(data, decode_choices=False)
+            except Exception:  # noqa: BLE001 - a bad telemeter frame just leaves the last value
+                values = {}
+            if arb == left[0] and left[1] in values:
+                d_latest["l"] = float(values[left[1]]) * left[2]
+            if arb == right[0] and right[1] in values:
+                d_latest["r"] = float(values[right[1]]) * right[2]
+        values = decode(arb, data, ext)
+        if values is None:
+            continue
+        s = add(t, arb, values)
+        if s is None:
+            continue
+        rows.append((s.t, *s.gyro, *s.accel, s.speed.speed_mps, s.speed.accel_mps2, s.imu_stale, s.speed_stale))
+        if want_tel:
+            tel.append((d_latest["l"], d_latest["r"]))
+    if not rows:
+        raise RunArgumentError(f"{spec.log}: no estimator sample (no {config.trigger} frames decoded)", EX_DATAERR)
+    arr = np.array([r[:9] for r in rows], dtype=float)
+    n = len(rows)
+    t = arr[:, 0]
+    ref_pitch = None
+    if spec.truth is not None:
+        try:
+            truth = load_csv_columns(spec.truth, ("t", "roll_deg"))
+        except (OSError, ValueError) as exc:
+            raise RunArgumentError(f"{spec.truth}: {exc}", EX_DATAERR) from None
+        i_est, i_ref = match_times(t, truth["t"])
+        if i_est.size == 0:
+            raise RunArgumentError(f"{spec.truth}: no truth sample matches the times of {spec.log} (within 1 ms)",
+                                   EX_DATAERR)
+        ref_roll = np.full(n, math.nan)
+        ref_roll[i_est] = np.radians(truth["roll_deg"][i_ref])
+        if "pitch_deg" in truth:
+            ref_pitch = np.full(n, math.nan)
+            ref_pitch[i_est] = np.radians(truth["pitch_deg"][i_ref])
+        reference = "truth"
+    else:
+        d = np.array(tel, dtype=float)
+        if not np.isfinite(d).all(axis=1).any():
+            raise RunArgumentError(
+                f"{spec.log}: no truth CSV given (RUN is LOG:TRUTH.csv) and the log has no "
+                f"{telemeter_left} / {telemeter_right} frames for the eq. (1) reference", EX_DATAERR)
+        ref_roll = telemeter_roll(d[:, 0], d[:, 1], telemeter_spacing_m)
+        reference = "telemeter"
+    return RunData(
+        name=spec.name, t=t, gyro=arr[:, 1:4].copy(), accel=arr[:, 4:7].copy(), speed=arr[:, 7].copy(),
+        accel_long=arr[:, 8].copy(), imu_stale=np.array([r[9] for r in rows], dtype=bool),
+        speed_stale=np.array([r[10] for r in rows], dtype=bool), ref_roll=ref_roll, ref_pitch=ref_pitch,
+        reference=reference,
+    )
+
+
+# --- objective ------------------------------------------------------------------------------
+
+
+def objective_mask(run: RunData, accepted: np.ndarray, skip_s: float) -> np.ndarray:
+    """Samples that count in the MSE: fed and accepted, >= skip_s after the first sample, reference finite."""
+    return accepted & (run.t >= run.t[0] + skip_s) & np.isfinite(run.ref_roll)
+
+
+def run_mse(
+    run: RunData,
+    q: np.ndarray,
+    r: np.ndarray,
+    kq: np.ndarray,
+    kr: np.ndarray,
+    params: EkfParams,
+    gravity: float = STANDARD_GRAVITY,
+    skip_s: float = 5.0,
+    use_pitch: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> np.ndarray:
+    """Objective of one run for each parameter set (M,): roll MSE in deg^2 (+ pitch MSE with use_pitch).
+
+    All M sets run as one ``AttitudeEKFBank``; squared errors are accumulated chunk by chunk.
+    """
+    bank = AttitudeEKFBank(q, r, kq, kr, params=params, gravity=gravity)
+    m = bank.size
+    t_from = run.t[0] + skip_s
+    ref_r = run.ref_roll
+    pitch = use_pitch and run.ref_pitch is not None
+    ref_p = run.ref_pitch if pitch else None
+    sse = np.zeros(m)
+    sse_p = np.zeros(m)
+    counts = [0, 0]
+
+    def on_chunk(start: int, stop: int, states: np.ndarray, accepted: np.ndarray) -> None:
+        ok = accepted & (run.t[start:stop] >= t_from)
+        ok_r = ok & np.isfinite(ref_r[start:stop])
+        if ok_r.any():
+            err = (states[ok_r, 0, :] - ref_r[start:stop][ok_r, None]) * _DEG
+            sse[:] += (err * err).sum(axis=0)
+            counts[0] += int(ok_r.sum())
+        if ref_p is not None:
+            ok_p = ok & np.isfinite(ref_p[start:stop])
+            if ok_p.any():
+                err = (states[ok_p, 1, :] - ref_p[start:stop][ok_p, None]) * _DEG
+                sse_p[:] += (err * err).sum(axis=0)
+                counts[1] += int(ok_p.sum())
+        if progress is not None:
+            progress((stop - start) * m)
+
+    bank.run(run.t, run.gyro, run.accel, run.speed, run.accel_long, measure=~run.speed_stale,
+             feed=~run.imu_stale, on_chunk=on_chunk)
+    n_r, n_p = counts
+    if n_r == 0:
+        raise ValueError(f"{run.name}: no sample with a reference after the first {skip_s:g} s")
+    out = sse / n_r
+    if n_p:
+        out = out + sse_p / n_p
+    return out
+
+
+# --- parallel evaluation --------------------------------------------------------------------
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(runs: list[RunData], counter: Any) -> None:
+    _WORKER["runs"] = runs
+    _WORKER["counter"] = counter
+
+
+def _worker_progress(n: int) -> None:
+    counter = _WORKER.get("counter")
+    if counter is not None:
+        with counter.get_lock():
+            counter.value += n
+
+
+def _eval_unit(i_run: int, q: np.ndarray, r: np.ndarray, kq: np.ndarray, kr: np.ndarray, params: EkfParams,
+               gravity: float, skip_s: float, use_pitch: bool) -> np.ndarray:
+    run = _WORKER["runs"][i_run]
+    return run_mse(run, q, r, kq, kr, params, gravity, skip_s, use_pitch, _worker_progress)
+
+
+def _extract_unit(spec: RunSpec, config_path: str, left: str, right: str, spacing: float) -> RunData:
+    return extract_run(spec, config_path, left, right, spacing)
+
+
+class ProgressBar:
+    """A one-line text progress bar on a stream (stderr): label, bar, percent, elapsed time."""
+
+    def __init__(self, label: str, total: int, stream: TextIO | None = None, width: int = 30) -> None:
+        self.label, self.total, self.width = label, max(int(total), 1), width
+        self.stream = stream if stream is not None else sys.stderr
+        self.done = 0
+        self.start = time.perf_counter()
+        self._last = -1.0
+
+    def update(self, done: int, force: bool = False) -> None:
+        self.done = min(int(done), self.total)
+        now = time.perf_counter()
+        if not force and now - self._last < 0.2:
+            return
+        self._last = now
+        frac = self.done / self.total
+        fill = int(round(frac * self.width))
+        self.stream.write(f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {100 * frac:5.1f}% "
+                          f"{now - self.start:6.1f} s")
+        self.stream.flush()
+
+    def close(self) -> None:
+        self.update(self.total, force=True)
+        self.stream.write("\n")
+        self.stream.flush()
+
+
+class Evaluator:
+    """Evaluates the objective of a parameter grid over runs, in-process or in a process pool."""
+
+    def __init__(self, runs: list[RunData], params: EkfParams, gravity: float, skip_s: float, use_pitch: bool,
+                 jobs: int, stream: TextIO | None = None, quiet: bool = False) -> None:
+        self.runs, self.params, self.gravity = runs, params, gravity
+        self.skip_s, self.use_pitch, self.jobs = skip_s, use_pitch, max(1, jobs)
+        self.stream, self.quiet = stream, quiet
+        self._pool: cf.ProcessPoolExecutor | None = None
+        self._counter: Any = None
+        if self.jobs > 1:
+            ctx = mp.get_context()
+            self._counter = ctx.Value("q", 0)
+            self._pool = cf.ProcessPoolExecutor(self.jobs, mp_context=ctx, initializer=_init_worker,
+                                                initargs=(runs, self._counter))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    def __enter__(self) -> Evaluator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def evaluate(self, q: np.ndarray, r: np.ndarray, kq: np.ndarray, kr: np.ndarray, label: str
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """(objective (M,), per-run objective (R, M)) for the parameter sets (q, r, kq, kr), each (M,)."""
+        m = len(q)
+        total = m * sum(run.n for run in self.runs)
+        bar = None if self.quiet else ProgressBar(label, total, self.stream)
+        per_run = np.empty((len(self.runs), m))
+        if self._pool is None:
+            done = [0]
+
+            def progress(n: int) -> None:
+                done[0] += n
+                if bar is not None:
+                    bar.update(done[0])
+
+            for i, run in enumerate(self.runs):
+                per_run[i] = run_mse(run, q, r, kq, kr, self.params, self.gravity, self.skip_s, self.use_pitch,
+                                     progress)
+        else:
+            # split the grid so that every process has work even with fewer runs than jobs
+            parts = max(1, math.ceil(self.jobs / len(self.runs)))
+            slices = [s for s in np.array_split(np.arange(m), parts) if s.size]
+            with self._counter.get_lock():
+                self._counter.value = 0
+            futures = {}
+            for i in range(len(self.runs)):
+                for sl in slices:
+                    fut = self._pool.submit(_eval_unit, i, q[sl], r[sl], kq[sl], kr[sl], self.params, self.gravity,
+                                            self.skip_s, self.use_pitch)
+                    futures[fut] = (i, sl)
+            pending = set(futures)
+            while pending:
+                _, pending = cf.wait(pending, timeout=0.2)
+                if bar is not None:
+                    bar.update(self._counter.value)
+            for fut, (i, sl) in futures.items():
+                per_run[i, sl] = fut.result()
+        if bar is not None:
+            bar.close()
+        return per_run.mean(axis=0), per_run
+
+
+def load_runs(specs: Sequence[RunSpec], config_path: str | Path, jobs: int, left: str = DEFAULT_TELEMETER_LEFT,
+              right: str = DEFAULT_TELEMETER_RIGHT, spacing_m: float = DEFAULT_TELEMETER_SPACING_M
+              ) -> list[RunData]:
+    """Extract the samples of every run (in ``jobs`` processes when there are several runs)."""
+    if jobs <= 1 or len(specs) <= 1:
+        return [extract_run(s, config_path, left, right, spacing_m) for s in specs]
+    with cf.ProcessPoolExecutor(min(jobs, len(specs))) as pool:
+        futures = [pool.submit(_extract_unit, s, str(config_path), left, right, spacing_m) for s in specs]
+        return [f.result() for f in futures]
+
+
+# --- the two stages -------------------------------------------------------------------------
+
+
+def log_grid(lo: float, hi: float, n: int) -> np.ndarray:
+    """n log-spaced values from lo to hi (both > 0) inclusive."""
+    if not (lo > 0 and hi > 0 and math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"grid bounds must be positive finite numbers, got {lo!r}, {hi!r}")
+    if n < 1:
+        raise ValueError(f"grid size must be >= 1, got {n}")
+    if n == 1:
+        return np.array([math.sqrt(lo * hi)])
+    return np.logspace(math.log10(lo), math.log10(hi), n)
+
+
+@dataclass
+class StageResult:
+    """Objective over a 2-D grid: values[i, j] at (a[i], b[j])."""
+
+    names: tuple[str, str]
+    a: np.ndarray
+    b: np.ndarray
+    values: np.ndarray  # (len(a), len(b)), deg^2
+    per_run: np.ndarray  # (R, len(a), len(b))
+
+    @property
+    def best_index(self) -> tuple[int, int]:
+        flat = int(np.nanargmin(self.values))
+        i, j = np.unravel_index(flat, self.values.shape)
+        return int(i), int(j)
+
+    @property
+    def best(self) -> tuple[float, float, float]:
+        i, j = self.best_index
+        return float(self.a[i]), float(self.b[j]), float(self.values[i, j])
+
+
+@dataclass
+class TuneResult:
+    stage1: StageResult
+    stage2: StageResult
+    q: float
+    r: float
+    kq: float
+    kr: float
+    objective: float  # deg^2
+    run_names: list[str]
+
+
+def tune(runs: list[RunData], q_grid: np.ndarray, r_grid: np.ndarray, kq_grid: np.ndarray, kr_grid: np.ndarray,
+         params: EkfParams | None = None, gravity: float = STANDARD_GRAVITY, skip_s: float = 5.0,
+         use_pitch: bool = False, jobs: int = 1, stream: TextIO | None = None, quiet: bool = False) -> TuneResult:
+    """Stage 1 over (q, r) with Kq = Kr = 1, then stage 2 over (Kq, Kr) at the best (q, r)."""
+    params = params or EkfParams()
+    with Evaluator(runs, params, gravity, skip_s, use_pitch, jobs, stream, quiet) as ev:
+        qq, rr = np.meshgrid(q_grid, r_grid, indexing="ij")
+        ones = np.ones(qq.size)
+        obj, per = ev.evaluate(qq.ravel(), rr.ravel(), ones, ones, "stage 1 (q, r)  ")
+        shape = qq.shape
+        s1 = StageResult(("q", "r"), np.asarray(q_grid), np.asarray(r_grid), obj.reshape(shape),
+                         per.reshape((len(runs), *shape)))
+        q_best, r_best, _ = s1.best
+        kk, ll = np.meshgrid(kq_grid, kr_grid, indexing="ij")
+        m = kk.size
+        obj2, per2 = ev.evaluate(np.full(m, q_best), np.full(m, r_best), kk.ravel(), ll.ravel(),
+                                 "stage 2 (Kq, Kr)")
+        shape2 = kk.shape
+        s2 = StageResult(("Kq", "Kr"), np.asarray(kq_grid), np.asarray(kr_grid), obj2.reshape(shape2),
+                         per2.reshape((len(runs), *shape2)))
+    kq_best, kr_best, best = s2.best
+    return TuneResult(s1, s2, q_best, r_best, kq_best, kr_best, best, [run.name for run in runs])
+
+
+# --- output ---------------------------------------------------------------------------------
+
+
+def _yaml_float(v: float) -> str:
+    """A float YAML 1.1 (PyYAML) reads as a float: always with a '.' and a signed exponent."""
+    text = repr(float(v))
+    if "e" in text or "E" in text:
+        mant, _, exp = text.lower().partition("e")
+        if "." not in mant:
+            mant += ".0"
+        sign = "-" if exp.startswith("-") else "+"
+        return f"{mant}e{sign}{exp.lstrip('+-').zfill(2)}"
+    return text if "." in text else text + ".0"
+
+
+def format_snippet(result: TuneResult, skip_s: float) -> str:
+    """Ready-to-paste ``estimator:`` block in the format of config/motoekf.yaml."""
+    rmse = math.sqrt(result.objective)
+    return (
+        f"# motoekf tune: {len(result.run_names)} run(s) ({', '.join(result.run_names)}), skip {skip_s:g} s, "
+        f"objective {result.objective:.6g} deg^2 (RMSE {rmse:.4g} deg)\n"
+        "estimator:\n"
+        f"  q: {_yaml_float(result.q):<26}# (rad/s)^2\n"
+        f"  r: {_yaml_float(result.r):<26}# (m/s^2)^2\n"
+        f"  kq: {_yaml_float(result.kq):<25}# Q = q diag(1, kq)\n"
+        f"  kr: {_yaml_float(result.kr):<25}# R = r diag(1, kr, 1)\n"
+    )
+
+
+def format_top_table(stage: StageResult, top: int = 10) -> str:
+    """The ``top`` lowest grid points of a stage, with objective (deg^2) and RMSE (deg)."""
+    order = np.argsort(stage.values, axis=None, kind="stable")[:top]
+    a_name, b_name = stage.names
+    lines = [f"{'rank':>4}  {a_name:>12}  {b_name:>12}  {'objective':>12}  {'RMSE':>8}",
+             f"{'':>4}  {'':>12}  {'':>12}  {'[deg^2]':>12}  {'[deg]':>8}"]
+    for rank, flat in enumerate(order, 1):
+        i, j = np.unravel_index(flat, stage.values.shape)
+        v = float(stage.values[i, j])
+        lines.append(f"{rank:>4}  {stage.a[i]:>12.4g}  {stage.b[j]:>12.4g}  {v:>12.6g}  {math.sqrt(v):>8.4f}")
+    return "\n".join(lines)
+
+
+def write_results_csv(result: TuneResult, path: Path) -> None:
+    """Every grid point of both stages: stage,q,r,kq,kr,objective_deg2 plus one column per run."""
+    names = result.run_names
+    lines = ["stage,q,r,kq,kr,objective_deg2," + ",".join(f"mse_{i}_{n}" for i, n in enumerate(names))]
+    s1, s2 = result.stage1, result.stage2
+    for i, q in enumerate(s1.a):
+        for j, r in enumerate(s1.b):
+            per = ",".join(f"{v:.9g}" for v in s1.per_run[:, i, j])
+            lines.append(f"1,{q:.9g},{r:.9g},1,1,{s1.values[i, j]:.9g},{per}")
+    for i, kq in enumerate(s2.a):
+        for j, kr in enumerate(s2.b):
+            per = ",".join(f"{v:.9g}" for v in s2.per_run[:, i, j])
+            lines.append(f"2,{result.q:.9g},{result.r:.9g},{kq:.9g},{kr:.9g},{s2.values[i, j]:.9g},{per}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def write_heatmaps(result: TuneResult, out_dir: Path) -> tuple[list[Path], str]:
+    """Fig. 6-like heat maps of the objective over (q, r) and (Kq, Kr); ([], reason) without matplotlib."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        return [], f"matplotlib is not installed ({exc}); install the 'plot' extra: pip install motoekf[plot]"
+    paths = []
+    for stage, fname, title, best in (
+        (result.stage1, "tune_q_r.png", "stage 1: Kq = Kr = 1", (result.q, result.r)),
+        (result.stage2, "tune_kq_kr.png", f"stage 2: q = {result.q:.3g}, r = {result.r:.3g}", (result.kq, result.kr)),
+    ):
+        fig, ax = plt.subplots(figsize=(6.4, 5.0))
+        z = np.log10(np.maximum(stage.values, 1e-300))
+        mesh = ax.pcolormesh(stage.a, stage.b, z.T, shading="nearest", cmap="viridis")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.contour(stage.a, stage.b, z.T, levels=10, colors="white", linewidths=0.5, alpha=0.6)
+        ax.plot([best[0]], [best[1]], marker="x", color="red", markersize=10, mew=2, label="best")
+        unit_a = " [(rad/s)^2]" if stage.names[0] == "q" else ""
+        unit_b = " [(m/s^2)^2]" if stage.names[1] == "r" else ""
+        ax.set_xlabel(stage.names[0] + unit_a)
+        ax.set_ylabel(stage.names[1] + unit_b)
+        ax.set_title(f"mean MSE of the estimation error, {title}")
+        fig.colorbar(mesh, ax=ax, label="log10 objective [deg^2]")
+        ax.legend(loc="upper right")
+        fig.tight_layout()
+        path = out_dir / fname
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths, ""
+
+
+# --- command line ---------------------------------------------------------------------------
+
+
+def _grid_arg(name: str) -> Callable[[str], tuple[float, float, int]]:
+    def parse(text: str) -> tuple[float, float, int]:
+        parts = text.split(":")
+        try:
+            if len(parts) != 3:
+                raise ValueError
+            lo, hi, n = float(parts[0]), float(parts[1]), int(parts[2])
+            log_grid(lo, hi, n)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected MIN:MAX:N with 0 < MIN, MAX and N >= 1, "
+                                             f"got {text!r}") from None
+        return lo, hi, n
+
+    return parse
+
+
+def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``motoekf tune``."""
+    parser.add_argument("runs", nargs="+", metavar="RUN",
+                        help="LOG:TRUTH.csv (reference: the truth CSV's roll_deg, pitch_deg) or LOG "
+                             "(reference: the optical telemeters, eq. 1)")
+    parser.add_argument("--config", "-c", default=str(DEFAULT_CONFIG), help="config YAML (default: %(default)s)")
+    parser.add_argument("--q-grid", type=_grid_arg("--q-grid"), default=(1e-8, 1e-1, 15), metavar="MIN:MAX:N",
+                        help="stage 1 log grid of q, (rad/s)^2 (default 1e-8:1e-1:15)")
+    parser.add_argument("--r-grid", type=_grid_arg("--r-grid"), default=(1.0, 1e4, 15), metavar="MIN:MAX:N",
+                        help="stage 1 log grid of r, (m/s^2)^2 (default 1:1e4:15)")
+    parser.add_argument("--kq-grid", type=_grid_arg("--kq-grid"), default=(0.1, 10.0, 9), metavar="MIN:MAX:N",
+                        help="stage 2 log grid of Kq (default 0.1:10:9)")
+    parser.add_argument("--kr-grid", type=_grid_arg("--kr-grid"), default=(0.1, 10.0, 9), metavar="MIN:MAX:N",
+                        help="stage 2 log grid of Kr (default 0.1:10:9)")
+    parser.add_argument("--skip", type=float, default=5.0, metavar="SECONDS",
+                        help="leave the first SECONDS of each run out of the objective (default 5)")
+    parser.add_argument("--pitch", action="store_true",
+                        help="objective: roll MSE + pitch MSE (for runs whose truth CSV has pitch_deg)")
+    parser.add_argument("--telemeter-left", default=DEFAULT_TELEMETER_LEFT, metavar="MSG.SIG",
+                        help="d1 of eq. (1) for runs without truth (default %(default)s)")
+    parser.add_argument("--telemeter-right", default=DEFAULT_TELEMETER_RIGHT, metavar="MSG.SIG",
+                        help="d2 of eq. (1) (default %(default)s)")
+    parser.add_argument("--telemeter-spacing", type=float, default=DEFAULT_TELEMETER_SPACING_M, metavar="METRES",
+                        help="L of eq. (1), m (default %(default)s)")
+    parser.add_argument("--jobs", "-j", type=int, default=None,
+                        help="processes (default min(runs, CPU count))")
+    parser.add_argument("--out-dir", "-o", default="motoekf-tune", metavar="DIR",
+                        help="where to write tune.yaml, tune_results.csv and the PNGs (default %(default)s)")
+    parser.add_argument("--top", type=int, default=10, help="rows of the top-candidates tables (default 10)")
+    parser.add_argument("--no-plots", action="store_true", help="do not write the heat-map PNGs")
+    parser.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+
+
+def tune_command(args: argparse.Namespace) -> int:
+    """Run ``motoekf tune``; returns the exit status (0 ok, 64/66/65 bad RUN, 78 bad config)."""
+    err = sys.stderr
+    try:
+        specs = [parse_run(text) for text in args.runs]
+    except RunArgumentError as exc:
+        print(f"motoekf tune: {exc}", file=err)
+        return exc.exit_code
+    if not args.telemeter_spacing > 0:
+        print(f"motoekf tune: --telemeter-spacing must be > 0, got {args.telemeter_spacing}", file=err)
+        return EX_USAGE
+    if args.skip < 0:
+        print(f"motoekf tune: --skip must be >= 0, got {args.skip}", file=err)
+        return EX_USAGE
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"motoekf tune: {exc}", file=err)
+        return EX_CONFIG
+    jobs = args.jobs if args.jobs is not None else min(len(specs), os.cpu_count() or 1)
+    if jobs < 1:
+        print(f"motoekf tune: --jobs must be >= 1, got {jobs}", file=err)
+        return EX_USAGE
+    t_start = time.perf_counter()
+    try:
+        runs = load_runs(specs, args.config, jobs, args.telemeter_left, args.telemeter_right,
+                         args.telemeter_spacing)
+    except RunArgumentError as exc:
+        print(f"motoekf tune: {exc}", file=err)
+        return exc.exit_code
+    except (OSError, ValueError) as exc:
+        print(f"motoekf tune: {exc}", file=err)
+        return EX_DATAERR
+    n_samples = sum(run.n for run in runs)
+    print(f"{len(runs)} run(s), {n_samples} samples "
+          f"({', '.join(f'{r.name}: {r.n} vs {r.reference}' for r in runs)}), "
+          f"read in {time.perf_counter() - t_start:.1f} s; {jobs} process(es)", file=err)
+    grids = [log_grid(*g) for g in (args.q_grid, args.r_grid, args.kq_grid, args.kr_grid)]
+    try:
+        result = tune(runs, *grids, params=config.ekf, gravity=config.gravity, skip_s=args.skip,
+                      use_pitch=args.pitch, jobs=jobs, quiet=args.quiet)
+    except ValueError as exc:
+        print(f"motoekf tune: {exc}", file=err)
+        return EX_DATAERR
+    out_dir = Path(args.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    snippet = format_snippet(result, args.skip)
+    (out_dir / "tune.yaml").write_text(snippet)
+    write_results_csv(result, out_dir / "tune_results.csv")
+    print(f"best: q = {result.q:.4g} (rad/s)^2, r = {result.r:.4g} (m/s^2)^2, Kq = {result.kq:.4g}, "
+          f"Kr = {result.kr:.4g}; objective {result.objective:.6g} deg^2 (RMSE {math.sqrt(result.objective):.4f} deg)"
+          f" in {time.perf_counter() - t_start:.1f} s")
+    print("\nstage 1, Kq = Kr = 1:")
+    print(format_top_table(result.stage1, args.top))
+    print(f"\nstage 2, q = {result.q:.4g}, r = {result.r:.4g}:")
+    print(format_top_table(result.stage2, args.top))
+    print(f"\n{snippet}", end="")
+    written = [out_dir / "tune.yaml", out_dir / "tune_results.csv"]
+    if args.no_plots:
+        print("heat maps: skipped (--no-plots)")
+    else:
+        pngs, why = write_heatmaps(result, out_dir)
+        if pngs:
+            written += pngs
+        else:
+            print(f"heat maps: skipped, {why}")
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0

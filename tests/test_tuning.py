@@ -1,0 +1,274 @@
+"""Tests of the EKF bank and of ``motoekf tune`` (paper section 4, eq. 1, 16-18)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from motoekf.attitude_ekf import AttitudeEKF, EkfParams
+from motoekf.attitude_ekf_bank import AttitudeEKFBank
+from motoekf.attitude_pipeline import AttitudePipeline
+from motoekf.can_log import read_log
+from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
+from motoekf.ride_simulator import simulate, write_candump, write_truth_csv
+from motoekf.tuning import (
+    RunArgumentError,
+    RunSpec,
+    add_tune_arguments,
+    extract_run,
+    log_grid,
+    parse_run,
+    telemeter_roll,
+    tune,
+    tune_command,
+)
+
+
+@pytest.fixture(scope="module")
+def ride():
+    return simulate("circuit", 45.0, seed=7)
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    """Two short simulated runs: (log, truth) paths."""
+    d = tmp_path_factory.mktemp("runs")
+    out = []
+    for scenario, seed in (("circuit", 11), ("slalom", 12)):
+        r = simulate(scenario, 20.0, seed=seed)
+        log, truth = d / f"{scenario}.log", d / f"{scenario}.truth.csv"
+        write_candump(r, log)
+        write_truth_csv(r, truth)
+        out.append((log, truth))
+    return out
+
+
+def _scalar_trajectory(params: EkfParams, t, gyro, accel, speed, accel_long, measure, feed=None):
+    f = AttitudeEKF(params)
+    n = len(t)
+    x = np.empty((n, 2))
+    ok = np.zeros(n, bool)
+    for i in range(n):
+        if feed is None or feed[i]:
+            ok[i] = f.step(t[i], gyro[i], accel[i], speed[i], accel_long[i], bool(measure[i]))
+        x[i] = (f.roll, f.pitch)
+    return x, ok, f
+
+
+# --- the bank -------------------------------------------------------------------------------
+
+
+def test_bank_equals_scalar_filter_per_member(ride):
+    """Every member's roll and pitch equal a scalar AttitudeEKF with its parameters (<= 1e-12 rad)."""
+    n = len(ride.t)
+    t = ride.t.copy()
+    t[3000:] += 0.4  # a gap > max_gap_s: re-initialisation
+    gyro = ride.gyro.copy()
+    gyro[1200, 1] = np.nan  # a rejected sample
+    t[2500] = t[2499]  # a time that does not advance: rejected
+    measure = np.ones(n, bool)
+    measure[800:850] = False  # predict only
+    q = np.array([1e-8, 1e-6, 1e-4, 1e-3, 1e-1, 3e-5])
+    r = np.array([1.0, 375.0, 30.0, 100.0, 1e4, 5.0])
+    kq = np.array([1.0, 0.1, 3.0, 10.0, 1.0, 0.5])
+    kr = np.array([1.0, 10.0, 0.3, 0.1, 1.0, 2.0])
+    base = EkfParams(initial_roll=0.05, max_abs_roll=math.radians(60.0))
+    bank = AttitudeEKFBank(q, r, kq, kr, params=base)
+    rec = np.empty((n, 2, len(q)))
+
+    def keep(start, stop, states, accepted):
+        rec[start:stop] = states
+
+    accepted = bank.run(t, gyro, ride.accel_meas, ride.speed, ride.accel, measure, on_chunk=keep)
+    for j in range(len(q)):
+        params = EkfParams(q=q[j], r=r[j], kq=kq[j], kr=kr[j], initial_roll=0.05, max_abs_roll=math.radians(60.0))
+        x, ok, f = _scalar_trajectory(params, t, gyro, ride.accel_meas, ride.speed, ride.accel, measure)
+        assert np.max(np.abs(x - rec[:, :, j])) <= 1e-12
+        assert np.array_equal(ok, accepted)
+        assert (f.resets, f.rejected) == (bank.resets, bank.rejected) == (1, 2)
+        assert abs(f.nis - bank.nis[j]) <= 1e-9 * max(1.0, abs(f.nis))
+        assert np.allclose(f.P, [[bank.p11[j], bank.p12[j]], [bank.p12[j], bank.p22[j]]], rtol=1e-12, atol=1e-18)
+    assert bank.x.shape == (len(q), 2)
+
+
+def test_bank_step_api_and_validation():
+    bank = AttitudeEKFBank([1e-6, 1e-3], 100.0)
+    assert len(bank) == 2 and bank.r.tolist() == [100.0, 100.0]
+    assert bank.step(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665), 10.0, 0.0)
+    assert not bank.step(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665), 10.0, 0.0)  # time does not advance
+    assert not bank.step(0.01, (math.inf, 0.0, 0.0), (0.0, 0.0, 9.80665), 10.0, 0.0)
+    assert bank.rejected == 2
+    with pytest.raises(ValueError, match="common length"):
+        AttitudeEKFBank([1e-6, 1e-3], [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="positive"):
+        AttitudeEKFBank([1e-6, -1.0], 1.0)
+
+
+# --- samples and references -----------------------------------------------------------------
+
+
+def test_samples_are_the_live_pipelines(logs):
+    """The bank on the extracted samples reproduces `motoekf replay`'s pipeline roll exactly."""
+    log, truth = logs[0]
+    config = load_config(DEFAULT_CONFIG)
+    run = extract_run(RunSpec(log, truth))
+    pipe = AttitudePipeline(config)
+    roll = []
+    for t, arb, data, ext in read_log(log):
+        res = pipe.process(t, arb, data, ext)
+        if res is not None:
+            roll.append((res.t, res.roll, res.pitch))
+    ref = np.array(roll)
+    assert run.n == len(ref) and np.array_equal(run.t, ref[:, 0])
+    e = config.ekf
+    bank = AttitudeEKFBank([e.q], [e.r], [e.kq], [e.kr], params=e, gravity=config.gravity)
+    rec = np.empty((run.n, 2))
+
+    def keep(start, stop, states, accepted):
+        rec[start:stop] = states[:, :, 0]
+
+    bank.run(run.t, run.gyro, run.accel, run.speed, run.accel_long, ~run.speed_stale, ~run.imu_stale, keep)
+    assert np.max(np.abs(rec - ref[:, 1:])) <= 1e-12
+    assert run.reference == "truth" and np.isfinite(run.ref_roll).all() and run.ref_pitch is not None
+
+
+def test_telemeter_reference_geometry():
+    """Distances along body -z to a flat road from telemeters L apart at a known roll give it back (eq. 1)."""
+    phi = np.radians(np.linspace(-60.0, 60.0, 241))
+    for spacing, height in ((0.40, 0.30), (0.25, 0.18)):
+        # left sensor at body y = +L/2, right at -L/2; roll > 0 lowers the right side
+        d1 = height + 0.5 * spacing * np.tan(phi)
+        d2 = height - 0.5 * spacing * np.tan(phi)
+        assert np.max(np.abs(telemeter_roll(d1, d2, spacing) - phi)) < 1e-12
+    assert telemeter_roll(0.31, 0.29, 0.40) > 0  # right side down -> positive roll
+    with pytest.raises(ValueError):
+        telemeter_roll(0.3, 0.3, 0.0)
+
+
+def test_telemeter_reference_from_log(tmp_path):
+    """Without a truth CSV the reference is eq. (1) on the decoded telemeters: the simulator's road roll."""
+    r = simulate("banked", 15.0, seed=3, noise=False)
+    log, truth = tmp_path / "b.log", tmp_path / "b.truth.csv"
+    write_candump(r, log)
+    write_truth_csv(r, truth)
+    run = extract_run(parse_run(str(log)))
+    with_truth = extract_run(parse_run(f"{log}:{truth}"))
+    assert run.reference == "telemeter" and run.ref_pitch is None
+    assert np.array_equal(run.t, with_truth.t)
+    ok = np.isfinite(run.ref_roll)
+    assert ok.mean() > 0.99
+    expected = np.radians(np.interp(run.t, with_truth.t, np.degrees(r.roll_road[: run.n])))
+    err = np.degrees(np.abs(run.ref_roll[ok] - expected[ok]))
+    assert np.percentile(err, 99) < 0.5
+
+
+# --- the tuner ------------------------------------------------------------------------------
+
+
+def _brute_force(runs, q, r, kq, kr, params, gravity, skip_s):
+    """Objective per grid point with one scalar filter per point (roll MSE in deg^2, mean over runs)."""
+    out = []
+    for qi, ri, kqi, kri in zip(q, r, kq, kr, strict=True):
+        p = EkfParams(q=qi, r=ri, kq=kqi, kr=kri, initial_roll=params.initial_roll,
+                      initial_pitch=params.initial_pitch, initial_roll_std=params.initial_roll_std,
+                      initial_pitch_std=params.initial_pitch_std, max_gap_s=params.max_gap_s,
+                      max_abs_roll=params.max_abs_roll, max_abs_pitch=params.max_abs_pitch)
+        mses = []
+        for run in runs:
+            x, ok, _ = _scalar_trajectory(p, run.t, run.gyro, run.accel, run.speed, run.accel_long,
+                                          ~run.speed_stale, ~run.imu_stale)
+            sel = ok & (run.t >= run.t[0] + skip_s) & np.isfinite(run.ref_roll)
+            mses.append(np.mean(np.degrees(x[sel, 0] - run.ref_roll[sel]) ** 2))
+        out.append(np.mean(mses))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_tuner_optimum_is_the_brute_force_argmin(logs, jobs):
+    config = load_config(DEFAULT_CONFIG)
+    runs = [extract_run(RunSpec(log, truth)) for log, truth in logs]
+    qg, rg = log_grid(1e-7, 1e-2, 4), log_grid(3.0, 3e3, 3)
+    kg = log_grid(0.3, 3.0, 2)
+    res = tune(runs, qg, rg, kg, kg, params=config.ekf, gravity=config.gravity, skip_s=3.0, jobs=jobs, quiet=True)
+    qq, rr = np.meshgrid(qg, rg, indexing="ij")
+    brute1 = _brute_force(runs, qq.ravel(), rr.ravel(), np.ones(qq.size), np.ones(qq.size), config.ekf,
+                          config.gravity, 3.0).reshape(qq.shape)
+    assert np.max(np.abs(brute1 - res.stage1.values)) <= 1e-9
+    i, j = np.unravel_index(np.argmin(brute1), brute1.shape)
+    assert (res.q, res.r) == (qg[i], rg[j])
+    kk, ll = np.meshgrid(kg, kg, indexing="ij")
+    brute2 = _brute_force(runs, np.full(kk.size, res.q), np.full(kk.size, res.r), kk.ravel(), ll.ravel(),
+                          config.ekf, config.gravity, 3.0).reshape(kk.shape)
+    assert np.max(np.abs(brute2 - res.stage2.values)) <= 1e-9
+    i, j = np.unravel_index(np.argmin(brute2), brute2.shape)
+    assert (res.kq, res.kr) == (kg[i], kg[j])
+    assert res.objective == pytest.approx(brute2.min(), abs=1e-9)
+
+
+# --- the command line -----------------------------------------------------------------------
+
+
+def _cli(argv):
+    parser = argparse.ArgumentParser(prog="motoekf tune")
+    add_tune_arguments(parser)
+    return tune_command(parser.parse_args(argv))
+
+
+def test_cli_end_to_end(logs, tmp_path, capsys):
+    (log, truth), (log2, _) = logs
+    out = tmp_path / "out"
+    rc = _cli([f"{log}:{truth}", str(log2), "--q-grid", "1e-7:1e-2:3", "--r-grid", "10:1000:3",
+               "--kq-grid", "0.5:2:2", "--kr-grid", "0.5:2:2", "--skip", "2", "-o", str(out), "--pitch"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "stage 1 (q, r)" in captured.err and "100.0%" in captured.err  # progress bar on stderr
+    assert "vs telemeter" in captured.err and "vs truth" in captured.err
+    snippet = (out / "tune.yaml").read_text()
+    assert snippet in captured.out
+    est = yaml.safe_load(snippet)["estimator"]
+    assert set(est) == {"q", "r", "kq", "kr"} and all(isinstance(v, float) for v in est.values())
+    assert est["q"] in log_grid(1e-7, 1e-2, 3) and est["r"] in log_grid(10.0, 1000.0, 3)
+    # the snippet pastes into the config format
+    data = yaml.safe_load(Path(DEFAULT_CONFIG).read_text())
+    data["estimator"].update(est)
+    data["dbc"] = str(REPO_ROOT / "dbc" / "motoekf.dbc")
+    cfg_path = tmp_path / "tuned.yaml"
+    cfg_path.write_text(yaml.safe_dump(data))
+    ekf = load_config(cfg_path).ekf
+    assert (ekf.q, ekf.r, ekf.kq, ekf.kr) == (est["q"], est["r"], est["kq"], est["kr"])
+    assert len((out / "tune_results.csv").read_text().splitlines()) == 1 + 9 + 4
+    if importlib.util.find_spec("matplotlib") is not None:
+        for name in ("tune_q_r.png", "tune_kq_kr.png"):
+            assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    else:
+        assert "heat maps: skipped" in captured.out
+
+
+def test_bad_run_arguments(logs, tmp_path, capsys):
+    log, truth = logs[0]
+    cases = [
+        ([str(tmp_path / "missing.log")], 66, "no such log file"),
+        ([f"{log}:"], 64, "expected LOG or LOG:TRUTH.csv"),
+        ([f"{log}:{tmp_path / 'nope.csv'}"], 66, "no such truth CSV"),
+    ]
+    no_tel = tmp_path / "no_telemeter.log"
+    no_tel.write_text("".join(line for line in log.read_text().splitlines(True) if " 120#" not in line))
+    cases.append(([str(no_tel)], 65, "no truth CSV given"))
+    bad_truth = tmp_path / "bad.csv"
+    bad_truth.write_text("time,roll\n1,2\n")
+    cases.append(([f"{log}:{bad_truth}"], 65, "missing column"))
+    for argv, code, message in cases:
+        rc = _cli([*argv, "--q-grid", "1e-6:1e-4:2", "--r-grid", "10:100:2", "-q", "-o", str(tmp_path / "o")])
+        err = capsys.readouterr().err
+        assert rc == code, (argv, err)
+        assert message in err and err.startswith("motoekf tune: ")
+    with pytest.raises(RunArgumentError):
+        parse_run("")
+    with pytest.raises(SystemExit):
+        _cli([str(log), "--q-grid", "1e-6:1e-4"])
