@@ -406,9 +406,9 @@ def test_speed_per_call_is_fast():
 
 
 def test_locking_front_under_braking_hands_v_to_the_rear():
-    """Hard braking at -8 m/s^2; the front locks up 10 % (3 m/s slower) for 0.5 s, the rear keeps rolling."""
+    """Hard braking at -8 m/s^2; the front locks up (4.2 m/s slower) for 0.5 s, the rear keeps rolling."""
     tend = 2.5
-    lock = lambda t: np.where((t > 1.0) & (t < 1.15), -28.0, 0.0) + np.where((t > 1.5) & (t < 1.65), 20.0, 0.0)  # noqa: E731
+    lock = lambda t: np.where((t > 1.0) & (t < 1.15), -28.0, 0.0) + np.where((t > 1.5) & (t < 1.65), 28.0, 0.0)  # noqa: E731
     mf = Wheel(lambda t: -8.0 + lock(t), 30.0, tend, r=RF)
     mr = Wheel(const(-8.0), 30.0, tend, r=RR)
     f, r = EncoderWheel(TEETH, RF), EncoderWheel(TEETH, RR)
@@ -419,5 +419,5 @@ def test_locking_front_under_braking_hands_v_to_the_rear():
     assert (src[locked] == "rear").all()
     assert np.max(np.abs(V[locked] - mr.v_at(ts[locked]))) < 0.2  # measured 0.02 m/s
     assert (src[(ts > 0.1) & (ts < 0.95)] == "front").all() and (src[ts > 2.2] == "front").all()
-    # dV/dt never beyond the physical limit, even while the front drops 3 m/s in 0.15 s
-    assert np.all(np.abs(A) <= vs.max_accel_mps2)
+    # dV/dt never beyond the physical limit, even while the front drops 4.2 m/s in 0.15 s
+    assert np.all(np.abs(A[1:]) <= vs.max_accel_mps2)  # A[0]: no frame yet (nan)

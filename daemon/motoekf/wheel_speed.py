@@ -376,6 +376,7 @@ class VehicleSpeed:
         "_t_new",
         "braking_mps2",
         "_slopes",
+        "_lock",
         "max_accel_mps2",
     )
 
@@ -425,6 +426,7 @@ class VehicleSpeed:
         self._v_raw = _NAN  # last raw V of the selected wheel, m/s
         self._t_new = _NAN  # time it last changed, s
         self._slopes = [_NAN, _NAN, _NAN, 0.0, 0.0]  # t, vf, vr of the last update; smoothed slopes (m/s^2)
+        self._lock = "none"  # the wheel that drives V while the preferred one locks under braking
 
     def _phi(self, dt: float) -> tuple[float, float, float, float]:
         """State transition of the 2nd-order low-pass over dt (s), exact, cached for repeated dt."""
@@ -463,15 +465,21 @@ class VehicleSpeed:
             else:
                 sl[3] = sl[4] = 0.0
             sl[0], sl[1], sl[2] = t, vf, vr
-            if sl[3] < -self.braking_mps2 and sl[4] < -self.braking_mps2:  # braking: the slower one locks
-                # hysteresis: take the other wheel only when it is clearly faster, so that two
-                # wheels reading alike do not alternate from sample to sample
+            if self._lock == "none":
+                # both wheels slowing down and the other one clearly faster: the preferred one locks
                 other, vo = ("rear", vr) if src == "front" else ("front", vf)
-                margin = _LOCK_MARGIN * (0.5 if self._src == other else 1.0)
-                if vo > v * (1.0 + margin) + _LOCK_MARGIN_MPS:
-                    src, v = other, vo
+                if sl[3] < -self.braking_mps2 and sl[4] < -self.braking_mps2 \
+                        and vo > v * (1.0 + _LOCK_MARGIN) + _LOCK_MARGIN_MPS:
+                    self._lock = other
+            else:  # stay on the faster wheel until the two agree again (also while the other spins up)
+                vl, vn = (vf, vr) if self._lock == "front" else (vr, vf)
+                if vl <= vn * (1.0 + 0.5 * _LOCK_MARGIN) + 0.5 * _LOCK_MARGIN_MPS:
+                    self._lock = "none"
+            if self._lock != "none":
+                src, v = (self._lock, vf if self._lock == "front" else vr)
         else:
             self._slopes[0] = _NAN
+            self._lock = "none"
 
         # front/rear disagreement, held for disagree_hold_s
         disagree = False
