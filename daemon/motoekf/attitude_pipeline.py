@@ -98,6 +98,26 @@ class AttitudePipeline:
             return None
         return self.step(sample)
 
+    def estimator_inputs(
+        self, sample: Sample
+    ) -> tuple[float, tuple[float, float, float], tuple[float, float, float], float, float, float, bool] | None:
+        """What the estimators get for one sample, or None when the IMU is stale (no step).
+
+        Returns (t, gyro - standstill bias, accel, V, dV/dt as the wheels give them, the
+        source wheel's crown/radius ratio, measure). The estimator scales V and dV/dt by
+        1 - ratio * (1 - cos(its own roll)): the rolling radius shrinks with lean. The
+        tuner (``motoekf tune``) feeds its filter bank from here too.
+        """
+        if sample.imu_stale:
+            return None
+        speed = sample.speed
+        measure = not sample.speed_stale
+        g = sample.gyro
+        b = self.gyro_bias.update(sample.t, g, measure and speed.standstill)
+        gyro = (g[0] - b[0], g[1] - b[1], g[2] - b[2])
+        ratio = self._crown_ratio.get(speed.source, 0.0)
+        return sample.t, gyro, sample.accel, speed.speed_mps, speed.accel_mps2, ratio, measure
+
     def step(self, sample: Sample) -> AttitudeResult:
         """Run the estimators on one sample and build its status."""
         self.stats.samples += 1
@@ -117,21 +137,21 @@ class AttitudePipeline:
         if speed.standstill:
             status |= STANDSTILL
         baseline_roll = self.baseline.roll
-        v, vdot = speed.speed_mps, speed.accel_mps2
-        if not sample.imu_stale:
-            measure = not sample.speed_stale
-            g = sample.gyro
-            b = self.gyro_bias.update(sample.t, g, measure and speed.standstill)
-            gyro = (g[0] - b[0], g[1] - b[1], g[2] - b[2])
-            if measure:
-                k = 1.0 - self._crown_ratio.get(speed.source, 0.0) * (1.0 - math.cos(ekf.roll))
-                v, vdot = v * k, vdot * k
-            if ekf.step(sample.t, gyro, sample.accel, v, vdot, measure):
+        inputs = self.estimator_inputs(sample)
+        v = vdot = math.nan
+        if inputs is not None:
+            t, gyro, accel, v_wheel, vdot_wheel, ratio, measure = inputs
+            k = 1.0 - ratio * (1.0 - math.cos(ekf.roll))
+            v, vdot = v_wheel * k, vdot_wheel * k
+            if ekf.step(t, gyro, accel, v, vdot, measure):
                 if measure:
-                    baseline_roll = self.baseline.step(sample.t, gyro[0], gyro[2], v)
+                    kb = 1.0 - ratio * (1.0 - math.cos(self.baseline.roll))
+                    baseline_roll = self.baseline.step(t, gyro[0], gyro[2], v_wheel * kb)
             else:
                 status |= INPUT_REJECTED
                 self.stats.rejected_samples += 1
+        elif speed.source != "none":
+            v, vdot = speed.speed_mps, speed.accel_mps2
         roll_std = ekf.roll_std
         if ekf.start_time is None or sample.t - ekf.start_time < self._settle_s:
             status |= CONVERGING
