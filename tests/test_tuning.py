@@ -49,14 +49,20 @@ def logs(tmp_path_factory):
     return out
 
 
-def _scalar_trajectory(params: EkfParams, t, gyro, accel, speed, accel_long, measure, feed=None):
-    f = AttitudeEKF(params)
+def _scalar_trajectory(params: EkfParams, t, gyro, accel, speed, accel_long, measure, feed=None, crown=None,
+                       gravity=9.80665):
+    """A scalar AttitudeEKF fed as AttitudePipeline.step feeds it (lean-corrected V when crown is given)."""
+    f = AttitudeEKF(params, gravity=gravity)
     n = len(t)
     x = np.empty((n, 2))
     ok = np.zeros(n, bool)
     for i in range(n):
         if feed is None or feed[i]:
-            ok[i] = f.step(t[i], gyro[i], accel[i], speed[i], accel_long[i], bool(measure[i]))
+            v, vdot = speed[i], accel_long[i]
+            if crown is not None and measure[i]:
+                k = 1.0 - crown[i] * (1.0 - math.cos(f.roll))
+                v, vdot = v * k, vdot * k
+            ok[i] = f.step(t[i], gyro[i], accel[i], v, vdot, bool(measure[i]))
         x[i] = (f.roll, f.pitch)
     return x, ok, f
 
@@ -85,10 +91,11 @@ def test_bank_equals_scalar_filter_per_member(ride):
     def keep(start, stop, states, accepted):
         rec[start:stop] = states
 
-    accepted = bank.run(t, gyro, ride.accel_meas, ride.speed, ride.accel, measure, on_chunk=keep)
+    crown = np.where(np.arange(n) < 2000, 0.2, 0.0)  # lean correction of V in the first half
+    accepted = bank.run(t, gyro, ride.accel_meas, ride.speed, ride.accel, measure, crown=crown, on_chunk=keep)
     for j in range(len(q)):
         params = EkfParams(q=q[j], r=r[j], kq=kq[j], kr=kr[j], initial_roll=0.05, max_abs_roll=math.radians(60.0))
-        x, ok, f = _scalar_trajectory(params, t, gyro, ride.accel_meas, ride.speed, ride.accel, measure)
+        x, ok, f = _scalar_trajectory(params, t, gyro, ride.accel_meas, ride.speed, ride.accel, measure, crown=crown)
         assert np.max(np.abs(x - rec[:, :, j])) <= 1e-12
         assert np.array_equal(ok, accepted)
         assert (f.resets, f.rejected) == (bank.resets, bank.rejected) == (1, 2)
@@ -133,7 +140,8 @@ def test_samples_are_the_live_pipelines(logs):
     def keep(start, stop, states, accepted):
         rec[start:stop] = states[:, :, 0]
 
-    bank.run(run.t, run.gyro, run.accel, run.speed, run.accel_long, ~run.speed_stale, ~run.imu_stale, keep)
+    bank.run(run.t, run.gyro, run.accel, run.speed, run.accel_long, ~run.speed_stale, ~run.imu_stale, run.crown,
+             keep)
     assert np.max(np.abs(rec - ref[:, 1:])) <= 1e-12
     assert run.reference == "truth" and np.isfinite(run.ref_roll).all() and run.ref_pitch is not None
 
@@ -182,7 +190,7 @@ def _brute_force(runs, q, r, kq, kr, params, gravity, skip_s):
         mses = []
         for run in runs:
             x, ok, _ = _scalar_trajectory(p, run.t, run.gyro, run.accel, run.speed, run.accel_long,
-                                          ~run.speed_stale, ~run.imu_stale)
+                                          ~run.speed_stale, ~run.imu_stale, run.crown, gravity)
             sel = ok & (run.t >= run.t[0] + skip_s) & np.isfinite(run.ref_roll)
             mses.append(np.mean(np.degrees(x[sel, 0] - run.ref_roll[sel]) ** 2))
         out.append(np.mean(mses))

@@ -180,8 +180,10 @@ class AttitudeEKFBank:
         n22 += self._q22
         self.p11, self.p12, self.p22 = n11, n12, n22
 
-    def update(self, ax: float, ay: float, az: float, wx: float, wz: float, vdot: float, v: float) -> None:
-        """A posteriori step with the measured specific force (m/s^2) and this sample's inputs."""
+    def update(self, ax: float, ay: float, az: float, wx: float, wz: float, vdot: float | np.ndarray,
+               v: float | np.ndarray) -> None:
+        """A posteriori step with the measured specific force (m/s^2) and this sample's inputs (V, dV/dt
+        scalars or per-member arrays (M,))."""
         x = self._x
         grav = self.gravity
         s = np.sin(x)
@@ -242,9 +244,13 @@ class AttitudeEKFBank:
         speed: float,
         accel_long: float,
         measure: bool = True,
+        crown_ratio: float = 0.0,
     ) -> bool:
         """One sample for every member, exactly as ``AttitudeEKF.step`` (t in s, SI inputs, body axes).
 
+        ``crown_ratio`` (tyre crown radius / rolling radius, 0 = off) applies the live pipeline's
+        lean correction of the wheel speed per member before the step, with that member's roll:
+        V, dV/dt times k = 1 - crown_ratio (1 - cos(roll)) (only when measuring).
         Returns False (counted in ``rejected``) for a refused sample: non-finite input or a
         time that does not advance. A gap > ``params.max_gap_s`` re-initialises all members.
         """
@@ -254,6 +260,10 @@ class AttitudeEKFBank:
         if not math.isfinite(total):
             self.rejected += 1
             return False
+        if measure and crown_ratio:
+            k0 = 1.0 - crown_ratio * (1.0 - np.cos(self._x[0]))  # roll before the prediction, as the pipeline
+        else:
+            k0 = None
         prev_t = self._prev_t
         if prev_t is not None:
             ts = t - prev_t
@@ -266,7 +276,10 @@ class AttitudeEKFBank:
                 pwx, pwy, pwz = self._prev_u  # type: ignore[misc]
                 self.predict(pwx, pwy, pwz, ts)
         if measure:
-            self.update(ax, ay, az, wx, wz, float(accel_long), float(speed))
+            if k0 is not None:
+                self.update(ax, ay, az, wx, wz, accel_long * k0, speed * k0)  # type: ignore[arg-type]
+            else:
+                self.update(ax, ay, az, wx, wz, float(accel_long), float(speed))
         if self._prev_t is None:
             self.start_time = t
         self._prev_t = t
@@ -282,12 +295,14 @@ class AttitudeEKFBank:
         accel_long: np.ndarray,
         measure: np.ndarray | None = None,
         feed: np.ndarray | None = None,
+        crown: np.ndarray | None = None,
         on_chunk: ChunkCallback | None = None,
         chunk: int = 512,
     ) -> np.ndarray:
         """Step through N samples: t (N,) s, gyro (N, 3) rad/s, accel (N, 3) m/s^2, speed (N,) m/s,
         accel_long (N,) m/s^2, measure (N,) bool (default all True), feed (N,) bool: samples to
-        give the filter at all (the pipeline skips IMU-stale samples; default all).
+        give the filter at all (the pipeline skips IMU-stale samples; default all), crown (N,)
+        the per-sample ``crown_ratio`` of ``step`` (default 0).
 
         After each sample the states are recorded; every ``chunk`` samples (and at the end)
         ``on_chunk(start, stop, states, accepted)`` gets the states of samples start..stop-1 as
@@ -302,6 +317,7 @@ class AttitudeEKFBank:
         vd = np.asarray(accel_long, dtype=float).tolist()
         meas = [True] * n if measure is None else np.asarray(measure, dtype=bool).tolist()
         fed = [True] * n if feed is None else np.asarray(feed, dtype=bool).tolist()
+        cr = [0.0] * n if crown is None else np.asarray(crown, dtype=float).tolist()
         accepted = np.zeros(n, dtype=bool)
         buf = np.empty((max(1, min(chunk, n)), 2, self.size))
         start = 0
@@ -309,7 +325,7 @@ class AttitudeEKFBank:
         step = self.step
         for i in range(n):
             if fed[i]:
-                accepted[i] = step(tl[i], g[i], a[i], v[i], vd[i], meas[i])
+                accepted[i] = step(tl[i], g[i], a[i], v[i], vd[i], meas[i], cr[i])
             buf[k] = self._x
             k += 1
             if k == len(buf):

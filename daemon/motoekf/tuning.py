@@ -104,12 +104,13 @@ class RunData:
 
     name: str
     t: np.ndarray  # (N,) s, host time of each sample
-    gyro: np.ndarray  # (N, 3) rad/s, body axes
+    gyro: np.ndarray  # (N, 3) rad/s, body axes, minus the pipeline's standstill gyro-bias estimate
     accel: np.ndarray  # (N, 3) m/s^2, specific force, body axes
     speed: np.ndarray  # (N,) m/s
     accel_long: np.ndarray  # (N,) m/s^2
     imu_stale: np.ndarray  # (N,) bool
     speed_stale: np.ndarray  # (N,) bool
+    crown: np.ndarray  # (N,) crown/rolling radius of the speed source (lean correction of V), 0 = none
     ref_roll: np.ndarray  # (N,) rad, NaN where no reference
     ref_pitch: np.ndarray | None  # (N,) rad or None (telemeter reference)
     reference: str  # "truth" or "telemeter"
@@ -147,6 +148,9 @@ def extract_run(
     config = load_config(config_path)
     pipeline = AttitudePipeline(config)
     decode, add = pipeline.decoder.decode, pipeline.assembler.add
+    bias = getattr(pipeline, "gyro_bias", None)
+    crown_ratio = {name: (getattr(w, "crown_radius_m", 0.0) / w.radius_m if w else 0.0)
+                   for name, w in config.wheels.items()}
     want_tel = spec.truth is None
     if want_tel:
         db = config.db
@@ -154,7 +158,7 @@ def extract_run(
         right = _signal_spec(db, telemeter_right, "telemeter right")
         tel_msgs = {fid: db.get_message_by_frame_id(fid) for fid in {left[0], right[0]}}
     d_latest = {"l": math.nan, "r": math.nan}
-    rows: list[tuple[float, float, float, float, float, float, float, float, float, bool, bool]] = []
+    rows: list[tuple[float, ...]] = []
     tel: list[tuple[float, float]] = []
     stats = LogStats()
     for t, arb, data, ext in read_log(spec.log, stats):
@@ -173,12 +177,21 @@ def extract_run(
         s = add(t, arb, values)
         if s is None:
             continue
-        rows.append((s.t, *s.gyro, *s.accel, s.speed.speed_mps, s.speed.accel_mps2, s.imu_stale, s.speed_stale))
+        g = s.gyro
+        crown = 0.0
+        if not s.imu_stale:  # what AttitudePipeline.step does before ekf.step
+            measure = not s.speed_stale
+            if bias is not None:
+                b = bias.update(s.t, g, measure and s.speed.standstill)
+                g = (g[0] - b[0], g[1] - b[1], g[2] - b[2])
+            if measure:
+                crown = crown_ratio.get(s.speed.source, 0.0)
+        rows.append((s.t, *g, *s.accel, s.speed.speed_mps, s.speed.accel_mps2, crown, s.imu_stale, s.speed_stale))
         if want_tel:
             tel.append((d_latest["l"], d_latest["r"]))
     if not rows:
         raise RunArgumentError(f"{spec.log}: no estimator sample (no {config.trigger} frames decoded)", EX_DATAERR)
-    arr = np.array([r[:9] for r in rows], dtype=float)
+    arr = np.array([r[:10] for r in rows], dtype=float)
     n = len(rows)
     t = arr[:, 0]
     ref_pitch = None
@@ -207,8 +220,8 @@ def extract_run(
         reference = "telemeter"
     return RunData(
         name=spec.name, t=t, gyro=arr[:, 1:4].copy(), accel=arr[:, 4:7].copy(), speed=arr[:, 7].copy(),
-        accel_long=arr[:, 8].copy(), imu_stale=np.array([r[9] for r in rows], dtype=bool),
-        speed_stale=np.array([r[10] for r in rows], dtype=bool), ref_roll=ref_roll, ref_pitch=ref_pitch,
+        accel_long=arr[:, 8].copy(), crown=arr[:, 9].copy(), imu_stale=np.array([r[10] for r in rows], dtype=bool),
+        speed_stale=np.array([r[11] for r in rows], dtype=bool), ref_roll=ref_roll, ref_pitch=ref_pitch,
         reference=reference,
     )
 
@@ -264,7 +277,7 @@ def run_mse(
             progress((stop - start) * m)
 
     bank.run(run.t, run.gyro, run.accel, run.speed, run.accel_long, measure=~run.speed_stale,
-             feed=~run.imu_stale, on_chunk=on_chunk)
+             feed=~run.imu_stale, crown=run.crown, on_chunk=on_chunk)
     n_r, n_p = counts
     if n_r == 0:
         raise ValueError(f"{run.name}: no sample with a reference after the first {skip_s:g} s")

@@ -1,0 +1,102 @@
+"""Benchmark of ``motoekf tune`` (not a test).
+
+1. Filter-steps per second: ``AttitudeEKFBank`` with M members vs the scalar ``AttitudeEKF``
+   in a Python loop, same machine, same run (the first ``--steps`` samples of run 1), median of
+   ``--repeats``; prints the ratio.
+2. Wall time of a 20x20 (q, r) grid over four 5-minute simulated runs (sample extraction
+   through the live pipeline's decoder/assembler timed separately), ``--jobs`` processes.
+
+    /tmp/v/bin/python bench/bench_tune.py [--duration 300] [--members 225 400 1600] [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from motoekf.attitude_ekf import AttitudeEKF
+from motoekf.attitude_ekf_bank import AttitudeEKFBank
+from motoekf.config import DEFAULT_CONFIG, load_config
+from motoekf.ride_simulator import simulate, write_candump, write_truth_csv
+from motoekf.tuning import Evaluator, RunSpec, load_runs, log_grid
+
+
+def scalar_steps_per_s(run, n: int, params) -> float:
+    t, g, a = run.t[:n].tolist(), run.gyro[:n].tolist(), run.accel[:n].tolist()
+    v, vd = run.speed[:n].tolist(), run.accel_long[:n].tolist()
+    meas = (~run.speed_stale[:n]).tolist()
+    f = AttitudeEKF(params)
+    t0 = time.perf_counter()
+    for i in range(n):
+        f.step(t[i], g[i], a[i], v[i], vd[i], meas[i])
+    return n / (time.perf_counter() - t0)
+
+
+def bank_steps_per_s(run, n: int, params, m: int) -> float:
+    side = int(round(m**0.5))
+    qq, rr = np.meshgrid(log_grid(1e-8, 1e-1, side), log_grid(1.0, 1e4, m // side), indexing="ij")
+    bank = AttitudeEKFBank(qq.ravel(), rr.ravel(), 1.0, 1.0, params=params)
+    t0 = time.perf_counter()
+    bank.run(run.t[:n], run.gyro[:n], run.accel[:n], run.speed[:n], run.accel_long[:n], ~run.speed_stale[:n])
+    return bank.size * n / (time.perf_counter() - t0)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=300.0, help="length of each simulated run, s")
+    ap.add_argument("--steps", type=int, default=6000, help="samples for the steps/s measurement")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--members", type=int, nargs="+", default=[225, 400, 1600])
+    ap.add_argument("--grid", type=int, default=20, help="(q, r) grid side")
+    ap.add_argument("--jobs", type=int, default=min(4, os.cpu_count() or 1))
+    args = ap.parse_args()
+    config = load_config(DEFAULT_CONFIG)
+    with tempfile.TemporaryDirectory() as tmp:
+        specs = []
+        t0 = time.perf_counter()
+        for seed, scenario in enumerate(("circuit", "banked", "slalom", "urban"), 1):
+            ride = simulate(scenario, args.duration, seed)
+            log, truth = Path(tmp) / f"{scenario}.log", Path(tmp) / f"{scenario}.truth.csv"
+            write_candump(ride, log)
+            write_truth_csv(ride, truth)
+            specs.append(RunSpec(log, truth))
+        print(f"simulated 4 x {args.duration:g} s runs in {time.perf_counter() - t0:.1f} s")
+        t0 = time.perf_counter()
+        runs = load_runs(specs, DEFAULT_CONFIG, args.jobs)
+        t_extract = time.perf_counter() - t0
+        print(f"sample extraction (decoder + assembler, {args.jobs} processes): {t_extract:.2f} s, "
+              f"{sum(r.n for r in runs)} samples")
+
+        run = runs[0]
+        n = min(args.steps, run.n)
+        scalar = statistics.median(scalar_steps_per_s(run, n, config.ekf) for _ in range(args.repeats))
+        print(f"\nfilter-steps/s on {n} samples of {run.name}, median of {args.repeats}:")
+        print(f"  scalar AttitudeEKF loop: {scalar / 1e6:8.3f} M/s ({1e6 / scalar:.2f} us/step)")
+        for m in args.members:
+            bank = statistics.median(bank_steps_per_s(run, n, config.ekf, m) for _ in range(args.repeats))
+            print(f"  bank M={m:5d}:            {bank / 1e6:8.3f} M/s ({1e6 * m / bank:.1f} us/time step)  "
+                  f"ratio {bank / scalar:6.1f}x")
+
+        q, r = log_grid(1e-8, 1e-1, args.grid), log_grid(1.0, 1e4, args.grid)
+        qq, rr = np.meshgrid(q, r, indexing="ij")
+        ones = np.ones(qq.size)
+        t0 = time.perf_counter()
+        with Evaluator(runs, config.ekf, config.gravity, 5.0, False, args.jobs, quiet=True) as ev:
+            obj, _ = ev.evaluate(qq.ravel(), rr.ravel(), ones, ones, "grid")
+        t_grid = time.perf_counter() - t0
+        i = int(np.argmin(obj))
+        print(f"\n{args.grid}x{args.grid} (q, r) grid over 4 x {args.duration:g} s runs, {args.jobs} processes: "
+              f"{t_grid:.2f} s (+ {t_extract:.2f} s sample extraction = {t_grid + t_extract:.2f} s); "
+              f"best q={qq.ravel()[i]:.3g} r={rr.ravel()[i]:.3g} objective {obj[i]:.4g} deg^2")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,163 @@
+"""Offline replay end to end: simulated logs -> motoekf replay -> accuracy against the truth."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import can
+import numpy as np
+import pytest
+
+from motoekf.accuracy import accuracy, load_csv_columns
+from motoekf.cli import main
+from motoekf.ride_simulator import simulate, write_candump, write_truth_csv
+
+DBC = "dbc/motoekf.dbc"
+
+
+@pytest.fixture(scope="module")
+def rides(tmp_path_factory):
+    """Simulated logs with truth, one per scenario (default durations), replayed once."""
+    root = tmp_path_factory.mktemp("rides")
+    out = {}
+    for scenario in ("circuit", "banked", "urban", "slalom"):
+        ride = simulate(scenario, seed=11)
+        log, truth, est = root / f"{scenario}.log", root / f"{scenario}.truth.csv", root / f"{scenario}.csv"
+        write_candump(ride, log)
+        write_truth_csv(ride, truth)
+        assert main(["replay", str(log), "--out", str(est)]) == 0
+        out[scenario] = (ride, log, truth, est)
+    return out
+
+
+def joined(est_path, truth_path, skip_s=5.0):
+    e = load_csv_columns(est_path, ("t",))
+    t = load_csv_columns(truth_path, ("t",))
+    n = min(e["t"].size, t["t"].size)
+    np.testing.assert_allclose(e["t"][:n], t["t"][:n], atol=1e-6)  # one estimator step per cycle
+    keep = e["t"][:n] >= e["t"][0] + skip_s
+    return {k: v[:n][keep] for k, v in e.items()}, {k: v[:n][keep] for k, v in t.items()}
+
+
+# Measured on seed 11 (2026-12-13), first 5 s left out:
+#   circuit: EKF roll RMSE 0.92 deg (max 4.1), pitch RMSE 0.76 (max 2.1); baseline roll RMSE 2.34
+#   banked:  EKF roll RMSE 0.80 (max 2.7), pitch 0.51 (max 1.3); baseline 1.85
+#   urban:   EKF roll RMSE 0.44 (max 2.3), pitch 0.41 (max 1.0); baseline 0.46
+#   slalom:  EKF roll RMSE 1.41 (max 3.7), pitch 0.55 (max 1.2); baseline 0.91 -- the baseline wins here:
+#            the fast roll reversals put the lever-arm and sideslip terms the paper's model neglects
+#            into a_y, and the 7 Hz sensor filter delays the accelerometers the EKF leans on.
+# Bounds are ~1.4x the measured values; the EKF must beat the baseline where it did when measured.
+BOUNDS = {  # roll RMSE, roll max, pitch RMSE, must beat the baseline
+    "circuit": (1.3, 6.0, 1.1, True),
+    "banked": (1.15, 4.0, 0.75, True),
+    "urban": (0.65, 3.3, 0.6, True),
+    "slalom": (2.0, 5.2, 0.8, False),
+}
+
+
+@pytest.mark.parametrize("scenario", sorted(BOUNDS))
+def test_ekf_accuracy_on_simulated_rides(rides, scenario):
+    _, _, truth, est = rides[scenario]
+    e, t = joined(est, truth)
+    roll = accuracy(e["roll_deg"], t["roll_deg"])
+    pitch = accuracy(e["pitch_deg"], t["pitch_deg"])
+    base = accuracy(e["baseline_roll_deg"], t["roll_deg"])
+    rmse_max, max_max, pitch_max, beats = BOUNDS[scenario]
+    assert roll.rmse_deg < rmse_max, roll
+    assert roll.max_abs_deg < max_max, roll
+    assert pitch.rmse_deg < pitch_max, pitch
+    if beats:
+        assert roll.rmse_deg < base.rmse_deg, (roll, base)
+
+
+def test_speed_follows_the_truth_through_both_counter_wraps(rides):
+    ride, _, truth, est = rides["circuit"]
+    fc = ride.front_count.astype(np.int64)
+    fe = ride.front_edge_us.astype(np.int64)
+    count_wraps = ride.t[1:][np.diff(fc) < -(1 << 15)]
+    clock_wraps = ride.t[1:][np.diff(fe) < -(1 << 31)]
+    assert count_wraps.size >= 1 and clock_wraps.size >= 1  # both happen mid-run
+    e, t = joined(est, truth, skip_s=3.0)
+    moving = t["speed_mps"] > 2.0
+    err = e["speed_mps"][moving] - t["speed_mps"][moving]
+    assert np.all(np.isfinite(err))
+    # measured: max 2.0 m/s (front lock under the hardest braking), RMS 0.21 m/s
+    assert np.max(np.abs(err)) < 3.0 and np.sqrt(np.mean(err**2)) < 0.35
+    rel = t["t"] - t["t"][0] + 3.0
+    for wrap in np.concatenate([count_wraps, clock_wraps]):
+        near = (np.abs(rel - wrap) < 1.0) & (t["speed_mps"] > 2.0)
+        # within tyre slip (rear +3 %, front lock under hard braking) of the truth: measured 1.2 m/s at 38 m/s
+        assert np.all(np.abs(e["speed_mps"][near] - t["speed_mps"][near]) < 0.05 * t["speed_mps"][near] + 0.2)
+
+
+def test_replay_is_deterministic(rides, tmp_path):
+    _, log, _, est = rides["urban"]
+    again = tmp_path / "again.csv"
+    assert main(["replay", str(log), "--out", str(again)]) == 0
+    assert again.read_bytes() == est.read_bytes()
+
+
+def test_accuracy_table_with_truth(rides, capsys):
+    _, log, truth, _ = rides["banked"]
+    assert main(["replay", str(log), "--out", str(log.with_suffix(".t.csv")), "--truth", str(truth),
+                 "--skip", "5"]) == 0
+    out = capsys.readouterr().out
+    assert "EKF (this paper)" in out and "frequency separation" in out and "roll ESR" in out
+
+
+def test_python_can_log_formats_replay_to_the_same_estimates(rides, tmp_path):
+    """The same frames as .asc give the same estimates (timestamps kept to the format's precision)."""
+    _, log, _, est = rides["urban"]
+    asc = tmp_path / "urban.asc"
+    frames = []
+    with can.LogReader(str(log)) as reader, can.Logger(str(asc)) as writer:
+        for i, msg in enumerate(reader):
+            if i >= 20_000:
+                break
+            writer.on_message_received(msg)
+            frames.append(msg)
+    out = tmp_path / "asc.csv"
+    assert main(["replay", str(asc), "--out", str(out)]) == 0
+    a = load_csv_columns(out, ("roll_deg",))
+    b = load_csv_columns(est, ("roll_deg",))
+    n = a["roll_deg"].size
+    assert n == 4000
+    np.testing.assert_allclose(a["roll_deg"], b["roll_deg"][:n], atol=1e-3)
+
+
+def test_malformed_log_lines_are_skipped_and_reported(tmp_path, capsys):
+    ride = simulate("urban", duration_s=6.0, seed=2)
+    log = tmp_path / "m.log"
+    write_candump(ride, log)
+    lines = log.read_text().splitlines()
+    lines.insert(100, "this is not candump")
+    lines.insert(200, "(1700000000.5) can0 101#ZZ")
+    log.write_text("\n".join(lines) + "\n")
+    assert main(["replay", str(log), "--out", str(tmp_path / "m.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "skipped 2 malformed line(s)" in err and f"{log}:101" in err
+    assert main(["replay", str(log), "--out", str(tmp_path / "m.csv"), "--strict"]) == 65
+
+
+def test_bad_truth_file_is_a_clear_error(rides, tmp_path, capsys):
+    _, log, _, _ = rides["urban"]
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,roll_deg,pitch_deg\n1.0,2.0,x\n")
+    assert main(["replay", str(log), "--out", str(tmp_path / "o.csv"), "--truth", str(bad)]) == 65
+    assert f"{bad}:2: not a number" in capsys.readouterr().err
+    bad.write_text("time,roll\n1,2\n")
+    assert main(["replay", str(log), "--out", str(tmp_path / "o.csv"), "--truth", str(bad)]) == 65
+    assert "missing column(s) t, roll_deg, pitch_deg" in capsys.readouterr().err
+
+
+def test_missing_log_and_bad_config(tmp_path, capsys):
+    assert main(["replay", str(tmp_path / "none.log")]) == 66
+    bad = tmp_path / "c.yaml"
+    bad.write_text("estimator: {preset: nope}\n")
+    assert main(["replay", str(tmp_path / "none.log"), "--config", str(bad)]) == 78
+
+
+def test_console_script_runs_as_a_module():
+    r = subprocess.run([sys.executable, "-m", "motoekf", "--version"], capture_output=True, text=True, check=True)
+    assert r.stdout.startswith("motoekf ")
