@@ -11,10 +11,11 @@ from . import __version__
 
 def build_parser() -> argparse.ArgumentParser:
     from .config import DEFAULT_CONFIG
+    from .demo import add_demo_arguments, demo_command
     from .live_service import add_run_arguments, run_command
     from .replay import add_replay_arguments, replay_command
-    from .tuning import add_tune_arguments, tune_command
     from .ride_simulator import add_simulate_arguments, simulate_command
+    from .tuning import add_tune_arguments, tune_command
 
     parser = argparse.ArgumentParser(prog="motoekf", description="Motorcycle roll and pitch EKF on CAN.")
     parser.add_argument("--version", action="version", version=f"motoekf {__version__}")
@@ -35,6 +36,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check-config", help="validate a config file and its DBC (exit 78 if bad)")
     p.add_argument("config", nargs="?", default=str(DEFAULT_CONFIG))
     p.set_defaults(func=check_config_command)
+
+    p = sub.add_parser("demo", help="no hardware: simulated ride -> virtual bus -> live service -> accuracy")
+    add_demo_arguments(p)
+    p.set_defaults(func=demo_command)
 
     p = sub.add_parser("tune", help="tune q, r, Kq, Kr on recorded runs (paper section 4, Fig. 6)")
     add_tune_arguments(p)

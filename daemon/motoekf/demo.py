@@ -1,0 +1,173 @@
+"""``motoekf demo``: the whole product with no hardware.
+
+Simulates a ride, plays its candump log onto an in-process python-can ``virtual``
+bus at a chosen speed-up, runs the real live service (``AttitudeService``) on that
+bus, shows the attitude frames it broadcasts as a compact live line, and at the
+end prints the accuracy of the EKF and the frequency-separation baseline against
+the simulator's truth and, where matplotlib is installed, writes a PNG plot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+
+from .attitude_pipeline import AttitudeResult
+from .can_log import read_log
+from .config import DEFAULT_CONFIG, ConfigError, load_config
+from .live_service import AttitudeService
+from .replay import compare_with_truth, format_accuracy_table, results_to_columns
+
+
+def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
+    from .ride_simulator import SCENARIOS
+
+    parser.add_argument("--scenario", choices=SCENARIOS, default="circuit")
+    parser.add_argument("--duration", type=float, default=60.0, metavar="SECONDS", help="ride length (default 60)")
+    parser.add_argument("--speedup", type=float, default=5.0, help="play the ride this many times faster (default 5)")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--out-dir", default="motoekf-demo", help="log, truth, estimates and plot go here")
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="config YAML; the bus is replaced by virtual")
+
+
+def _truth_roll_at(truth: dict, t: float) -> tuple[float, float]:
+    import numpy as np
+
+    i = min(int(np.searchsorted(truth["t"], t)), truth["t"].size - 1)
+    return float(truth["roll_deg"][i]), float(truth["pitch_deg"][i])
+
+
+def demo_command(args: argparse.Namespace) -> int:
+    from .accuracy import load_csv_columns
+    from .ride_simulator import simulate, write_candump, write_truth_csv
+
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"motoekf: {exc}", file=sys.stderr)
+        return 78
+    if args.speedup <= 0:
+        print("motoekf: --speedup must be > 0", file=sys.stderr)
+        return 64
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    log, truth_path = out / f"{args.scenario}.log", out / f"{args.scenario}.truth.csv"
+    print(f"1/4 simulating a {args.duration:.0f} s '{args.scenario}' ride (seed {args.seed}) ...", flush=True)
+    ride = simulate(args.scenario, duration_s=args.duration, seed=args.seed)
+    n_frames = write_candump(ride, log, config.dbc_path)
+    write_truth_csv(ride, truth_path)
+    truth = load_csv_columns(truth_path, ("t", "roll_deg", "pitch_deg"))
+
+    channel = f"motoekf-demo-{time.time_ns()}"
+    live_config = dataclasses.replace(config, interface="virtual", channel=channel, bus_options={})
+    results: list[AttitudeResult] = []
+    service = AttitudeService(live_config, on_result=results.append)
+    thread = threading.Thread(target=service.run, kwargs={"install_signals": False}, daemon=True)
+    print(f"2/4 live service on virtual bus '{channel}'; playing {n_frames} frames at {args.speedup:g}x ...",
+          flush=True)
+    thread.start()
+    deadline = time.monotonic() + 10
+    while service.bus is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+    attitude = config.db.get_message_by_name(config.attitude_message)
+    player = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    # no receive filter here: with a filter, recv(0) gives up at the first non-matching frame
+    watcher = can.Bus(interface="virtual", channel=channel)
+    tty = sys.stdout.isatty()
+    start_wall = time.monotonic()
+    t_first: float | None = None
+    last_shown = last_printed = 0.0
+    sent_t = 0.0
+    try:
+        for t, arb, data, ext in read_log(log):
+            if t_first is None:
+                t_first = t
+            due = start_wall + (t - t_first) / args.speedup
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            player.send(can.Message(timestamp=t, arbitration_id=arb, data=data, is_extended_id=ext))
+            sent_t = t
+            now = time.monotonic()
+            if now - last_shown >= 0.1:
+                last_shown = now
+                frame = None
+                while (m := watcher.recv(0)) is not None:
+                    if m.arbitration_id == attitude.frame_id:
+                        frame = m
+                if frame is not None:
+                    d = attitude.decode(frame.data, decode_choices=False)
+                    tr, tp = _truth_roll_at(truth, sent_t)
+                    line = (f"  t {sent_t - t_first:6.1f} s | roll {d['Roll']:+6.1f} deg (truth {tr:+6.1f}) | "
+                            f"pitch {d['Pitch']:+5.1f} (truth {tp:+5.1f}) | "
+                            f"{'valid' if d.get('Valid') else 'NOT valid'}  ")
+                    if tty:
+                        print("\r" + line, end="", flush=True)
+                    elif now - last_printed >= 1.0:  # a log, not a terminal: one line a second
+                        last_printed = now
+                        print(line, flush=True)
+        # let the service drain what is queued
+        drain_end = time.monotonic() + 2.0
+        while time.monotonic() < drain_end and (not results or results[-1].t < sent_t):
+            time.sleep(0.01)
+    finally:
+        service.request_stop()
+        thread.join(5)
+        player.shutdown()
+        watcher.shutdown()
+    if tty:
+        print()
+    est_csv = out / f"{args.scenario}.live.csv"
+    from .replay import write_results
+
+    with open(est_csv, "w") as f:
+        write_results(results, f)
+    totals = service.counter_totals()
+    print(f"3/4 service: {service.counters.attitude_sent} attitude frames sent, {totals['FramesReceived']} frames "
+          f"received, {totals['DecodeErrors']} decode errors -> {est_csv}")
+    acc = compare_with_truth(results_to_columns(results), truth_path, skip_s=5.0)
+    print("4/4 accuracy against the simulator's truth (first 5 s left out):")
+    print(format_accuracy_table(acc))
+    png = out / f"{args.scenario}.png"
+    if write_plot(results, truth, png):
+        print(f"plot: {png}")
+    else:
+        print("plot skipped: matplotlib is not installed (pip install 'motoekf[plot]')")
+    return 0
+
+
+def write_plot(results: list[AttitudeResult], truth: dict, path: Path) -> bool:
+    """Estimate vs truth (roll, pitch) as a PNG; False when matplotlib is missing."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    cols = results_to_columns(results)
+    t0 = truth["t"][0]
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(11, 6), sharex=True)
+    ax1.plot(truth["t"] - t0, truth["roll_deg"], "k", lw=1.2, label="truth")
+    ax1.plot(cols["t"] - t0, cols["roll_deg"], "C0", lw=0.9, label="EKF")
+    ax1.plot(cols["t"] - t0, cols["baseline_roll_deg"], "C1", lw=0.8, alpha=0.8, label="frequency separation")
+    ax1.set_ylabel("roll [deg]")
+    ax1.legend(loc="upper right", fontsize=8)
+    ax1.grid(alpha=0.3)
+    ax2.plot(truth["t"] - t0, truth["pitch_deg"], "k", lw=1.2, label="truth")
+    ax2.plot(cols["t"] - t0, cols["pitch_deg"], "C0", lw=0.9, label="EKF")
+    ax2.set_ylabel("pitch [deg]")
+    ax2.set_xlabel("time [s]")
+    ax2.grid(alpha=0.3)
+    fig.suptitle("motoekf demo: live service on a virtual CAN bus vs simulator truth")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
