@@ -1,13 +1,15 @@
 """Decoding and output encoding at the bus edge: SI values out, every bad frame counted."""
 
 import math
+import random
 
+import cantools
 import pytest
 
 from motoekf.attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
 from motoekf.attitude_pipeline import CONVERGING, IMU_STALE, VALID, AttitudeResult
-from motoekf.config import DEFAULT_CONFIG, load_config
-from motoekf.frame_decoder import FrameDecoder
+from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
+from motoekf.frame_decoder import FrameDecoder, compile_struct
 
 
 @pytest.fixture(scope="module")
@@ -19,12 +21,55 @@ def test_decodes_to_si(config):
     dec = FrameDecoder(config)
     gyro = config.db.get_message_by_name("IMU_GYRO")
     data = gyro.encode({"GyroX": 10.0, "GyroY": -20.0, "GyroZ": 30.0, "GyroCounter": 3})
-    values = dec.decode(0x100, data)
+    values = dict(zip(dec.keys(0x100), dec.decode(0x100, data), strict=True))
     assert values["gyro_x"] == pytest.approx(math.radians(10.0))
     assert values["gyro_z"] == pytest.approx(math.radians(30.0))
     wheel = config.db.get_message_by_name("WHEEL_FRONT")
     data = wheel.encode({"FrontToothCount": 65535, "FrontEdgeTime": 2**32 - 1, "FrontCounter": 0})
-    assert dec.decode(0x110, data) == {"front.tooth_count": 65535, "front.edge_time": 2**32 - 1}
+    assert dec.keys(0x110) == ("front.tooth_count", "front.edge_time")
+    assert dec.decode(0x110, data) == (65535, 2**32 - 1)
+
+
+@pytest.mark.parametrize("config_name", ["motoekf.yaml", "mm710_abs.yaml"])
+def test_compiled_decoding_equals_cantools_on_random_payloads(config_name):
+    """The struct fast path gives exactly cantools' values (then x SI factor) for every input message."""
+    cfg = load_config(REPO_ROOT / "config" / config_name)
+    dec = FrameDecoder(cfg)
+    rnd = random.Random(5)
+    for frame_id in dec.frame_ids:
+        plan = dec._plans[frame_id]
+        assert plan.fast is not None or not plan.names  # the shipped layouts are all byte-aligned
+        message = cfg.db.get_message_by_frame_id(frame_id)
+        for _ in range(2000):
+            data = bytes(rnd.randrange(256) for _ in range(message.length))
+            ref = message.decode(data, decode_choices=False)
+            got = dec.decode(frame_id, data)
+            factors = [s[2] for s in plan.scaling]
+            expected = tuple(ref[n] * f if f != 1.0 else ref[n] for n, f in zip(plan.names, factors, strict=True))
+            in_range = all(
+                lo <= ref[n] <= hi for n, (_, _, _, lo, hi) in zip(plan.names, plan.scaling, strict=True)
+            )
+            assert got == (expected if in_range else None)
+
+
+def test_compile_struct_layouts():
+    db = cantools.database.load_string(
+        """VERSION ""
+BU_: A
+BO_ 1 M: 8 A
+ SG_ a : 8|16@1- (1,0) [0|0] "" A
+ SG_ b : 32|8@1+ (1,0) [0|0] "" A
+ SG_ c : 3|4@1+ (1,0) [0|0] "" A
+ SG_ d : 55|16@0+ (1,0) [0|0] "" A
+""",
+        database_format="dbc",
+    )
+    m = db.get_message_by_name("M")
+    s = compile_struct(m, ["b", "a"])  # out of order, with gaps
+    data = bytes([0xFF, 0x34, 0x12, 0x00, 0x7F, 0, 0, 0])
+    assert s.unpack_from(data) == (0x7F, 0x1234)
+    assert compile_struct(m, ["c"]) is None  # not byte-aligned: cantools decodes it
+    assert compile_struct(m, ["d"]).unpack_from(bytes([0, 0, 0, 0, 0, 0, 0xAB, 0xCD])) == (0xABCD,)
 
 
 def test_bad_frames_are_counted_by_kind(config):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from .attitude_ekf import AttitudeEKF
 from .config import Config
@@ -35,8 +36,7 @@ STATUS_BITS = {
 }
 
 
-@dataclass(frozen=True)
-class AttitudeResult:
+class AttitudeResult(NamedTuple):
     """One estimator step. Angles in rad, speed in m/s, dV/dt in m/s^2, t in s (host time)."""
 
     t: float
@@ -71,7 +71,7 @@ class AttitudePipeline:
     def __init__(self, config: Config) -> None:
         self.config = config
         self.decoder = FrameDecoder(config)
-        self.assembler = SampleAssembler(config)
+        self.assembler = SampleAssembler(config, {i: self.decoder.keys(i) for i in self.decoder.frame_ids})
         self.ekf = AttitudeEKF(config.ekf, gravity=config.gravity)
         self.baseline = FrequencySeparationRoll(
             config.baseline_crossover_hz, gravity=config.gravity, max_gap_s=config.ekf.max_gap_s

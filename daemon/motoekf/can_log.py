@@ -26,6 +26,7 @@ class LogStats:
     lines: int = 0
     frames: int = 0
     skipped_special: int = 0  # remote and error frames: valid, but carry no signal data
+    filtered: int = 0  # frames on IDs outside the reader's filter (what kernel filters drop live)
     malformed: int = 0
     first_errors: list[str] = field(default_factory=list)
 
@@ -35,15 +36,18 @@ class LogStats:
             self.first_errors.append(f"{where}: {reason}")
 
 
-def parse_candump_line(line: str) -> Frame | None:
-    """One candump -L line -> frame; None for remote/error frames; LogFormatError if malformed."""
+_FILTERED = (0.0, -1, b"", False)
+
+
+def parse_candump_line(line: str, ids: frozenset[int] | None = None) -> Frame | None:
+    """One candump -L line -> frame; None for remote/error frames; LogFormatError if malformed.
+
+    With ``ids``, a well-formed frame on another ID comes back as the marker ``_FILTERED``
+    without its payload being parsed (the replay's stand-in for kernel receive filters).
+    """
     parts = line.split()
     if len(parts) != 3 or parts[0][:1] != "(" or parts[0][-1:] != ")":
         raise LogFormatError("expected '(TIMESTAMP) INTERFACE ID#DATA'")
-    try:
-        t = float(parts[0][1:-1])
-    except ValueError:
-        raise LogFormatError(f"bad timestamp {parts[0]!r}") from None
     ident, sep, payload = parts[2].partition("#")
     if not sep or len(ident) not in (3, 8):
         raise LogFormatError(f"bad frame {parts[2]!r}: expected ID#DATA with a 3- or 8-digit hex ID")
@@ -54,6 +58,12 @@ def parse_candump_line(line: str) -> Frame | None:
     extended = len(ident) == 8
     if payload[:1] in ("R", "r") or (extended and arb & CAN_ERR_FLAG):
         return None
+    if ids is not None and (arb & 0x1FFFFFFF if extended else arb) not in ids:
+        return _FILTERED  # well-formed up to here; its timestamp and payload are not needed
+    try:
+        t = float(parts[0][1:-1])
+    except ValueError:
+        raise LogFormatError(f"bad timestamp {parts[0]!r}") from None
     if payload[:1] == "#":  # CAN FD: ID##<flags><data>
         payload = payload[2:]
     try:
@@ -67,8 +77,9 @@ def parse_candump_line(line: str) -> Frame | None:
     return t, arb, data, extended
 
 
-def read_candump(path: str | Path, stats: LogStats | None = None) -> Iterator[Frame]:
-    """Frames of a candump -L log (``(ts) can0 123#DEADBEEF``)."""
+def read_candump(path: str | Path, stats: LogStats | None = None, ids: frozenset[int] | None = None
+                 ) -> Iterator[Frame]:
+    """Frames of a candump -L log (``(ts) can0 123#DEADBEEF``); only those on ``ids`` if given."""
     stats = stats if stats is not None else LogStats()
     name = str(path)
     with open(path, encoding="ascii", errors="replace") as f:
@@ -77,7 +88,7 @@ def read_candump(path: str | Path, stats: LogStats | None = None) -> Iterator[Fr
             if not line.strip() or line.lstrip().startswith("#"):
                 continue
             try:
-                frame = parse_candump_line(line)
+                frame = parse_candump_line(line, ids)
             except LogFormatError as exc:
                 stats.note(f"{name}:{number}", f"{exc}: {line.strip()[:80]!r}")
                 continue
@@ -85,14 +96,21 @@ def read_candump(path: str | Path, stats: LogStats | None = None) -> Iterator[Fr
                 stats.skipped_special += 1
                 continue
             stats.frames += 1
+            if frame is _FILTERED:
+                stats.filtered += 1
+                continue
             yield frame
 
 
-def read_log(path: str | Path, stats: LogStats | None = None) -> Iterator[Frame]:
-    """Frames of any log: candump ``.log`` here, others (``.asc``, ``.blf``, ...) via can.LogReader."""
+def read_log(path: str | Path, stats: LogStats | None = None, ids: frozenset[int] | None = None
+             ) -> Iterator[Frame]:
+    """Frames of any log: candump ``.log`` here, others (``.asc``, ``.blf``, ...) via can.LogReader.
+
+    ``ids``: keep only frames on these IDs, as the live service's kernel filters do.
+    """
     stats = stats if stats is not None else LogStats()
     if Path(path).suffix.lower() == ".log":
-        yield from read_candump(path, stats)
+        yield from read_candump(path, stats, ids)
         return
     with can.LogReader(str(path)) as reader:
         for msg in reader:
@@ -101,4 +119,7 @@ def read_log(path: str | Path, stats: LogStats | None = None) -> Iterator[Frame]
                 stats.skipped_special += 1
                 continue
             stats.frames += 1
+            if ids is not None and msg.arbitration_id not in ids:
+                stats.filtered += 1
+                continue
             yield msg.timestamp, msg.arbitration_id, bytes(msg.data), msg.is_extended_id

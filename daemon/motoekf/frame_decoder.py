@@ -1,16 +1,30 @@
-"""CAN frame -> estimator input values in SI units, with cantools and the config.
+"""CAN frame -> estimator input values in SI units, from the DBC via cantools.
 
 No I/O: the live service and replay both call ``FrameDecoder.decode``. A frame that
 cannot be used is counted by kind and skipped; it never raises to the caller.
+
+Speed: cantools' ``Message.decode`` costs about 1.6 us a frame plus a dict, more
+than the whole rest of a replay's per-frame budget. So, for each input message,
+the signals the config uses are compiled from cantools' signal definitions (start
+bit, length, byte order, signedness, scale, offset) into one ``struct`` format when
+they are all byte-aligned little- or big-endian integers of 8, 16, 32 or 64 bits;
+any other layout (odd bit positions, floats, multiplexing) is decoded by
+cantools itself. Both paths give identical values (tests/test_frame_decoder.py
+checks the compiled one against cantools on random payloads of every message of
+the shipped DBC files).
 """
 
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, fields
 from typing import Any
 
 from .config import Config
+
+_STRUCT_CODES = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h",
+                 (32, False): "I", (32, True): "i", (64, False): "Q", (64, True): "q"}
 
 
 @dataclass
@@ -35,20 +49,70 @@ class FrameCounters:
         return d
 
 
+def compile_struct(message: Any, names: list[str]) -> struct.Struct | None:
+    """One struct unpacking the raw values of ``names`` (in that order), or None if not byte-aligned."""
+    spans = []
+    for name in names:
+        sig = message.get_signal_by_name(name)
+        code = _STRUCT_CODES.get((sig.length, bool(sig.is_signed)))
+        if code is None or sig.is_float or sig.multiplexer_ids:
+            return None
+        if sig.byte_order == "little_endian":
+            if sig.start % 8:
+                return None
+            first, order = sig.start // 8, "<"
+        else:  # big endian: cantools' start is the most significant bit, numbered as in DBC files
+            if sig.start % 8 != 7:
+                return None
+            first, order = sig.start // 8, ">"
+        spans.append((first, sig.length // 8, order, code, name))
+    if len({s[2] for s in spans}) > 1:
+        return None  # mixed byte orders in one struct: leave it to cantools
+    order = spans[0][2] if spans else "<"
+    by_start = sorted(spans)
+    fmt, pos = order, 0
+    for first, size, _, code, _ in by_start:
+        if first < pos:
+            return None  # overlapping
+        fmt += f"{first - pos}x" if first > pos else ""
+        fmt += code
+        pos = first + size
+    if pos > message.length:
+        return None
+    # struct yields values sorted by position; the caller wants them in ``names`` order
+    return _Reordered(fmt, [by_start.index(s) for s in spans]) if by_start != spans else struct.Struct(fmt)
+
+
+class _Reordered(struct.Struct):
+    """A struct whose unpacked values are permuted back into the requested signal order."""
+
+    def __init__(self, fmt: str, order: list[int]) -> None:
+        super().__init__(fmt)
+        self._order = order
+
+    def unpack_from(self, buffer: Any, offset: int = 0) -> tuple[Any, ...]:  # type: ignore[override]
+        raw = super().unpack_from(buffer, offset)
+        return tuple(raw[i] for i in self._order)
+
+
 @dataclass(frozen=True)
 class _Plan:
     message: Any
     is_extended: bool
     length: int
-    # (input key, signal name, factor to SI, minimum, maximum)
-    signals: tuple[tuple[str, str, float, float, float], ...]
+    keys: tuple[str, ...]  # input keys, in value order
+    names: tuple[str, ...]
+    # per value: (scale, offset, factor to SI, minimum, maximum); None scale = identity conversion
+    scaling: tuple[tuple[float, float, float, float, float], ...]
+    fast: struct.Struct | None
 
 
 class FrameDecoder:
-    """Decodes the configured input messages into ``{input key: SI value}``.
+    """Decodes the configured input messages into tuples of SI values.
 
-    Input keys: ``gyro_x`` ... ``accel_z`` (sensor axes, before mounting),
-    ``front.tooth_count``, ``front.edge_time``, ``front.speed`` and the same for ``rear``.
+    ``keys(frame_id)`` names the values: ``gyro_x`` ... ``accel_z`` (sensor axes,
+    before mounting), ``front.tooth_count``, ``front.edge_time``, ``front.speed``
+    and the same for ``rear``.
     """
 
     def __init__(self, config: Config) -> None:
@@ -66,14 +130,17 @@ class FrameDecoder:
         self._plans: dict[int, _Plan] = {}
         for frame_id, sigs in wanted.items():
             message = config.db.get_message_by_frame_id(frame_id)
-            plan_signals = []
-            for key, name, factor in sigs:
+            scaling = []
+            for _, name, factor in sigs:
                 sig = message.get_signal_by_name(name)
                 lo = -math.inf if sig.minimum is None else float(sig.minimum)
                 hi = math.inf if sig.maximum is None else float(sig.maximum)
-                plan_signals.append((key, name, factor, lo, hi))
-            self._plans[frame_id] = _Plan(message, bool(message.is_extended_frame), message.length,
-                                          tuple(plan_signals))
+                scaling.append((float(sig.scale), float(sig.offset), factor, lo, hi))
+            names = [name for _, name, _ in sigs]
+            self._plans[frame_id] = _Plan(
+                message, bool(message.is_extended_frame), message.length,
+                tuple(k for k, _, _ in sigs), tuple(names), tuple(scaling), compile_struct(message, names),
+            )
         self.counters = FrameCounters()
         self.last_error: str = ""
 
@@ -81,8 +148,11 @@ class FrameDecoder:
     def frame_ids(self) -> list[int]:
         return sorted(self._plans)
 
-    def decode(self, frame_id: int, data: bytes, is_extended: bool = False) -> dict[str, float] | None:
-        """Input values of one frame, or None (counted) when the frame is not used."""
+    def keys(self, frame_id: int) -> tuple[str, ...]:
+        return self._plans[frame_id].keys
+
+    def decode(self, frame_id: int, data: bytes, is_extended: bool = False) -> tuple[float, ...] | None:
+        """SI values of one frame in ``keys(frame_id)`` order, or None (counted) when it is not used."""
         c = self.counters
         c.received += 1
         plan = self._plans.get(frame_id)
@@ -93,23 +163,28 @@ class FrameDecoder:
             c.wrong_length += 1
             self.last_error = f"{plan.message.name}: {len(data)} bytes, expected {plan.length}"
             return None
-        try:
-            decoded = plan.message.decode(data, decode_choices=False)
-        except Exception as exc:  # cantools raises DecodeError and others on bad payloads
-            c.undecodable += 1
-            self.last_error = f"{plan.message.name}: {exc}"
-            return None
-        values: dict[str, float] = {}
-        for key, name, factor, lo, hi in plan.signals:
-            v = decoded[name]
-            if not math.isfinite(v):
+        if plan.fast is not None:
+            raw = plan.fast.unpack_from(data)
+        else:
+            try:
+                decoded = plan.message.decode(data, decode_choices=False, scaling=False)
+            except Exception as exc:  # cantools raises DecodeError and others on bad payloads
+                c.undecodable += 1
+                self.last_error = f"{plan.message.name}: {exc}"
+                return None
+            raw = [decoded[name] for name in plan.names]
+        out = []
+        for value, (scale, offset, factor, lo, hi) in zip(raw, plan.scaling):  # noqa: B905 (same length)
+            if scale != 1.0 or offset != 0.0:
+                value = value * scale + offset  # cantools' raw_to_scaled
+            if not math.isfinite(value):
                 c.non_finite += 1
-                self.last_error = f"{plan.message.name}.{name}: non-finite value"
+                self.last_error = f"{plan.message.name}: non-finite value"
                 return None
-            if v < lo or v > hi:
+            if value < lo or value > hi:
                 c.out_of_range += 1
-                self.last_error = f"{plan.message.name}.{name}: {v} outside [{lo}, {hi}]"
+                self.last_error = f"{plan.message.name}: {value} outside [{lo}, {hi}]"
                 return None
-            values[key] = v * factor if factor != 1.0 else v
+            out.append(value * factor if factor != 1.0 else value)
         c.decoded += 1
-        return values
+        return tuple(out)

@@ -127,7 +127,8 @@ def replay_command(args: argparse.Namespace) -> int:
     try:
         with open(out_path, "w") as out:
             def collect() -> Iterator[AttitudeResult]:
-                for r in run_frames(pipeline, read_log(log, stats)):
+                # the live service's kernel filters pass only the input IDs; so does replay
+                for r in run_frames(pipeline, read_log(log, stats, frozenset(config.input_ids))):
                     results.append(r)
                     yield r
             n = write_results(collect(), out)
@@ -141,7 +142,7 @@ def replay_command(args: argparse.Namespace) -> int:
             return 65
     c = pipeline.decoder.counters
     print(f"{log}: {stats.frames} frames, {n} estimator steps -> {out_path} "
-          f"(decode errors {c.decode_errors}, ignored {c.ignored}, rejected samples "
+          f"(other IDs {stats.filtered}, decode errors {c.decode_errors}, rejected samples "
           f"{pipeline.stats.rejected_samples}, resets {pipeline.resets})")
     if args.truth:
         try:

@@ -8,14 +8,13 @@ in body axes (the configured IMU mounting applied) with staleness flags. No I/O.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from .config import IMU_INPUTS, Config
 from .wheel_speed import EncoderWheel, SpeedEstimate, SpeedSignalWheel, VehicleSpeed
 
 
-@dataclass(frozen=True)
-class Sample:
+class Sample(NamedTuple):
     """One estimator sample at host time t (s); body axes, SI units."""
 
     t: float
@@ -47,24 +46,36 @@ def make_vehicle_speed(config: Config) -> VehicleSpeed:
 
 
 class SampleAssembler:
-    """Collects decoded values; ``add`` returns a Sample when the trigger message arrives."""
+    """Collects decoded values; ``add`` returns a Sample when the trigger message arrives.
 
-    def __init__(self, config: Config) -> None:
+    ``keys`` maps each input frame ID to the names of the values its decoder yields
+    (``FrameDecoder.keys``); what to do with each value is worked out once, here.
+    """
+
+    def __init__(self, config: Config, keys: dict[int, tuple[str, ...]]) -> None:
         self.config = config
         self.trigger_id = config.trigger_id
         self.vehicle_speed = make_vehicle_speed(config)
-        self._front = self.vehicle_speed_wheel("front")
-        self._rear = self.vehicle_speed_wheel("rear")
         self._values = [math.nan] * 6
         self._times = [-math.inf] * 6
-        self._index = {key: i for i, key in enumerate(IMU_INPUTS)}
         self._wheel_time = {"front": -math.inf, "rear": -math.inf}
         self._mounting = config.mounting
         self._stale_imu = config.stale_imu_s
         self._stale_wheel = config.stale_wheel_s
-
-    def vehicle_speed_wheel(self, name: str) -> EncoderWheel | SpeedSignalWheel | None:
-        return getattr(self.vehicle_speed, name)
+        index = {key: i for i, key in enumerate(IMU_INPUTS)}
+        # frame ID -> (((value position, IMU slot), ...), ((wheel name, add function, positions), ...))
+        self._actions: dict[int, tuple[tuple, tuple]] = {}
+        for frame_id, names in keys.items():
+            imu = tuple((pos, index[k]) for pos, k in enumerate(names) if k in index)
+            wheel_ops = []
+            for wheel in ("front", "rear"):
+                obj = getattr(self.vehicle_speed, wheel)
+                parts = {k.split(".")[1]: pos for pos, k in enumerate(names) if k.startswith(wheel + ".")}
+                if "speed" in parts:
+                    wheel_ops.append((wheel, obj.add_speed, (parts["speed"],)))
+                elif parts:
+                    wheel_ops.append((wheel, obj.add_frame, (parts["tooth_count"], parts["edge_time"])))
+            self._actions[frame_id] = (imu, tuple(wheel_ops))
 
     def reset(self) -> None:
         self._values = [math.nan] * 6
@@ -72,24 +83,18 @@ class SampleAssembler:
         self._wheel_time = {"front": -math.inf, "rear": -math.inf}
         self.vehicle_speed.reset()
 
-    def add(self, t: float, frame_id: int, values: dict[str, float]) -> Sample | None:
+    def add(self, t: float, frame_id: int, values: tuple[float, ...]) -> Sample | None:
         """Take one decoded frame received at host time t (s)."""
-        wheel_parts: dict[str, dict[str, float]] = {}
-        index = self._index
-        for key, value in values.items():
-            i = index.get(key)
-            if i is not None:
-                self._values[i] = value
-                self._times[i] = t
+        imu, wheel_ops = self._actions[frame_id]
+        vals, times = self._values, self._times
+        for pos, slot in imu:
+            vals[slot] = values[pos]
+            times[slot] = t
+        for wheel, add, positions in wheel_ops:
+            if len(positions) == 1:
+                add(t, values[positions[0]])
             else:
-                wheel, part = key.split(".")
-                wheel_parts.setdefault(wheel, {})[part] = value
-        for wheel, parts in wheel_parts.items():
-            obj = self._front if wheel == "front" else self._rear
-            if "speed" in parts:
-                obj.add_speed(t, parts["speed"])  # type: ignore[union-attr]
-            else:
-                obj.add_frame(t, int(parts["tooth_count"]), int(parts["edge_time"]))  # type: ignore[union-attr]
+                add(t, int(values[positions[0]]), int(values[positions[1]]))
             self._wheel_time[wheel] = t
         if frame_id != self.trigger_id:
             return None

@@ -58,7 +58,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from typing import NamedTuple
 
 __all__ = ["SpeedEstimate", "EncoderWheel", "SpeedSignalWheel", "VehicleSpeed"]
 
@@ -72,8 +72,7 @@ _ZETA = math.sqrt(0.5)  # Butterworth damping of the dV/dt filter
 _EXTRAPOLATE_MIN_MPS = 3.0
 
 
-@dataclass(frozen=True)
-class SpeedEstimate:
+class SpeedEstimate(NamedTuple):
     """Speed and acceleration at one estimator sample (SI units).
 
     speed_mps and accel_mps2 are nan only when source == "none".

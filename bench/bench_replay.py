@@ -1,0 +1,72 @@
+"""Replay throughput on a long simulated log, against python-can merely reading the same log.
+
+    python bench/bench_replay.py [--minutes 30] [--repeats 3]
+
+Prints, median of K runs: seconds, frames/s and x real time for (a) iterating the
+log with python-can's can.LogReader (baseline: no decoding at all) and (b) the
+full ``motoekf replay`` (parse, decode, wheel speed, EKF, baseline, CSV), and their ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import can
+
+from motoekf.attitude_pipeline import AttitudePipeline
+from motoekf.can_log import read_log
+from motoekf.config import DEFAULT_CONFIG, load_config
+from motoekf.replay import run_frames, write_results
+from motoekf.ride_simulator import simulate, write_candump
+
+
+def time_python_can(log: Path) -> tuple[float, int]:
+    start = time.perf_counter()
+    n = 0
+    with can.LogReader(str(log)) as reader:
+        for _ in reader:
+            n += 1
+    return time.perf_counter() - start, n
+
+
+def time_replay(log: Path, config) -> tuple[float, int]:
+    start = time.perf_counter()
+    pipeline = AttitudePipeline(config)
+    out = io.StringIO()
+    steps = write_results(run_frames(pipeline, read_log(log)), out)
+    return time.perf_counter() - start, steps
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=30.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    config = load_config(DEFAULT_CONFIG)
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "long.log"
+        t0 = time.perf_counter()
+        ride = simulate("circuit", duration_s=args.minutes * 60.0, seed=3)
+        frames = write_candump(ride, log)
+        del ride
+        print(f"simulated and wrote {args.minutes:g} min, {frames} frames in {time.perf_counter() - t0:.1f} s")
+        base, full = [], []
+        for _ in range(args.repeats):
+            base.append(time_python_can(log)[0])
+            dt, steps = time_replay(log, config)
+            full.append(dt)
+        real = args.minutes * 60.0
+        b, f = statistics.median(base), statistics.median(full)
+        print(f"python-can LogReader only : {b:6.2f} s  {frames / b:9.0f} frames/s  {real / b:6.0f}x real time")
+        print(f"motoekf replay (full)     : {f:6.2f} s  {frames / f:9.0f} frames/s  {real / f:6.0f}x real time  "
+              f"({steps} estimator steps)")
+        print(f"ratio replay / LogReader  : {f / b:.2f}  (median of {args.repeats})")
+
+
+if __name__ == "__main__":
+    main()
