@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -111,6 +112,8 @@ class SimulatedRide:
     grade: np.ndarray = field(default_factory=lambda: np.zeros(0))  # dz/ds of the road
     gyro_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))  # rad/s
     accel_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m/s^2
+    front_wheel_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # wheel rate x nominal radius
+    rear_wheel_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (what an ABS unit reports)
     options: dict = field(default_factory=dict)
 
 
@@ -385,11 +388,13 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
     slip_f = -opt.front_slip_brake * brk - opt.front_lock_slip * lock * lock * (3 - 2 * lock)
     v_front = speed * np.sqrt(1.0 + (kap * opt.wheelbase) ** 2)
     wheels = []
+    wheel_mps = []  # what a wheel-speed sensor with the nominal radius reads (as ABS units report it)
     start_counts = rng.integers(0, 2**16, 2)
     for v_w, slip, r0, tt, c0 in ((v_front, slip_f, opt.front_radius, opt.front_tyre_t, start_counts[0]),
                                   (speed, slip_r, opt.rear_radius, opt.rear_tyre_t, start_counts[1])):
         r_eff = r0 - tt * (1.0 - np.cos(phi_rel))
         w = v_w * (1.0 + slip) / r_eff
+        wheel_mps.append(w[idx] * r0)
         ang = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
         wheels.append(_encoder(ang, t, idx, opt, int(c0)))
     (front_count, front_edge), (rear_count, rear_edge) = wheels
@@ -401,7 +406,7 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
         front_count=front_count, front_edge_us=front_edge, rear_count=rear_count, rear_edge_us=rear_edge,
         dist_left=dist_left, dist_right=dist_right, gyro_true=gyro_true, accel_true=accel_true,
         yaw_rate=dpsi[idx], bank=bank[idx], grade=grade[idx], gyro_bias=gyro_bias, accel_bias=accel_bias,
-        options=asdict(opt))
+        front_wheel_mps=wheel_mps[0], rear_wheel_mps=wheel_mps[1], options=asdict(opt))
 
 
 def _encoder(ang: np.ndarray, t: np.ndarray, idx: np.ndarray, opt: SimOptions, c0: int):
@@ -500,6 +505,65 @@ def write_candump(ride: SimulatedRide, path: str | Path, dbc_path: str | Path = 
     return k * len(FRAME_ORDER)
 
 
+def write_candump_for_config(ride: SimulatedRide, path: str | Path, config, channel: str = "can0",
+                             t0: float = 1_700_000_000.0) -> int:
+    """Write the ride in the bus layout of any motoekf config (its DBC and input mapping).
+
+    Each input signal gets the ride's value in the DBC's unit (SI / the config's factor),
+    in the sensor axes the config's IMU mounting implies; a wheel with a speed signal
+    gets that wheel's circumferential speed at the nominal radius (slip and lean included,
+    as an ABS unit reports it); signals named ...Counter count cycles; other signals
+    are 0 (clipped into range). The trigger message is the last of each cycle and carries
+    the time of the truth CSV's row, so write_truth_csv's t still joins. Returns the frame count.
+    """
+    k = len(ride.t)
+    times = _frame_times_us(ride, t0)
+    t_first, t_trigger = times[:, 0], times[:, FRAME_ORDER.index("IMU_ACCEL")]
+    body = {"gyro": ride.gyro, "accel": ride.accel_meas}
+    per_message: dict[int, dict[str, np.ndarray]] = {}
+    for key, ref in config.imu.items():
+        kind, axis = key.split("_")
+        body_axis = "xyz".index(axis)
+        # body[i] = sign_i * sensor[idx_i]  =>  sensor[idx_i] = sign_i * body[i]
+        sensor_axis, sign = config.mounting[body_axis]
+        sensor_key = f"{kind}_{'xyz'[sensor_axis]}"
+        ref = config.imu[sensor_key]
+        per_message.setdefault(ref.frame_id, {})[ref.signal] = sign * body[kind][:, body_axis] / ref.factor
+    for name, spec in config.wheels.items():
+        if spec is None:
+            continue
+        if spec.speed is not None:
+            wheel_mps = ride.front_wheel_mps if name == "front" else ride.rear_wheel_mps
+            per_message.setdefault(spec.speed.frame_id, {})[spec.speed.signal] = wheel_mps / spec.speed.factor
+        else:
+            count, edge = (ride.front_count, ride.front_edge_us) if name == "front" else (
+                ride.rear_count, ride.rear_edge_us)
+            per_message.setdefault(spec.tooth_count.frame_id, {})[spec.tooth_count.signal] = count
+            per_message.setdefault(spec.edge_time.frame_id, {})[spec.edge_time.signal] = edge
+    others = sorted(i for i in per_message if i != config.trigger_id)
+    order = [*others, config.trigger_id]
+    cols = []
+    for j, frame_id in enumerate(order):
+        msg = config.db.get_message_by_frame_id(frame_id)
+        values = per_message.get(frame_id, {})
+        full = {}
+        for sig in msg.signals:
+            if sig.name in values:
+                full[sig.name] = values[sig.name]
+            elif sig.name.lower().endswith("counter"):
+                full[sig.name] = np.arange(k) % (1 << sig.length)
+            else:
+                full[sig.name] = np.zeros(k)
+        hexes = _pack(msg, full, k)
+        us = t_trigger if frame_id == config.trigger_id else t_first + (t_trigger - t_first) * j // len(order)
+        prefix = f") {channel} {msg.frame_id:03X}#" if not msg.is_extended_frame else f") {channel} {msg.frame_id:08X}#"
+        cols.append([f"({_fmt_ts(int(u))}{prefix}{hx}\n" for u, hx in zip(us.tolist(), hexes, strict=True)])
+    with open(path, "w", encoding="ascii", newline="\n") as fh:
+        for row in zip(*cols, strict=True):
+            fh.write("".join(row))
+    return k * len(order)
+
+
 def write_truth_csv(ride: SimulatedRide, path: str | Path, t0: float = 1_700_000_000.0) -> None:
     """Truth per cycle; t is exactly the log timestamp string of that cycle's IMU_ACCEL frame."""
     ts = _frame_times_us(ride, t0)[:, FRAME_ORDER.index("IMU_ACCEL")]
@@ -527,6 +591,8 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth", default=None, metavar="CSV",
                         help="truth CSV to write (default: LOG with .truth.csv)")
     parser.add_argument("--dbc", default=str(DEFAULT_DBC), metavar="PATH", help="DBC file")
+    parser.add_argument("--config", default=None, metavar="YAML",
+                        help="write the log in this config's bus layout (its DBC and inputs) instead")
 
 
 def simulate_command(args: argparse.Namespace) -> int:
@@ -535,7 +601,17 @@ def simulate_command(args: argparse.Namespace) -> int:
     ride = simulate(args.scenario, args.duration, args.seed)
     out = Path(args.out)
     truth = Path(args.truth) if args.truth else out.with_suffix(".truth.csv")
-    frames = write_candump(ride, out, args.dbc)
+    if args.config:
+        from .config import ConfigError, load_config
+
+        try:
+            config = load_config(args.config)
+        except ConfigError as exc:
+            print(f"motoekf: {exc}", file=sys.stderr)
+            return 78
+        frames = write_candump_for_config(ride, out, config)
+    else:
+        frames = write_candump(ride, out, args.dbc)
     write_truth_csv(ride, truth)
     print(f"{args.scenario}: {frames} frames, {ride.t[-1]:.2f} s, max |roll| "
           f"{np.degrees(np.abs(ride.roll)).max():.1f} deg, max speed {ride.speed.max():.1f} m/s -> {out}, "
