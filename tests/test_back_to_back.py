@@ -1,0 +1,122 @@
+"""Back to back: a simulated log through the live service on a python-can `virtual` bus gives
+attitude frames that decode to exactly what `motoekf replay` computes for the same log."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import can
+import pytest
+
+from motoekf.attitude_frames import AttitudeFrameEncoder
+from motoekf.attitude_pipeline import AttitudePipeline
+from motoekf.can_log import read_log
+from motoekf.config import REPO_ROOT, load_config
+from motoekf.live_service import AttitudeService
+from motoekf.replay import run_frames
+from motoekf.ride_simulator import simulate, write_candump, write_candump_for_config
+
+SIGNALS = ("Roll", "Pitch", "RollStd", "PitchStd", "Valid", "ImuStale", "SpeedStale", "Converging",
+           "WheelDisagree", "Standstill", "InputRejected")
+
+
+def live_frames(config, log, frame_id) -> list[can.Message]:
+    """Play every frame of the log (original timestamps kept) into the service; return what it sent."""
+    channel = f"b2b-{time.time_ns()}"
+    cfg = dataclasses.replace(config, interface="virtual", channel=channel, bus_options={})
+    service = AttitudeService(cfg)
+    thread = threading.Thread(target=service.run, kwargs={"install_signals": False})
+    thread.start()
+    player = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    listener = can.Bus(interface="virtual", channel=channel)
+    try:
+        deadline = time.monotonic() + 10
+        while service.bus is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        n_triggers = 0
+        for t, arb, data, ext in read_log(log):
+            player.send(can.Message(timestamp=t, arbitration_id=arb, data=data, is_extended_id=ext))
+            n_triggers += arb == config.trigger_id
+        deadline = time.monotonic() + 60
+        while service.pipeline.stats.samples < n_triggers and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        service.request_stop()
+        thread.join(10)
+    try:
+        got = []
+        while (m := listener.recv(0.05)) is not None:
+            if m.arbitration_id == frame_id:
+                got.append(m)
+    finally:
+        player.shutdown()
+        listener.shutdown()
+    assert service.pipeline.stats.samples == n_triggers
+    return got
+
+
+def check_back_to_back(config, log):
+    enc = AttitudeFrameEncoder(config.db, config.attitude_message)
+    msg = config.db.get_message_by_name(config.attitude_message)
+    replayed = list(run_frames(AttitudePipeline(config), read_log(log, ids=frozenset(config.input_ids))))
+    expected = [msg.decode(enc.encode(r), decode_choices=False) for r in replayed]
+    got = [msg.decode(m.data, decode_choices=False) for m in live_frames(config, log, msg.frame_id)]
+    # heartbeat frames ('not valid, IMU stale', no estimator step) may come before the first frame
+    # arrives and after the last; in between, each step is one frame
+    while got and got[0]["ImuStale"] == 1 and len(got) > len(expected):
+        got.pop(0)
+    while got and got[-1]["ImuStale"] == 1 and len(got) > len(expected):
+        got.pop()
+    assert len(got) == len(expected) > 100
+    for k, (g, e) in enumerate(zip(got, expected, strict=True)):
+        assert {s: g[s] for s in SIGNALS} == {s: e[s] for s in SIGNALS}, f"step {k}"
+    assert sum(e["Valid"] for e in expected) > 0.7 * len(expected)
+
+
+def test_default_bus_back_to_back(tmp_path):
+    config = load_config(REPO_ROOT / "config" / "motoekf.yaml")
+    log = tmp_path / "ride.log"
+    write_candump(simulate("urban", duration_s=25.0, seed=4), log)
+    check_back_to_back(config, log)
+
+
+def test_mm710_abs_bus_back_to_back(tmp_path):
+    """A bus motoekf did not define: MM7.10-style IMU (three frames, offsets) and ABS speeds."""
+    config = load_config(REPO_ROOT / "config" / "mm710_abs.yaml")
+    log = tmp_path / "mm.log"
+    write_candump_for_config(simulate("circuit", duration_s=25.0, seed=4), log, config)
+    check_back_to_back(config, log)
+
+
+def test_mm710_abs_bus_accuracy(tmp_path):
+    """End to end on the foreign bus layout: replay accuracy against the truth."""
+    from motoekf.cli import main
+    from motoekf.ride_simulator import write_truth_csv
+
+    config_path = REPO_ROOT / "config" / "mm710_abs.yaml"
+    ride = simulate("banked", seed=6)
+    log, truth = tmp_path / "mm.log", tmp_path / "mm.truth.csv"
+    write_candump_for_config(ride, log, load_config(config_path))
+    write_truth_csv(ride, truth)
+    out = tmp_path / "mm.csv"
+    assert main(["replay", str(log), "--config", str(config_path), "--out", str(out)]) == 0
+    from test_replay import joined
+
+    from motoekf.accuracy import accuracy
+
+    e, t = joined(out, truth)
+    roll = accuracy(e["roll_deg"], t["roll_deg"])
+    base = accuracy(e["baseline_roll_deg"], t["roll_deg"])
+    # measured (seed 6): EKF roll RMSE 0.86 deg, baseline 1.7
+    assert roll.rmse_deg < 1.3 and roll.rmse_deg < base.rmse_deg
+    assert (e["status"].astype(int) & 1).mean() > 0.95
+
+
+@pytest.mark.parametrize("name", ["motoekf.yaml", "mm710_abs.yaml"])
+def test_check_config_accepts_shipped_configs(name, capsys):
+    from motoekf.cli import main
+
+    assert main(["check-config", str(REPO_ROOT / "config" / name)]) == 0
+    assert ": OK" in capsys.readouterr().out

@@ -1,0 +1,54 @@
+"""The systemd template unit: `systemd-analyze verify` without warnings, security exposure <= 2.0."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from motoekf.config import REPO_ROOT
+
+UNIT = REPO_ROOT / "systemd" / "motoekf@.service"
+analyze = shutil.which("systemd-analyze")
+pytestmark = pytest.mark.skipif(analyze is None, reason="systemd-analyze missing (apt-get install systemd)")
+
+
+def rendered(tmp_path: Path) -> Path:
+    """The unit with ExecStart pointing at this environment's motoekf (verify checks the binary exists)."""
+    exe = Path(sys.executable).parent / "motoekf"
+    if not exe.exists():
+        pytest.skip(f"{exe} not installed (pip install -e .)")
+    text = UNIT.read_text().replace("/opt/motoekf/venv/bin/motoekf", str(exe))
+    out = tmp_path / "motoekf@.service"
+    out.write_text(text)
+    return out
+
+
+def test_verify_has_no_warnings(tmp_path):
+    unit = rendered(tmp_path)
+    r = subprocess.run([analyze, "verify", str(unit.parent / "motoekf@can0.service")], capture_output=True,
+                       text=True, cwd=tmp_path, timeout=120)
+    noise = [line for line in (r.stdout + r.stderr).splitlines() if line.strip()]
+    assert r.returncode == 0 and not noise, noise
+
+
+def test_security_exposure_at_most_2(tmp_path):
+    unit = rendered(tmp_path)
+    r = subprocess.run([analyze, "security", "--offline=true", str(unit)], capture_output=True, text=True,
+                       cwd=tmp_path, timeout=120)
+    m = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", r.stdout + r.stderr)
+    assert m, r.stdout + r.stderr
+    assert float(m.group(1)) <= 2.0, r.stdout
+
+
+def test_unit_is_what_the_issue_asks_for():
+    text = UNIT.read_text()
+    for line in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "DynamicUser=yes",
+                 "ProtectSystem=strict", "RestrictAddressFamilies=AF_CAN AF_UNIX AF_NETLINK",
+                 "CapabilityBoundingSet=\n", "SystemCallFilter=@system-service",
+                 "--config /etc/motoekf/%i.yaml", "ExecReload=/bin/kill -HUP $MAINPID"):
+        assert line in text, line
