@@ -102,9 +102,8 @@ def test_mm710_abs_bus_accuracy(tmp_path):
     write_truth_csv(ride, truth)
     out = tmp_path / "mm.csv"
     assert main(["replay", str(log), "--config", str(config_path), "--out", str(out)]) == 0
-    from test_replay import joined
-
     from motoekf.accuracy import accuracy
+    from test_replay import joined
 
     e, t = joined(out, truth)
     roll = accuracy(e["roll_deg"], t["roll_deg"])
