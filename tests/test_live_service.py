@@ -285,3 +285,18 @@ def test_virtual_bus_service_in_a_thread(config):
     assert len(received) == 100
     assert service.pipeline.decoder.counters.ignored == 0  # 0x7AB never reached the decoder
     assert not thread.is_alive()
+
+
+def test_bus_is_opened_without_python_can_config_files_or_environment(config, monkeypatch, tmp_path):
+    """python-can would merge CAN_CONFIG / ~/.canrc into the bus arguments; motoekf must not."""
+    from motoekf.live_service import open_bus
+
+    monkeypatch.setenv("CAN_CONFIG", '{"receive_own_messages": true}')
+    monkeypatch.setenv("HOME", str(tmp_path))
+    (tmp_path / ".canrc").write_text("[default]\nreceive_own_messages = True\n")
+    cfg = dataclasses.replace(config, interface="virtual", channel=f"env-{time.time_ns()}", bus_options={})
+    bus = open_bus(cfg)
+    try:
+        assert bus.receive_own_messages is False
+    finally:
+        bus.shutdown()

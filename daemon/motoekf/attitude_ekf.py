@@ -195,6 +195,11 @@ class AttitudeEKF:
         return np.array(self._innovation)
 
     @property
+    def innovation(self) -> tuple[float, float, float]:
+        """Last innovation y - g(x-, u) as floats, m/s^2."""
+        return self._innovation
+
+    @property
     def roll(self) -> float:
         """Roll estimate, rad."""
         return self._phi

@@ -48,7 +48,8 @@ class AttitudeResult(NamedTuple):
     accel: float
     baseline_roll: float
     status: int
-    nis: float
+    nis: float  # normalised innovation squared of this step (chi-square, 3 dof, when consistent)
+    innovation: tuple[float, float, float] = (0.0, 0.0, 0.0)  # measured - predicted specific force, m/s^2
 
     @property
     def valid(self) -> bool:
@@ -159,5 +160,5 @@ class AttitudePipeline:
             status |= VALID
         return AttitudeResult(
             sample.t, ekf.roll, ekf.pitch, roll_std, ekf.pitch_std,
-            v, vdot, baseline_roll, status, ekf.nis,
+            v, vdot, baseline_roll, status, ekf.nis, ekf.innovation,
         )

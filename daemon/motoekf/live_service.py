@@ -240,7 +240,7 @@ class AttitudeService:
         else:
             result = AttitudeResult(last.t, last.roll, last.pitch, last.roll_std, last.pitch_std, last.speed,
                                     last.accel, last.baseline_roll, (last.status & ~VALID) | IMU_STALE,
-                                    last.nis)
+                                    last.nis, last.innovation)
         self.counters.heartbeats_sent += 1
         self._publish(result, now)
 

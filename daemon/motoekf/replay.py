@@ -22,7 +22,8 @@ from .can_log import Frame, LogStats, read_log
 from .config import DEFAULT_CONFIG, ConfigError, load_config
 
 CSV_HEADER = (
-    "t,roll_deg,pitch_deg,roll_std_deg,pitch_std_deg,speed_mps,accel_mps2,status,baseline_roll_deg,nis"
+    "t,roll_deg,pitch_deg,roll_std_deg,pitch_std_deg,speed_mps,accel_mps2,status,baseline_roll_deg,nis,"
+    "innov_ax_mps2,innov_ay_mps2,innov_az_mps2"
 )
 _DEG = 180.0 / math.pi
 
@@ -38,10 +39,11 @@ def run_frames(pipeline: AttitudePipeline, frames: Iterable[Frame]) -> Iterator[
 
 def format_row(r: AttitudeResult) -> str:
     """One CSV row (degrees, m/s, m/s^2), fixed precision so replays compare byte for byte."""
+    e = r.innovation
     return (
         f"{r.t:.6f},{r.roll * _DEG:.6f},{r.pitch * _DEG:.6f},{r.roll_std * _DEG:.6f},"
         f"{r.pitch_std * _DEG:.6f},{r.speed:.4f},{r.accel:.4f},{r.status},"
-        f"{r.baseline_roll * _DEG:.6f},{r.nis:.4f}\n"
+        f"{r.baseline_roll * _DEG:.6f},{r.nis:.4f},{e[0]:.4f},{e[1]:.4f},{e[2]:.4f}\n"
     )
 
 

@@ -1,0 +1,48 @@
+"""The shipped DBC files: strict load, `cantools dump` without warnings, self-explanatory outputs."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import warnings
+
+import cantools
+import pytest
+
+from motoekf.config import REPO_ROOT
+
+DBCS = sorted((REPO_ROOT / "dbc").glob("*.dbc"))
+
+
+@pytest.mark.parametrize("path", DBCS, ids=lambda p: p.name)
+def test_loads_strictly_without_warnings(path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        db = cantools.database.load_file(str(path), strict=True)
+    att = db.get_message_by_name("MOTOEKF_ATTITUDE")
+    roll = att.get_signal_by_name("Roll")
+    assert roll.scale <= 0.01 and roll.minimum == -90 and roll.maximum == 90 and roll.unit == "deg"
+    assert att.get_signal_by_name("Valid").choices is not None
+    assert db.get_message_by_name("MOTOEKF_DIAG").length == 8
+
+
+@pytest.mark.parametrize("path", DBCS, ids=lambda p: p.name)
+def test_cantools_dump_prints_no_warning(path):
+    r = subprocess.run([sys.executable, "-W", "error", "-m", "cantools", "dump", str(path)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "warning" not in (r.stdout + r.stderr).lower()
+    assert "MOTOEKF_ATTITUDE" in r.stdout
+
+
+def test_candump_lines_decode_with_the_cantools_cli(tmp_path):
+    """What a user pipes: `candump can0 | python -m cantools decode dbc/motoekf.dbc`."""
+    db = cantools.database.load_file(str(REPO_ROOT / "dbc" / "motoekf.dbc"))
+    att = db.get_message_by_name("MOTOEKF_ATTITUDE")
+    data = att.encode({"Roll": -31.25, "Pitch": 1.5, "RollStd": 0.4, "PitchStd": 0.2, "Valid": 1, "ImuStale": 0,
+                       "SpeedStale": 0, "Converging": 0, "WheelDisagree": 0, "Standstill": 0, "InputRejected": 0,
+                       "AttitudeCounter": 7})
+    line = f"  vcan0  300   [8]  {' '.join(f'{b:02X}' for b in data)}\n"
+    r = subprocess.run([sys.executable, "-m", "cantools", "decode", str(REPO_ROOT / "dbc" / "motoekf.dbc")],
+                       input=line, capture_output=True, text=True, timeout=120)
+    assert "MOTOEKF_ATTITUDE" in r.stdout and "Roll: -31.25 deg" in r.stdout and "Valid: valid" in r.stdout, r.stdout
