@@ -27,6 +27,9 @@ inputs:
 
 # How the IMU is mounted: each body axis (x forward, y left, z up) as a signed sensor axis.
 imu_mounting: {x: +x, y: +y, z: +z}
+# What is left after that mapping: the sensor's orientation in the body frame as Euler ZXY
+# angles (body = Rz(yaw) Rx(roll) Ry(pitch) sensor), e.g. a unit bolted 3 deg nose-down.
+imu_misalignment_deg: {roll: 0.0, pitch: 0.0, yaw: 0.0}
 
 trigger: IMU_ACCEL              # the message that completes a sample and steps the estimator
 

@@ -119,3 +119,40 @@ def test_check_config_accepts_shipped_configs(name, capsys):
 
     assert main(["check-config", str(REPO_ROOT / "config" / name)]) == 0
     assert ": OK" in capsys.readouterr().out
+
+
+def test_misaligned_imu_is_corrected_by_the_config(tmp_path):
+    """An IMU mounted 4 deg nose-down and 2 deg yawed: with the misalignment configured, the estimate
+    is as good as for an aligned IMU; without it, pitch is off by about the misalignment."""
+    import yaml
+
+    from motoekf.accuracy import accuracy
+    from motoekf.cli import main
+    from motoekf.ride_simulator import write_truth_csv
+    from test_replay import joined
+
+    default = REPO_ROOT / "config" / "motoekf.yaml"
+    data = yaml.safe_load(default.read_text())
+    data["dbc"] = str(REPO_ROOT / "dbc" / "motoekf.dbc")
+    data["imu_misalignment_deg"] = {"pitch": 4.0, "yaw": 2.0}
+    tilted = tmp_path / "tilted.yaml"
+    tilted.write_text(yaml.safe_dump(data))
+    ride = simulate("banked", duration_s=60.0, seed=8)
+    truth = tmp_path / "t.truth.csv"
+    write_truth_csv(ride, truth)
+    aligned_log, tilted_log = tmp_path / "aligned.log", tmp_path / "tilted.log"
+    write_candump_for_config(ride, aligned_log, load_config(default))
+    write_candump_for_config(ride, tilted_log, load_config(tilted))
+    results = {}
+    for name, log, cfg in (("reference", aligned_log, default), ("configured", tilted_log, tilted),
+                           ("ignored", tilted_log, default)):
+        out = tmp_path / f"{name}.csv"
+        assert main(["replay", str(log), "--config", str(cfg), "--out", str(out)]) == 0
+        e, t = joined(out, truth)
+        results[name] = (accuracy(e["roll_deg"], t["roll_deg"]).rmse_deg,
+                         accuracy(e["pitch_deg"], t["pitch_deg"]).rmse_deg, e["pitch_deg"])
+    # measured (seed 8): reference roll 0.99 / pitch 1.31 deg, configured the same to 0.005 deg
+    # (sensor quantisation differs); ignored: pitch 3.9 deg higher on average
+    ref, ok, bad = results["reference"], results["configured"], results["ignored"]
+    assert abs(ok[0] - ref[0]) < 0.05 and abs(ok[1] - ref[1]) < 0.05, results
+    assert 3.0 < float((bad[2] - ref[2]).mean()) < 5.0

@@ -157,7 +157,26 @@ def test_mounting_reflection(tmp_path):
 def test_mounting_rotation_is_applied_as_given(tmp_path):
     d = default_data()
     d["imu_mounting"] = {"x": "-x", "y": "-y", "z": "+z"}  # sensor turned 180 deg about z
-    assert load_config(write(tmp_path, d)).mounting == ((0, -1.0), (1, -1.0), (2, 1.0))
+    assert load_config(write(tmp_path, d)).imu_matrix == ((-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+def test_axis_mapping_and_misalignment_compose(tmp_path):
+    import numpy as np
+
+    d = default_data()
+    d["imu_mounting"] = {"x": "+y", "y": "-x", "z": "+z"}  # sensor turned 90 deg about z
+    d["imu_misalignment_deg"] = {"pitch": 3.0}
+    m = np.array(load_config(write(tmp_path, d)).imu_matrix)
+    np.testing.assert_allclose(m @ m.T, np.eye(3), atol=1e-15)
+    s3, c3 = math.sin(math.radians(3)), math.cos(math.radians(3))
+    # sensor y (forward) -> body x pitched by 3 deg: (c, 0, -s)
+    np.testing.assert_allclose(m @ [0.0, 1.0, 0.0], [c3, 0.0, -s3], atol=1e-15)
+
+
+def test_misalignment_too_large(tmp_path):
+    d = default_data()
+    d["imu_misalignment_deg"] = {"roll": 45.0}
+    refused(tmp_path, d, "imu_misalignment_deg.roll", "30 deg")
 
 
 def test_unknown_trigger(tmp_path):

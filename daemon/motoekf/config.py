@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import cantools
+import numpy as np
 import yaml
 
 from .attitude_ekf import PRESETS, STANDARD_GRAVITY, EkfParams
@@ -27,16 +28,20 @@ IMU_INPUTS = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
 WHEELS = ("front", "rear")
 
 # unit string (lower case, spaces removed) -> factor to SI, per physical kind
+_DEG = math.pi / 180.0
 _UNITS: dict[str, dict[str, float]] = {
     "rate": {
-        "deg/s": math.pi / 180.0, "°/s": math.pi / 180.0, "dps": math.pi / 180.0,
-        "degree/s": math.pi / 180.0, "rad/s": 1.0,
+        "deg/s": _DEG, "°/s": _DEG, "dps": _DEG, "degree/s": _DEG, "degrees/s": _DEG, "deg/sec": _DEG,
+        "°/sec": _DEG, "mdeg/s": _DEG / 1000.0, "mdps": _DEG / 1000.0, "rad/s": 1.0, "rad/sec": 1.0,
+        "mrad/s": 0.001,
     },
     "accel": {
-        "m/s^2": 1.0, "m/s²": 1.0, "m/s2": 1.0, "m/s/s": 1.0, "g": STANDARD_GRAVITY,
+        "m/s^2": 1.0, "m/s²": 1.0, "m/s2": 1.0, "m/s/s": 1.0, "m/s**2": 1.0, "m/sec^2": 1.0, "m/sec2": 1.0,
+        "mps2": 1.0, "g": STANDARD_GRAVITY, "mg": STANDARD_GRAVITY / 1000.0,
     },
-    "speed": {"m/s": 1.0, "km/h": 1.0 / 3.6, "kph": 1.0 / 3.6, "kmh": 1.0 / 3.6, "mph": 0.44704},
-    "count": {"": 1.0, "tooth": 1.0, "teeth": 1.0, "count": 1.0, "counts": 1.0, "edges": 1.0},
+    "speed": {"m/s": 1.0, "m/sec": 1.0, "mps": 1.0, "km/h": 1.0 / 3.6, "kph": 1.0 / 3.6, "kmh": 1.0 / 3.6,
+              "km/hr": 1.0 / 3.6, "mph": 0.44704},
+    "count": {"": 1.0, "tooth": 1.0, "teeth": 1.0, "count": 1.0, "counts": 1.0, "edges": 1.0, "-": 1.0},
     "time_us": {"us": 1.0, "µs": 1.0, "μs": 1.0, "usec": 1.0},
 }
 _KIND_WORDS = {
@@ -46,6 +51,21 @@ _KIND_WORDS = {
     "count": "a tooth count (no unit, tooth, counts)",
     "time_us": "a time in microseconds (us, µs)",
 }
+
+
+def _rx(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _ry(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class ConfigError(ValueError):
@@ -87,7 +107,7 @@ class Config:
     dbc_path: Path
     db: Any = field(repr=False, compare=False)
     imu: dict[str, SignalRef]  # keys IMU_INPUTS, sensor axes
-    mounting: tuple[tuple[int, float], tuple[int, float], tuple[int, float]]  # body axis -> (sensor idx, sign)
+    imu_matrix: tuple[tuple[float, float, float], ...]  # body = imu_matrix @ sensor (rows: body x, y, z)
     wheels: dict[str, WheelInput | None]
     trigger: str
     trigger_id: int
@@ -163,7 +183,7 @@ def _kind_name(kind: Any) -> str:
 
 
 _KNOWN_TOP = {
-    "bus", "dbc", "inputs", "imu_mounting", "trigger", "stale_after_s", "outputs", "estimator",
+    "bus", "dbc", "inputs", "imu_mounting", "imu_misalignment_deg", "trigger", "stale_after_s", "outputs", "estimator",
     "baseline", "vehicle",
 }
 
@@ -203,7 +223,7 @@ def _refuse_unknown_keys(rd: _Reader) -> None:
         for key, value in node.items():
             walk(value, f"{prefix}.{key}")
 
-    for section in ("bus", "imu_mounting", "stale_after_s", "outputs", "estimator", "baseline", "vehicle"):
+    for section in ("bus", "imu_mounting", "imu_misalignment_deg", "stale_after_s", "outputs", "estimator", "baseline", "vehicle"):
         if section in rd.data:
             if not isinstance(rd.data[section], dict):
                 raise rd.fail(section, "must be a mapping")
@@ -322,16 +342,20 @@ def _build(rd: _Reader) -> Config:
         mounting.append((axes[axis], sign))
     if sorted(m[0] for m in mounting) != [0, 1, 2]:
         raise rd.fail("imu_mounting", "must use each sensor axis exactly once")
-    x_, y_, z_ = (mounting[i] for i in range(3))
     # a proper rotation: the body axes built from sensor axes must be right-handed
-    mat = [[0.0] * 3 for _ in range(3)]
+    perm = np.zeros((3, 3))
     for row, (col, sign) in enumerate(mounting):
-        mat[row][col] = sign
-    det = (mat[0][0] * (mat[1][1] * mat[2][2] - mat[1][2] * mat[2][1])
-           - mat[0][1] * (mat[1][0] * mat[2][2] - mat[1][2] * mat[2][0])
-           + mat[0][2] * (mat[1][0] * mat[2][1] - mat[1][1] * mat[2][0]))
-    if det < 0:
+        perm[row, col] = sign
+    if np.linalg.det(perm) < 0:
         raise rd.fail("imu_mounting", "is a reflection, not a rotation (flip one sign)")
+    # a small misalignment left after the axis mapping: the (mapped) sensor's orientation in the
+    # body frame as Euler ZXY angles, like the paper's attitude: body = Rz(yaw) Rx(roll) Ry(pitch) sensor
+    mis = [math.radians(rd.number(f"imu_misalignment_deg.{k}", 0.0, positive=False)) for k in ("roll", "pitch",
+                                                                                               "yaw")]
+    for key, value in zip(("roll", "pitch", "yaw"), mis, strict=True):
+        if abs(value) > math.radians(30.0):
+            raise rd.fail(f"imu_misalignment_deg.{key}", "must be within +-30 deg (use imu_mounting for the axes)")
+    matrix = _rz(mis[2]) @ _rx(mis[0]) @ _ry(mis[1]) @ perm
 
     trigger = rd.get("trigger", imu["accel_z"].message, str)
     try:
@@ -383,7 +407,7 @@ def _build(rd: _Reader) -> Config:
         dbc_path=dbc_path,
         db=db,
         imu=imu,
-        mounting=(x_, y_, z_),
+        imu_matrix=tuple(tuple(float(v) for v in row) for row in matrix),  # type: ignore[arg-type]
         wheels=wheels,
         trigger=trigger,
         trigger_id=trigger_id,

@@ -172,7 +172,12 @@ class FrameDecoder:
                 c.undecodable += 1
                 self.last_error = f"{plan.message.name}: {exc}"
                 return None
-            raw = [decoded[name] for name in plan.names]
+            try:
+                raw = [decoded[name] for name in plan.names]
+            except KeyError as exc:  # a multiplexed signal that this frame does not carry
+                c.undecodable += 1
+                self.last_error = f"{plan.message.name}: signal {exc} not in this frame"
+                return None
         out = []
         for value, (scale, offset, factor, lo, hi) in zip(raw, plan.scaling):  # noqa: B905 (same length)
             if scale != 1.0 or offset != 0.0:

@@ -519,16 +519,13 @@ def write_candump_for_config(ride: SimulatedRide, path: str | Path, config, chan
     k = len(ride.t)
     times = _frame_times_us(ride, t0)
     t_first, t_trigger = times[:, 0], times[:, FRAME_ORDER.index("IMU_ACCEL")]
-    body = {"gyro": ride.gyro, "accel": ride.accel_meas}
+    # body = M sensor  =>  sensor = M^T body (M is a rotation)
+    m = np.asarray(config.imu_matrix, dtype=float)
+    sensor = {"gyro": ride.gyro @ m, "accel": ride.accel_meas @ m}
     per_message: dict[int, dict[str, np.ndarray]] = {}
     for key, ref in config.imu.items():
         kind, axis = key.split("_")
-        body_axis = "xyz".index(axis)
-        # body[i] = sign_i * sensor[idx_i]  =>  sensor[idx_i] = sign_i * body[i]
-        sensor_axis, sign = config.mounting[body_axis]
-        sensor_key = f"{kind}_{'xyz'[sensor_axis]}"
-        ref = config.imu[sensor_key]
-        per_message.setdefault(ref.frame_id, {})[ref.signal] = sign * body[kind][:, body_axis] / ref.factor
+        per_message.setdefault(ref.frame_id, {})[ref.signal] = sensor[kind][:, "xyz".index(axis)] / ref.factor
     for name, spec in config.wheels.items():
         if spec is None:
             continue

@@ -59,7 +59,12 @@ class SampleAssembler:
         self._values = [math.nan] * 6
         self._times = [-math.inf] * 6
         self._wheel_time = {"front": -math.inf, "rear": -math.inf}
-        self._mounting = config.mounting
+        m = config.imu_matrix
+        # a signed axis permutation (the usual case) needs no multiplications
+        self._permutation = None
+        if all(sum(1 for v in row if v != 0.0) == 1 and abs(sum(row)) == 1.0 for row in m):
+            self._permutation = tuple((next(i for i, v in enumerate(row) if v != 0.0), sum(row)) for row in m)
+        self._matrix = m
         self._stale_imu = config.stale_imu_s
         self._stale_wheel = config.stale_wheel_s
         index = {key: i for i, key in enumerate(IMU_INPUTS)}
@@ -104,9 +109,15 @@ class SampleAssembler:
         limit = t - self._stale_imu
         imu_stale = min(self._times) < limit
         v = self._values
-        (gx, sx), (gy, sy), (gz, sz) = self._mounting
-        gyro = (sx * v[gx], sy * v[gy], sz * v[gz])
-        accel = (sx * v[3 + gx], sy * v[3 + gy], sz * v[3 + gz])
+        if self._permutation is not None:
+            (gx, sx), (gy, sy), (gz, sz) = self._permutation
+            gyro = (sx * v[gx], sy * v[gy], sz * v[gz])
+            accel = (sx * v[3 + gx], sy * v[3 + gy], sz * v[3 + gz])
+        else:
+            (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = self._matrix
+            a, b, c, d, e, f = v
+            gyro = (m00 * a + m01 * b + m02 * c, m10 * a + m11 * b + m12 * c, m20 * a + m21 * b + m22 * c)
+            accel = (m00 * d + m01 * e + m02 * f, m10 * d + m11 * e + m12 * f, m20 * d + m21 * e + m22 * f)
         speed = self.vehicle_speed.update(t)
         source = speed.source
         speed_stale = (
