@@ -223,7 +223,8 @@ def _refuse_unknown_keys(rd: _Reader) -> None:
         for key, value in node.items():
             walk(value, f"{prefix}.{key}")
 
-    for section in ("bus", "imu_mounting", "imu_misalignment_deg", "stale_after_s", "outputs", "estimator", "baseline", "vehicle"):
+    for section in ("bus", "imu_mounting", "imu_misalignment_deg", "stale_after_s", "outputs", "estimator",
+                    "baseline", "vehicle"):
         if section in rd.data:
             if not isinstance(rd.data[section], dict):
                 raise rd.fail(section, "must be a mapping")
