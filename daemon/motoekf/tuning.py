@@ -697,6 +697,11 @@ def tune_command(args: argparse.Namespace) -> int:
     print(f"\nstage 2, q = {result.q:.4g}, r = {result.r:.4g}:")
     print(format_top_table(result.stage2, args.top))
     print(f"\n{snippet}", end="")
+    for name, value, grid in zip(("q", "r", "Kq", "Kr"), (result.q, result.r, result.kq, result.kr), grids,
+                                 strict=True):
+        if len(grid) > 1 and value in (grid[0], grid[-1]):
+            print(f"note: the best {name} = {value:.4g} lies on the edge of its grid "
+                  f"[{grid[0]:.4g}, {grid[-1]:.4g}]; widen the grid to be sure it is the optimum", file=err)
     written = [out_dir / "tune.yaml", out_dir / "tune_results.csv"]
     if args.no_plots:
         print("heat maps: skipped (--no-plots)")
