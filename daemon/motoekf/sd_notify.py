@@ -37,7 +37,8 @@ class SystemdNotifier:
         if self._sock is None:
             return False
         try:
-            self._sock.sendto("\n".join(fields).encode("utf-8", "replace"), self._address)
+            # never block the main loop on a manager that stopped reading
+            self._sock.sendto("\n".join(fields).encode("utf-8", "replace"), socket.MSG_DONTWAIT, self._address)
             return True
         except OSError:
             return False
