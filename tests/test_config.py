@@ -213,3 +213,75 @@ def test_bad_speed_source(tmp_path):
     d = default_data()
     d["vehicle"]["speed_source"] = "middle"
     refused(tmp_path, d, "vehicle.speed_source", "front or rear")
+
+
+# --- values that must be refused cleanly (exit 78), never crash -------------------------------------
+
+
+def test_huge_integer_is_refused(tmp_path):
+    d = default_data()
+    d["estimator"]["max_gap_s"] = 10**400
+    refused(tmp_path, d, "estimator.max_gap_s", "finite number")
+
+
+def test_not_utf8(tmp_path):
+    p = tmp_path / "latin1.yaml"
+    p.write_bytes(b"bus: {channel: \xe9}\n")
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        load_config(p)
+
+
+def test_yaml_1_1_exponent_without_dot_is_the_number_meant(tmp_path):
+    d = default_data()
+    d["estimator"]["q"] = "1e-5"  # what PyYAML makes of `q: 1e-5`
+    assert load_config(write(tmp_path, d)).ekf.q == 1e-5
+
+
+@pytest.mark.parametrize("key,value,reason", [
+    ("initial_roll_std_deg", 1e-200, "must lie in"),
+    ("initial_roll_std_deg", 1e200, "must lie in"),
+    ("r", 1e-300, "must lie in"),
+    ("kq", 1e-320, "must lie in"),
+])
+def test_estimator_numbers_outside_sane_bounds(tmp_path, key, value, reason):
+    d = default_data()
+    d["estimator"][key] = value
+    err = refused(tmp_path, d, f"estimator.{key}", reason)
+    assert str(err).count(str(err.file)) == 1  # reported once, not wrapped twice
+
+
+def test_teeth_bound(tmp_path):
+    d = default_data()
+    d["vehicle"]["front"]["teeth"] = 10**20
+    refused(tmp_path, d, "vehicle.front.teeth", "[1, 1000]")
+
+
+@pytest.mark.parametrize("option", ["channel", "can_filters", "interface", "ignore_config"])
+def test_bus_options_cannot_override_what_motoekf_sets(tmp_path, option):
+    d = default_data()
+    d["bus"]["options"] = {option: "x"}
+    refused(tmp_path, d, f"bus.options.{option}", "set by motoekf")
+
+
+def test_unknown_interface(tmp_path):
+    d = default_data()
+    d["bus"]["interface"] = "nosuchbus"
+    refused(tmp_path, d, "bus.interface", "unknown python-can interface")
+
+
+def test_trigger_must_be_an_input_message(tmp_path):
+    d = default_data()
+    d["trigger"] = "MOTOEKF_ATTITUDE"
+    refused(tmp_path, d, "trigger", "must be one of the input messages")
+
+
+def test_attitude_output_needs_its_signals(tmp_path):
+    d = default_data()
+    d["outputs"]["attitude"] = "OPTICAL_TELEMETER"
+    refused(tmp_path, d, "outputs.attitude", "lacks the signal(s) Pitch, PitchStd, Roll, RollStd")
+
+
+def test_output_cannot_be_an_input(tmp_path):
+    d = default_data()
+    d["outputs"]["diagnostics"] = "IMU_GYRO"
+    refused(tmp_path, d, "outputs.diagnostics", "is an input message")

@@ -300,3 +300,87 @@ def test_bus_is_opened_without_python_can_config_files_or_environment(config, mo
         assert bus.receive_own_messages is False
     finally:
         bus.shutdown()
+
+
+class RecordingNotifier(SystemdNotifier):
+    def __init__(self):
+        super().__init__({})
+        self.sent: list[str] = []
+
+    def notify(self, *fields):
+        self.sent.extend(fields)
+        return True
+
+
+def test_host_clock_stepped_back_restarts_the_estimator(config):
+    """An NTP/RTC step of -30 s: the pipeline starts afresh instead of rejecting every sample."""
+    before = steady_turn_frames(config.db, 3.0, t0=1000.0)
+    after = steady_turn_frames(config.db, 3.0, t0=970.0)
+    results = []
+    bus = FakeBus(before + after)
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock, on_result=results.append)
+    drive(service, clock, len(before) + len(after))
+    assert service.pipeline.stats.clock_steps == 1
+    late = [r for r in results[-100:]]
+    assert all(r.status & VALID for r in late)  # settled again (settle_s = 1 s in this fixture)
+    assert service.pipeline.stats.rejected_samples == 0
+    assert abs(math.degrees(late[-1].roll) - 30.0) < 3.0
+
+
+def test_heartbeats_continue_after_a_reconnect_with_the_imu_silent(config):
+    down = can.CanOperationError("Failed to receive: Network is down", errno.ENETDOWN)
+    buses = [FakeBus(steady_turn_frames(config.db, 0.5) + [down]), FakeBus([None] * 100)]
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: buses.pop(0), clock=clock)
+    service.backoff_initial_s = 0.0
+    drive(service, clock, 200 + 1 + 60, dt=0.01)
+    assert service.counters.heartbeats_sent >= 5  # said 'not valid, IMU stale' while the IMU was silent
+
+
+def test_ready_is_sent_even_when_the_bus_is_not_there_at_start(config):
+    notifier = RecordingNotifier()
+    clock = FakeClock()
+
+    def missing(c):
+        raise OSError(errno.ENODEV, "No such device")
+
+    service = AttitudeService(config, bus_factory=missing, clock=clock, notifier=notifier)
+    service.backoff_initial_s = 0.0
+    drive(service, clock, 5)
+    assert "READY=1" in notifier.sent
+    assert any(f.startswith("STATUS=") and "bus down" in f for f in notifier.sent)
+
+
+def test_bus_settings_python_can_refuses_stop_the_service_with_78(config):
+    def bad(c):
+        raise TypeError("__init__() got an unexpected keyword argument 'bitrat'")
+
+    service = AttitudeService(config, bus_factory=bad, clock=FakeClock())
+    assert service.run(install_signals=False) == 78
+
+
+def test_backoff_grows_when_the_bus_opens_but_fails_at_once(config):
+    down = can.CanOperationError("Failed to receive: Network is down", errno.ENETDOWN)
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: FakeBus([down]), clock=clock)
+    slept = []
+    service._sleep = slept.append
+    drive(service, clock, 10)
+    assert slept[:6] == [0.05, 0.1, 0.2, 0.4, 0.8, 1.0]
+
+
+def test_reload_failing_in_an_unexpected_way_keeps_the_running_config(config, monkeypatch, caplog):
+    import motoekf.live_service as ls
+
+    bus = FakeBus([None] * 10)
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock)
+    before = service.pipeline
+    monkeypatch.setattr(ls, "load_config", lambda path: config)
+    monkeypatch.setattr(ls, "AttitudePipeline", lambda c: (_ for _ in ()).throw(RuntimeError("boom")))
+    service.request_reload()
+    with caplog.at_level("ERROR", logger="motoekf"):
+        drive(service, clock, 2)
+    assert service.pipeline is before and service.counters.reloads_refused == 1
+    assert any("boom" in r.getMessage() for r in caplog.records)

@@ -161,3 +161,16 @@ def test_missing_log_and_bad_config(tmp_path, capsys):
 def test_console_script_runs_as_a_module():
     r = subprocess.run([sys.executable, "-m", "motoekf", "--version"], capture_output=True, text=True, check=True)
     assert r.stdout.startswith("motoekf ")
+
+
+def test_strict_replay_stops_at_the_first_malformed_line(tmp_path, capsys):
+    ride = simulate("urban", duration_s=6.0, seed=2)
+    log = tmp_path / "s.log"
+    write_candump(ride, log)
+    lines = log.read_text().splitlines()
+    lines.insert(50, "garbage")
+    log.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "s.csv"
+    assert main(["replay", str(log), "--out", str(out), "--strict"]) == 65
+    assert f"{log}:51" in capsys.readouterr().err
+    assert len(out.read_text().splitlines()) < 20  # stopped there, did not replay the rest

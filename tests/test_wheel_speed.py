@@ -421,3 +421,26 @@ def test_locking_front_under_braking_hands_v_to_the_rear():
     assert (src[(ts > 0.1) & (ts < 0.95)] == "front").all() and (src[ts > 2.2] == "front").all()
     # dV/dt never beyond the physical limit, even while the front drops 4.2 m/s in 0.15 s
     assert np.all(np.abs(A[1:]) <= vs.max_accel_mps2)  # A[0]: no frame yet (nan)
+
+
+def test_standstill_longer_than_the_edge_time_wrap_gives_no_spurious_speed():
+    """Parked for 72 min (more than 2^32 us): the first edge after it is a fresh start, not 5 m/s."""
+    w = EncoderWheel(TEETH, RF)
+    vs = VehicleSpeed(w, None)
+    pitch_us = int(round(2 * math.pi * RF / TEETH / 10.0 * 1e6))  # 10 m/s
+    count, edge = 100, 1000
+    t = 0.0
+    for _ in range(50):  # rolling at 10 m/s, one tooth per frame is enough
+        count, edge, t = count + 1, edge + pitch_us, t + pitch_us * 1e-6
+        w.add_frame(t, count, edge)
+        vs.update(t)
+    parked = 2**32 * 1e-6 + 0.0074  # 71.6 min + 7.4 ms: mod 2^32 the new edge is 7.4 ms after the old one
+    for k in range(1, 200):  # frames keep coming while parked, no edge
+        w.add_frame(t + k * parked / 200, count, edge)
+    t += parked
+    edge = (edge + int(round(parked * 1e6))) % 2**32
+    count += 1
+    w.add_frame(t, count, edge)
+    est = vs.update(t + 0.001)
+    assert not est.speed_mps > 0.5  # nan (not enough edges yet) or ~0, never the phantom 5.3 m/s
+    assert w.resets == 0

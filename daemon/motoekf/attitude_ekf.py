@@ -63,10 +63,15 @@ class EkfParams:
         return cls(**{**PRESETS[name], **overrides})
 
     def __post_init__(self) -> None:
-        for key in ("q", "r", "kq", "kr", "initial_roll_std", "initial_pitch_std", "max_gap_s"):
+        # bounds wide enough for any sane tuning, narrow enough that P, R^-1 and the 2x2 inverses
+        # stay far from float64 underflow/overflow
+        limits = {"q": (1e-15, 1e6), "r": (1e-9, 1e12), "kq": (1e-6, 1e6), "kr": (1e-6, 1e6),
+                  "initial_roll_std": (1e-6, math.pi), "initial_pitch_std": (1e-6, math.pi),
+                  "max_gap_s": (1e-4, 3600.0)}
+        for key, (lo, hi) in limits.items():
             value = getattr(self, key)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"{key} must be a positive finite number, got {value!r}")
+            if not (isinstance(value, int | float) and math.isfinite(value) and lo <= value <= hi):
+                raise ValueError(f"{key} must be a number in [{lo:g}, {hi:g}], got {value!r}")
         if not 0.0 < self.max_abs_roll < math.pi / 2:
             raise ValueError("max_abs_roll must lie in (0, pi/2)")
         if not 0.0 < self.max_abs_pitch < math.pi / 2:
@@ -299,7 +304,12 @@ class AttitudeEKF:
         ir1, ir2, ir3 = self._ir1, self._ir2, self._ir3
         # information matrix: P-^-1 + C^T R^-1 C
         p11, p12, p22 = self._p11, self._p12, self._p22
-        idet = 1.0 / (p11 * p22 - p12 * p12)
+        det = p11 * p22 - p12 * p12
+        if not det > 0.0:  # cannot happen with the parameter bounds; never divide by it if it did
+            self.reinitialise()
+            p11, p12, p22 = self._p11, self._p12, self._p22
+            det = p11 * p22 - p12 * p12
+        idet = 1.0 / det
         i11 = p22 * idet + c11 * c11 * ir1 + c21 * c21 * ir2 + c31 * c31 * ir3
         i12 = -p12 * idet + c11 * c12 * ir1 + c21 * c22 * ir2 + c31 * c32 * ir3
         i22 = p11 * idet + c12 * c12 * ir1 + c22 * c22 * ir2 + c32 * c32 * ir3

@@ -17,6 +17,8 @@ from .frequency_separation import FrequencySeparationRoll
 from .gyro_bias import StandstillGyroBias
 from .sample_assembler import Sample, SampleAssembler
 
+CLOCK_STEP_S = 1.0  # a frame this much older than the newest one means the host clock stepped back
+
 # status bits, in the order of the DBC's 1-bit signals of MOTOEKF_ATTITUDE
 VALID = 1 << 0
 IMU_STALE = 1 << 1
@@ -61,6 +63,7 @@ class PipelineStats:
     samples: int = 0
     rejected_samples: int = 0
     stale_events: int = 0
+    clock_steps: int = 0  # host clock stepped backwards: estimator state restarted
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -80,6 +83,7 @@ class AttitudePipeline:
         self.stats = PipelineStats()
         self._was_stale = {"imu": True, "speed": True}  # not yet fresh at start is no event
         self._settle_s = config.settle_s
+        self._last_t = -math.inf
         self.gyro_bias = StandstillGyroBias(config.initial_gyro_bias, config.gyro_bias_min_s,
                                             enabled=config.gyro_bias_at_standstill)
         # rolling radius shrinks with lean: V_true = V_wheel * (1 - crown/radius * (1 - cos(roll)))
@@ -89,11 +93,27 @@ class AttitudePipeline:
     def resets(self) -> int:
         return self.ekf.resets
 
+    def restart(self) -> None:
+        """Forget every time-dependent state (inputs, wheels, filters); keep counters and the gyro bias."""
+        self.assembler.reset()
+        self.ekf.reinitialise()
+        self.baseline.reset()
+        self.gyro_bias.reset()
+        self._last_t = -math.inf
+        self._was_stale = {"imu": True, "speed": True}
+
     def process(self, t: float, frame_id: int, data: bytes, is_extended: bool = False) -> AttitudeResult | None:
         """Take one frame received at host time t (s); returns a result on the trigger frame."""
         values = self.decoder.decode(frame_id, data, is_extended)
         if values is None:
             return None
+        if t < self._last_t:
+            if t < self._last_t - CLOCK_STEP_S:
+                self.restart()  # the host clock was stepped back (NTP, RTC): old times mean nothing now
+                self.stats.clock_steps += 1
+            # a frame a little out of order passes; the wheels and the EKF ignore what is older
+        else:
+            self._last_t = t
         sample = self.assembler.add(t, frame_id, values)
         if sample is None:
             return None

@@ -77,9 +77,12 @@ def parse_candump_line(line: str, ids: frozenset[int] | None = None) -> Frame | 
     return t, arb, data, extended
 
 
-def read_candump(path: str | Path, stats: LogStats | None = None, ids: frozenset[int] | None = None
-                 ) -> Iterator[Frame]:
-    """Frames of a candump -L log (``(ts) can0 123#DEADBEEF``); only those on ``ids`` if given."""
+def read_candump(path: str | Path, stats: LogStats | None = None, ids: frozenset[int] | None = None,
+                 strict: bool = False) -> Iterator[Frame]:
+    """Frames of a candump -L log (``(ts) can0 123#DEADBEEF``); only those on ``ids`` if given.
+
+    A malformed line is counted and skipped, or with ``strict`` raises LogFormatError naming file:line.
+    """
     stats = stats if stats is not None else LogStats()
     name = str(path)
     with open(path, encoding="ascii", errors="replace") as f:
@@ -91,6 +94,8 @@ def read_candump(path: str | Path, stats: LogStats | None = None, ids: frozenset
                 frame = parse_candump_line(line, ids)
             except LogFormatError as exc:
                 stats.note(f"{name}:{number}", f"{exc}: {line.strip()[:80]!r}")
+                if strict:
+                    raise LogFormatError(stats.first_errors[-1]) from None
                 continue
             if frame is None:
                 stats.skipped_special += 1
@@ -102,15 +107,15 @@ def read_candump(path: str | Path, stats: LogStats | None = None, ids: frozenset
             yield frame
 
 
-def read_log(path: str | Path, stats: LogStats | None = None, ids: frozenset[int] | None = None
-             ) -> Iterator[Frame]:
+def read_log(path: str | Path, stats: LogStats | None = None, ids: frozenset[int] | None = None,
+             strict: bool = False) -> Iterator[Frame]:
     """Frames of any log: candump ``.log`` here, others (``.asc``, ``.blf``, ...) via can.LogReader.
 
     ``ids``: keep only frames on these IDs, as the live service's kernel filters do.
     """
     stats = stats if stats is not None else LogStats()
     if Path(path).suffix.lower() == ".log":
-        yield from read_candump(path, stats, ids)
+        yield from read_candump(path, stats, ids, strict)
         return
     with can.LogReader(str(path)) as reader:
         for msg in reader:

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import can
 import cantools
 import numpy as np
 import yaml
@@ -166,12 +167,24 @@ class _Reader:
             raise self.fail(key, f"must be {_kind_name(kind)}, got {node!r}")
         return node
 
-    def number(self, key: str, default: float, positive: bool = True, allow_zero: bool = False) -> float:
+    def number(self, key: str, default: float, positive: bool = True, allow_zero: bool = False,
+               lo: float | None = None, hi: float | None = None) -> float:
         value = self.get(key, default)
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            raise self.fail(key, f"must be a finite number, got {value!r}")
+        if isinstance(value, str):  # YAML 1.1 reads 1e-6 (no dot) as a string; take it as the number meant
+            try:
+                value = float(value)
+            except ValueError:
+                raise self.fail(key, f"must be a finite number, got {value!r}") from None
+        try:
+            ok = not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
+        except OverflowError:  # an integer too large for a float
+            ok = False
+        if not ok:
+            raise self.fail(key, f"must be a finite number, got {str(value)[:40]!r}")
         if positive and (value < 0 or (value == 0 and not allow_zero)):
             raise self.fail(key, f"must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise self.fail(key, f"must lie in [{lo:g}, {hi:g}], got {value!r}")
         return float(value)
 
 
@@ -195,6 +208,8 @@ def load_config(path: str | Path) -> Config:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(path, "", f"cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, "", f"not UTF-8 text (byte {exc.start})") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -234,8 +249,16 @@ def _refuse_unknown_keys(rd: _Reader) -> None:
 def _build(rd: _Reader) -> Config:
     base = rd.path.parent
     interface = rd.get("bus.interface", "socketcan", str)
+    if interface not in can.VALID_INTERFACES:
+        raise rd.fail("bus.interface", f"unknown python-can interface {interface!r} (known: "
+                      + ", ".join(sorted(can.VALID_INTERFACES)) + ")")
     channel = rd.get("bus.channel", "can0", (str, int))
     bus_options = rd.get("bus.options", {}, dict)
+    for key in bus_options:
+        if not isinstance(key, str) or not key.isidentifier():
+            raise rd.fail("bus.options", f"option names must be identifiers, got {key!r}")
+        if key in ("interface", "bustype", "channel", "can_filters", "ignore_config", "config_context"):
+            raise rd.fail(f"bus.options.{key}", "is set by motoekf itself (use bus.interface / bus.channel)")
 
     dbc_value = rd.get("dbc", str(DEFAULT_DBC), str)
     dbc_path = Path(dbc_value) if Path(dbc_value).is_absolute() else (base / dbc_value)
@@ -269,9 +292,13 @@ def _build(rd: _Reader) -> Config:
         except KeyError:
             raise rd.fail(skey, f"message {msg_name} has no signal {sig_name!r}") from None
         if scale is not None:
-            if isinstance(scale, bool) or not isinstance(scale, int | float) or not math.isfinite(scale) \
-                    or scale == 0:
-                raise rd.fail(f"{key}.scale", f"must be a non-zero finite number, got {scale!r}")
+            try:
+                bad = isinstance(scale, bool) or not isinstance(scale, int | float) or not math.isfinite(scale) \
+                    or scale == 0
+            except OverflowError:
+                bad = True
+            if bad:
+                raise rd.fail(f"{key}.scale", f"must be a non-zero finite number, got {str(scale)[:40]!r}")
             factor = float(scale)
         else:
             unit = (sig.unit or "").strip().lower().replace(" ", "")
@@ -297,8 +324,8 @@ def _build(rd: _Reader) -> Config:
         key = f"inputs.{wheel}_wheel"
         node = inputs.get(f"{wheel}_wheel")
         teeth = rd.get(f"vehicle.{wheel}.teeth", 48, int)
-        if teeth <= 0:
-            raise rd.fail(f"vehicle.{wheel}.teeth", f"must be > 0, got {teeth}")
+        if not 1 <= teeth <= 1000:
+            raise rd.fail(f"vehicle.{wheel}.teeth", f"must lie in [1, 1000], got {str(teeth)[:40]}")
         radius = rd.number(f"vehicle.{wheel}.radius_m", 0.30 if wheel == "front" else 0.31)
         crown = rd.number(f"vehicle.{wheel}.crown_radius_m", 0.06 if wheel == "front" else 0.08, allow_zero=True)
         if crown >= radius:
@@ -363,38 +390,51 @@ def _build(rd: _Reader) -> Config:
         trigger_id = db.get_message_by_name(trigger).frame_id
     except KeyError:
         raise rd.fail("trigger", f"message {trigger!r} is not in {dbc_path.name}") from None
+    input_messages = {ref.message for ref in imu.values()} | {
+        r.message for w in wheels.values() if w for r in (w.tooth_count, w.edge_time, w.speed) if r}
+    if trigger not in input_messages:
+        raise rd.fail("trigger", f"must be one of the input messages ({', '.join(sorted(input_messages))}), "
+                      f"got {trigger!r}")
 
     outputs = {}
     for key, default in (("attitude", "MOTOEKF_ATTITUDE"), ("diagnostics", "MOTOEKF_DIAG")):
         name = rd.get(f"outputs.{key}", default, str)
         try:
-            db.get_message_by_name(name)
+            message = db.get_message_by_name(name)
         except KeyError:
             raise rd.fail(f"outputs.{key}", f"message {name!r} is not in {dbc_path.name}") from None
+        if name in input_messages:
+            raise rd.fail(f"outputs.{key}", f"{name} is an input message")
+        if key == "attitude":
+            missing = {"Roll", "Pitch", "RollStd", "PitchStd"} - {sig.name for sig in message.signals}
+            if missing:
+                raise rd.fail(f"outputs.{key}", f"{name} lacks the signal(s) {', '.join(sorted(missing))}")
         outputs[key] = name
 
     preset = rd.get("estimator.preset", "experimental", str)
     if preset not in PRESETS:
         raise rd.fail("estimator.preset", f"unknown preset {preset!r} (known: {', '.join(sorted(PRESETS))})")
-    tuning = {k: rd.number(f"estimator.{k}", PRESETS[preset][k]) for k in ("q", "r", "kq", "kr")}
+    bounds = {"q": (1e-15, 1e6), "r": (1e-9, 1e12), "kq": (1e-6, 1e6), "kr": (1e-6, 1e6)}
+    tuning = {k: rd.number(f"estimator.{k}", PRESETS[preset][k], lo=lo, hi=hi) for k, (lo, hi) in bounds.items()}
     deg = math.radians
-    try:
-        ekf = EkfParams(
-            **tuning,
-            initial_roll=deg(rd.number("estimator.initial_roll_deg", 0.0, positive=False)),
-            initial_pitch=deg(rd.number("estimator.initial_pitch_deg", 0.0, positive=False)),
-            initial_roll_std=deg(rd.number("estimator.initial_roll_std_deg", 30.0)),
-            initial_pitch_std=deg(rd.number("estimator.initial_pitch_std_deg", 10.0)),
-            max_gap_s=rd.number("estimator.max_gap_s", 0.1),
-            max_abs_roll=deg(rd.number("estimator.max_abs_roll_deg", 80.0)),
-        )
-    except ValueError as exc:
-        raise rd.fail("estimator", str(exc)) from None
+    ekf = EkfParams(
+        **tuning,
+        initial_roll=deg(rd.number("estimator.initial_roll_deg", 0.0, positive=False, lo=-80.0, hi=80.0)),
+        initial_pitch=deg(rd.number("estimator.initial_pitch_deg", 0.0, positive=False, lo=-45.0, hi=45.0)),
+        initial_roll_std=deg(rd.number("estimator.initial_roll_std_deg", 30.0, lo=1e-4, hi=180.0)),
+        initial_pitch_std=deg(rd.number("estimator.initial_pitch_std_deg", 10.0, lo=1e-4, hi=180.0)),
+        max_gap_s=rd.number("estimator.max_gap_s", 0.1, lo=1e-4, hi=3600.0),
+        max_abs_roll=deg(rd.number("estimator.max_abs_roll_deg", 80.0, lo=1.0, hi=89.0)),
+    )
 
     bias = rd.get("estimator.initial_gyro_bias_dps", [0.0, 0.0, 0.0], list)
-    if len(bias) != 3 or not all(isinstance(b, int | float) and not isinstance(b, bool) and math.isfinite(b)
-                                 for b in bias):
-        raise rd.fail("estimator.initial_gyro_bias_dps", f"must be three numbers [x, y, z], got {bias!r}")
+    try:
+        ok = len(bias) == 3 and all(isinstance(b, int | float) and not isinstance(b, bool) and math.isfinite(b)
+                                    and abs(b) < 100.0 for b in bias)
+    except OverflowError:
+        ok = False
+    if not ok:
+        raise rd.fail("estimator.initial_gyro_bias_dps", f"must be three numbers [x, y, z] (deg/s), got {bias!r}"[:200])
 
     speed_source = rd.get("vehicle.speed_source", "front", str)
     if speed_source not in WHEELS:

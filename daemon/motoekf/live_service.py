@@ -30,7 +30,7 @@ import can
 
 from .attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
 from .attitude_pipeline import IMU_STALE, VALID, AttitudePipeline, AttitudeResult
-from .config import Config, ConfigError, load_config
+from .config import EX_CONFIG, Config, load_config
 from .sd_notify import SystemdNotifier
 
 log = logging.getLogger("motoekf")
@@ -106,6 +106,8 @@ class AttitudeService:
         self.bus: can.BusABC | None = None
         self._stop = False
         self._reload = False
+        self.exit_status = 0
+        self._backoff = self.backoff_initial_s
         self._ready_sent = False
         self._rx_trouble: str | None = None  # episode in progress, or None
         self._tx_trouble: str | None = None
@@ -114,13 +116,18 @@ class AttitudeService:
 
     # --- configuration -----------------------------------------------------------------
     def _apply_config(self, config: Config) -> None:
+        """Build the pipeline and encoders for a config, then swap them in (nothing changes on failure)."""
+        pipeline = AttitudePipeline(config)
+        attitude_encoder = AttitudeFrameEncoder(config.db, config.attitude_message)
+        diagnostics_encoder = DiagnosticsFrameEncoder(config.db, config.diagnostics_message)
         if hasattr(self, "pipeline"):
             for key, value in self.counter_totals().items():
                 self._carried[key] = value
+            attitude_encoder.counter = self.attitude_encoder.counter  # the rolling counter runs on
         self.config = config
-        self.pipeline = AttitudePipeline(config)
-        self.attitude_encoder = AttitudeFrameEncoder(config.db, config.attitude_message)
-        self.diagnostics_encoder = DiagnosticsFrameEncoder(config.db, config.diagnostics_message)
+        self.pipeline = pipeline
+        self.attitude_encoder = attitude_encoder
+        self.diagnostics_encoder = diagnostics_encoder
         self.last_result: AttitudeResult | None = None
         self._last_output = self.clock()
         self._next_diag = self.clock() + config.diagnostics_period_s
@@ -149,15 +156,16 @@ class AttitudeService:
         self._reload = False
         self.notifier.reloading()
         path = self.config.path
+        old = self.config
         try:
             new = dataclasses.replace(load_config(path), **self.overrides)
-        except ConfigError as exc:
+            self._apply_config(new)
+        except Exception as exc:  # noqa: BLE001 - a reload must never take the running service down
             self.counters.reloads_refused += 1
             log.error("reload refused, keeping the running config: %s", exc)
         else:
             bus_changed = (new.interface, new.channel, new.bus_options, new.input_ids) != (
-                self.config.interface, self.config.channel, self.config.bus_options, self.config.input_ids)
-            self._apply_config(new)
+                old.interface, old.channel, old.bus_options, old.input_ids)
             self.counters.reloads += 1
             log.info("reloaded %s%s", path, " (bus re-opened)" if bus_changed else "")
             if bus_changed:
@@ -176,18 +184,29 @@ class AttitudeService:
     def _open_bus(self) -> bool:
         try:
             self.bus = self.bus_factory(self.config)
+        except (TypeError, NotImplementedError, can.CanInterfaceNotImplementedError) as exc:
+            # python-can refuses the settings themselves: retrying cannot help
+            log.error("%s: bus settings refused by python-can (%s %s): %s", self.config.path,
+                      self.config.interface, self.config.channel, exc)
+            self.exit_status = EX_CONFIG
+            self._stop = True
+            return False
         except (can.CanError, OSError, ValueError) as exc:
             self._rx_episode(f"cannot open {self.config.interface} {self.config.channel}: "
                              f"{describe_bus_error(exc)}")
+            self._announce_ready()
             return False
-        if self._rx_trouble is not None:
-            self.counters.reconnects += 1
+        log.log(logging.INFO if not self._ready_sent else logging.DEBUG, "bus %s %s open, filters %s",
+                self.config.interface, self.config.channel, ", ".join(f"0x{i:X}" for i in self.config.input_ids))
+        self._announce_ready()
+        return True
+
+    def _announce_ready(self) -> None:
+        """READY=1 once, after the first attempt to open the bus, whatever its outcome: a bus that
+        is not there yet is an operating state (STATUS says so), not a failure to start."""
         if not self._ready_sent:
             self._ready_sent = True
-            log.info("bus %s %s open, filters %s", self.config.interface, self.config.channel,
-                     ", ".join(f"0x{i:X}" for i in self.config.input_ids))
             self.notifier.ready(self.status_line())
-        return True
 
     def _rx_episode(self, what: str) -> None:
         self.counters.bus_errors += 1
@@ -197,7 +216,9 @@ class AttitudeService:
             log.warning("bus trouble: %s; retrying with backoff", what)
 
     def _rx_recovered(self) -> None:
+        self._backoff = self.backoff_initial_s
         if self._rx_trouble is not None:
+            self.counters.reconnects += 1
             log.info("bus back after %.1f s (%s)", self.clock() - self._trouble_since, self._rx_trouble)
             self._rx_trouble = None
 
@@ -254,8 +275,7 @@ class AttitudeService:
                 f"{totals['Resets']} resets; {bus}")
 
     def _periodic(self, now: float) -> None:
-        if self._ready_sent and now - self._last_output >= self.heartbeat_s and self.bus is not None \
-                and self._rx_trouble is None:
+        if self._ready_sent and now - self._last_output >= self.heartbeat_s and self.bus is not None:
             self._heartbeat(now)
         if now >= self._next_diag:
             self._next_diag = max(self._next_diag + self.config.diagnostics_period_s, now)
@@ -290,13 +310,13 @@ class AttitudeService:
             self._backoff = min(self._backoff * 2, self.backoff_max_s)
             self._periodic(self.clock())
             return
-        self._backoff = self.backoff_initial_s
         try:
             msg = self.bus.recv(timeout=self.poll_s)  # type: ignore[union-attr]
         except (can.CanError, OSError, ValueError) as exc:
             self._rx_episode(f"receive failed: {describe_bus_error(exc)}")
             self._close_bus()
             self._sleep(self._backoff)
+            self._backoff = min(self._backoff * 2, self.backoff_max_s)
             return
         if msg is not None:
             self._rx_recovered()
@@ -304,9 +324,10 @@ class AttitudeService:
         self._periodic(self.clock())
 
     def _sleep(self, seconds: float) -> None:
-        end = self.clock() + seconds
-        while not self._stop and not self._reload and self.clock() < end:
-            time.sleep(min(0.02, max(0.0, end - self.clock())))
+        """Real sleep (backoff), cut short by a stop or reload request."""
+        end = time.monotonic() + seconds
+        while not self._stop and not self._reload and time.monotonic() < end:
+            time.sleep(min(0.02, max(0.0, end - time.monotonic())))
 
     def run(self, duration_s: float | None = None, install_signals: bool = True) -> int:
         """Serve until SIGTERM/SIGINT (or for duration_s seconds); returns the exit status (0)."""
@@ -323,7 +344,7 @@ class AttitudeService:
             self.notifier.stopping()
             self._close_bus()
             log.info("stopped: %s", self.status_line())
-        return 0
+        return self.exit_status
 
 
 def add_run_arguments(parser: Any) -> None:
@@ -336,7 +357,7 @@ def add_run_arguments(parser: Any) -> None:
 
 
 def run_command(args: Any) -> int:
-    from .config import EX_CONFIG
+    from .config import ConfigError
     from .service_logging import setup_logging
 
     setup_logging(args.verbose)

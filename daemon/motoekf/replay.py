@@ -18,7 +18,7 @@ import numpy as np
 
 from .accuracy import Accuracy, accuracy, load_csv_columns, match_times
 from .attitude_pipeline import AttitudePipeline, AttitudeResult
-from .can_log import Frame, LogStats, read_log
+from .can_log import Frame, LogFormatError, LogStats, read_log
 from .config import DEFAULT_CONFIG, ConfigError, load_config
 
 CSV_HEADER = (
@@ -109,7 +109,8 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth", help="truth CSV (t, roll_deg, pitch_deg) to compute accuracy against")
     parser.add_argument("--skip", type=float, default=0.0, metavar="SECONDS",
                         help="leave the first SECONDS out of the accuracy (default 0)")
-    parser.add_argument("--strict", action="store_true", help="fail on the first malformed log line")
+    parser.add_argument("--strict", action="store_true",
+                        help="stop at the first malformed log line (exit 65) instead of counting and skipping it")
 
 
 def replay_command(args: argparse.Namespace) -> int:
@@ -130,13 +131,16 @@ def replay_command(args: argparse.Namespace) -> int:
         with open(out_path, "w") as out:
             def collect() -> Iterator[AttitudeResult]:
                 # the live service's kernel filters pass only the input IDs; so does replay
-                for r in run_frames(pipeline, read_log(log, stats, frozenset(config.input_ids))):
+                for r in run_frames(pipeline, read_log(log, stats, frozenset(config.input_ids), args.strict)):
                     results.append(r)
                     yield r
             n = write_results(collect(), out)
+    except LogFormatError as exc:
+        print(f"motoekf: malformed line (--strict): {exc}", file=sys.stderr)
+        return 65  # EX_DATAERR
     except (OSError, ValueError) as exc:
         print(f"motoekf: {log}: {exc}", file=sys.stderr)
-        return 65  # EX_DATAERR
+        return 65
     if stats.malformed:
         print(f"motoekf: {log}: skipped {stats.malformed} malformed line(s); first: "
               + "; ".join(stats.first_errors), file=sys.stderr)

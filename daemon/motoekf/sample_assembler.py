@@ -87,6 +87,9 @@ class SampleAssembler:
         self._times = [-math.inf] * 6
         self._wheel_time = {"front": -math.inf, "rear": -math.inf}
         self.vehicle_speed.reset()
+        for wheel in (self.vehicle_speed.front, self.vehicle_speed.rear):
+            if wheel is not None:
+                wheel.reset()
 
     def add(self, t: float, frame_id: int, values: tuple[float, ...]) -> Sample | None:
         """Take one decoded frame received at host time t (s)."""

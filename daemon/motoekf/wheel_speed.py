@@ -218,6 +218,11 @@ class EncoderWheel:
             self.resets += 1  # edge time changed without a tooth
             self._restart(t_rx, count, edge)
             return
+        if t_rx - self._edge_host > _TIME_HALF * 0.9e-6:
+            # the previous edge is so long ago (~32 min) that the 32-bit edge time may have wrapped
+            # more than once: start afresh from this edge (not a sensor fault)
+            self._restart(t_rx, count, edge)
+            return
         if dc >= _COUNT_HALF or de == 0 or de >= _TIME_HALF or de < dc * self._vmax_tooth_us:
             self.resets += 1  # backwards count / time, or implausibly fast
             self._restart(t_rx, count, edge)
