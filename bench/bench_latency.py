@@ -97,22 +97,22 @@ def measure(config, frames, make_service) -> tuple[float, float, float]:
         service.stop = True
     thread.join()
     replies: list[float] = []
+    is_motoekf = isinstance(service, AttitudeService)
     while (m := listener.recv(0)) is not None:
         if m.arbitration_id == config.trigger_id:
             sent_trigger.append(m.timestamp)
-        elif m.arbitration_id == 0x300:
-            replies.append(m.timestamp)
+        elif m.arbitration_id == 0x300 and not (m.data[6] & 0x02 and is_motoekf):
+            replies.append(m.timestamp)  # (a heartbeat has ImuStale, bit 49, set: not an answer)
     player.shutdown()
     listener.shutdown()
-    # each trigger is answered by the first attitude frame after it (heartbeat frames, sent only
-    # before the ride starts and after it ends, fall outside)
+    # the service answers the triggers in order; heartbeat frames go out only before the ride starts
+    # and after it ends, so the replies between the first trigger and just after the last pair up
     trig = np.array(sent_trigger)
     rep = np.array(replies)
-    idx = np.searchsorted(rep, trig)
-    ok = idx < rep.size
-    lat = (rep[idx[ok]] - trig[ok]) * 1e6
-    if ok.sum() != trig.size or np.unique(idx[ok]).size != trig.size:
-        raise SystemExit("not every trigger got its own attitude frame")
+    rep = rep[(rep >= trig[0]) & (rep <= trig[-1] + 0.05)]
+    if rep.size != trig.size or np.any(rep < trig):
+        raise SystemExit(f"{trig.size} triggers but {rep.size} attitude frames in between: cannot pair them")
+    lat = (rep - trig) * 1e6
     return float(np.percentile(lat, 50)), float(np.percentile(lat, 99)), 100.0 * cpu["share"]
 
 
