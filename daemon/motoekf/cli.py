@@ -48,13 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def check_config_command(args: argparse.Namespace) -> int:
-    from .config import EX_CONFIG, ConfigError, load_config
+    from .config import load_config
 
-    try:
-        c = load_config(args.config)
-    except ConfigError as exc:
-        print(f"motoekf: {exc}", file=sys.stderr)
-        return EX_CONFIG
+    c = load_config(args.config)
     wheels = ", ".join(
         f"{name}: {'speed ' + w.speed.message + '.' + w.speed.signal if w.speed else f'{w.teeth} teeth'}"
         for name, w in c.wheels.items() if w is not None
@@ -68,10 +64,15 @@ def check_config_command(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from .config import EX_CONFIG, ConfigError
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
+    except ConfigError as exc:  # every command refuses a bad config the same way
+        print(f"motoekf: {exc}", file=sys.stderr)
+        return EX_CONFIG
     except KeyboardInterrupt:
         return 130
 

@@ -20,7 +20,7 @@ import can
 
 from .attitude_pipeline import AttitudeResult
 from .can_log import read_log
-from .config import DEFAULT_CONFIG, ConfigError, load_config
+from .config import DEFAULT_CONFIG, load_config
 from .live_service import AttitudeService
 from .replay import compare_with_truth, format_accuracy_table, results_to_columns
 
@@ -47,11 +47,7 @@ def demo_command(args: argparse.Namespace) -> int:
     from .accuracy import load_csv_columns
     from .ride_simulator import simulate, write_candump, write_truth_csv
 
-    try:
-        config = load_config(args.config)
-    except ConfigError as exc:
-        print(f"motoekf: {exc}", file=sys.stderr)
-        return 78
+    config = load_config(args.config)
     if args.speedup <= 0:
         print("motoekf: --speedup must be > 0", file=sys.stderr)
         return 64

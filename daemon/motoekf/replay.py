@@ -19,7 +19,7 @@ import numpy as np
 from .accuracy import Accuracy, accuracy, load_csv_columns, match_times
 from .attitude_pipeline import AttitudePipeline, AttitudeResult
 from .can_log import Frame, LogFormatError, LogStats, read_log
-from .config import DEFAULT_CONFIG, ConfigError, load_config
+from .config import DEFAULT_CONFIG, load_config
 
 CSV_HEADER = (
     "t,roll_deg,pitch_deg,roll_std_deg,pitch_std_deg,speed_mps,accel_mps2,status,baseline_roll_deg,nis,"
@@ -114,11 +114,7 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def replay_command(args: argparse.Namespace) -> int:
-    try:
-        config = load_config(args.config)
-    except ConfigError as exc:
-        print(f"motoekf: {exc}", file=sys.stderr)
-        return 78
+    config = load_config(args.config)
     log = Path(args.log)
     if not log.is_file():
         print(f"motoekf: {log}: no such log file", file=sys.stderr)

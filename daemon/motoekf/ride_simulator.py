@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -599,14 +598,9 @@ def simulate_command(args: argparse.Namespace) -> int:
     out = Path(args.out)
     truth = Path(args.truth) if args.truth else out.with_suffix(".truth.csv")
     if args.config:
-        from .config import ConfigError, load_config
+        from .config import load_config
 
-        try:
-            config = load_config(args.config)
-        except ConfigError as exc:
-            print(f"motoekf: {exc}", file=sys.stderr)
-            return 78
-        frames = write_candump_for_config(ride, out, config)
+        frames = write_candump_for_config(ride, out, load_config(args.config))
     else:
         frames = write_candump(ride, out, args.dbc)
     write_truth_csv(ride, truth)
