@@ -186,3 +186,29 @@ def test_converges_from_30_degrees_wrong_roll_on_model_data(preset):
             assert abs(math.degrees(ekf.roll - phi)) < 0.6
     assert abs(math.degrees(ekf.roll - phi)) < 0.2
     assert abs(math.degrees(ekf.pitch - theta)) < 0.5
+
+
+def test_agrees_with_the_same_model_on_filterpy():
+    """Independent implementation: filterpy's ExtendedKalmanFilter (gain form, Joseph update)."""
+    import sys
+
+    from motoekf.config import REPO_ROOT
+
+    sys.path.insert(0, str(REPO_ROOT / "bench"))
+    from filterpy_reference import FilterpyAttitudeEKF
+    from motoekf.ride_simulator import simulate
+
+    ride = simulate("slalom", duration_s=20.0, seed=3)
+    params = EkfParams.preset("experimental")
+    mine = AttitudeEKF(params)
+    ref = FilterpyAttitudeEKF(params, G)
+    u_prev = None
+    worst = 0.0
+    for k in range(ride.t.size):
+        mine.step(ride.t[k], ride.gyro[k], ride.accel_meas[k], ride.speed[k], ride.accel[k])
+        u = np.array([*ride.gyro[k], G, ride.accel[k], ride.speed[k]])
+        ref.step(ride.t[k] - ride.t[k - 1] if k else 0.0, u_prev, u, ride.accel_meas[k])
+        u_prev = u
+        worst = max(worst, float(np.max(np.abs(mine.x - ref.x))))
+    np.testing.assert_allclose(mine.P, ref.P, rtol=1e-9, atol=1e-15)
+    assert worst < 1e-9
