@@ -85,26 +85,32 @@ def read_candump(path: str | Path, stats: LogStats | None = None, ids: frozenset
     """
     stats = stats if stats is not None else LogStats()
     name = str(path)
-    with open(path, encoding="ascii", errors="replace") as f:
-        for number, line in enumerate(f, 1):
-            stats.lines += 1
-            if not line.strip() or line.lstrip().startswith("#"):
-                continue
-            try:
-                frame = parse_candump_line(line, ids)
-            except LogFormatError as exc:
-                stats.note(f"{name}:{number}", f"{exc}: {line.strip()[:80]!r}")
-                if strict:
-                    raise LogFormatError(stats.first_errors[-1]) from None
-                continue
-            if frame is None:
-                stats.skipped_special += 1
-                continue
-            stats.frames += 1
-            if frame is _FILTERED:
-                stats.filtered += 1
-                continue
-            yield frame
+    number = frames = filtered = 0
+    try:
+        with open(path, encoding="ascii", errors="replace") as f:
+            for number, line in enumerate(f, 1):  # noqa: B007 (number is read after the loop)
+                if line[:1] != "(":  # blank, comment, or malformed: the slow path decides
+                    if not line.strip() or line.lstrip().startswith("#"):
+                        continue
+                try:
+                    frame = parse_candump_line(line, ids)
+                except LogFormatError as exc:
+                    stats.note(f"{name}:{number}", f"{exc}: {line.strip()[:80]!r}")
+                    if strict:
+                        raise LogFormatError(stats.first_errors[-1]) from None
+                    continue
+                if frame is None:
+                    stats.skipped_special += 1
+                    continue
+                frames += 1
+                if frame is _FILTERED:
+                    filtered += 1
+                    continue
+                yield frame
+    finally:  # counted locally on the hot path, published even if the consumer stops early
+        stats.lines += number
+        stats.frames += frames
+        stats.filtered += filtered
 
 
 def read_log(path: str | Path, stats: LogStats | None = None, ids: frozenset[int] | None = None,
