@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
@@ -21,29 +22,24 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"motoekf {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("simulate", help="simulate a ride: candump log + truth CSV")
-    add_simulate_arguments(p)
-    p.set_defaults(func=simulate_command)
+    def add_check_config_arguments(p: argparse.ArgumentParser) -> None:
+        p.add_argument("config", nargs="?", default=str(DEFAULT_CONFIG))
 
-    p = sub.add_parser("replay", help="run a recorded log through the estimator")
-    add_replay_arguments(p)
-    p.set_defaults(func=replay_command)
-
-    p = sub.add_parser("run", help="the live service: CAN in, roll and pitch out")
-    add_run_arguments(p)
-    p.set_defaults(func=run_command)
-
-    p = sub.add_parser("check-config", help="validate a config file and its DBC (exit 78 if bad)")
-    p.add_argument("config", nargs="?", default=str(DEFAULT_CONFIG))
-    p.set_defaults(func=check_config_command)
-
-    p = sub.add_parser("demo", help="no hardware: simulated ride -> virtual bus -> live service -> accuracy")
-    add_demo_arguments(p)
-    p.set_defaults(func=demo_command)
-
-    p = sub.add_parser("tune", help="tune q, r, Kq, Kr on recorded runs (paper section 4, Fig. 6)")
-    add_tune_arguments(p)
-    p.set_defaults(func=tune_command)
+    commands = (
+        ("simulate", "simulate a ride: candump log + truth CSV", add_simulate_arguments, simulate_command),
+        ("replay", "run a recorded log through the estimator", add_replay_arguments, replay_command),
+        ("run", "the live service: CAN in, roll and pitch out", add_run_arguments, run_command),
+        ("check-config", "validate a config file and its DBC (exit 78 if bad)", add_check_config_arguments,
+         check_config_command),
+        ("demo", "no hardware: simulated ride -> virtual bus -> live service -> accuracy", add_demo_arguments,
+         demo_command),
+        ("tune", "tune q, r, Kq, Kr on recorded runs (paper section 4, Fig. 6)", add_tune_arguments,
+         tune_command),
+    )
+    for name, help_text, add_arguments, func in commands:
+        p = sub.add_parser(name, help=help_text)
+        add_arguments(p)
+        p.set_defaults(func=func)
     return parser
 
 
@@ -75,6 +71,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EX_CONFIG
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `motoekf ... | head`: the reader left; say nothing more
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

@@ -261,7 +261,7 @@ def _build(rd: _Reader) -> Config:
             raise rd.fail(f"bus.options.{key}", "is set by motoekf itself (use bus.interface / bus.channel)")
 
     dbc_value = rd.get("dbc", str(DEFAULT_DBC), str)
-    dbc_path = Path(dbc_value) if Path(dbc_value).is_absolute() else (base / dbc_value)
+    dbc_path = (Path(dbc_value) if Path(dbc_value).is_absolute() else (base / dbc_value)).resolve()
     try:
         db = cantools.database.load_file(str(dbc_path), strict=True)
     except FileNotFoundError:
