@@ -63,15 +63,19 @@ def check_back_to_back(config, log):
     replayed = list(run_frames(AttitudePipeline(config), read_log(log, ids=frozenset(config.input_ids))))
     expected = [msg.decode(enc.encode(r), decode_choices=False) for r in replayed]
     got = [msg.decode(m.data, decode_choices=False) for m in live_frames(config, log, msg.frame_id)]
-    # heartbeat frames ('not valid, IMU stale', no estimator step) may come before the first frame
-    # arrives and after the last; in between, each step is one frame
-    while got and got[0]["ImuStale"] == 1 and len(got) > len(expected):
-        got.pop(0)
-    while got and got[-1]["ImuStale"] == 1 and len(got) > len(expected):
-        got.pop()
-    assert len(got) == len(expected) > 100
-    for k, (g, e) in enumerate(zip(got, expected, strict=True)):
-        assert {s: g[s] for s in SIGNALS} == {s: e[s] for s in SIGNALS}, f"step {k}"
+    # heartbeat frames ('not valid, IMU stale': no estimator step for 0.1 s, e.g. before the first frame
+    # or while this process's player thread is descheduled) may come anywhere; every other frame must
+    # be the next step of the replay, in order
+    j = heartbeats = 0
+    for k, g in enumerate(got):
+        if j < len(expected) and {s: g[s] for s in SIGNALS} == {s: expected[j][s] for s in SIGNALS}:
+            j += 1
+        elif g["ImuStale"] == 1 and g["Valid"] == 0:
+            heartbeats += 1
+        else:
+            raise AssertionError(f"live frame {k} is neither replay step {j} nor a heartbeat: {g} vs {expected[j]}")
+    assert j == len(expected) > 100
+    assert heartbeats < 0.05 * len(expected)
     assert sum(e["Valid"] for e in expected) > 0.7 * len(expected)
 
 
