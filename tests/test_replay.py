@@ -126,14 +126,18 @@ def test_python_can_log_formats_replay_to_the_same_estimates(rides, tmp_path):
     np.testing.assert_allclose(a["roll_deg"], b["roll_deg"][:n], atol=1e-3)
 
 
+def log_with_bad_lines(path, bad: dict[int, str]):
+    """A short simulated candump log with the given lines inserted (0-based positions)."""
+    write_candump(simulate("urban", duration_s=6.0, seed=2), path)
+    lines = path.read_text().splitlines()
+    for pos, text in sorted(bad.items()):
+        lines.insert(pos, text)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def test_malformed_log_lines_are_skipped_and_reported(tmp_path, capsys):
-    ride = simulate("urban", duration_s=6.0, seed=2)
-    log = tmp_path / "m.log"
-    write_candump(ride, log)
-    lines = log.read_text().splitlines()
-    lines.insert(100, "this is not candump")
-    lines.insert(200, "(1700000000.5) can0 101#ZZ")
-    log.write_text("\n".join(lines) + "\n")
+    log = log_with_bad_lines(tmp_path / "m.log", {100: "this is not candump", 200: "(1700000000.5) can0 101#ZZ"})
     assert main(["replay", str(log), "--out", str(tmp_path / "m.csv")]) == 0
     err = capsys.readouterr().err
     assert "skipped 2 malformed line(s)" in err and f"{log}:101" in err
@@ -164,12 +168,7 @@ def test_console_script_runs_as_a_module():
 
 
 def test_strict_replay_stops_at_the_first_malformed_line(tmp_path, capsys):
-    ride = simulate("urban", duration_s=6.0, seed=2)
-    log = tmp_path / "s.log"
-    write_candump(ride, log)
-    lines = log.read_text().splitlines()
-    lines.insert(50, "garbage")
-    log.write_text("\n".join(lines) + "\n")
+    log = log_with_bad_lines(tmp_path / "s.log", {50: "garbage"})
     out = tmp_path / "s.csv"
     assert main(["replay", str(log), "--out", str(out), "--strict"]) == 65
     assert f"{log}:51" in capsys.readouterr().err

@@ -65,9 +65,6 @@ class PipelineStats:
     stale_events: int = 0
     clock_steps: int = 0  # host clock stepped backwards: estimator state restarted
 
-    def as_dict(self) -> dict[str, int]:
-        return dict(self.__dict__)
-
 
 class AttitudePipeline:
     """Frames in, one ``AttitudeResult`` per trigger frame out."""

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 from .config import Config
@@ -42,11 +42,6 @@ class FrameCounters:
     @property
     def decode_errors(self) -> int:
         return self.wrong_length + self.undecodable + self.out_of_range + self.non_finite
-
-    def as_dict(self) -> dict[str, int]:
-        d = {f.name: getattr(self, f.name) for f in fields(self)}
-        d["decode_errors"] = self.decode_errors
-        return d
 
 
 def compile_struct(message: Any, names: list[str]) -> struct.Struct | None:
