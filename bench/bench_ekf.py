@@ -14,8 +14,8 @@ import time
 
 import numpy as np
 
-from motoekf.attitude_ekf import STANDARD_GRAVITY, AttitudeEKF, EkfParams
-from motoekf.ride_simulator import simulate
+from motoekf.estimation.attitude_ekf import STANDARD_GRAVITY, AttitudeEKF, EkfParams
+from motoekf.sim.ride_simulator import simulate
 
 try:
     from filterpy_reference import FilterpyAttitudeEKF

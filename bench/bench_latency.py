@@ -23,16 +23,16 @@ import can
 import numpy as np
 
 from motoekf.config import DEFAULT_CONFIG, load_config
-from motoekf.live_service import AttitudeService, bus_filters
-from motoekf.ride_simulator import simulate
+from motoekf.service.live_service import AttitudeService, bus_filters
+from motoekf.sim.ride_simulator import simulate
 
 
 def ride_frames(config, seconds: float) -> list[tuple[float, int, bytes]]:
     import tempfile
     from pathlib import Path
 
-    from motoekf.can_log import read_log
-    from motoekf.ride_simulator import write_candump
+    from motoekf.bus.can_log import read_log
+    from motoekf.sim.ride_simulator import write_candump
 
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "r.log"

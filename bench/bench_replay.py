@@ -19,10 +19,10 @@ from pathlib import Path
 import can
 
 from motoekf.attitude_pipeline import AttitudePipeline
-from motoekf.can_log import read_log
+from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, load_config
-from motoekf.replay import run_frames, write_results
-from motoekf.ride_simulator import simulate, write_candump
+from motoekf.offline.replay import run_frames, write_results
+from motoekf.sim.ride_simulator import simulate, write_candump
 
 
 def time_python_can(log: Path) -> tuple[float, int]:

@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from motoekf.attitude_ekf import AttitudeEKF
-from motoekf.attitude_ekf_bank import AttitudeEKFBank
 from motoekf.config import DEFAULT_CONFIG, load_config
-from motoekf.ride_simulator import simulate, write_candump, write_truth_csv
-from motoekf.tuning import Evaluator, RunSpec, load_runs, log_grid
+from motoekf.estimation.attitude_ekf import AttitudeEKF
+from motoekf.estimation.attitude_ekf_bank import AttitudeEKFBank
+from motoekf.offline.tuning import Evaluator, RunSpec, load_runs, log_grid
+from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
 
 def scalar_steps_per_s(run, n: int, params) -> float:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from motoekf.attitude_ekf import EkfParams, output_jacobian, output_model, state_derivative, state_jacobian
+from motoekf.estimation.attitude_ekf import EkfParams, output_jacobian, output_model, state_derivative, state_jacobian
 
 
 class FilterpyAttitudeEKF(ExtendedKalmanFilter):

@@ -6,7 +6,7 @@ import math
 
 import can
 
-from motoekf.attitude_ekf import STANDARD_GRAVITY, body_rates, output_model
+from motoekf.estimation.attitude_ekf import STANDARD_GRAVITY, body_rates, output_model
 
 
 def steady_turn_frames(db, seconds: float, t0: float = 1000.0, roll_deg: float = 30.0, speed: float = 20.0,

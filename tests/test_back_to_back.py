@@ -10,13 +10,13 @@ import time
 import can
 import pytest
 
-from motoekf.attitude_frames import AttitudeFrameEncoder
 from motoekf.attitude_pipeline import AttitudePipeline
-from motoekf.can_log import read_log
+from motoekf.bus.attitude_frames import AttitudeFrameEncoder
+from motoekf.bus.can_log import read_log
 from motoekf.config import REPO_ROOT, load_config
-from motoekf.live_service import AttitudeService
-from motoekf.replay import run_frames
-from motoekf.ride_simulator import simulate, write_candump, write_candump_for_config
+from motoekf.offline.replay import run_frames
+from motoekf.service.live_service import AttitudeService
+from motoekf.sim.ride_simulator import simulate, write_candump, write_candump_for_config
 
 SIGNALS = ("Roll", "Pitch", "RollStd", "PitchStd", "Valid", "ImuStale", "SpeedStale", "Converging",
            "WheelDisagree", "Standstill", "InputRejected")
@@ -97,7 +97,7 @@ def test_mm710_abs_bus_back_to_back(tmp_path):
 def test_mm710_abs_bus_accuracy(tmp_path):
     """End to end on the foreign bus layout: replay accuracy against the truth."""
     from motoekf.cli import main
-    from motoekf.ride_simulator import write_truth_csv
+    from motoekf.sim.ride_simulator import write_truth_csv
 
     config_path = REPO_ROOT / "config" / "mm710_abs.yaml"
     ride = simulate("banked", seed=6)
@@ -106,8 +106,9 @@ def test_mm710_abs_bus_accuracy(tmp_path):
     write_truth_csv(ride, truth)
     out = tmp_path / "mm.csv"
     assert main(["replay", str(log), "--config", str(config_path), "--out", str(out)]) == 0
-    from motoekf.accuracy import accuracy
     from test_replay import joined
+
+    from motoekf.offline.accuracy import accuracy
 
     e, t = joined(out, truth)
     roll = accuracy(e["roll_deg"], t["roll_deg"])
@@ -129,11 +130,11 @@ def test_misaligned_imu_is_corrected_by_the_config(tmp_path):
     """An IMU mounted 4 deg nose-down and 2 deg yawed: with the misalignment configured, the estimate
     is as good as for an aligned IMU; without it, pitch is off by about the misalignment."""
     import yaml
-
-    from motoekf.accuracy import accuracy
-    from motoekf.cli import main
-    from motoekf.ride_simulator import write_truth_csv
     from test_replay import joined
+
+    from motoekf.cli import main
+    from motoekf.offline.accuracy import accuracy
+    from motoekf.sim.ride_simulator import write_truth_csv
 
     default = REPO_ROOT / "config" / "motoekf.yaml"
     data = yaml.safe_load(default.read_text())

@@ -167,7 +167,7 @@ def test_replay_of_the_recorded_bus_equals_the_live_service(ride, tmp_path):
     with the kernel receive timestamps the service saw) gives the same frames to the DBC's resolution."""
     import cantools
 
-    from motoekf.attitude_frames import AttitudeFrameEncoder
+    from motoekf.bus.attitude_frames import AttitudeFrameEncoder
 
     log = tmp_path / "window.log"
     trim_log(ride, log, *WINDOW)
@@ -354,7 +354,7 @@ def test_mm710_bus_layout_on_vcan(tmp_path):
     that decode with its DBC, become valid after settling and follow the truth's roll."""
     import cantools
 
-    from motoekf.attitude_frames import AttitudeFrameEncoder
+    from motoekf.bus.attitude_frames import AttitudeFrameEncoder
 
     need()
     full = tmp_path / "mm710.log"

@@ -8,55 +8,26 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
 
-from .attitude_ekf import AttitudeEKF
+from .bus.frame_decoder import FrameDecoder
+from .bus.sample_assembler import Sample, SampleAssembler
 from .config import Config
-from .frame_decoder import FrameDecoder
-from .frequency_separation import FrequencySeparationRoll
-from .gyro_bias import StandstillGyroBias
-from .sample_assembler import Sample, SampleAssembler
+from .estimation.attitude_ekf import AttitudeEKF
+from .estimation.attitude_result import (  # noqa: F401  (re-exported: the pipeline's result and status bits)
+    CONVERGING,
+    IMU_STALE,
+    INPUT_REJECTED,
+    SPEED_STALE,
+    STANDSTILL,
+    STATUS_BITS,
+    VALID,
+    WHEEL_DISAGREE,
+    AttitudeResult,
+)
+from .estimation.frequency_separation import FrequencySeparationRoll
+from .estimation.gyro_bias import StandstillGyroBias
 
 CLOCK_STEP_S = 1.0  # a frame this much older than the newest one means the host clock stepped back
-
-# status bits, in the order of the DBC's 1-bit signals of MOTOEKF_ATTITUDE
-VALID = 1 << 0
-IMU_STALE = 1 << 1
-SPEED_STALE = 1 << 2
-CONVERGING = 1 << 3
-WHEEL_DISAGREE = 1 << 4
-STANDSTILL = 1 << 5
-INPUT_REJECTED = 1 << 6
-STATUS_BITS = {
-    "Valid": VALID,
-    "ImuStale": IMU_STALE,
-    "SpeedStale": SPEED_STALE,
-    "Converging": CONVERGING,
-    "WheelDisagree": WHEEL_DISAGREE,
-    "Standstill": STANDSTILL,
-    "InputRejected": INPUT_REJECTED,
-}
-
-
-class AttitudeResult(NamedTuple):
-    """One estimator step. Angles in rad, speed in m/s, dV/dt in m/s^2, t in s (host time)."""
-
-    t: float
-    roll: float
-    pitch: float
-    roll_std: float
-    pitch_std: float
-    speed: float
-    accel: float
-    baseline_roll: float
-    status: int
-    nis: float  # normalised innovation squared of this step (chi-square, 3 dof, when consistent)
-    innovation: tuple[float, float, float] = (0.0, 0.0, 0.0)  # measured - predicted specific force, m/s^2
-
-    @property
-    def valid(self) -> bool:
-        return bool(self.status & VALID)
-
 
 @dataclass
 class PipelineStats:

@@ -11,19 +11,16 @@ from . import __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .config import DEFAULT_CONFIG
-    from .demo import add_demo_arguments, demo_command
-    from .live_service import add_run_arguments, run_command
-    from .replay import add_replay_arguments, replay_command
-    from .ride_simulator import add_simulate_arguments, simulate_command
-    from .tuning import add_tune_arguments, tune_command
+    from .config.check import add_check_config_arguments, check_config_command
+    from .offline.replay import add_replay_arguments, replay_command
+    from .offline.tuning import add_tune_arguments, tune_command
+    from .service.live_service import add_run_arguments, run_command
+    from .sim.demo import add_demo_arguments, demo_command
+    from .sim.ride_simulator import add_simulate_arguments, simulate_command
 
     parser = argparse.ArgumentParser(prog="motoekf", description="Motorcycle roll and pitch EKF on CAN.")
     parser.add_argument("--version", action="version", version=f"motoekf {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    def add_check_config_arguments(p: argparse.ArgumentParser) -> None:
-        p.add_argument("config", nargs="?", default=str(DEFAULT_CONFIG))
 
     commands = (
         ("simulate", "simulate a ride: candump log + truth CSV", add_simulate_arguments, simulate_command),
@@ -41,22 +38,6 @@ def build_parser() -> argparse.ArgumentParser:
         add_arguments(p)
         p.set_defaults(func=func)
     return parser
-
-
-def check_config_command(args: argparse.Namespace) -> int:
-    from .config import load_config
-
-    c = load_config(args.config)
-    wheels = ", ".join(
-        f"{name}: {'speed ' + w.speed.message + '.' + w.speed.signal if w.speed else f'{w.teeth} teeth'}"
-        for name, w in c.wheels.items() if w is not None
-    )
-    print(f"{c.path}: OK")
-    print(f"  bus {c.interface} {c.channel}; DBC {c.dbc_path}")
-    print(f"  inputs 0x{', 0x'.join(f'{i:X}' for i in c.input_ids)}; trigger {c.trigger}; wheels {wheels}")
-    print(f"  EKF q={c.ekf.q:g} r={c.ekf.r:g} Kq={c.ekf.kq:g} Kr={c.ekf.kr:g}; outputs {c.attitude_message}, "
-          f"{c.diagnostics_message}")
-    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -9,9 +9,9 @@ import can
 import numpy as np
 import pytest
 
-from motoekf.accuracy import accuracy, load_csv_columns
 from motoekf.cli import main
-from motoekf.ride_simulator import simulate, write_candump, write_truth_csv
+from motoekf.offline.accuracy import accuracy, load_csv_columns
+from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
 DBC = "dbc/motoekf.dbc"
 

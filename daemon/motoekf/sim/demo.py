@@ -18,11 +18,11 @@ from pathlib import Path
 
 import can
 
-from .attitude_pipeline import AttitudeResult
-from .can_log import read_log
-from .config import DEFAULT_CONFIG, load_config
-from .live_service import AttitudeService
-from .replay import compare_with_truth, format_accuracy_table, results_to_columns
+from ..attitude_pipeline import AttitudeResult
+from ..bus.can_log import read_log
+from ..config import DEFAULT_CONFIG, load_config
+from ..offline.replay import compare_with_truth, format_accuracy_table, results_to_columns
+from ..service.live_service import AttitudeService
 
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,7 +44,7 @@ def _truth_roll_at(truth: dict, t: float) -> tuple[float, float]:
 
 
 def demo_command(args: argparse.Namespace) -> int:
-    from .accuracy import load_csv_columns
+    from ..offline.accuracy import load_csv_columns
     from .ride_simulator import simulate, write_candump, write_truth_csv
 
     config = load_config(args.config)
@@ -121,7 +121,7 @@ def demo_command(args: argparse.Namespace) -> int:
     if tty:
         print()
     est_csv = out / f"{args.scenario}.live.csv"
-    from .replay import write_results
+    from ..offline.replay import write_results
 
     with open(est_csv, "w") as f:
         write_results(results, f)

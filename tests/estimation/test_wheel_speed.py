@@ -1,4 +1,4 @@
-"""Tests of motoekf.wheel_speed against an exact tooth-encoder model (SI units)."""
+"""Tests of motoekf.estimation.wheel_speed against an exact tooth-encoder model (SI units)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from motoekf.wheel_speed import EncoderWheel, SpeedEstimate, SpeedSignalWheel, VehicleSpeed
+from motoekf.estimation.wheel_speed import EncoderWheel, SpeedEstimate, SpeedSignalWheel, VehicleSpeed
 
 TEETH = 48
 RF = 0.30  # front rolling radius, m

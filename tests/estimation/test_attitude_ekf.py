@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from motoekf.attitude_ekf import (
+from motoekf.estimation.attitude_ekf import (
     PRESETS,
     AttitudeEKF,
     EkfParams,
@@ -196,7 +196,7 @@ def test_agrees_with_the_same_model_on_filterpy():
 
     sys.path.insert(0, str(REPO_ROOT / "bench"))
     from filterpy_reference import FilterpyAttitudeEKF
-    from motoekf.ride_simulator import simulate
+    from motoekf.sim.ride_simulator import simulate
 
     ride = simulate("slalom", duration_s=20.0, seed=3)
     params = EkfParams.preset("experimental")

@@ -10,8 +10,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from .config import IMU_INPUTS, Config
-from .wheel_speed import EncoderWheel, SpeedEstimate, SpeedSignalWheel, VehicleSpeed
+from ..config import IMU_INPUTS, Config
+from ..estimation.wheel_speed import EncoderWheel, SpeedEstimate, SpeedSignalWheel, VehicleSpeed
 
 
 class Sample(NamedTuple):

@@ -9,7 +9,7 @@ the signals the config uses are compiled from cantools' signal definitions (star
 bit, length, byte order, signedness, scale, offset) into one ``struct`` format when
 they are all byte-aligned little- or big-endian integers of 8, 16, 32 or 64 bits;
 any other layout (odd bit positions, floats, multiplexing) is decoded by
-cantools itself. Both paths give identical values (tests/test_frame_decoder.py
+cantools itself. Both paths give identical values (tests/bus/test_frame_decoder.py
 checks the compiled one against cantools on random payloads of every message of
 the shipped DBC files).
 """
@@ -21,7 +21,7 @@ import struct
 from dataclasses import dataclass
 from typing import Any
 
-from .config import Config
+from ..config import Config
 
 _STRUCT_CODES = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h",
                  (32, False): "I", (32, True): "i", (64, False): "Q", (64, True): "q"}

@@ -31,11 +31,11 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from ..bus.can_log import LogStats, read_log
+from ..config import DEFAULT_CONFIG, ConfigError, load_config
+from ..estimation.attitude_ekf import STANDARD_GRAVITY, EkfParams
+from ..estimation.attitude_ekf_bank import AttitudeEKFBank
 from .accuracy import load_csv_columns, match_times
-from .attitude_ekf import STANDARD_GRAVITY, EkfParams
-from .attitude_ekf_bank import AttitudeEKFBank
-from .can_log import LogStats, read_log
-from .config import DEFAULT_CONFIG, ConfigError, load_config
 
 EX_USAGE = 64
 EX_DATAERR = 65
@@ -143,7 +143,7 @@ def extract_run(
     telemeter_spacing_m: float = DEFAULT_TELEMETER_SPACING_M,
 ) -> RunData:
     """Decode one log through the pipeline's decoder and assembler and attach its reference roll."""
-    from .attitude_pipeline import AttitudePipeline
+    from ..attitude_pipeline import AttitudePipeline
 
     config = load_config(config_path)
     pipeline = AttitudePipeline(config)

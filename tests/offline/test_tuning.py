@@ -11,13 +11,12 @@ import numpy as np
 import pytest
 import yaml
 
-from motoekf.attitude_ekf import AttitudeEKF, EkfParams
-from motoekf.attitude_ekf_bank import AttitudeEKFBank
 from motoekf.attitude_pipeline import AttitudePipeline
-from motoekf.can_log import read_log
+from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
-from motoekf.ride_simulator import simulate, write_candump, write_truth_csv
-from motoekf.tuning import (
+from motoekf.estimation.attitude_ekf import AttitudeEKF, EkfParams
+from motoekf.estimation.attitude_ekf_bank import AttitudeEKFBank
+from motoekf.offline.tuning import (
     RunArgumentError,
     RunSpec,
     add_tune_arguments,
@@ -28,6 +27,7 @@ from motoekf.tuning import (
     tune,
     tune_command,
 )
+from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
 
 @pytest.fixture(scope="module")

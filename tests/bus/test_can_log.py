@@ -3,7 +3,7 @@
 import can
 import pytest
 
-from motoekf.can_log import LogFormatError, LogStats, parse_candump_line, read_log
+from motoekf.bus.can_log import LogFormatError, LogStats, parse_candump_line, read_log
 
 
 def test_parse_standard_extended_fd_remote_error():

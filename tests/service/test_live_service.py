@@ -15,8 +15,8 @@ import pytest
 
 from motoekf.attitude_pipeline import IMU_STALE, SPEED_STALE, VALID
 from motoekf.config import DEFAULT_CONFIG, load_config
-from motoekf.live_service import AttitudeService, bus_filters
-from motoekf.sd_notify import SystemdNotifier
+from motoekf.service.live_service import AttitudeService, bus_filters
+from motoekf.service.sd_notify import SystemdNotifier
 from synthetic_frames import steady_turn_frames
 
 
@@ -289,7 +289,7 @@ def test_virtual_bus_service_in_a_thread(config):
 
 def test_bus_is_opened_without_python_can_config_files_or_environment(config, monkeypatch, tmp_path):
     """python-can would merge CAN_CONFIG / ~/.canrc into the bus arguments; motoekf must not."""
-    from motoekf.live_service import open_bus
+    from motoekf.service.live_service import open_bus
 
     monkeypatch.setenv("CAN_CONFIG", '{"receive_own_messages": true}')
     monkeypatch.setenv("HOME", str(tmp_path))
@@ -371,7 +371,7 @@ def test_backoff_grows_when_the_bus_opens_but_fails_at_once(config):
 
 
 def test_reload_failing_in_an_unexpected_way_keeps_the_running_config(config, monkeypatch, caplog):
-    import motoekf.live_service as ls
+    import motoekf.service.live_service as ls
 
     bus = FakeBus([None] * 10)
     clock = FakeClock()

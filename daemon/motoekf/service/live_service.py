@@ -28,9 +28,9 @@ from typing import Any
 
 import can
 
-from .attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
-from .attitude_pipeline import IMU_STALE, VALID, AttitudePipeline, AttitudeResult
-from .config import EX_CONFIG, Config, load_config
+from ..attitude_pipeline import IMU_STALE, VALID, AttitudePipeline, AttitudeResult
+from ..bus.attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
+from ..config import EX_CONFIG, Config, load_config
 from .sd_notify import SystemdNotifier
 
 log = logging.getLogger("motoekf")
@@ -348,7 +348,7 @@ class AttitudeService:
 
 
 def add_run_arguments(parser: Any) -> None:
-    from .config import DEFAULT_CONFIG
+    from ..config import DEFAULT_CONFIG
 
     parser.add_argument("--config", "-c", default=str(DEFAULT_CONFIG), help="config YAML (default: %(default)s)")
     parser.add_argument("--interface", help="override bus.interface of the config")
@@ -357,7 +357,7 @@ def add_run_arguments(parser: Any) -> None:
 
 
 def run_command(args: Any) -> int:
-    from .config import ConfigError
+    from ..config import ConfigError
     from .service_logging import setup_logging
 
     setup_logging(args.verbose)

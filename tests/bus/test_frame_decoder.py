@@ -6,10 +6,10 @@ import random
 import cantools
 import pytest
 
-from motoekf.attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
 from motoekf.attitude_pipeline import CONVERGING, IMU_STALE, VALID, AttitudeResult
+from motoekf.bus.attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
+from motoekf.bus.frame_decoder import FrameDecoder, compile_struct
 from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
-from motoekf.frame_decoder import FrameDecoder, compile_struct
 
 
 @pytest.fixture(scope="module")

@@ -16,10 +16,10 @@ from typing import TextIO
 
 import numpy as np
 
+from ..attitude_pipeline import AttitudePipeline, AttitudeResult
+from ..bus.can_log import Frame, LogFormatError, LogStats, read_log
+from ..config import DEFAULT_CONFIG, load_config
 from .accuracy import Accuracy, accuracy, load_csv_columns, match_times
-from .attitude_pipeline import AttitudePipeline, AttitudeResult
-from .can_log import Frame, LogFormatError, LogStats, read_log
-from .config import DEFAULT_CONFIG, load_config
 
 CSV_HEADER = (
     "t,roll_deg,pitch_deg,roll_std_deg,pitch_std_deg,speed_mps,accel_mps2,status,baseline_roll_deg,nis,"

@@ -11,7 +11,7 @@ import cantools
 import numpy as np
 import pytest
 
-from motoekf.ride_simulator import (
+from motoekf.sim.ride_simulator import (
     DEFAULT_DBC,
     FRAME_ORDER,
     SCENARIOS,

@@ -31,7 +31,7 @@ from .ride_tracks import TRACKS, Track
 
 SCENARIOS: tuple[str, ...] = ("circuit", "banked", "slalom", "urban")
 DEFAULT_DURATION_S = {"circuit": 150.0, "banked": 150.0, "slalom": 60.0, "urban": 180.0}
-DEFAULT_DBC = Path(__file__).resolve().parents[2] / "dbc" / "motoekf.dbc"
+DEFAULT_DBC = Path(__file__).resolve().parents[3] / "dbc" / "motoekf.dbc"
 G = 9.80665
 FS_SIM = 1000.0  # internal simulation rate, Hz
 FS_OUT = 100.0  # ECU sampling rate, Hz
@@ -598,7 +598,7 @@ def simulate_command(args: argparse.Namespace) -> int:
     out = Path(args.out)
     truth = Path(args.truth) if args.truth else out.with_suffix(".truth.csv")
     if args.config:
-        from .config import load_config
+        from ..config import load_config
 
         frames = write_candump_for_config(ride, out, load_config(args.config))
     else:

@@ -17,10 +17,10 @@ import cantools
 import numpy as np
 import yaml
 
-from .attitude_ekf import PRESETS, STANDARD_GRAVITY, EkfParams
-from .frequency_separation import DEFAULT_CROSSOVER_HZ
+from ..estimation.attitude_ekf import PRESETS, STANDARD_GRAVITY, EkfParams
+from ..estimation.frequency_separation import DEFAULT_CROSSOVER_HZ
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_CONFIG = REPO_ROOT / "config" / "motoekf.yaml"
 DEFAULT_DBC = REPO_ROOT / "dbc" / "motoekf.dbc"
 EX_CONFIG = 78  # sysexits.h: configuration error

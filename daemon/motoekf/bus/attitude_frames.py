@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from .attitude_pipeline import STATUS_BITS, AttitudeResult
+from ..estimation.attitude_result import STATUS_BITS, AttitudeResult
 
 
 def _clip(signal: Any, value: float) -> float:

@@ -1,0 +1,1 @@
+"""Offline room: ``motoekf replay`` of recorded logs, accuracy against a truth, ``motoekf tune``."""

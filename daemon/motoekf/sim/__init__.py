@@ -1,0 +1,1 @@
+"""Simulation room: simulated rides (tracks, CAN logs, truth) and ``motoekf demo``."""
