@@ -8,6 +8,7 @@ unit strings; an unknown unit needs an explicit ``scale`` (to SI).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -247,7 +248,15 @@ def _refuse_unknown_keys(rd: _Reader) -> None:
 
 
 def _build(rd: _Reader) -> Config:
-    base = rd.path.parent
+    """Each section's reader in turn adds its Config fields; then the Config."""
+    fields: dict[str, Any] = {"path": rd.path}
+    for section in _SECTIONS:
+        section(rd, fields)
+    return Config(**fields)
+
+
+def _bus(rd: _Reader, f: dict[str, Any]) -> None:
+    """bus.interface, bus.channel, bus.options (python-can)."""
     interface = rd.get("bus.interface", "socketcan", str)
     if interface not in can.VALID_INTERFACES:
         raise rd.fail("bus.interface", f"unknown python-can interface {interface!r} (known: "
@@ -259,106 +268,119 @@ def _build(rd: _Reader) -> Config:
             raise rd.fail("bus.options", f"option names must be identifiers, got {key!r}")
         if key in ("interface", "bustype", "channel", "can_filters", "ignore_config", "config_context"):
             raise rd.fail(f"bus.options.{key}", "is set by motoekf itself (use bus.interface / bus.channel)")
+    f.update(interface=interface, channel=str(channel), bus_options=bus_options)
 
+
+def _dbc(rd: _Reader, f: dict[str, Any]) -> None:
+    """dbc: the DBC file (relative to the config file), loaded strictly."""
     dbc_value = rd.get("dbc", str(DEFAULT_DBC), str)
-    dbc_path = (Path(dbc_value) if Path(dbc_value).is_absolute() else (base / dbc_value)).resolve()
+    dbc_path = (Path(dbc_value) if Path(dbc_value).is_absolute() else (rd.path.parent / dbc_value)).resolve()
     try:
         db = cantools.database.load_file(str(dbc_path), strict=True)
     except FileNotFoundError:
         raise rd.fail("dbc", f"file not found: {dbc_path}") from None
     except Exception as exc:  # cantools raises several kinds on a bad file
         raise rd.fail("dbc", f"cannot load {dbc_path}: {exc}") from None
+    f.update(dbc_path=dbc_path, db=db)
 
-    def signal(key: str, kind: str, node: Any) -> SignalRef:
-        scale = None
-        if isinstance(node, dict):
-            unknown = set(node) - {"signal", "scale"}
-            if unknown:
-                raise rd.fail(key, f"unknown key {sorted(unknown)[0]!r} (known: signal, scale)")
-            scale = node.get("scale")
-            node = node.get("signal")
-            skey = f"{key}.signal"
-        else:
-            skey = key
-        if not isinstance(node, str) or "." not in node:
-            raise rd.fail(skey, f"must be 'MESSAGE.SIGNAL', got {node!r}")
-        msg_name, sig_name = node.split(".", 1)
-        try:
-            message = db.get_message_by_name(msg_name)
-        except KeyError:
-            raise rd.fail(skey, f"message {msg_name!r} is not in {dbc_path.name}") from None
-        try:
-            sig = message.get_signal_by_name(sig_name)
-        except KeyError:
-            raise rd.fail(skey, f"message {msg_name} has no signal {sig_name!r}") from None
-        if scale is not None:
-            try:
-                bad = isinstance(scale, bool) or not isinstance(scale, int | float) or not math.isfinite(scale) \
-                    or scale == 0
-            except OverflowError:
-                bad = True
-            if bad:
-                raise rd.fail(f"{key}.scale", f"must be a non-zero finite number, got {str(scale)[:40]!r}")
-            factor = float(scale)
-        else:
-            unit = (sig.unit or "").strip().lower().replace(" ", "")
-            table = _UNITS[kind]
-            if unit not in table:
-                raise rd.fail(
-                    skey,
-                    f"unit {sig.unit!r} of {node} is not {_KIND_WORDS[kind]}; "
-                    f"give an explicit 'scale' (factor to SI)",
-                )
-            factor = table[unit]
-        return SignalRef(msg_name, sig_name, message.frame_id, factor)
 
+def _signal(rd: _Reader, f: dict[str, Any], key: str, kind: str, node: Any) -> SignalRef:
+    """One input signal ('MESSAGE.SIGNAL' or {signal, scale}) of the DBC; its factor to SI from its unit."""
+    db, dbc_path = f["db"], f["dbc_path"]
+    scale = None
+    if isinstance(node, dict):
+        unknown = set(node) - {"signal", "scale"}
+        if unknown:
+            raise rd.fail(key, f"unknown key {sorted(unknown)[0]!r} (known: signal, scale)")
+        scale = node.get("scale")
+        node = node.get("signal")
+        skey = f"{key}.signal"
+    else:
+        skey = key
+    if not isinstance(node, str) or "." not in node:
+        raise rd.fail(skey, f"must be 'MESSAGE.SIGNAL', got {node!r}")
+    msg_name, sig_name = node.split(".", 1)
+    try:
+        message = db.get_message_by_name(msg_name)
+    except KeyError:
+        raise rd.fail(skey, f"message {msg_name!r} is not in {dbc_path.name}") from None
+    try:
+        sig = message.get_signal_by_name(sig_name)
+    except KeyError:
+        raise rd.fail(skey, f"message {msg_name} has no signal {sig_name!r}") from None
+    if scale is not None:
+        try:
+            bad = isinstance(scale, bool) or not isinstance(scale, int | float) or not math.isfinite(scale) \
+                or scale == 0
+        except OverflowError:
+            bad = True
+        if bad:
+            raise rd.fail(f"{key}.scale", f"must be a non-zero finite number, got {str(scale)[:40]!r}")
+        factor = float(scale)
+    else:
+        unit = (sig.unit or "").strip().lower().replace(" ", "")
+        table = _UNITS[kind]
+        if unit not in table:
+            raise rd.fail(
+                skey,
+                f"unit {sig.unit!r} of {node} is not {_KIND_WORDS[kind]}; "
+                f"give an explicit 'scale' (factor to SI)",
+            )
+        factor = table[unit]
+    return SignalRef(msg_name, sig_name, message.frame_id, factor)
+
+
+def _inputs(rd: _Reader, f: dict[str, Any]) -> None:
+    """inputs: the six IMU signals and the wheels (with their vehicle.<wheel> geometry)."""
     inputs = rd.get("inputs", kind=dict)
     imu = {}
     for name in IMU_INPUTS:
         if name not in inputs:
             raise rd.fail(f"inputs.{name}", "is required")
-        imu[name] = signal(f"inputs.{name}", "rate" if name.startswith("gyro") else "accel", inputs[name])
-
-    wheels: dict[str, WheelInput | None] = {}
-    for wheel in WHEELS:
-        key = f"inputs.{wheel}_wheel"
-        node = inputs.get(f"{wheel}_wheel")
-        teeth = rd.get(f"vehicle.{wheel}.teeth", 48, int)
-        if not 1 <= teeth <= 1000:
-            raise rd.fail(f"vehicle.{wheel}.teeth", f"must lie in [1, 1000], got {str(teeth)[:40]}")
-        radius = rd.number(f"vehicle.{wheel}.radius_m", 0.30 if wheel == "front" else 0.31)
-        crown = rd.number(f"vehicle.{wheel}.crown_radius_m", 0.06 if wheel == "front" else 0.08, allow_zero=True)
-        if crown >= radius:
-            raise rd.fail(f"vehicle.{wheel}.crown_radius_m", f"must be smaller than radius_m ({radius})")
-        if node is None:
-            wheels[wheel] = None
-            continue
-        if not isinstance(node, dict):
-            raise rd.fail(key, "must be a mapping with tooth_count and edge_time, or speed")
-        unknown = set(node) - {"tooth_count", "edge_time", "speed"}
-        if unknown:
-            raise rd.fail(key, f"unknown key {sorted(unknown)[0]!r} (known: tooth_count, edge_time, speed)")
-        if "speed" in node:
-            if "tooth_count" in node or "edge_time" in node:
-                raise rd.fail(key, "give either speed or tooth_count + edge_time, not both")
-            wheels[wheel] = WheelInput(None, None, signal(f"{key}.speed", "speed", node["speed"]), teeth, radius,
-                                       crown)
-        else:
-            for part in ("tooth_count", "edge_time"):
-                if part not in node:
-                    raise rd.fail(f"{key}.{part}", "is required (or give speed instead)")
-            wheels[wheel] = WheelInput(
-                signal(f"{key}.tooth_count", "count", node["tooth_count"]),
-                signal(f"{key}.edge_time", "time_us", node["edge_time"]),
-                None, teeth, radius, crown,
-            )
+        imu[name] = _signal(rd, f, f"inputs.{name}", "rate" if name.startswith("gyro") else "accel", inputs[name])
+    wheels = {wheel: _wheel(rd, f, wheel, inputs.get(f"{wheel}_wheel")) for wheel in WHEELS}
     if wheels["front"] is None and wheels["rear"] is None:
         raise rd.fail("inputs", "needs front_wheel or rear_wheel (or both)")
     for key in inputs:
         if key not in IMU_INPUTS and key not in ("front_wheel", "rear_wheel"):
             raise rd.fail(f"inputs.{key}", "unknown input (known: " + ", ".join(IMU_INPUTS)
                           + ", front_wheel, rear_wheel)")
+    f.update(imu=imu, wheels=wheels)
 
+
+def _wheel(rd: _Reader, f: dict[str, Any], wheel: str, node: Any) -> WheelInput | None:
+    """One wheel: vehicle.<wheel> geometry, then inputs.<wheel>_wheel (None when not given)."""
+    key = f"inputs.{wheel}_wheel"
+    teeth = rd.get(f"vehicle.{wheel}.teeth", 48, int)
+    if not 1 <= teeth <= 1000:
+        raise rd.fail(f"vehicle.{wheel}.teeth", f"must lie in [1, 1000], got {str(teeth)[:40]}")
+    radius = rd.number(f"vehicle.{wheel}.radius_m", 0.30 if wheel == "front" else 0.31)
+    crown = rd.number(f"vehicle.{wheel}.crown_radius_m", 0.06 if wheel == "front" else 0.08, allow_zero=True)
+    if crown >= radius:
+        raise rd.fail(f"vehicle.{wheel}.crown_radius_m", f"must be smaller than radius_m ({radius})")
+    if node is None:
+        return None
+    if not isinstance(node, dict):
+        raise rd.fail(key, "must be a mapping with tooth_count and edge_time, or speed")
+    unknown = set(node) - {"tooth_count", "edge_time", "speed"}
+    if unknown:
+        raise rd.fail(key, f"unknown key {sorted(unknown)[0]!r} (known: tooth_count, edge_time, speed)")
+    if "speed" in node:
+        if "tooth_count" in node or "edge_time" in node:
+            raise rd.fail(key, "give either speed or tooth_count + edge_time, not both")
+        return WheelInput(None, None, _signal(rd, f, f"{key}.speed", "speed", node["speed"]), teeth, radius, crown)
+    for part in ("tooth_count", "edge_time"):
+        if part not in node:
+            raise rd.fail(f"{key}.{part}", "is required (or give speed instead)")
+    return WheelInput(
+        _signal(rd, f, f"{key}.tooth_count", "count", node["tooth_count"]),
+        _signal(rd, f, f"{key}.edge_time", "time_us", node["edge_time"]),
+        None, teeth, radius, crown,
+    )
+
+
+def _imu_mounting(rd: _Reader, f: dict[str, Any]) -> None:
+    """imu_mounting (axis mapping, a proper rotation) and imu_misalignment_deg -> imu_matrix."""
     mounting = []
     axes = {"x": 0, "y": 1, "z": 2}
     for body in ("x", "y", "z"):
@@ -384,25 +406,39 @@ def _build(rd: _Reader) -> Config:
         if abs(value) > math.radians(30.0):
             raise rd.fail(f"imu_misalignment_deg.{key}", "must be within +-30 deg (use imu_mounting for the axes)")
     matrix = _rz(mis[2]) @ _rx(mis[0]) @ _ry(mis[1]) @ perm
+    f["imu_matrix"] = tuple(tuple(float(v) for v in row) for row in matrix)
 
-    trigger = rd.get("trigger", imu["accel_z"].message, str)
+
+def _input_messages(f: dict[str, Any]) -> set[str]:
+    """Names of the messages the inputs come in."""
+    return {ref.message for ref in f["imu"].values()} | {
+        r.message for w in f["wheels"].values() if w for r in (w.tooth_count, w.edge_time, w.speed) if r}
+
+
+def _trigger(rd: _Reader, f: dict[str, Any]) -> None:
+    """trigger: the input message whose arrival makes one estimator step (default: accel_z's)."""
+    trigger = rd.get("trigger", f["imu"]["accel_z"].message, str)
     try:
-        trigger_id = db.get_message_by_name(trigger).frame_id
+        trigger_id = f["db"].get_message_by_name(trigger).frame_id
     except KeyError:
-        raise rd.fail("trigger", f"message {trigger!r} is not in {dbc_path.name}") from None
-    input_messages = {ref.message for ref in imu.values()} | {
-        r.message for w in wheels.values() if w for r in (w.tooth_count, w.edge_time, w.speed) if r}
+        raise rd.fail("trigger", f"message {trigger!r} is not in {f['dbc_path'].name}") from None
+    input_messages = _input_messages(f)
     if trigger not in input_messages:
         raise rd.fail("trigger", f"must be one of the input messages ({', '.join(sorted(input_messages))}), "
                       f"got {trigger!r}")
+    f.update(trigger=trigger, trigger_id=trigger_id)
 
+
+def _outputs(rd: _Reader, f: dict[str, Any]) -> None:
+    """outputs.attitude, outputs.diagnostics: our output messages (not inputs; attitude has the signals)."""
+    input_messages = _input_messages(f)
     outputs = {}
     for key, default in (("attitude", "MOTOEKF_ATTITUDE"), ("diagnostics", "MOTOEKF_DIAG")):
         name = rd.get(f"outputs.{key}", default, str)
         try:
-            message = db.get_message_by_name(name)
+            message = f["db"].get_message_by_name(name)
         except KeyError:
-            raise rd.fail(f"outputs.{key}", f"message {name!r} is not in {dbc_path.name}") from None
+            raise rd.fail(f"outputs.{key}", f"message {name!r} is not in {f['dbc_path'].name}") from None
         if name in input_messages:
             raise rd.fail(f"outputs.{key}", f"{name} is an input message")
         if key == "attitude":
@@ -410,14 +446,18 @@ def _build(rd: _Reader) -> Config:
             if missing:
                 raise rd.fail(f"outputs.{key}", f"{name} lacks the signal(s) {', '.join(sorted(missing))}")
         outputs[key] = name
+    f.update(attitude_message=outputs["attitude"], diagnostics_message=outputs["diagnostics"])
 
+
+def _estimator(rd: _Reader, f: dict[str, Any]) -> None:
+    """estimator: preset, q, r, Kq, Kr, initial state and limits -> EkfParams; initial gyro bias (deg/s)."""
     preset = rd.get("estimator.preset", "experimental", str)
     if preset not in PRESETS:
         raise rd.fail("estimator.preset", f"unknown preset {preset!r} (known: {', '.join(sorted(PRESETS))})")
     bounds = {"q": (1e-15, 1e6), "r": (1e-9, 1e12), "kq": (1e-6, 1e6), "kr": (1e-6, 1e6)}
     tuning = {k: rd.number(f"estimator.{k}", PRESETS[preset][k], lo=lo, hi=hi) for k, (lo, hi) in bounds.items()}
     deg = math.radians
-    ekf = EkfParams(
+    f["ekf"] = EkfParams(
         **tuning,
         initial_roll=deg(rd.number("estimator.initial_roll_deg", 0.0, positive=False, lo=-80.0, hi=80.0)),
         initial_pitch=deg(rd.number("estimator.initial_pitch_deg", 0.0, positive=False, lo=-45.0, hi=45.0)),
@@ -435,37 +475,36 @@ def _build(rd: _Reader) -> Config:
         ok = False
     if not ok:
         raise rd.fail("estimator.initial_gyro_bias_dps", f"must be three numbers [x, y, z] (deg/s), got {bias!r}"[:200])
+    f["initial_gyro_bias"] = tuple(math.radians(b) for b in bias)
 
+
+def _vehicle(rd: _Reader, f: dict[str, Any]) -> None:
+    """vehicle.speed_source: the wheel that drives V (the other is the fallback)."""
     speed_source = rd.get("vehicle.speed_source", "front", str)
     if speed_source not in WHEELS:
         raise rd.fail("vehicle.speed_source", f"must be front or rear, got {speed_source!r}")
+    f["speed_source"] = speed_source
 
-    return Config(
-        path=rd.path,
-        interface=interface,
-        channel=str(channel),
-        bus_options=bus_options,
-        dbc_path=dbc_path,
-        db=db,
-        imu=imu,
-        imu_matrix=tuple(tuple(float(v) for v in row) for row in matrix),  # type: ignore[arg-type]
-        wheels=wheels,
-        trigger=trigger,
-        trigger_id=trigger_id,
+
+def _plain_settings(rd: _Reader, f: dict[str, Any]) -> None:
+    """Plain numbers and flags with defaults, of several sections (read last, in this order)."""
+    f.update(
         stale_imu_s=rd.number("stale_after_s.imu", 0.05),
         stale_wheel_s=rd.number("stale_after_s.wheels", 0.10),
-        attitude_message=outputs["attitude"],
-        diagnostics_message=outputs["diagnostics"],
         diagnostics_period_s=rd.number("outputs.diagnostics_period_s", 1.0),
-        ekf=ekf,
         gravity=rd.number("estimator.gravity_mps2", STANDARD_GRAVITY),
         gyro_bias_at_standstill=rd.get("estimator.gyro_bias_at_standstill", True, bool),
         gyro_bias_min_s=rd.number("estimator.gyro_bias_min_s", 0.5),
-        initial_gyro_bias=tuple(math.radians(b) for b in bias),  # type: ignore[arg-type]
         settle_s=rd.number("estimator.settle_s", 3.0, allow_zero=True),
         baseline_crossover_hz=rd.number("baseline.crossover_hz", DEFAULT_CROSSOVER_HZ),
-        speed_source=speed_source,
         standstill_s=rd.number("vehicle.standstill_s", 0.5),
         disagree_rel=rd.number("vehicle.disagree_rel", 0.2),
         disagree_abs_mps=rd.number("vehicle.disagree_abs_mps", 1.5),
     )
+
+
+# The section readers in the order they run, which is the order in which a file with several
+# errors reports them (the first one found). A new section: one function, added here.
+_SECTIONS: tuple[Callable[[_Reader, dict[str, Any]], None], ...] = (
+    _bus, _dbc, _inputs, _imu_mounting, _trigger, _outputs, _estimator, _vehicle, _plain_settings,
+)
