@@ -87,6 +87,83 @@ class SpeedEstimate(NamedTuple):
     standstill: bool  # every available wheel reports exactly 0 m/s
 
 
+class ToothEdgeTiming:
+    """Edge-timed speed of one wheel from its unwrapped (tooth count, edge time) points.
+
+    pitch_m: arc length per tooth (m). The speed is the mean over the newest window
+    of at least window_s (s) and min_teeth teeth, referred to the newest edge with a
+    rough acceleration. Points older than span_s (s) are dropped; at most
+    ``history`` points are kept.
+    """
+
+    __slots__ = ("pitch_m", "min_teeth", "_win_us", "_span_us", "_hc", "_he", "_v_win", "_c_win", "_a_hat")
+
+    def __init__(self, pitch_m: float, window_s: float, min_teeth: int, span_s: float, history: int) -> None:
+        self.pitch_m = pitch_m
+        self.min_teeth = min_teeth
+        self._win_us = window_s * 1e6
+        self._span_us = span_s * 1e6
+        self._hc: deque[int] = deque(maxlen=history)
+        self._he: deque[int] = deque(maxlen=history)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all points."""
+        self._hc.clear()
+        self._he.clear()
+        self._v_win = _NAN  # mean speed over the newest window, m/s
+        self._c_win = 0.0  # centre time of that window, us (encoder clock, unwrapped)
+        self._a_hat = 0.0  # rough acceleration for the window-centre correction, m/s^2
+
+    def restart(self, count: int, edge_us: int) -> None:
+        """Start afresh from this one point (tooth count, edge time in us); no speed yet."""
+        self._hc.clear()
+        self._he.clear()
+        self._hc.append(count)
+        self._he.append(edge_us)
+        self._v_win = _NAN
+        self._a_hat = 0.0
+
+    def add_edge(self, c_n: int, e_n: int) -> float:
+        """Add a newer point (unwrapped tooth count, edge time in us); the speed at that edge (m/s, >= 0)."""
+        hc = self._hc
+        he = self._he
+        hc.append(c_n)
+        he.append(e_n)
+        span = self._span_us
+        while len(he) > 2 and e_n - he[0] > span:
+            he.popleft()
+            hc.popleft()
+        # newest older point at least window_s and min_teeth back (else the oldest kept)
+        win = self._win_us
+        mt = self.min_teeth
+        j = len(he) - 2
+        while j > 0 and (e_n - he[j] < win or c_n - hc[j] < mt):
+            j -= 1
+        span = e_n - he[j]
+        v_win = (c_n - hc[j]) * self.pitch_m * 1e6 / span
+        centre = e_n - 0.5 * span
+        # The window mean is the speed at the window centre, whose age varies from frame to frame;
+        # refer it to the newest edge with a rough acceleration (EMA over ~30 ms of window-to-window
+        # slopes, clamped to +-15 m/s^2), which removes that jitter and most of the window delay.
+        v_prev = self._v_win
+        a_hat = self._a_hat
+        if span > 100_000:  # > 0.1 s: low speed / restart, no correction
+            a_hat = 0.0
+            self._a_hat = 0.0
+        elif v_prev == v_prev:
+            dc_us = centre - self._c_win
+            if dc_us > 0.0:
+                a_raw = (v_win - v_prev) * 1e6 / dc_us
+                a_hat += (a_raw - a_hat) * (1.0 - math.exp(-dc_us * (1e-6 / 0.03)))
+                a_hat = 15.0 if a_hat > 15.0 else (-15.0 if a_hat < -15.0 else a_hat)
+                self._a_hat = a_hat
+        self._v_win = v_win
+        self._c_win = centre
+        v = v_win + a_hat * 0.5 * span * 1e-6
+        return v if v > 0.0 else 0.0
+
+
 class EncoderWheel:
     """One wheel from (cumulative tooth count, latest edge time) frames.
 
@@ -111,21 +188,15 @@ class EncoderWheel:
         "jitter_s",
         "max_speed_mps",
         "resets",
-        "_win_us",
-        "_span_us",
         "_vmax_tooth_us",
         "_raw_count",
         "_raw_edge",
         "_count",
         "_edge_us",
-        "_hc",
-        "_he",
+        "_timing",
         "_edge_host",
         "_last_rx",
         "_v_edge",
-        "_v_win",
-        "_c_win",
-        "_a_hat",
     )
 
     def __init__(
@@ -154,12 +225,10 @@ class EncoderWheel:
         self.stale_s = float(stale_s)
         self.jitter_s = float(jitter_s)
         self.max_speed_mps = float(max_speed_mps)
-        self._win_us = self.window_s * 1e6
-        self._span_us = max(self.window_s, self.standstill_s) * 1e6
         # minimum plausible edge-time difference per tooth, in us
         self._vmax_tooth_us = self.pitch_m / self.max_speed_mps * 1e6
-        self._hc: deque[int] = deque(maxlen=int(history))
-        self._he: deque[int] = deque(maxlen=int(history))
+        self._timing = ToothEdgeTiming(self.pitch_m, self.window_s, self.min_teeth,
+                                       max(self.window_s, self.standstill_s), int(history))
         self.resets = 0
         self.reset()
 
@@ -169,29 +238,20 @@ class EncoderWheel:
         self._raw_edge = 0
         self._count = 0  # unwrapped tooth count
         self._edge_us = 0  # unwrapped edge time, us
-        self._hc.clear()
-        self._he.clear()
+        self._timing.reset()
         self._edge_host = _NAN  # host receive time of the first frame showing the newest edge, s
         self._last_rx = _NAN  # host receive time of the newest accepted frame, s
         self._v_edge = _NAN  # edge-timed speed, referred to the newest edge, m/s
-        self._v_win = _NAN  # mean speed over the newest window, m/s
-        self._c_win = 0.0  # centre time of that window, us (encoder clock, unwrapped)
-        self._a_hat = 0.0  # rough acceleration for the window-centre correction, m/s^2
 
     def _restart(self, t_rx: float, count: int, edge: int) -> None:
         self._raw_count = count
         self._raw_edge = edge
         self._count = count
         self._edge_us = edge
-        self._hc.clear()
-        self._he.clear()
-        self._hc.append(count)
-        self._he.append(edge)
+        self._timing.restart(count, edge)
         self._edge_host = t_rx
         self._last_rx = t_rx
         self._v_edge = _NAN
-        self._v_win = _NAN
-        self._a_hat = 0.0
 
     def add_frame(self, t_rx: float, tooth_count: int, edge_time_us: int) -> None:
         """Add a frame: host receive time t_rx (s), tooth count (mod 2^16), edge time (us, mod 2^32)."""
@@ -233,43 +293,8 @@ class EncoderWheel:
         e_n = self._edge_us + de
         self._count = c_n
         self._edge_us = e_n
-        hc = self._hc
-        he = self._he
-        hc.append(c_n)
-        he.append(e_n)
         self._edge_host = t_rx
-        span = self._span_us
-        while len(he) > 2 and e_n - he[0] > span:
-            he.popleft()
-            hc.popleft()
-        # newest older point at least window_s and min_teeth back (else the oldest kept)
-        win = self._win_us
-        mt = self.min_teeth
-        j = len(he) - 2
-        while j > 0 and (e_n - he[j] < win or c_n - hc[j] < mt):
-            j -= 1
-        span = e_n - he[j]
-        v_win = (c_n - hc[j]) * self.pitch_m * 1e6 / span
-        centre = e_n - 0.5 * span
-        # The window mean is the speed at the window centre, whose age varies from frame to frame;
-        # refer it to the newest edge with a rough acceleration (EMA over ~30 ms of window-to-window
-        # slopes, clamped to +-15 m/s^2), which removes that jitter and most of the window delay.
-        v_prev = self._v_win
-        a_hat = self._a_hat
-        if span > 100_000:  # > 0.1 s: low speed / restart, no correction
-            a_hat = 0.0
-            self._a_hat = 0.0
-        elif v_prev == v_prev:
-            dc_us = centre - self._c_win
-            if dc_us > 0.0:
-                a_raw = (v_win - v_prev) * 1e6 / dc_us
-                a_hat += (a_raw - a_hat) * (1.0 - math.exp(-dc_us * (1e-6 / 0.03)))
-                a_hat = 15.0 if a_hat > 15.0 else (-15.0 if a_hat < -15.0 else a_hat)
-                self._a_hat = a_hat
-        self._v_win = v_win
-        self._c_win = centre
-        v = v_win + a_hat * 0.5 * span * 1e-6
-        self._v_edge = v if v > 0.0 else 0.0
+        self._v_edge = self._timing.add_edge(c_n, e_n)
 
     def speed(self, t: float) -> float:
         """Wheel speed (m/s) at host time t (s); nan if never seen, stale, or not enough edges yet."""
@@ -335,6 +360,62 @@ _LOCK_MARGIN = 0.02  # under braking, the other wheel drives V when it reads thi
 _LOCK_MARGIN_MPS = 0.3  # ... and by this much more (tooth quantisation at low speed)
 
 
+class FrontRearSelection:
+    """Which wheel drives V at each update, and its speed (m/s).
+
+    source ("front" or "rear") is preferred while it is available, the other is
+    the fallback. While both wheels decelerate harder than braking_mps2 (each
+    wheel's own smoothed slope, m/s^2) and the other wheel reads clearly faster,
+    the preferred one is locking: the other drives V (the lock hand-over) until
+    the two agree again.
+    """
+
+    __slots__ = ("source", "braking_mps2", "_slopes", "_lock")
+
+    def __init__(self, source: str, braking_mps2: float) -> None:
+        self.source = source
+        self.braking_mps2 = braking_mps2
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the slopes and any lock hand-over."""
+        self._slopes = [_NAN, _NAN, _NAN, 0.0, 0.0]  # t, vf, vr of the last update; smoothed slopes (m/s^2)
+        self._lock = "none"  # the wheel that drives V while the preferred one locks under braking
+
+    def select(self, t: float, vf: float, vr: float, f_ok: bool, r_ok: bool) -> tuple[str, float]:
+        """(source, V) at host time t (s) from the wheel speeds vf, vr (m/s; f_ok/r_ok: not nan)."""
+        if self.source == "front":
+            src, v = ("front", vf) if f_ok else (("rear", vr) if r_ok else ("none", _NAN))
+        else:
+            src, v = ("rear", vr) if r_ok else (("front", vf) if f_ok else ("none", _NAN))
+        if f_ok and r_ok:
+            sl = self._slopes
+            dt = t - sl[0]
+            if 0.0 < dt < 0.2 and sl[1] == sl[1] and sl[2] == sl[2]:
+                a = dt / (dt + _SLOPE_TAU_S)
+                sl[3] += a * ((vf - sl[1]) / dt - sl[3])
+                sl[4] += a * ((vr - sl[2]) / dt - sl[4])
+            else:
+                sl[3] = sl[4] = 0.0
+            sl[0], sl[1], sl[2] = t, vf, vr
+            if self._lock == "none":
+                # both wheels slowing down and the other one clearly faster: the preferred one locks
+                other, vo = ("rear", vr) if src == "front" else ("front", vf)
+                if sl[3] < -self.braking_mps2 and sl[4] < -self.braking_mps2 \
+                        and vo > v * (1.0 + _LOCK_MARGIN) + _LOCK_MARGIN_MPS:
+                    self._lock = other
+            else:  # stay on the faster wheel until the two agree again (also while the other spins up)
+                vl, vn = (vf, vr) if self._lock == "front" else (vr, vf)
+                if vl <= vn * (1.0 + 0.5 * _LOCK_MARGIN) + 0.5 * _LOCK_MARGIN_MPS:
+                    self._lock = "none"
+            if self._lock != "none":
+                src, v = (self._lock, vf if self._lock == "front" else vr)
+        else:
+            self._slopes[0] = _NAN
+            self._lock = "none"
+        return src, v
+
+
 class VehicleSpeed:
     """Combines front and rear wheels; front drives V by default, rear as fallback; smooths dV/dt.
 
@@ -379,8 +460,7 @@ class VehicleSpeed:
         "_v_raw",
         "_t_new",
         "braking_mps2",
-        "_slopes",
-        "_lock",
+        "_selection",
         "max_accel_mps2",
     )
 
@@ -417,6 +497,7 @@ class VehicleSpeed:
         self._wn = 2.0 * math.pi * self.accel_cutoff_hz
         self._dt_c = _NAN
         self._p = (1.0, 0.0, 0.0, 1.0)
+        self._selection = FrontRearSelection(self.source, self.braking_mps2)
         self.reset()
 
     def reset(self) -> None:
@@ -429,8 +510,7 @@ class VehicleSpeed:
         self._dis_since = _NAN
         self._v_raw = _NAN  # last raw V of the selected wheel, m/s
         self._t_new = _NAN  # time it last changed, s
-        self._slopes = [_NAN, _NAN, _NAN, 0.0, 0.0]  # t, vf, vr of the last update; smoothed slopes (m/s^2)
-        self._lock = "none"  # the wheel that drives V while the preferred one locks under braking
+        self._selection.reset()
 
     def _phi(self, dt: float) -> tuple[float, float, float, float]:
         """State transition of the 2nd-order low-pass over dt (s), exact, cached for repeated dt."""
@@ -455,35 +535,7 @@ class VehicleSpeed:
         vr = r.speed(t) if r is not None else _NAN
         f_ok = vf == vf
         r_ok = vr == vr
-        if self.source == "front":
-            src, v = ("front", vf) if f_ok else (("rear", vr) if r_ok else ("none", _NAN))
-        else:
-            src, v = ("rear", vr) if r_ok else (("front", vf) if f_ok else ("none", _NAN))
-        if f_ok and r_ok:
-            sl = self._slopes
-            dt = t - sl[0]
-            if 0.0 < dt < 0.2 and sl[1] == sl[1] and sl[2] == sl[2]:
-                a = dt / (dt + _SLOPE_TAU_S)
-                sl[3] += a * ((vf - sl[1]) / dt - sl[3])
-                sl[4] += a * ((vr - sl[2]) / dt - sl[4])
-            else:
-                sl[3] = sl[4] = 0.0
-            sl[0], sl[1], sl[2] = t, vf, vr
-            if self._lock == "none":
-                # both wheels slowing down and the other one clearly faster: the preferred one locks
-                other, vo = ("rear", vr) if src == "front" else ("front", vf)
-                if sl[3] < -self.braking_mps2 and sl[4] < -self.braking_mps2 \
-                        and vo > v * (1.0 + _LOCK_MARGIN) + _LOCK_MARGIN_MPS:
-                    self._lock = other
-            else:  # stay on the faster wheel until the two agree again (also while the other spins up)
-                vl, vn = (vf, vr) if self._lock == "front" else (vr, vf)
-                if vl <= vn * (1.0 + 0.5 * _LOCK_MARGIN) + 0.5 * _LOCK_MARGIN_MPS:
-                    self._lock = "none"
-            if self._lock != "none":
-                src, v = (self._lock, vf if self._lock == "front" else vr)
-        else:
-            self._slopes[0] = _NAN
-            self._lock = "none"
+        src, v = self._selection.select(t, vf, vr, f_ok, r_ok)
 
         # front/rear disagreement, held for disagree_hold_s
         disagree = False
