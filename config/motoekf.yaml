@@ -39,7 +39,7 @@ stale_after_s:
 
 outputs:
   attitude: MOTOEKF_ATTITUDE
-  diagnostics: MOTOEKF_DIAG
+  diagnostics: [MOTOEKF_DIAG, MOTOEKF_INPUT_CHECKS, MOTOEKF_BUS_CHECKS]  # each every period
   diagnostics_period_s: 1.0
 
 estimator:

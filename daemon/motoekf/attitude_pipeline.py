@@ -28,6 +28,8 @@ from .estimation.frequency_separation import FrequencySeparationRoll
 from .estimation.gyro_bias import StandstillGyroBias
 
 CLOCK_STEP_S = 1.0  # a frame this much older than the newest one means the host clock stepped back
+# a receive time beyond this (s, either sign; 1e10 s is the year 2286 as a Unix time) is no time at all
+MAX_ABS_TIMESTAMP_S = 1e10
 
 @dataclass
 class PipelineStats:
@@ -35,6 +37,21 @@ class PipelineStats:
     rejected_samples: int = 0
     stale_events: int = 0
     clock_steps: int = 0  # host clock stepped backwards: estimator state restarted
+    bad_timestamps: int = 0  # frames dropped for a non-finite or absurd receive time
+
+
+# The pipeline's objects with state over time, by attribute, each with the Config fields it is
+# built from: on a reload, ``adopt_state`` takes the old pipeline's object over, whole, when those
+# fields are equal (so the filter keeps its estimate and its learned bias). A new such object: one
+# line here. The assembler's group holds the pipeline's own time state that belongs with it.
+STATE_OBJECTS: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
+    (("ekf",), ("ekf", "gravity")),
+    (("baseline",), ("baseline_crossover_hz", "gravity", "ekf")),
+    (("gyro_bias",), ("initial_gyro_bias", "gyro_bias_min_s", "gyro_bias_at_standstill")),
+    (("assembler", "_last_t", "_was_stale"),
+     ("imu", "imu_matrix", "wheels", "trigger_id", "stale_imu_s", "stale_wheel_s", "speed_source", "standstill_s",
+      "disagree_rel", "disagree_abs_mps")),
+)
 
 
 class AttitudePipeline:
@@ -61,6 +78,21 @@ class AttitudePipeline:
     def resets(self) -> int:
         return self.ekf.resets
 
+    def adopt_state(self, old: AttitudePipeline) -> list[str]:
+        """Take over old's objects with state over time (STATE_OBJECTS) whose settings are equal.
+
+        For a reload: call it between two samples, then feed this pipeline instead of old.
+        Returns the attributes taken over. Counters of adopted objects run on.
+        """
+        taken = []
+        for attributes, fields in STATE_OBJECTS:
+            if all(getattr(self.config, f) == getattr(old.config, f) for f in fields) and all(
+                    hasattr(old, a) for a in attributes):
+                for a in attributes:
+                    setattr(self, a, getattr(old, a))
+                taken.extend(attributes)
+        return taken
+
     def restart(self) -> None:
         """Forget every time-dependent state (inputs, wheels, filters); keep counters and the gyro bias."""
         self.assembler.reset()
@@ -70,8 +102,33 @@ class AttitudePipeline:
         self._last_t = -math.inf
         self._was_stale = {"imu": True, "speed": True}
 
+    def counters(self) -> dict[str, int]:
+        """Every pipeline-level counter since this pipeline was built, keyed by DBC signal name.
+
+        Each frame given to ``process`` lands in exactly one of Ignored, BadTimestamps,
+        DecodeErrors or decoded (FramesReceived counts them all). Keys that are not DBC
+        signals (Ignored, RejectedSamples) are for the service's status line.
+        """
+        c, s = self.decoder.counters, self.stats
+        return {
+            "FramesReceived": c.received + s.bad_timestamps,
+            "Ignored": c.ignored,
+            "DecodeErrors": c.decode_errors,
+            "StaleEvents": s.stale_events,
+            "Resets": self.resets,
+            "RejectedSamples": s.rejected_samples,
+            "BadTimestamps": s.bad_timestamps,
+        }
+
     def process(self, t: float, frame_id: int, data: bytes, is_extended: bool = False) -> AttitudeResult | None:
-        """Take one frame received at host time t (s); returns a result on the trigger frame."""
+        """Take one frame received at host time t (s); returns a result on the trigger frame.
+
+        A frame whose t is not finite or beyond +-MAX_ABS_TIMESTAMP_S is counted
+        (BadTimestamps) and dropped before anything else looks at it.
+        """
+        if not -MAX_ABS_TIMESTAMP_S <= t <= MAX_ABS_TIMESTAMP_S:  # also False for NaN
+            self.stats.bad_timestamps += 1
+            return None
         values = self.decoder.decode(frame_id, data, is_extended)
         if values is None:
             return None

@@ -70,6 +70,14 @@ def drive(service, clock, n_steps, dt=0.001):
         clock.now += dt
 
 
+def reload_now(service, clock):
+    """SIGHUP, then wait for the worker thread and take one more step, which swaps the result in."""
+    service.request_reload()
+    drive(service, clock, 1)
+    service.wait_for_reload(60)
+    drive(service, clock, 1)
+
+
 def test_steady_turn_gives_valid_attitude_frames(config):
     frames = steady_turn_frames(config.db, 4.0, roll_deg=30.0)
     bus = FakeBus(frames)
@@ -102,44 +110,100 @@ def test_dropout_sets_status_and_recovers(config, dropped, bit):
     assert service.pipeline.stats.stale_events == 1
 
 
-def test_fuzz_ten_thousand_random_and_malformed_frames(config):
-    """Random IDs (including the inputs), lengths and payloads: nothing escapes, nothing non-finite sent."""
-    rnd = random.Random(1234)
-    ids = config.input_ids
-    msgs = []
+def fuzz_frames(config, n: int, seed: int = 1234) -> tuple[list[can.Message], dict[str, int]]:
+    """n frames of everything a bus or a replayed log can deliver, and how many of each trap went in.
+
+    Good steady-turn cycles, random payloads (bursts on one input ID, single frames on any ID,
+    wrong lengths, extended, remote and error frames), timestamps that are non-finite, absurd,
+    slightly or far backwards, and frames on our own output IDs (foreign, or our own echo).
+    """
+    rnd = random.Random(seed)
     good = steady_turn_frames(config.db, 2.0)
-    for k in range(12_000):
+    inputs, outputs = config.input_ids, config.output_ids
+    bad_times = (math.inf, -math.inf, math.nan, 1e300, -1e12, 2e10)
+    msgs: list[can.Message] = []
+    expect = {"bad_timestamps": 0, "foreign": 0, "own_echo": 0}
+    t = 1000.0
+    k = 0
+    while len(msgs) < n:
+        t += 0.0025
         r = rnd.random()
-        if r < 0.25:
+        if r < 0.002:  # a burst of random payloads on one input ID
+            fid = rnd.choice(inputs)
+            for _ in range(rnd.randrange(20, 400)):
+                t += 0.0002
+                msgs.append(can.Message(timestamp=t, arbitration_id=fid, is_extended_id=False,
+                                        data=rnd.randbytes(8 if rnd.random() < 0.9 else rnd.randrange(9))))
+            continue
+        if r < 0.45:
             m = good[k % len(good)]
-            m = can.Message(timestamp=1000 + k * 0.0025, arbitration_id=m.arbitration_id, data=m.data,
-                            is_extended_id=False)
+            k += 1
+            m = can.Message(timestamp=t, arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False)
+        elif r < 0.47:  # our own output IDs: another sender, or our own frame echoed back
+            echo = rnd.random() < 0.3
+            m = can.Message(timestamp=t, arbitration_id=rnd.choice(outputs), data=rnd.randbytes(8),
+                            is_extended_id=False, is_rx=not echo)
+            expect["own_echo" if echo else "foreign"] += 1
         else:
-            fid = rnd.choice(ids) if r < 0.7 else rnd.randrange(0x800)
             ext = rnd.random() < 0.05
-            if ext:
-                fid = rnd.randrange(1 << 29)
-            length = 8 if rnd.random() < 0.6 else rnd.randrange(9)
-            data = bytes(rnd.randrange(256) for _ in range(length))
-            m = can.Message(timestamp=1000 + k * 0.0025 + rnd.uniform(-0.5, 0.5) * (rnd.random() < 0.05),
-                            arbitration_id=fid, data=data, is_extended_id=ext,
-                            is_remote_frame=rnd.random() < 0.01)
+            fid = rnd.randrange(1 << 29) if ext else (rnd.choice(inputs) if r < 0.8 else rnd.randrange(0x800))
+            if not ext and fid in outputs:
+                fid = inputs[0]
+            m = can.Message(timestamp=t, arbitration_id=fid, is_extended_id=ext,
+                            data=rnd.randbytes(8 if rnd.random() < 0.6 else rnd.randrange(9)),
+                            is_remote_frame=rnd.random() < 0.01, is_error_frame=rnd.random() < 0.005)
+        q = rnd.random()
+        if m.arbitration_id in outputs and not m.is_extended_id:
+            pass  # the service sorts these out before the pipeline looks at the time
+        elif q < 0.01 and not (m.is_remote_frame or m.is_error_frame):
+            m.timestamp = rnd.choice(bad_times)
+            expect["bad_timestamps"] += 1
+        elif q < 0.03:
+            m.timestamp = t - rnd.uniform(0.0, 0.5)  # a little out of order
+        elif q < 0.0305:
+            t -= rnd.uniform(1.5, 60.0)  # the host clock stepped back
+            m.timestamp = t
         msgs.append(m)
-    bus = FakeBus(msgs)
+    return msgs, expect
+
+
+@pytest.mark.slow
+def test_fuzz_hundred_thousand_frames_of_everything(config):
+    """1e5+ frames of every kind of bad input: nothing escapes (not even into the loop's guard),
+    nothing non-finite is sent, every frame is counted in exactly one outcome, and a clean ride
+    afterwards is valid again."""
+    msgs, expect = fuzz_frames(config, 100_000)
+    tail = steady_turn_frames(config.db, 3.0, t0=msgs[-1].timestamp + 10.0)
+    results = []
+    bus = FakeBus(msgs + tail)
     clock = FakeClock()
-    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock)
-    drive(service, clock, len(msgs), dt=0.0025)
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock, on_result=results.append)
+    drive(service, clock, len(msgs) + len(tail), dt=0.0025)
+    assert not bus.items
+    assert service.counters.internal_errors == 0
+    totals = service.counter_totals()
     c = service.pipeline.decoder.counters
-    assert c.received == len(msgs)
-    assert c.received == c.ignored + c.decoded + c.decode_errors
-    assert c.decode_errors > 1000 and c.decoded > 1000
+    assert totals["FramesReceived"] == len(msgs) + len(tail)
+    assert totals["FramesReceived"] == (c.ignored + c.decoded + c.decode_errors + totals["BadTimestamps"]
+                                        + totals["ForeignOutputFrames"])
+    assert totals["BadTimestamps"] == expect["bad_timestamps"] > 500
+    assert totals["ForeignOutputFrames"] == expect["foreign"] > 500
+    assert c.decode_errors > 10_000 and c.decoded > 40_000
+    assert service.pipeline.stats.clock_steps > 10
     out = decode_attitude(config, bus.sent)
-    assert len(out) >= 1000
+    assert len(out) > 10_000
     for d in out:
         assert all(math.isfinite(v) for v in d.values())
-    diag = config.db.get_message_by_name("MOTOEKF_DIAG")
-    diags = [diag.decode(x.data) for x in bus.sent if x.arbitration_id == diag.frame_id]
-    assert diags and diags[-1]["FramesReceived"] <= len(msgs)
+    for r in results:
+        assert math.isfinite(r.t)
+    assert out[-1]["Valid"] == 1 and abs(out[-1]["Roll"] - 30.0) < 3.0  # a clean ride afterwards: valid again
+    for name in config.diagnostics_messages:
+        m = config.db.get_message_by_name(name)
+        diags = [m.decode(x.data) for x in bus.sent if x.arbitration_id == m.frame_id]
+        assert len(diags) >= 200  # 1 Hz of a 300 s fake clock (0.0025 s a step)
+    inputs_checks = config.db.get_message_by_name("MOTOEKF_INPUT_CHECKS")
+    last = inputs_checks.decode([x for x in bus.sent if x.arbitration_id == inputs_checks.frame_id][-1].data)
+    assert last["BadTimestamps"] == min(expect["bad_timestamps"], 255)
 
 
 def test_link_down_is_survived_and_logged_once(config, caplog):
@@ -201,13 +265,11 @@ def test_reload_keeps_old_config_when_new_one_is_bad(tmp_path, config, caplog):
     clock = FakeClock()
     service = AttitudeService(cfg, bus_factory=lambda c: bus, clock=clock)
     path.write_text(text.replace("preset: experimental", "preset: simulation"))
-    service.request_reload()
-    drive(service, clock, 2)
+    reload_now(service, clock)
     assert service.config.ekf.q == 1e-3 and service.counters.reloads == 1
     path.write_text(text.replace("preset: experimental", "preset: nonsense"))
-    service.request_reload()
     with caplog.at_level("ERROR", logger="motoekf"):
-        drive(service, clock, 2)
+        reload_now(service, clock)
     assert service.config.ekf.q == 1e-3 and service.counters.reloads_refused == 1
     assert any("estimator.preset" in r.getMessage() for r in caplog.records)
 
@@ -251,8 +313,8 @@ def test_abstract_notify_socket_and_no_socket():
     sock.close()
 
 
-def test_filters_are_the_input_ids(config):
-    assert [f["can_id"] for f in bus_filters(config)] == [0x100, 0x101, 0x110, 0x111]
+def test_filters_are_the_input_ids_and_our_output_ids(config):
+    assert [f["can_id"] for f in bus_filters(config)] == [0x100, 0x101, 0x110, 0x111, 0x300, 0x301, 0x302, 0x303]
     assert all(f["can_mask"] == 0x7FF and not f["extended"] for f in bus_filters(config))
 
 
@@ -379,8 +441,7 @@ def test_reload_failing_in_an_unexpected_way_keeps_the_running_config(config, mo
     before = service.pipeline
     monkeypatch.setattr(ls, "load_config", lambda path: config)
     monkeypatch.setattr(ls, "AttitudePipeline", lambda c: (_ for _ in ()).throw(RuntimeError("boom")))
-    service.request_reload()
     with caplog.at_level("ERROR", logger="motoekf"):
-        drive(service, clock, 2)
+        reload_now(service, clock)
     assert service.pipeline is before and service.counters.reloads_refused == 1
     assert any("boom" in r.getMessage() for r in caplog.records)

@@ -127,12 +127,28 @@ def test_bad_config_exits_78_from_run_and_check_config(tmp_path, old, new, reaso
         assert str(bad) in r.stderr and reason in r.stderr, r.stderr
 
 
+def kernel_has_socketcan() -> bool:
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except OSError:
+        return False
+    return True
+
+
 def test_bus_not_there_at_start_keeps_retrying(tmp_path):
-    """socketcan on an interface that does not exist: one warning, no exit, clean SIGTERM."""
+    """socketcan on an interface that does not exist: one warning, no exit, clean SIGTERM. On a
+    kernel without SocketCAN at all (EAFNOSUPPORT, as in some containers) retrying cannot help:
+    exit 78 with one line saying so."""
     config = service_config(tmp_path)
     config.write_text(config.read_text().replace("interface: virtual", "interface: socketcan")
                       .replace("channel: proc", "channel: nosuchcan0"))
     proc, err = start(config, tmp_path, {})
+    if not kernel_has_socketcan():
+        assert proc.wait(timeout=60) == 78
+        log = err.read_text()
+        assert "cannot work here" in log and "no SocketCAN" in log and "Traceback" not in log, log
+        assert len([line for line in log.splitlines() if "ERROR" in line]) == 1, log
+        return
     try:
         deadline = time.monotonic() + 30
         while "bus trouble" not in err.read_text() and time.monotonic() < deadline:
@@ -146,3 +162,28 @@ def test_bus_not_there_at_start_keeps_retrying(tmp_path):
             proc.kill()
     log = err.read_text()
     assert log.count("bus trouble") == 1, log
+
+
+@pytest.mark.parametrize("interface,channel", [("pcan", "PCAN_USBBUS1"), ("kvaser", "0"), ("neovi", "1")])
+def test_interface_without_its_vendor_library_is_a_config_error(tmp_path, interface, channel):
+    """The real python-can interfaces, whose vendor libraries are absent here: exit 78 (systemd
+    does not restart it, RestartPreventExitStatus=78), one clear line, no traceback, no retrying."""
+    config = service_config(tmp_path)
+    config.write_text(config.read_text().replace("interface: virtual", f"interface: {interface}")
+                      .replace("channel: proc", f"channel: '{channel}'"))
+    proc, err = start(config, tmp_path, {})
+    try:
+        code = proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        code = None
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    log = err.read_text()
+    if code is None and "bus trouble" in log:
+        pytest.skip(f"{interface}'s library is installed here: no hardware is a bus that is down (retried)")
+    assert code == 78, log
+    errors = [line for line in log.splitlines() if " ERROR: " in line]
+    assert len(errors) == 1 and "cannot work here" in errors[0] and f"'{interface}'" in errors[0], log
+    assert "Traceback" not in log and "bus trouble" not in log, log

@@ -52,10 +52,23 @@ class AttitudeFrameEncoder:
             status &= ~STATUS_BITS["Valid"]
         for name, bit in self._status:
             values[name] = 1 if status & bit else 0
+        return self._encode(values)
+
+    def _encode(self, values: dict[str, float]) -> bytes:
         if self._counter is not None:
             values[self._counter.name] = self.counter
             self.counter = (self.counter + 1) % (1 << self._counter.length)
         return self.message.encode(values, strict=False)
+
+    def encode_not_valid(self) -> bytes:
+        """The plainest 'not valid' frame (zero angles, saturated stds, no status bit but Valid = 0),
+        for when ``encode`` itself failed: the consumer still hears that there is no estimate."""
+        sig = self._sig
+        values: dict[str, float] = {"Roll": 0.0, "Pitch": 0.0, "RollStd": _clip(sig["RollStd"], math.inf),
+                                    "PitchStd": _clip(sig["PitchStd"], math.inf)}
+        for name, _ in self._status:
+            values[name] = 0
+        return self._encode(values)
 
 
 class DiagnosticsFrameEncoder:

@@ -23,5 +23,5 @@ def check_config_command(args: argparse.Namespace) -> int:
     print(f"  bus {c.interface} {c.channel}; DBC {c.dbc_path}")
     print(f"  inputs 0x{', 0x'.join(f'{i:X}' for i in c.input_ids)}; trigger {c.trigger}; wheels {wheels}")
     print(f"  EKF q={c.ekf.q:g} r={c.ekf.r:g} Kq={c.ekf.kq:g} Kr={c.ekf.kr:g}; outputs {c.attitude_message}, "
-          f"{c.diagnostics_message}")
+          ", ".join(c.diagnostics_messages))
     return 0

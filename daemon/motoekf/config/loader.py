@@ -116,7 +116,7 @@ class Config:
     stale_imu_s: float
     stale_wheel_s: float
     attitude_message: str
-    diagnostics_message: str
+    diagnostics_messages: tuple[str, ...]  # each sent every diagnostics_period_s
     diagnostics_period_s: float
     ekf: EkfParams
     gravity: float
@@ -139,6 +139,12 @@ class Config:
                 ids.update(r.frame_id for r in (wheel.tooth_count, wheel.edge_time, wheel.speed) if r)
         ids.add(self.trigger_id)
         return sorted(ids)
+
+    @property
+    def output_ids(self) -> list[int]:
+        """Frame IDs the service sends (attitude and diagnostics)."""
+        return sorted({self.db.get_message_by_name(n).frame_id
+                       for n in (self.attitude_message, *self.diagnostics_messages)})
 
 
 class _Reader:
@@ -429,24 +435,38 @@ def _trigger(rd: _Reader, f: dict[str, Any]) -> None:
     f.update(trigger=trigger, trigger_id=trigger_id)
 
 
+DEFAULT_DIAGNOSTICS = ("MOTOEKF_DIAG", "MOTOEKF_INPUT_CHECKS", "MOTOEKF_BUS_CHECKS")
+
+
 def _outputs(rd: _Reader, f: dict[str, Any]) -> None:
-    """outputs.attitude, outputs.diagnostics: our output messages (not inputs; attitude has the signals)."""
+    """outputs.attitude (one message with the attitude signals), outputs.diagnostics (a message name
+    or a list of them, default DEFAULT_DIAGNOSTICS less those the DBC lacks): our output messages."""
     input_messages = _input_messages(f)
-    outputs = {}
-    for key, default in (("attitude", "MOTOEKF_ATTITUDE"), ("diagnostics", "MOTOEKF_DIAG")):
-        name = rd.get(f"outputs.{key}", default, str)
+    db, dbc_name = f["db"], f["dbc_path"].name
+
+    def output(key: str, name: Any) -> str:
+        if not isinstance(name, str):
+            raise rd.fail(key, f"must be a message name, got {name!r}"[:200])
         try:
-            message = f["db"].get_message_by_name(name)
+            db.get_message_by_name(name)
         except KeyError:
-            raise rd.fail(f"outputs.{key}", f"message {name!r} is not in {f['dbc_path'].name}") from None
+            raise rd.fail(key, f"message {name!r} is not in {dbc_name}") from None
         if name in input_messages:
-            raise rd.fail(f"outputs.{key}", f"{name} is an input message")
-        if key == "attitude":
-            missing = {"Roll", "Pitch", "RollStd", "PitchStd"} - {sig.name for sig in message.signals}
-            if missing:
-                raise rd.fail(f"outputs.{key}", f"{name} lacks the signal(s) {', '.join(sorted(missing))}")
-        outputs[key] = name
-    f.update(attitude_message=outputs["attitude"], diagnostics_message=outputs["diagnostics"])
+            raise rd.fail(key, f"{name} is an input message")
+        return name
+
+    attitude = output("outputs.attitude", rd.get("outputs.attitude", "MOTOEKF_ATTITUDE", str))
+    missing = {"Roll", "Pitch", "RollStd", "PitchStd"} - {s.name for s in db.get_message_by_name(attitude).signals}
+    if missing:
+        raise rd.fail("outputs.attitude", f"{attitude} lacks the signal(s) {', '.join(sorted(missing))}")
+    names = {m.name for m in db.messages}
+    value = rd.get("outputs.diagnostics", [n for n in DEFAULT_DIAGNOSTICS if n in names], (str, list))
+    diagnostics = [value] if isinstance(value, str) else value
+    for i, name in enumerate(diagnostics):
+        output(f"outputs.diagnostics[{i}]" if isinstance(value, list) else "outputs.diagnostics", name)
+        if name == attitude or name in diagnostics[:i]:
+            raise rd.fail("outputs.diagnostics", f"{name} is listed twice (or is the attitude message)")
+    f.update(attitude_message=attitude, diagnostics_messages=tuple(diagnostics))
 
 
 def _estimator(rd: _Reader, f: dict[str, Any]) -> None:

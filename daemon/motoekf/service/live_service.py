@@ -4,11 +4,19 @@
 estimation are the pipeline's (the same code ``motoekf replay`` runs); this module
 only owns the bus, time, signals, systemd notification and bus-trouble recovery.
 
-- Input is never fatal: bad frames are counted by the decoder and skipped.
+- Input is never fatal: bad frames are counted by the pipeline and skipped. Nothing
+  escapes the main loop: an exception from any stage (decode ... send) is counted,
+  logged once per kind (then at most once a minute) and the loop goes on.
 - Bus trouble (link down, interface gone or not there yet, transmit buffer full) is
-  logged once per episode; the service keeps running and reconnects with backoff.
-- SIGTERM/SIGINT: clean stop, exit 0. SIGHUP: reload the config file; a bad new
-  config is refused (logged) and the old one kept.
+  logged once per episode; the service keeps running and reconnects with backoff. An
+  interface that cannot work here (driver or vendor library missing, settings refused)
+  is a configuration error: exit 78.
+- SIGTERM/SIGINT: clean stop, exit 0. SIGHUP: reload the config file in a worker thread
+  while the loop goes on; the new pipeline takes over the estimator state whose
+  settings did not change and is swapped in between two frames. A bad new config is
+  refused (logged) and the old one kept.
+- Frames on our own output IDs that we did not send (a second instance on the bus)
+  are counted, logged once and shown in STATUS=.
 - When the trigger message stops arriving, a 'not valid, IMU stale' attitude frame
   still goes out every ``heartbeat_s``, so consumers never see a silently stale
   estimate.
@@ -21,10 +29,14 @@ import errno
 import logging
 import math
 import signal
+import threading
 import time
+import traceback
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import can
 
@@ -39,9 +51,10 @@ BusFactory = Callable[[Config], can.BusABC]
 
 
 def bus_filters(config: Config) -> list[dict[str, Any]]:
-    """Kernel (or python-can) receive filters: exactly the input IDs."""
+    """Kernel (or python-can) receive filters: the input IDs, and our own output IDs (to notice
+    another sender on them; what we send ourselves is not received back)."""
     filters = []
-    for frame_id in config.input_ids:
+    for frame_id in sorted({*config.input_ids, *config.output_ids}):
         message = config.db.get_message_by_frame_id(frame_id)
         ext = bool(message.is_extended_frame)
         filters.append({"can_id": frame_id, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext})
@@ -68,6 +81,32 @@ def describe_bus_error(exc: BaseException) -> str:
     return f"{text}" + (f" ({name}: {hint})" if name and hint else (f" ({name})" if name else ""))
 
 
+# errnos that say this kernel or sandbox cannot give us a CAN socket at all (no retry helps)
+_PLATFORM_ERRNOS = {errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT}
+
+
+def interface_cannot_work(exc: BaseException) -> bool:
+    """True when opening the bus failed in a way retrying cannot mend: a missing driver or vendor
+    library, or settings python-can refuses. False for a bus that is merely down or not there yet.
+
+    How python-can 4 reports these: an interface module that cannot be imported or used on this
+    platform raises CanInterfaceNotImplementedError (a NotImplementedError; ixxat, vector, gs_usb,
+    slcan without pyserial ...); ``neovi`` without python-ics raises ImportError; ``kvaser``
+    without libcanlib raises NameError (its functions are never defined); ``pcan`` without
+    libpcanbasic raises a bare OSError('... library not found.') with no errno; wrong or
+    unknown settings raise TypeError or ValueError. A bus that is down raises
+    CanInitializationError / CanOperationError or an OSError with an errno (ENODEV, ENETDOWN ...).
+    """
+    if isinstance(exc, NotImplementedError | ImportError | NameError | AttributeError | TypeError | ValueError):
+        return True
+    if isinstance(exc, OSError) and not isinstance(exc, can.CanError):
+        if exc.errno in _PLATFORM_ERRNOS:
+            return True
+        text = str(exc).lower()
+        return exc.errno is None and ("library" in text or "shared object" in text)
+    return False
+
+
 @dataclass
 class ServiceCounters:
     attitude_sent: int = 0
@@ -78,6 +117,44 @@ class ServiceCounters:
     reconnects: int = 0
     reloads: int = 0
     reloads_refused: int = 0
+    foreign_output_frames: int = 0  # frames on our output IDs that we did not send
+    internal_errors: int = 0  # exceptions caught by the main loop's guard
+
+
+class _Outputs(NamedTuple):
+    """What a config gives the service: built off the main loop on a reload, swapped in whole."""
+
+    config: Config
+    pipeline: AttitudePipeline
+    attitude_encoder: AttitudeFrameEncoder
+    diagnostics_encoders: tuple[DiagnosticsFrameEncoder, ...]
+    output_ids: frozenset[tuple[int, bool]]
+
+
+def build_outputs(config: Config) -> _Outputs:
+    """Pipeline and encoders for a config (no I/O, no service state: safe in a worker thread)."""
+    attitude = AttitudeFrameEncoder(config.db, config.attitude_message)
+    diagnostics = tuple(DiagnosticsFrameEncoder(config.db, name) for name in config.diagnostics_messages)
+    ids = frozenset((e.frame_id, e.is_extended) for e in (attitude, *diagnostics))
+    return _Outputs(config, AttitudePipeline(config), attitude, diagnostics, ids)
+
+
+@dataclass
+class _Fault:
+    count: int = 0
+    logged_at: float = -math.inf
+    unlogged: int = 0
+
+
+def _where(exc: BaseException) -> str:
+    """'module.function' of the innermost motoekf frame of the traceback (else the innermost one)."""
+    frames = traceback.extract_tb(exc.__traceback__)
+    package = str(Path(__file__).resolve().parents[1])
+    ours = [f for f in frames if f.filename.startswith(package)] or frames
+    if not ours:
+        return "?"
+    f = ours[-1]
+    return f"{Path(f.filename).stem}.{f.name}"
 
 
 class AttitudeService:
@@ -87,6 +164,8 @@ class AttitudeService:
     poll_s = 0.05
     backoff_initial_s = 0.05
     backoff_max_s = 1.0
+    fault_log_interval_s = 60.0  # a repeated internal error is logged again at most this often
+    max_fault_kinds = 64
 
     def __init__(
         self,
@@ -106,45 +185,56 @@ class AttitudeService:
         self.bus: can.BusABC | None = None
         self._stop = False
         self._reload = False
+        self._reload_thread: threading.Thread | None = None
+        self._reload_outcome: _Outputs | BaseException | None = None
         self.exit_status = 0
         self._backoff = self.backoff_initial_s
         self._ready_sent = False
         self._rx_trouble: str | None = None  # episode in progress, or None
         self._tx_trouble: str | None = None
-        self._carried: dict[str, int] = {}  # counters of pipelines replaced by a reload
-        self._apply_config(dataclasses.replace(config, **self.overrides))
+        self._carried: dict[str, int] = {}  # pipeline counters of pipelines replaced by reloads
+        self._faults: dict[str, _Fault] = {}
+        self._foreign_logged = False
+        self._sent_recently: deque[tuple[int, bytes]] = deque(maxlen=16)
+        self.last_result: AttitudeResult | None = None
+        self._install(build_outputs(dataclasses.replace(config, **self.overrides)))
 
     # --- configuration -----------------------------------------------------------------
-    def _apply_config(self, config: Config) -> None:
-        """Build the pipeline and encoders for a config, then swap them in (nothing changes on failure)."""
-        pipeline = AttitudePipeline(config)
-        attitude_encoder = AttitudeFrameEncoder(config.db, config.attitude_message)
-        diagnostics_encoder = DiagnosticsFrameEncoder(config.db, config.diagnostics_message)
+    def _install(self, new: _Outputs) -> None:
+        """Swap in a config's pipeline and encoders (main loop, between two frames). A reload keeps
+        the estimator state whose settings are unchanged and counts on from the old totals."""
+        now = self.clock()
         if hasattr(self, "pipeline"):
-            for key, value in self.counter_totals().items():
-                self._carried[key] = value
-            attitude_encoder.counter = self.attitude_encoder.counter  # the rolling counter runs on
-        self.config = config
-        self.pipeline = pipeline
-        self.attitude_encoder = attitude_encoder
-        self.diagnostics_encoder = diagnostics_encoder
-        self.last_result: AttitudeResult | None = None
-        self._last_output = self.clock()
-        self._next_diag = self.clock() + config.diagnostics_period_s
-        self._next_status = self.clock()
+            before = self.pipeline_totals()
+            new.pipeline.adopt_state(self.pipeline)
+            fresh = new.pipeline.counters()
+            self._carried = {k: v - fresh.get(k, 0) for k, v in before.items()}
+            new.attitude_encoder.counter = self.attitude_encoder.counter  # the rolling counter runs on
+            self._next_diag = min(self._next_diag, now + new.config.diagnostics_period_s)
+        else:
+            self._last_output = now
+            self._next_diag = now + new.config.diagnostics_period_s
+            self._next_status = now
+        self.config = new.config
+        self.pipeline = new.pipeline
+        self.attitude_encoder = new.attitude_encoder
+        self.diagnostics_encoders = new.diagnostics_encoders
+        self._output_ids = new.output_ids
+
+    def pipeline_totals(self) -> dict[str, int]:
+        """The pipeline's counters since start (across reloads)."""
+        current = self.pipeline.counters()
+        return {k: current.get(k, 0) + self._carried.get(k, 0) for k in {*current, *self._carried}}
 
     def counter_totals(self) -> dict[str, int]:
-        """Cumulative counters since start (across reloads)."""
-        c = self.pipeline.decoder.counters
-        current = {
-            "FramesReceived": c.received,
-            "DecodeErrors": c.decode_errors,
-            "Ignored": c.ignored,
-            "StaleEvents": self.pipeline.stats.stale_events,
-            "Resets": self.pipeline.resets,
-            "RejectedSamples": self.pipeline.stats.rejected_samples,
-        }
-        return {k: v + self._carried.get(k, 0) for k, v in current.items()}
+        """Cumulative counters since start (across reloads), keyed by DBC signal name: the
+        pipeline's, plus the service's own. FramesReceived counts every frame received."""
+        totals = self.pipeline_totals()
+        foreign = self.counters.foreign_output_frames
+        totals["FramesReceived"] = totals.get("FramesReceived", 0) + foreign
+        totals["ForeignOutputFrames"] = foreign
+        totals["InternalErrors"] = self.counters.internal_errors
+        return totals
 
     def request_stop(self, *_: Any) -> None:
         self._stop = True
@@ -152,25 +242,71 @@ class AttitudeService:
     def request_reload(self, *_: Any) -> None:
         self._reload = True
 
-    def _do_reload(self) -> None:
+    def _start_reload(self) -> None:
+        """Read the config and build its pipeline in a worker thread; the loop goes on meanwhile."""
+        if self._reload_thread is not None:
+            return  # one at a time; the request stays pending and runs after this one
         self._reload = False
         self.notifier.reloading()
-        path = self.config.path
+        path, overrides = self.config.path, dict(self.overrides)
+
+        def work() -> None:
+            try:
+                outcome: _Outputs | BaseException = build_outputs(
+                    dataclasses.replace(load_config(path), **overrides))
+            except Exception as exc:  # noqa: BLE001 - a reload must never take the running service down
+                outcome = exc
+            self._reload_outcome = outcome
+
+        self._reload_thread = threading.Thread(target=work, name="motoekf-reload", daemon=True)
+        self._reload_thread.start()
+
+    def _finish_reload(self) -> None:
+        """The worker is done: swap its pipeline in (or log why not)."""
+        outcome, self._reload_outcome = self._reload_outcome, None
+        self._reload_thread = None
         old = self.config
-        try:
-            new = dataclasses.replace(load_config(path), **self.overrides)
-            self._apply_config(new)
-        except Exception as exc:  # noqa: BLE001 - a reload must never take the running service down
+        if isinstance(outcome, BaseException):
             self.counters.reloads_refused += 1
-            log.error("reload refused, keeping the running config: %s", exc)
-        else:
-            bus_changed = (new.interface, new.channel, new.bus_options, new.input_ids) != (
-                old.interface, old.channel, old.bus_options, old.input_ids)
+            log.error("reload refused, keeping the running config: %s", outcome)
+        elif outcome is not None:
+            self._install(outcome)
+            new = outcome.config
+            bus_changed = (new.interface, new.channel, new.bus_options, bus_filters(new)) != (
+                old.interface, old.channel, old.bus_options, bus_filters(old))
             self.counters.reloads += 1
-            log.info("reloaded %s%s", path, " (bus re-opened)" if bus_changed else "")
+            log.info("reloaded %s%s", old.path, " (bus re-opened)" if bus_changed else "")
             if bus_changed:
                 self._close_bus()
         self.notifier.notify("READY=1", f"STATUS={self.status_line()}")
+
+    def wait_for_reload(self, timeout: float | None = None) -> None:
+        """Block until a reload in progress has been built (tests); the next step swaps it in."""
+        thread = self._reload_thread
+        if thread is not None:
+            thread.join(timeout)
+
+    # --- faults --------------------------------------------------------------------------
+    def _fault(self, stage: str, exc: BaseException) -> None:
+        """An exception the loop caught: count it; log the first of each kind, then at most once
+        per fault_log_interval_s with how many came since."""
+        self.counters.internal_errors += 1
+        kind = f"{stage}: {type(exc).__name__} in {_where(exc)}"
+        if kind not in self._faults and len(self._faults) >= self.max_fault_kinds:
+            kind = "other kinds"
+        f = self._faults.setdefault(kind, _Fault())
+        f.count += 1
+        now = self.clock()
+        if f.count == 1:
+            log.error("internal error (%s): %s; counted, the service goes on", kind, exc)
+            log.debug("traceback of the first %s", kind, exc_info=exc)
+        elif now - f.logged_at >= self.fault_log_interval_s:
+            log.error("internal error (%s) %d more times since; last: %s", kind, f.unlogged + 1, exc)
+        else:
+            f.unlogged += 1
+            return
+        f.logged_at = now
+        f.unlogged = 0
 
     # --- bus -----------------------------------------------------------------------------
     def _close_bus(self) -> None:
@@ -184,20 +320,28 @@ class AttitudeService:
     def _open_bus(self) -> bool:
         try:
             self.bus = self.bus_factory(self.config)
-        except (TypeError, NotImplementedError, can.CanInterfaceNotImplementedError) as exc:
-            # python-can refuses the settings themselves: retrying cannot help
-            log.error("%s: bus settings refused by python-can (%s %s): %s", self.config.path,
-                      self.config.interface, self.config.channel, exc)
-            self.exit_status = EX_CONFIG
-            self._stop = True
-            return False
-        except (can.CanError, OSError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - sorted below; nothing escapes
+            where = f"{self.config.path}: bus.interface {self.config.interface!r} channel {self.config.channel!r}"
+            if interface_cannot_work(exc):
+                if getattr(exc, "errno", None) in _PLATFORM_ERRNOS:
+                    hint = " (this kernel has no SocketCAN, or the sandbox forbids AF_CAN)"
+                elif isinstance(exc, TypeError | ValueError):
+                    hint = " (python-can refuses these settings: bus.channel, bus.options)"
+                else:
+                    hint = " (its driver or vendor library is missing)"
+                log.error("%s cannot work here: %s: %s%s", where, type(exc).__name__, exc, hint)
+                self.exit_status = EX_CONFIG
+                self._stop = True
+                return False
+            if not isinstance(exc, can.CanError | OSError):
+                self._fault("bus open", exc)
             self._rx_episode(f"cannot open {self.config.interface} {self.config.channel}: "
                              f"{describe_bus_error(exc)}")
             self._announce_ready()
             return False
         log.log(logging.INFO if not self._ready_sent else logging.DEBUG, "bus %s %s open, filters %s",
-                self.config.interface, self.config.channel, ", ".join(f"0x{i:X}" for i in self.config.input_ids))
+                self.config.interface, self.config.channel,
+                ", ".join(f"0x{f['can_id']:X}" for f in bus_filters(self.config)))
         self._announce_ready()
         return True
 
@@ -225,9 +369,8 @@ class AttitudeService:
     def _send(self, frame_id: int, data: bytes, extended: bool) -> bool:
         if self.bus is None:
             return False
-        msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=extended)
         try:
-            self.bus.send(msg)
+            self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=extended))
         except (can.CanError, OSError) as exc:
             self.counters.tx_errors += 1
             code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
@@ -238,6 +381,11 @@ class AttitudeService:
                 self._tx_trouble = describe_bus_error(exc)
                 log.warning("cannot transmit: %s; dropping frames until it clears", self._tx_trouble)
             return False
+        except Exception as exc:  # noqa: BLE001 - an interface's own bug must not stop us
+            self.counters.tx_errors += 1
+            self._fault("send", exc)
+            return False
+        self._sent_recently.append((frame_id, data))
         if self._tx_trouble is not None:
             log.info("transmit recovered (%s)", self._tx_trouble)
             self._tx_trouble = None
@@ -246,9 +394,14 @@ class AttitudeService:
     # --- output --------------------------------------------------------------------------
     def _publish(self, result: AttitudeResult, now: float) -> None:
         enc = self.attitude_encoder
-        if self._send(enc.frame_id, enc.encode(result), enc.is_extended):
-            self.counters.attitude_sent += 1
         self._last_output = now
+        try:
+            data = enc.encode(result)
+        except Exception as exc:  # noqa: BLE001 - say 'not valid' rather than nothing
+            self._fault("encoding", exc)
+            data = enc.encode_not_valid()
+        if self._send(enc.frame_id, data, enc.is_extended):
+            self.counters.attitude_sent += 1
         if self.on_result is not None:
             self.on_result(result)
 
@@ -270,30 +423,70 @@ class AttitudeService:
         r = self.last_result
         est = (f"roll {math.degrees(r.roll):+.1f} deg pitch {math.degrees(r.pitch):+.1f} deg "
                f"V {r.speed:.1f} m/s {'valid' if r.valid else 'NOT valid'}") if r else "no estimate yet"
-        bus = "bus down" if self._rx_trouble else "bus up"
-        return (f"{est}; {totals['FramesReceived']} frames, {totals['DecodeErrors']} decode errors, "
+        bus = "bus down" if self._rx_trouble else ("bus up" if self.bus is not None else "bus not open")
+        line = (f"{est}; {totals['FramesReceived']} frames, {totals['DecodeErrors']} decode errors, "
                 f"{totals['Resets']} resets; {bus}")
+        if self.counters.foreign_output_frames:
+            line += (f"; {self.counters.foreign_output_frames} FOREIGN frames on our output IDs "
+                     "(another sender?)")
+        if self.counters.internal_errors:
+            line += f"; {self.counters.internal_errors} internal errors"
+        return line
 
     def _periodic(self, now: float) -> None:
         if self._ready_sent and now - self._last_output >= self.heartbeat_s and self.bus is not None:
-            self._heartbeat(now)
+            self._guarded("heartbeat", self._heartbeat, now)
         if now >= self._next_diag:
             self._next_diag = max(self._next_diag + self.config.diagnostics_period_s, now)
-            enc = self.diagnostics_encoder
-            if self._send(enc.frame_id, enc.encode(self.counter_totals()), enc.is_extended):
-                self.counters.diagnostics_sent += 1
+            self._guarded("diagnostics", self._send_diagnostics)
         if now >= self._next_status:
             self._next_status = now + 1.0
-            self.notifier.status(self.status_line())
+            self._guarded("status", lambda: self.notifier.status(self.status_line()))
         self.notifier.watchdog(now)
 
+    def _send_diagnostics(self) -> None:
+        """Every configured diagnostics message, each encoded from the same counters."""
+        totals = self.counter_totals()
+        for enc in self.diagnostics_encoders:
+            try:
+                data = enc.encode(totals)
+            except Exception as exc:  # noqa: BLE001 - one bad message must not hold back the others
+                self._fault("diagnostics encoding", exc)
+                continue
+            if self._send(enc.frame_id, data, enc.is_extended):
+                self.counters.diagnostics_sent += 1
+
+    def _guarded(self, stage: str, fn: Callable[..., Any], *args: Any) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:  # noqa: BLE001 - nothing escapes the main loop
+            self._fault(stage, exc)
+
     # --- main loop -----------------------------------------------------------------------
+    def _foreign(self, msg: can.Message) -> None:
+        """A frame with one of our output IDs reached us: count it unless it is our own echo."""
+        if msg.is_rx is False or (msg.arbitration_id, bytes(msg.data)) in self._sent_recently:
+            # python-can marks our own frames is_rx=False; some interfaces echo them without it
+            c = self.pipeline.decoder.counters
+            c.received += 1
+            c.ignored += 1
+            return
+        self.counters.foreign_output_frames += 1
+        if not self._foreign_logged:
+            self._foreign_logged = True
+            log.error("another sender on our output ID 0x%X on %s %s (a second motoekf on this bus?): "
+                      "consumers see two attitude streams; counted as ForeignOutputFrames",
+                      msg.arbitration_id, self.config.interface, self.config.channel)
+
     def handle_message(self, msg: can.Message) -> AttitudeResult | None:
         """Feed one received message to the pipeline and publish its result, if any."""
         if msg.is_error_frame or msg.is_remote_frame:
             c = self.pipeline.decoder.counters
             c.received += 1
             c.ignored += 1
+            return None
+        if (msg.arbitration_id, msg.is_extended_id) in self._output_ids:
+            self._foreign(msg)
             return None
         result = self.pipeline.process(msg.timestamp, msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
         if result is not None:
@@ -302,17 +495,30 @@ class AttitudeService:
         return result
 
     def step(self) -> None:
-        """One iteration: open the bus if needed, receive one message (or time out), periodic work."""
+        """One iteration: open the bus if needed, receive one message (or time out), periodic work.
+        Never raises: whatever a stage raises is counted and logged (``_fault``)."""
+        try:
+            self._step()
+        except Exception as exc:  # noqa: BLE001 - nothing escapes the main loop, ever
+            self._fault("loop", exc)
+
+    def _step(self) -> None:
+        if self._reload_outcome is not None:
+            self._finish_reload()
         if self._reload:
-            self._do_reload()
+            self._start_reload()
         if self.bus is None and not self._open_bus():
+            if self._stop:
+                return
             self._sleep(self._backoff)
             self._backoff = min(self._backoff * 2, self.backoff_max_s)
             self._periodic(self.clock())
             return
         try:
             msg = self.bus.recv(timeout=self.poll_s)  # type: ignore[union-attr]
-        except (can.CanError, OSError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - any receive failure: reopen the bus with backoff
+            if not isinstance(exc, can.CanError | OSError | ValueError):
+                self._fault("receive", exc)
             self._rx_episode(f"receive failed: {describe_bus_error(exc)}")
             self._close_bus()
             self._sleep(self._backoff)
@@ -320,7 +526,10 @@ class AttitudeService:
             return
         if msg is not None:
             self._rx_recovered()
-            self.handle_message(msg)
+            try:
+                self.handle_message(msg)
+            except Exception as exc:  # noqa: BLE001 - a frame never costs more than a count
+                self._fault("frame", exc)
         self._periodic(self.clock())
 
     def _sleep(self, seconds: float) -> None:
