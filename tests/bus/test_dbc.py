@@ -46,3 +46,21 @@ def test_candump_lines_decode_with_the_cantools_cli(tmp_path):
     r = subprocess.run([sys.executable, "-m", "cantools", "decode", str(REPO_ROOT / "dbc" / "motoekf.dbc")],
                        input=line, capture_output=True, text=True, timeout=120)
     assert "MOTOEKF_ATTITUDE" in r.stdout and "Roll: -31.25 deg" in r.stdout and "Valid: valid" in r.stdout, r.stdout
+
+
+def test_checks_messages_are_as_allocated():
+    """MOTOEKF_INPUT_CHECKS 0x302 and MOTOEKF_BUS_CHECKS 0x303: the fixed allocation of CONVENTIONS.md."""
+    db = cantools.database.load_file(str(REPO_ROOT / "dbc" / "motoekf.dbc"), strict=True)
+    allocation = {
+        ("MOTOEKF_INPUT_CHECKS", 0x302): {"ImuFrozen": (0, 16), "InnovationGated": (16, 16), "InputOutOfRange": (32, 8),
+                                          "EncoderResets": (40, 8), "SpeedJumps": (48, 8), "BadTimestamps": (56, 8)},
+        ("MOTOEKF_BUS_CHECKS", 0x303): {"E2eCounterErrors": (0, 16), "E2eCrcErrors": (16, 16),
+                                        "E2eStatusErrors": (32, 16), "ForeignOutputFrames": (48, 16)},
+    }
+    for (name, frame_id), signals in allocation.items():
+        m = db.get_message_by_name(name)
+        assert m.frame_id == frame_id and m.length == 8 and m.comment
+        got = {s.name: (s.start, s.length) for s in m.signals}
+        assert got == signals
+        for s in m.signals:
+            assert s.byte_order == "little_endian" and not s.is_signed and s.scale == 1 and s.comment, s.name

@@ -285,3 +285,37 @@ def test_output_cannot_be_an_input(tmp_path):
     d = default_data()
     d["outputs"]["diagnostics"] = "IMU_GYRO"
     refused(tmp_path, d, "outputs.diagnostics", "is an input message")
+
+
+def test_diagnostics_is_a_name_or_a_list(tmp_path):
+    d = default_data()
+    d["outputs"]["diagnostics"] = "MOTOEKF_BUS_CHECKS"
+    assert load_config(write(tmp_path, d)).diagnostics_messages == ("MOTOEKF_BUS_CHECKS",)
+    d["outputs"]["diagnostics"] = ["MOTOEKF_INPUT_CHECKS", "MOTOEKF_DIAG"]
+    assert load_config(write(tmp_path, d)).diagnostics_messages == ("MOTOEKF_INPUT_CHECKS", "MOTOEKF_DIAG")
+    d["outputs"]["diagnostics"] = []
+    assert load_config(write(tmp_path, d)).diagnostics_messages == ()
+
+
+def test_diagnostics_default_skips_what_the_dbc_lacks(tmp_path):
+    d = default_data()
+    del d["outputs"]["diagnostics"]
+    c = load_config(write(tmp_path, d))
+    assert c.diagnostics_messages == ("MOTOEKF_DIAG", "MOTOEKF_INPUT_CHECKS", "MOTOEKF_BUS_CHECKS")
+    assert c.output_ids == [0x300, 0x301, 0x302, 0x303]
+    mm = yaml.safe_load((REPO_ROOT / "config" / "mm710_abs.yaml").read_text())
+    mm["dbc"] = str(REPO_ROOT / "dbc" / "mm710_abs.dbc")
+    del mm["outputs"]["diagnostics"]
+    assert load_config(write(tmp_path, mm)).diagnostics_messages == ("MOTOEKF_DIAG",)  # no *_CHECKS in that DBC
+
+
+def test_a_named_diagnostics_message_must_exist(tmp_path):
+    d = default_data()
+    d["outputs"]["diagnostics"] = ["MOTOEKF_DIAG", "MOTOEKF_NOPE"]
+    refused(tmp_path, d, "outputs.diagnostics[1]", "'MOTOEKF_NOPE' is not in motoekf.dbc")
+    d["outputs"]["diagnostics"] = ["MOTOEKF_DIAG", "MOTOEKF_DIAG"]
+    refused(tmp_path, d, "outputs.diagnostics", "listed twice")
+    d["outputs"]["diagnostics"] = ["MOTOEKF_DIAG", "IMU_ACCEL"]
+    refused(tmp_path, d, "outputs.diagnostics[1]", "is an input message")
+    d["outputs"]["diagnostics"] = {"name": "MOTOEKF_DIAG"}
+    refused(tmp_path, d, "outputs.diagnostics", "must be a string or a list")

@@ -445,3 +445,334 @@ def test_reload_failing_in_an_unexpected_way_keeps_the_running_config(config, mo
         reload_now(service, clock)
     assert service.pipeline is before and service.counters.reloads_refused == 1
     assert any("boom" in r.getMessage() for r in caplog.records)
+
+
+# --- issue 12: bad input never costs more than a clear error ------------------------------------
+
+def test_non_finite_timestamps_are_counted_and_dropped_live_and_in_replay(config):
+    """inf / nan / -inf (and absurd) receive times: once a ValueError out of wheel_speed that ended
+    the service thread. Now counted as BadTimestamps and dropped inside the pipeline, so replay
+    gives exactly what the live service gives."""
+    from motoekf.attitude_pipeline import AttitudePipeline
+    from motoekf.offline.replay import format_row, run_frames
+
+    frames = steady_turn_frames(config.db, 3.0)
+    for i, t in zip((400, 401, 402, 403, 800, 801), (math.inf, math.nan, -math.inf, 1e300, -1e11, math.nan),
+                    strict=True):
+        frames[i].timestamp = t
+    results = []
+    bus = FakeBus(frames)
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock, on_result=results.append)
+    drive(service, clock, len(frames))
+    assert service.counters.internal_errors == 0
+    assert service.counter_totals()["BadTimestamps"] == 6
+    assert service.counter_totals()["FramesReceived"] == len(frames)
+    assert results[-1].status & VALID
+    replayed = list(run_frames(AttitudePipeline(config),
+                               ((m.timestamp, m.arbitration_id, bytes(m.data), False) for m in frames)))
+    assert [format_row(r) for r in replayed] == [format_row(r) for r in results]
+
+
+STAGES = {
+    "decode": ("motoekf.bus.frame_decoder", "FrameDecoder", "decode"),
+    "assembly": ("motoekf.bus.sample_assembler", "SampleAssembler", "add"),
+    "wheel speed": ("motoekf.estimation.wheel_speed", "VehicleSpeed", "update"),
+    "estimator": ("motoekf.estimation.attitude_ekf", "AttitudeEKF", "step"),
+    "encoding": ("motoekf.bus.attitude_frames", "AttitudeFrameEncoder", "encode"),
+    "diagnostics encoding": ("motoekf.bus.attitude_frames", "DiagnosticsFrameEncoder", "encode"),
+}
+
+
+@pytest.mark.parametrize("stage", [*STAGES, "send", "status"])
+def test_an_exception_from_any_stage_is_counted_and_the_loop_goes_on(config, monkeypatch, caplog, stage):
+    """Each stage raising on every call: the loop never raises, logs the kind once, and consumers
+    keep hearing 'not valid' (the heartbeat, or the plain frame when the encoder itself fails)."""
+    import importlib
+
+    def boom(*args, **kwargs):
+        raise RuntimeError(f"injected into {stage}")
+
+    notifier = None
+    if stage in STAGES:
+        module, cls, name = STAGES[stage]
+        monkeypatch.setattr(getattr(importlib.import_module(module), cls), name, boom)
+    elif stage == "status":
+        notifier = RecordingNotifier()
+        monkeypatch.setattr(notifier, "status", boom)
+    frames = steady_turn_frames(config.db, 1.0)
+    bus = FakeBus(frames + [None] * 100)
+    if stage == "send":  # every other frame fails in an unexpected way
+        calls = []
+        real_send = bus.send
+
+        def flaky(msg, timeout=None):
+            calls.append(msg)
+            if len(calls) % 2:
+                raise RuntimeError("injected into send")
+            real_send(msg)
+
+        bus.send = flaky
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock, notifier=notifier)
+    with caplog.at_level("ERROR", logger="motoekf"):
+        for _ in range(len(frames) + 100):
+            service.step()  # must never raise
+            clock.now += 0.01 if not bus.items or bus.items[0] is None else 0.0025
+    assert not bus.items
+    assert service.counters.internal_errors > 0
+    errors = [r.getMessage() for r in caplog.records if "internal error" in r.getMessage()]
+    assert len(errors) == 1 and "injected" in errors[0], errors  # once per kind (rate-limited after)
+    if stage in ("decode", "diagnostics encoding"):
+        assert stage.split()[0] in errors[0] or "frame_decoder" in errors[0] or "attitude_frames" in errors[0]
+    out = decode_attitude(config, bus.sent)
+    late = out[-5:]
+    assert len(late) == 5 and all(d["Valid"] == 0 for d in late)  # the not-valid heartbeat goes on
+    if stage not in ("encoding",):
+        assert all(d["ImuStale"] == 1 for d in late)
+    if stage == "status":
+        assert out[-1]["ImuStale"] == 1 and service.counters.attitude_sent >= 100
+
+
+def test_the_fault_log_is_rate_limited(config, caplog):
+    service = AttitudeService(config, bus_factory=lambda c: FakeBus(), clock=(clock := FakeClock()))
+    with caplog.at_level("ERROR", logger="motoekf"):
+        for k in range(1000):
+            try:
+                raise ValueError(f"number {k}")
+            except ValueError as exc:
+                service._fault("test", exc)
+            clock.now += 0.1  # 100 s in all: the first, then one summary a minute
+    messages = [r.getMessage() for r in caplog.records]
+    assert len(messages) == 2 and "number 0" in messages[0] and "600 more times" in messages[1], messages
+    assert service.counters.internal_errors == 1000
+
+
+def test_a_second_instance_on_the_same_channel_is_noticed(config, caplog):
+    """Two services on one python-can virtual channel (receive_own_messages off): each sees the
+    other's attitude frames on its own output ID, counts them and says so once, and in STATUS=."""
+    channel = f"twins-{time.time_ns()}"
+    cfg = dataclasses.replace(config, interface="virtual", channel=channel)
+    notifiers = [RecordingNotifier(), RecordingNotifier()]
+    services = [AttitudeService(cfg, notifier=n) for n in notifiers]
+    bike = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    threads = [threading.Thread(target=s.run, kwargs={"install_signals": False}) for s in services]
+    with caplog.at_level("ERROR", logger="motoekf"):
+        for t in threads:
+            t.start()
+        try:
+            deadline = time.monotonic() + 10
+            while any(s.bus is None for s in services) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            for m in steady_turn_frames(cfg.db, 1.5):
+                bike.send(m)
+            time.sleep(0.3)
+            deadline = time.monotonic() + 10
+            while (min(s.counters.foreign_output_frames for s in services) < 100
+                   and time.monotonic() < deadline):
+                time.sleep(0.05)
+            time.sleep(1.1)  # one more STATUS= each
+        finally:
+            for s in services:
+                s.request_stop()
+            for t in threads:
+                t.join(10)
+            bike.shutdown()
+    for s, n in zip(services, notifiers, strict=True):
+        assert s.counters.foreign_output_frames >= 100  # the other's attitude frames and heartbeats
+        assert s.counters.foreign_output_frames <= s.counters.attitude_sent * 2 + 50
+        assert s.counter_totals()["ForeignOutputFrames"] == s.counters.foreign_output_frames
+        assert any("FOREIGN" in f for f in n.sent if f.startswith("STATUS="))
+    logged = [r for r in caplog.records if "another sender" in r.getMessage()]
+    assert len(logged) == 2  # once per instance
+
+
+def test_one_instance_alone_counts_no_foreign_frames(config):
+    frames = steady_turn_frames(config.db, 1.0)
+    echo = []
+    bus = FakeBus(frames)
+    real_send = bus.send
+
+    def send_and_echo(msg, timeout=None):  # an interface that echoes our frames without is_rx=False
+        real_send(msg)
+        echo.append(can.Message(arbitration_id=msg.arbitration_id, data=msg.data, is_extended_id=False))
+
+    bus.send = send_and_echo
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock)
+    while bus.items:
+        service.step()
+        bus.items[:0] = echo  # echoed frames arrive before the next input frame
+        echo.clear()
+        clock.now += 0.0025
+    assert service.counters.attitude_sent >= 100 and service.counters.foreign_output_frames == 0
+
+
+@pytest.mark.parametrize("exc,cannot_work", [
+    (can.CanInterfaceNotImplementedError("Cannot import module can.interfaces.gs_usb"), True),
+    (ImportError("Please install python-ics"), True),
+    (NameError("name 'canGetNumberOfChannels' is not defined"), True),
+    (OSError("pcanbasic library not found."), True),
+    (OSError(errno.EAFNOSUPPORT, "Address family not supported by protocol"), True),
+    (TypeError("unexpected keyword argument 'bitrat'"), True),
+    (ValueError("channel must be an integer"), True),
+    (OSError(errno.ENODEV, "No such device"), False),
+    (OSError(errno.ENETDOWN, "Network is down"), False),
+    (can.CanInitializationError("PCAN_ERROR_ILLHW: hardware not present"), False),
+    (can.CanOperationError("Failed to receive: Network is down", errno.ENETDOWN), False),
+    (OSError("could not open port /dev/ttyACM0: [Errno 2] No such file or directory"), False),
+])
+def test_which_bus_open_failures_are_configuration_errors(exc, cannot_work):
+    from motoekf.service.live_service import interface_cannot_work
+
+    assert interface_cannot_work(exc) is cannot_work
+
+
+def test_diagnostics_messages_are_all_sent_from_one_counters_dict(config):
+    assert config.diagnostics_messages == ("MOTOEKF_DIAG", "MOTOEKF_INPUT_CHECKS", "MOTOEKF_BUS_CHECKS")
+    frames = steady_turn_frames(config.db, 2.5)
+    frames[50].timestamp = math.nan
+    bus = FakeBus(frames)
+    clock = FakeClock()
+    service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock)
+    drive(service, clock, len(frames), dt=0.0025)
+    clock.now += 1.0
+    service.step()  # one more period: the last diagnostics have seen every frame
+    by_id = {}
+    for m in bus.sent:
+        by_id.setdefault(m.arbitration_id, []).append(m)
+    assert [len(by_id.get(i, [])) for i in (0x301, 0x302, 0x303)] == [3, 3, 3]  # 3.5 s of fake clock at 1 Hz
+    diag = config.db.decode_message(0x301, by_id[0x301][-1].data)
+    checks = config.db.decode_message(0x302, by_id[0x302][-1].data)
+    bus_checks = config.db.decode_message(0x303, by_id[0x303][-1].data)
+    assert diag["FramesReceived"] == len(frames) and checks["BadTimestamps"] == 1
+    assert bus_checks["ForeignOutputFrames"] == 0 and checks["ImuFrozen"] == 0
+    assert service.counters.diagnostics_sent == 9
+
+
+def config_file(tmp_path, dbc=None, settle_s=1.0, preset="experimental"):
+    text = DEFAULT_CONFIG.read_text().replace("../dbc/motoekf.dbc", str(dbc or DEFAULT_CONFIG.parents[1] / "dbc"
+                                                                         / "motoekf.dbc"))
+    text = text.replace("settle_s: 3.0", f"settle_s: {settle_s}").replace("preset: experimental", f"preset: {preset}")
+    path = tmp_path / "reload.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_reload_with_unchanged_estimator_settings_keeps_valid_without_a_gap(tmp_path):
+    """SIGHUP mid-ride with the same estimator settings: the new pipeline takes over the EKF, the
+    baseline, the gyro bias and the assembler, so every attitude frame after it stays Valid, one per
+    trigger, and the counters run on (not restarted, not counted twice)."""
+    path = config_file(tmp_path)
+    cfg = load_config(path)
+    frames = steady_turn_frames(cfg.db, 5.0)
+    results = []
+    bus = FakeBus(frames)
+    clock = FakeClock()
+    service = AttitudeService(cfg, bus_factory=lambda c: bus, clock=clock, on_result=results.append)
+    drive(service, clock, 1200, dt=0.0025)  # 3 s
+    old = service.pipeline
+    assert results[-1].status & VALID and old.gyro_bias is not None
+    path.write_text(path.read_text().replace("diagnostics_period_s: 1.0", "diagnostics_period_s: 0.5"))
+    reload_now(service, clock)
+    assert service.counters.reloads == 1 and service.pipeline is not old
+    assert service.config.diagnostics_period_s == 0.5
+    for name in ("ekf", "baseline", "gyro_bias", "assembler"):
+        assert getattr(service.pipeline, name) is getattr(old, name), name
+    while bus.items:
+        drive(service, clock, 1, dt=0.0025)
+    assert len(results) == 500  # one per trigger frame, none lost to the reload
+    first_valid = next(i for i, r in enumerate(results) if r.status & VALID)
+    assert all(r.status & VALID for r in results[first_valid:])
+    totals = service.counter_totals()
+    assert totals["FramesReceived"] == len(frames) and totals["Resets"] == 0
+    assert service.attitude_encoder.counter == 500 % 256
+
+
+def test_reload_with_new_estimator_settings_starts_the_filter_afresh(tmp_path):
+    path = config_file(tmp_path)
+    cfg = load_config(path)
+    frames = steady_turn_frames(cfg.db, 3.0)
+    results = []
+    bus = FakeBus(frames)
+    clock = FakeClock()
+    service = AttitudeService(cfg, bus_factory=lambda c: bus, clock=clock, on_result=results.append)
+    drive(service, clock, 800, dt=0.0025)
+    old = service.pipeline
+    path.write_text(path.read_text().replace("preset: experimental", "preset: simulation"))
+    reload_now(service, clock)
+    assert service.pipeline.ekf is not old.ekf and service.pipeline.baseline is not old.baseline
+    assert service.pipeline.gyro_bias is old.gyro_bias and service.pipeline.assembler is old.assembler
+    drive(service, clock, 10, dt=0.0025)
+    assert not results[-1].status & VALID  # converging again with the new filter
+    assert service.counter_totals()["FramesReceived"] == 812
+
+
+@pytest.mark.slow
+def test_reload_of_a_5000_message_dbc_does_not_stop_attitude_frames(tmp_path):
+    """The reload builds the new pipeline (3.7 s to load this DBC here) in a worker thread; the loop
+    keeps sending one attitude frame per trigger meanwhile. Measured here (2 cores, load average 7):
+    the longest gap between attitude frames during the reload was 0.16-0.20 s (0.01 s nominal; the
+    OS preempts the worker while it holds the GIL), 0.37 s before gc.freeze, 4.1 s when the reload
+    ran in the loop. The bound is generous for a busy CI host."""
+    from big_dbc import write_big_dbc
+
+    channel = f"reload-{time.time_ns()}"
+    path = config_file(tmp_path)
+    path.write_text(path.read_text().replace("interface: socketcan", "interface: virtual")
+                    .replace("channel: can0", f"channel: {channel}"))
+    service = AttitudeService(load_config(path))
+    big = write_big_dbc(tmp_path / "big.dbc", 5000)
+    path.write_text(path.read_text().replace(str(DEFAULT_CONFIG.parents[1] / "dbc" / "motoekf.dbc"), str(big)))
+    bike = can.Bus(interface="virtual", channel=channel)
+    frames = steady_turn_frames(service.config.db, 60.0)
+    stop = threading.Event()
+    received: list[tuple[float, can.Message]] = []
+
+    def feed():  # the bike at 100 Hz in real time, until told to stop
+        start = time.monotonic()
+        for k in range(0, len(frames), 4):
+            if stop.is_set():
+                return
+            delay = start + k / 400 - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            for m in frames[k:k + 4]:
+                bike.send(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False))
+
+    def listen():
+        while not stop.is_set():
+            m = bike.recv(0.05)
+            if m is not None and m.arbitration_id == 0x300:
+                received.append((time.monotonic(), m))
+
+    threads = [threading.Thread(target=service.run, kwargs={"install_signals": False}),
+               threading.Thread(target=feed), threading.Thread(target=listen)]
+    for t in threads:
+        t.start()
+    try:
+        deadline = time.monotonic() + 20
+        while len(received) < 150 and time.monotonic() < deadline:  # 1.5 s of frames: settled (settle_s 1)
+            time.sleep(0.01)
+        old_ekf = service.pipeline.ekf
+        t_reload = time.monotonic()
+        service.request_reload()
+        deadline = time.monotonic() + 60
+        while service.counters.reloads + service.counters.reloads_refused == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        t_done = time.monotonic()
+        time.sleep(0.3)
+    finally:
+        stop.set()
+        service.request_stop()
+        for t in threads:
+            t.join(20)
+        bike.shutdown()
+    assert service.counters.reloads == 1 and len(service.config.db.messages) == 5009
+    assert service.pipeline.ekf is old_ekf
+    assert t_done - t_reload > 1.0  # the DBC took its time to load...
+    times = [t for t, _ in received if t_reload - 0.1 <= t <= t_done + 0.2]
+    assert len(times) >= 50 * (t_done - t_reload)  # ...and the attitude frames went on meanwhile
+    gap = max(b - a for a, b in zip(times, times[1:]))  # noqa: B905
+    print(f"reload took {t_done - t_reload:.2f} s; longest gap between attitude frames {gap * 1000:.0f} ms")
+    assert gap < 0.5

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import gc
 import logging
 import math
 import signal
@@ -251,11 +252,21 @@ class AttitudeService:
         path, overrides = self.config.path, dict(self.overrides)
 
         def work() -> None:
+            # A big DBC is some 300 000 objects: a full garbage collection among them holds the GIL
+            # (and so the loop) for 0.3-0.6 s. They have no reference cycles (plain reference
+            # counting frees an old database), so: no collection while building, and the new
+            # objects go into the permanent generation that collections skip (gc.freeze).
+            enabled = gc.isenabled()
+            gc.disable()
             try:
                 outcome: _Outputs | BaseException = build_outputs(
                     dataclasses.replace(load_config(path), **overrides))
             except Exception as exc:  # noqa: BLE001 - a reload must never take the running service down
                 outcome = exc
+            finally:
+                gc.freeze()
+                if enabled:
+                    gc.enable()
             self._reload_outcome = outcome
 
         self._reload_thread = threading.Thread(target=work, name="motoekf-reload", daemon=True)
@@ -545,6 +556,7 @@ class AttitudeService:
             signal.signal(signal.SIGINT, self.request_stop)
             signal.signal(signal.SIGHUP, self.request_reload)
         self._backoff = self.backoff_initial_s
+        gc.freeze()  # the config's DBC and all that lives from start: collections need not walk them
         end = None if duration_s is None else self.clock() + duration_s
         try:
             while not self._stop and (end is None or self.clock() < end):
