@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import io
 import math
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
 from motoekf.estimation.attitude_ekf import AttitudeEKF, EkfParams
 from motoekf.estimation.attitude_ekf_bank import AttitudeEKFBank
+from motoekf.offline.progress_bar import ProgressBar
 from motoekf.offline.tuning import (
     RunArgumentError,
     RunSpec,
@@ -235,7 +237,7 @@ def test_cli_end_to_end(logs, tmp_path, capsys):
                "--kq-grid", "0.5:2:2", "--kr-grid", "0.5:2:2", "--skip", "2", "-o", str(out), "--pitch"])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
-    assert "stage 1 (q, r)" in captured.err and "100.0%" in captured.err  # progress bar on stderr
+    assert "stage 1 (q, r)" not in captured.err and "\r" not in captured.err and "100.0%" not in captured.err  # stderr is no TTY here: no progress bar
     assert "vs telemeter" in captured.err and "vs truth" in captured.err
     snippet = (out / "tune.yaml").read_text()
     assert snippet in captured.out
@@ -280,3 +282,17 @@ def test_bad_run_arguments(logs, tmp_path, capsys):
         parse_run("")
     with pytest.raises(SystemExit):
         _cli([str(log), "--q-grid", "1e-6:1e-4"])
+
+
+def test_progress_bar_only_on_a_terminal():
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    for stream, shown in ((Terminal(), True), (io.StringIO(), False)):
+        bar = ProgressBar("stage", 10, stream)
+        bar.update(5, force=True)
+        bar.close()
+        text = stream.getvalue()
+        assert ("\r" in text and "100.0%" in text and text.endswith("\n")) == shown, text
+        assert shown or text == ""

@@ -1,55 +1,156 @@
-"""Reading recorded CAN logs: candump ``-L`` files fast, anything else through python-can.
+"""Reading recorded CAN logs: candump text here, fast; the other formats through python-can.
 
-Yields plain ``(timestamp_s, arbitration_id, data, is_extended)`` tuples, the form
-the pipeline takes. Malformed candump lines are counted and skipped (``LogStats``)
-with the first few reasons kept, never silently.
+Yields plain ``(timestamp_s, arbitration_id, data, is_extended)`` tuples, the form the
+pipeline takes, in constant memory whatever the log's length.
+
+- candump ``-L`` (``(1700000000.000100) can0 100#11223344``, with or without python-can's
+  trailing ``R``/``T`` direction field) and plain candump output with timestamps
+  (``candump -ta``/``-tz``/``-tA``: `` (1700000000.000100)  can0  100   [4]  11 22 33 44``),
+  from a file or from standard input (``-``); read in bounded chunks, so an overlong line
+  (garbage, a file with no newline) is counted and skipped without being held.
+- ``.asc`` (absolute times from the header's date), ``.blf``, ``.trc``, ``.csv``, ``.db`` and
+  ``.mf4`` (the optional extra ``motoekf[mf4]``: asammdf) through python-can's readers.
+- Multi-interface logs: ``channel`` selects one interface; without it a log with several is
+  refused (``LogError``, exit 64) naming them.
+
+A malformed line is counted and skipped (``LogStats``) with its file:line, never silently;
+with ``strict`` it raises ``LogFormatError``. A log that cannot be read at all raises
+``LogError`` naming the file, the position where the reader knows it, and a sysexits code.
 """
 
 from __future__ import annotations
 
+import copy
+import gc
+import importlib.util
+import logging
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
+from typing import IO, Any
 
 import can
 
 Frame = tuple[float, int, bytes, bool]
 CAN_ERR_FLAG = 0x20000000
+STDIN = "-"
+
+EX_USAGE, EX_DATAERR, EX_NOINPUT, EX_UNAVAILABLE = 64, 65, 66, 69
+
+# Longest line a CAN frame can take in candump text: plain output of a 64-byte CAN FD frame with
+# -x, -a and a -tA date is about 330 characters; anything longer is not a frame.
+MAX_LINE = 512
+CHUNK_BYTES = 1 << 20  # read size: bounds the memory for any line length
+
+CANDUMP_SUFFIXES = {".log", ".txt", ".candump", ""}
+PYTHON_CAN_SUFFIXES = {".asc", ".blf", ".trc", ".csv", ".db", ".mf4"}
+_TEXT_SUFFIXES = {".asc", ".trc"}  # python-can text readers that can resume after a bad line
+NO_TIMESTAMPS = "candump output without timestamps: record with candump -L (or candump -ta)"
 
 
 class LogFormatError(ValueError):
     """A log line that is not a CAN frame in the file's format."""
 
 
+class LogError(Exception):
+    """A log that cannot be read (missing, unsupported, corrupt, ambiguous): one line, a sysexits code."""
+
+    def __init__(self, message: str, exit_code: int = EX_DATAERR) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
 @dataclass
 class LogStats:
     lines: int = 0
-    frames: int = 0
+    frames: int = 0  # data frames on the selected channel (before the ID filter)
     skipped_special: int = 0  # remote and error frames: valid, but carry no signal data
     filtered: int = 0  # frames on IDs outside the reader's filter (what kernel filters drop live)
     malformed: int = 0
     first_errors: list[str] = field(default_factory=list)
+    ids: dict[int, int] = field(default_factory=dict)  # data frames per arbitration ID, filtered ones too
+    channels: dict[str, int] = field(default_factory=dict)  # data frames per interface, all interfaces
+    other_channel: int = 0  # frames on interfaces other than the selected one
+    channel: str | None = None  # the interface kept (selected, or the only one), once known
 
     def note(self, where: str, reason: str) -> None:
         self.malformed += 1
         if len(self.first_errors) < 5:
             self.first_errors.append(f"{where}: {reason}")
 
+    def top_ids(self, n: int = 8) -> list[tuple[int, int]]:
+        """The n most frequent arbitration IDs seen, (id, frames), most frequent first."""
+        return sorted(self.ids.items(), key=lambda kv: (-kv[1], kv[0]))[:n]
+
 
 _FILTERED = (0.0, -1, b"", False)
 
 
-def parse_candump_line(line: str, ids: frozenset[int] | None = None) -> Frame | None:
-    """One candump -L line -> frame; None for remote/error frames; LogFormatError if malformed.
+def _parse_dump_fields(parts: list[str], ids: frozenset[int] | None) -> tuple[str, Frame | None]:
+    """(channel, frame) of one plain candump line, split: ``[(TS)] IF [RX - -] ID [LEN] XX XX ...``."""
+    if parts[0][:1] != "(":
+        raise LogFormatError(NO_TIMESTAMPS)
+    try:
+        if parts[0][-1:] == ")":  # -ta, -tz: seconds
+            t, i = float(parts[0][1:-1]), 1
+        else:  # -tA: (2024-01-31 12:00:00.000100)
+            t = datetime.strptime(f"{parts[0][1:]} {parts[1][:-1]}", "%Y-%m-%d %H:%M:%S.%f").timestamp()
+            i = 2
+    except (ValueError, IndexError):
+        raise LogFormatError(f"bad timestamp {' '.join(parts[:2])!r}") from None
+    if len(parts) < i + 3:
+        raise LogFormatError("expected '(TIMESTAMP) INTERFACE ID [LEN] DATA' or '(TIMESTAMP) INTERFACE ID#DATA'")
+    channel = parts[i]
+    i += 4 if parts[i + 1] in ("RX", "TX") else 1  # -x adds direction and two flag columns
+    if len(parts) < i + 2:
+        raise LogFormatError("expected '(TIMESTAMP) INTERFACE ID [LEN] DATA'")
+    ident, length = parts[i], parts[i + 1]
+    if len(ident) not in (3, 8):
+        raise LogFormatError(f"bad CAN ID {ident!r}: expected 3 or 8 hex digits")
+    try:
+        arb = int(ident, 16)
+        n = int(length[1:-1]) if length[:1] == "[" and length[-1:] == "]" else -1
+    except ValueError:
+        raise LogFormatError(f"bad CAN ID or length {ident!r} {length!r}") from None
+    if n < 0 or n > 64:
+        raise LogFormatError(f"bad length {length!r}")
+    extended = len(ident) == 8
+    rest = parts[i + 2:]
+    if rest[:2] == ["remote", "request"] or (extended and arb & CAN_ERR_FLAG):
+        return channel, None
+    if ids is not None and (arb & 0x1FFFFFFF if extended else arb) not in ids:
+        return channel, (0.0, arb & 0x1FFFFFFF if extended else arb, b"", False)  # filtered marker, id kept
+    fields = rest[:n]
+    if len(fields) != n or any(len(b) != 2 for b in fields):
+        raise LogFormatError(f"expected {n} data bytes")
+    try:
+        data = bytes.fromhex("".join(fields))
+    except ValueError:
+        raise LogFormatError(f"bad data {' '.join(fields)!r}") from None
+    return channel, (t, arb & 0x1FFFFFFF if extended else arb, data, extended)
 
-    With ``ids``, a well-formed frame on another ID comes back as the marker ``_FILTERED``
-    without its payload being parsed (the replay's stand-in for kernel receive filters).
+
+def _parse_fields(parts: list[str], ids: frozenset[int] | None) -> tuple[str, Frame | None]:
+    """(channel, frame) of one candump line, split; frame None for remote/error frames.
+
+    With ``ids``, a frame on another ID comes back as ``(0.0, id, b"", False)`` with its payload
+    not parsed (marked by ``data`` being empty and ``t`` 0.0: see read_candump).
     """
-    parts = line.split()
-    if len(parts) != 3 or parts[0][:1] != "(" or parts[0][-1:] != ")":
+    n = len(parts)
+    if not (n == 3 or (n == 4 and parts[3] in ("R", "T"))) or "#" not in parts[2]:
+        if any(p[:1] == "[" and p[-1:] == "]" for p in parts[1:7]):  # plain candump output
+            if parts[0][:1] == "(":
+                return _parse_dump_fields(parts, ids)
+            raise LogFormatError(NO_TIMESTAMPS)
+        if n == 3 and parts[0][:1] == "(":
+            raise LogFormatError(f"bad frame {parts[2]!r}: expected ID#DATA with a 3- or 8-digit hex ID")
         raise LogFormatError("expected '(TIMESTAMP) INTERFACE ID#DATA'")
-    ident, sep, payload = parts[2].partition("#")
-    if not sep or len(ident) not in (3, 8):
+    if parts[0][:1] != "(" or parts[0][-1:] != ")":
+        raise LogFormatError("expected '(TIMESTAMP) INTERFACE ID#DATA'")
+    ident, _, payload = parts[2].partition("#")
+    if len(ident) not in (3, 8):
         raise LogFormatError(f"bad frame {parts[2]!r}: expected ID#DATA with a 3- or 8-digit hex ID")
     try:
         arb = int(ident, 16)
@@ -57,9 +158,11 @@ def parse_candump_line(line: str, ids: frozenset[int] | None = None) -> Frame | 
         raise LogFormatError(f"bad CAN ID {ident!r}") from None
     extended = len(ident) == 8
     if payload[:1] in ("R", "r") or (extended and arb & CAN_ERR_FLAG):
-        return None
-    if ids is not None and (arb & 0x1FFFFFFF if extended else arb) not in ids:
-        return _FILTERED  # well-formed up to here; its timestamp and payload are not needed
+        return parts[1], None
+    if extended:
+        arb &= 0x1FFFFFFF
+    if ids is not None and arb not in ids:
+        return parts[1], (0.0, arb, b"", False)  # well-formed up to here; timestamp and payload not needed
     try:
         t = float(parts[0][1:-1])
     except ValueError:
@@ -72,65 +175,355 @@ def parse_candump_line(line: str, ids: frozenset[int] | None = None) -> Frame | 
         raise LogFormatError(f"bad data {payload!r}") from None
     if len(data) > 64:
         raise LogFormatError(f"{len(data)} data bytes")
-    if extended:
-        arb &= 0x1FFFFFFF
-    return t, arb, data, extended
+    return parts[1], (t, arb, data, extended)
+
+
+def parse_candump_line(line: str, ids: frozenset[int] | None = None) -> Frame | None:
+    """One candump line (``-L``, with or without ``R``/``T``, or plain with a timestamp) -> frame.
+
+    None for remote/error frames; LogFormatError if malformed. With ``ids``, a well-formed frame
+    on another ID comes back as the marker ``_FILTERED`` without its payload being parsed.
+    """
+    _, frame = _parse_fields(line.split(), ids)
+    if frame is not None and ids is not None and frame[1] not in ids:
+        return _FILTERED
+    return frame
+
+
+def _open_binary(path: str | Path) -> IO[bytes]:
+    if str(path) == STDIN:
+        return sys.stdin.buffer
+    try:
+        return open(path, "rb")
+    except FileNotFoundError:
+        raise LogError(f"{path}: no such log file", EX_NOINPUT) from None
+    except OSError as exc:
+        raise LogError(f"{path}: cannot open: {exc.strerror or exc}", EX_NOINPUT) from None
+
+
+class _ChannelGate:
+    """Keeps one interface of a log: the selected one, or the only one; several without a choice is an error.
+
+    After a second interface shows up with none selected, the reader reads on without yielding,
+    only to name every interface in the error.
+    """
+
+    def __init__(self, name: str, channel: str | None, stats: LogStats) -> None:
+        self.name, self.selected, self.stats = name, channel, stats
+        self.current: str | None = channel
+        self.conflict = False
+
+    def admit(self, ch: str) -> bool:
+        """Count a line on interface ``ch``; True if it is on the kept interface."""
+        channels = self.stats.channels
+        channels[ch] = channels.get(ch, 0) + 1
+        if self.current is None:
+            self.current = self.stats.channel = ch
+        if ch == self.current:
+            return True
+        self.stats.other_channel += 1
+        if self.selected is None:
+            self.conflict = True
+        return False
+
+    def check_end(self) -> None:
+        names = ", ".join(sorted(self.stats.channels))
+        if self.conflict:
+            raise LogError(f"{self.name}: frames from several interfaces ({names}): choose one with --channel",
+                           EX_USAGE)
+        if self.selected is not None and self.selected not in self.stats.channels and self.stats.channels:
+            raise LogError(f"{self.name}: no frame on interface {self.selected!r}; the log has {names}", EX_USAGE)
+
+
+def _bounded_lines(raw: IO[bytes], encoding: str = "ascii") -> Iterator[str | int]:
+    """Lines of a binary stream (without their newline), read CHUNK_BYTES at a time; a line longer
+    than MAX_LINE comes as its length (an int) instead, never held whole in memory."""
+    pending, skipping = "", 0  # the unfinished last line of the previous chunk; or the length of an overlong one
+    while True:
+        chunk = raw.read(CHUNK_BYTES)
+        if not chunk:
+            break
+        lines = chunk.decode(encoding, errors="replace").split("\n")
+        if skipping:
+            if len(lines) == 1:
+                skipping += len(lines[0])
+                continue
+            yield skipping + len(lines[0])
+            skipping = 0
+            del lines[0]
+        else:
+            lines[0] = pending + lines[0]
+        pending = lines.pop()
+        if len(pending) > MAX_LINE:
+            skipping, pending = len(pending), ""
+        for line in lines:
+            yield line if len(line) <= MAX_LINE else len(line)
+    if skipping:
+        yield skipping
+    elif pending:
+        yield pending
 
 
 def read_candump(path: str | Path, stats: LogStats | None = None, ids: frozenset[int] | None = None,
-                 strict: bool = False) -> Iterator[Frame]:
-    """Frames of a candump -L log (``(ts) can0 123#DEADBEEF``); only those on ``ids`` if given.
+                 strict: bool = False, channel: str | None = None) -> Iterator[Frame]:
+    """Frames of a candump text log (``-`` for standard input); only those on ``ids`` if given.
 
-    A malformed line is counted and skipped, or with ``strict`` raises LogFormatError naming file:line.
+    Read in chunks of CHUNK_BYTES: memory stays bounded whatever the line lengths. A malformed
+    or overlong line is counted and skipped, or with ``strict`` raises LogFormatError naming
+    file:line. ``channel``: the interface to keep (default: the only one in the log).
     """
     stats = stats if stats is not None else LogStats()
-    name = str(path)
-    number = frames = filtered = 0
+    name = "<stdin>" if str(path) == STDIN else str(path)
+    gate = _ChannelGate(name, channel, stats)
+    stats.channel = channel
+    seen = stats.ids
+    number = frames = filtered = kept = 0
+    current = channel  # the kept interface; lines on it bypass the gate (counted in ``kept``)
+    f = _open_binary(path)
     try:
-        with open(path, encoding="ascii", errors="replace") as f:
-            for number, line in enumerate(f, 1):  # noqa: B007 (number is read after the loop)
-                if line[:1] != "(":  # blank, comment, or malformed: the slow path decides
-                    if not line.strip() or line.lstrip().startswith("#"):
-                        continue
-                try:
-                    frame = parse_candump_line(line, ids)
-                except LogFormatError as exc:
-                    stats.note(f"{name}:{number}", f"{exc}: {line.strip()[:80]!r}")
-                    if strict:
-                        raise LogFormatError(stats.first_errors[-1]) from None
+        for line in _bounded_lines(f):
+            number += 1
+            if line.__class__ is int:
+                stats.note(f"{name}:{number}", f"line of {line} characters: not a CAN frame")
+                if strict:
+                    raise LogFormatError(stats.first_errors[-1])
+                continue
+            parts = line.split()
+            if not parts or parts[0][:1] == "#":
+                continue  # blank or comment
+            try:
+                ch, frame = _parse_fields(parts, ids)
+            except LogFormatError as exc:
+                if frames == 0 and str(exc) == NO_TIMESTAMPS:
+                    raise LogError(f"{name}:{number}: {NO_TIMESTAMPS}") from None
+                stats.note(f"{name}:{number}", f"{exc}: {line.strip()[:80]!r}")
+                if strict:
+                    raise LogFormatError(stats.first_errors[-1]) from None
+                continue
+            if ch != current:
+                if current is None:
+                    current = gate.current = stats.channel = ch
+                else:
+                    gate.admit(ch)
                     continue
-                if frame is None:
-                    stats.skipped_special += 1
-                    continue
-                frames += 1
-                if frame is _FILTERED:
-                    filtered += 1
-                    continue
+            kept += 1
+            if frame is None:
+                stats.skipped_special += 1
+                continue
+            frames += 1
+            arb = frame[1]
+            seen[arb] = seen.get(arb, 0) + 1
+            if ids is not None and arb not in ids:
+                filtered += 1
+                continue
+            if not gate.conflict:
                 yield frame
+        if current is not None and kept:
+            stats.channels[current] = stats.channels.get(current, 0) + kept
+        gate.check_end()
+    except OSError as exc:
+        raise LogError(f"{name}:{number + 1}: read error: {exc.strerror or exc}", 74) from None
     finally:  # counted locally on the hot path, published even if the consumer stops early
         stats.lines += number
         stats.frames += frames
         stats.filtered += filtered
+        if f is not sys.stdin.buffer:
+            f.close()
+
+
+class _BoundedLines:
+    """A text file for python-can's text readers: lines read in bounded chunks and numbered; an
+    overlong line is handed over as a blank one and counted as malformed."""
+
+    def __init__(self, raw: IO[bytes], name: str, stats: LogStats, strict: bool) -> None:
+        self.raw, self.name, self.stats, self.strict = raw, name, stats, strict
+        self.number = 0  # line number of the line last handed out
+        self.closed = False
+        self._lines = self._iter()
+
+    def _iter(self) -> Iterator[str]:
+        for line in _bounded_lines(self.raw, "utf-8"):
+            self.number += 1
+            if line.__class__ is int:
+                self.stats.note(f"{self.name}:{self.number}", f"line of {line} characters: not a CAN frame")
+                if self.strict:
+                    raise LogFormatError(self.stats.first_errors[-1])
+                yield "\n"
+            else:
+                yield f"{line}\n"
+
+    def __iter__(self) -> Iterator[str]:
+        return self._lines
+
+    def __next__(self) -> str:
+        return next(self._lines)
+
+    def readline(self) -> str:
+        return next(self._lines, "")
+
+    def __bool__(self) -> bool:
+        return True
+
+    def close(self) -> None:
+        self.closed = True
+        self.raw.close()
+
+
+def _asc_reader_class() -> type:
+    class AbsoluteASCReader(can.ASCReader):
+        """python-can's ASC reader, absolute times; a 1- or 2-digit fraction in the header's date is
+        milliseconds (python-can's ASCWriter writes 5 ms as '.5'; CANoe always writes 3 digits)."""
+
+        @staticmethod
+        def _datetime_to_timestamp(datetime_string: str) -> float:
+            head, dot, tail = datetime_string.partition(".")
+            frac, space, rest = tail.partition(" ")
+            if dot and frac.isdigit() and len(frac) < 3:
+                datetime_string = f"{head}.{frac.zfill(3)}{space}{rest}"
+            return can.ASCReader._datetime_to_timestamp(datetime_string)
+
+    return AbsoluteASCReader
+
+
+class _ReaderWarnings(logging.Handler):
+    """python-can's readers log some bad lines (TRC: 'Failed to parse message') instead of raising:
+    count them as malformed lines with their position instead of printing them."""
+
+    def __init__(self, where: Any, stats: LogStats) -> None:
+        super().__init__(logging.WARNING)
+        self.where, self.stats = where, stats
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.stats.note(self.where(), record.getMessage()[:120])
+
+
+def _python_can_messages(path: Path, suffix: str, stats: LogStats, strict: bool) -> Iterator[can.Message]:
+    """Messages of a python-can format; bad lines counted (text formats resume after them), a corrupt
+    file a LogError naming it and the position the reader knows."""
+    name = str(path)
+    if suffix == ".mf4" and importlib.util.find_spec("asammdf") is None:
+        raise LogError(f"{name}: reading MF4 needs asammdf: install motoekf[mf4]", EX_UNAVAILABLE)
+    if not path.is_file():
+        raise LogError(f"{name}: no such log file", EX_NOINPUT)
+    lines: _BoundedLines | None = None
+    if suffix in _TEXT_SUFFIXES:
+        lines = _BoundedLines(_open_binary(path), name, stats, strict)
+        reader_class = _asc_reader_class() if suffix == ".asc" else can.TRCReader
+        kwargs = {"relative_timestamp": False} if suffix == ".asc" else {}
+        source: Any = lines
+    else:
+        reader_class = {".blf": can.BLFReader, ".csv": can.CSVReader, ".db": can.SqliteReader,
+                        ".mf4": can.MF4Reader}[suffix]
+        kwargs, source = {}, name
+    count = [0]
+    last_t: list[float | None] = [None]
+    reader: Any = None
+
+    def position() -> str:
+        if lines is not None:
+            return f"{name}:{lines.number}"
+        where = f"{name}: after frame {count[0]}" + (f" (t={last_t[0]:.6f})" if last_t[0] is not None else "")
+        try:  # the binary readers read whole blocks: where the block ended
+            return f"{where}, before byte {reader.file.tell()}"
+        except Exception:  # noqa: BLE001 - no file position (sqlite, closed file)
+            return where
+
+    kind = suffix[1:].upper()
+    watcher = _ReaderWarnings(position, stats)
+    can_log = logging.getLogger("can.io")
+    can_log.addHandler(watcher)
+    propagate, can_log.propagate = can_log.propagate, False
+    try:
+        failure = None
+        try:
+            reader = reader_class(source, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - python-can raises anything on a corrupt header
+            failure = f"{name}: not a readable {kind} file: {_reason(exc)}"
+        if failure is not None:
+            _collect_quietly()  # asammdf's half-built MDF4 complains from __del__: not the user's business
+            raise LogError(failure)
+        try:
+            iterator = iter(reader)
+            while True:
+                try:
+                    msg = next(iterator)
+                except StopIteration:
+                    break
+                except LogFormatError:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - any reader failure: say where, keep what is valid
+                    if lines is None:
+                        raise LogError(f"{position()}: corrupt {kind} file: {_reason(exc)}") from None
+                    stats.note(position(), _reason(exc))
+                    if strict:
+                        raise LogFormatError(stats.first_errors[-1]) from None
+                    resumed = copy.copy(reader)  # the header's state (base, start time, columns) carries on
+                    resumed._extract_header = lambda: None  # type: ignore[method-assign]
+                    iterator = iter(resumed)
+                    continue
+                count[0] += 1
+                last_t[0] = msg.timestamp
+                if strict and stats.malformed:
+                    raise LogFormatError(stats.first_errors[-1])
+                yield msg
+        finally:
+            try:
+                reader.stop()
+            except Exception:  # noqa: BLE001 - closing a corrupt file must not hide the real error
+                pass
+    finally:
+        can_log.removeHandler(watcher)
+        can_log.propagate = propagate
+
+
+def _collect_quietly() -> None:
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda _: None
+    try:
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 def read_log(path: str | Path, stats: LogStats | None = None, ids: frozenset[int] | None = None,
-             strict: bool = False) -> Iterator[Frame]:
-    """Frames of any log: candump ``.log`` here, others (``.asc``, ``.blf``, ...) via can.LogReader.
+             strict: bool = False, channel: str | None = None) -> Iterator[Frame]:
+    """Frames of any log: candump text (``.log``, ``.txt``, ``-`` = standard input) here, the
+    others (``.asc``, ``.blf``, ``.trc``, ``.csv``, ``.db``, ``.mf4``) through python-can.
 
     ``ids``: keep only frames on these IDs, as the live service's kernel filters do.
+    ``channel``: the interface to keep (python-can formats: the channel python-can reports).
+    Raises LogError (with ``exit_code``) for a log that cannot be read, LogFormatError with ``strict``.
     """
     stats = stats if stats is not None else LogStats()
-    if Path(path).suffix.lower() == ".log":
-        yield from read_candump(path, stats, ids, strict)
+    suffix = "" if str(path) == STDIN else Path(path).suffix.lower()
+    if suffix in CANDUMP_SUFFIXES:
+        yield from read_candump(path, stats, ids, strict, channel)
         return
-    with can.LogReader(str(path)) as reader:
-        for msg in reader:
-            stats.lines += 1
-            if msg.is_remote_frame or msg.is_error_frame:
-                stats.skipped_special += 1
-                continue
-            stats.frames += 1
-            if ids is not None and msg.arbitration_id not in ids:
-                stats.filtered += 1
-                continue
-            yield msg.timestamp, msg.arbitration_id, bytes(msg.data), msg.is_extended_id
+    if suffix not in PYTHON_CAN_SUFFIXES:
+        raise LogError(f"{path}: unknown log format {suffix!r} (candump .log/.txt, .asc, .blf, .trc, .csv, .db, "
+                       ".mf4)", EX_DATAERR)
+    gate = _ChannelGate(str(path), channel, stats)
+    stats.channel = channel
+    seen = stats.ids
+    for msg in _python_can_messages(Path(path), suffix, stats, strict):
+        stats.lines += 1
+        ch = msg.channel
+        if ch is not None and not gate.admit(str(ch)):
+            continue
+        if msg.is_remote_frame or msg.is_error_frame:
+            stats.skipped_special += 1
+            continue
+        stats.frames += 1
+        arb = msg.arbitration_id
+        seen[arb] = seen.get(arb, 0) + 1
+        if ids is not None and arb not in ids:
+            stats.filtered += 1
+            continue
+        if not gate.conflict:
+            yield msg.timestamp, arb, bytes(msg.data), msg.is_extended_id
+    gate.check_end()

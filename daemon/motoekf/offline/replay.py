@@ -1,31 +1,49 @@
 """Offline driver: a recorded log through the same pipeline as the live service.
 
-``motoekf replay LOG --out FILE.csv [--truth TRUTH.csv]``: one CSV row per
-estimator step; with a truth file, RMSE / max error / ESR of roll and pitch for
-the EKF and the frequency-separation baseline, side by side.
+``motoekf replay LOG... [--out FILE.csv | --out-dir DIR] [--truth TRUTH.csv] [--frames-out FILE]``:
+one CSV row per estimator step; with a truth file, RMSE / max error / ESR of roll and pitch
+for the EKF and the frequency-separation baseline, side by side; with ``--frames-out``, the
+log's frames with our attitude and diagnostics frames merged in, in any python-can format.
+Streams: memory stays constant whatever the log's length.
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
 import math
 import sys
+import time
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
+import can
 import numpy as np
 
 from ..attitude_pipeline import AttitudePipeline, AttitudeResult
-from ..bus.can_log import Frame, LogFormatError, LogStats, read_log
-from ..config import DEFAULT_CONFIG, load_config
-from .accuracy import Accuracy, accuracy, load_csv_columns, match_times
+from ..bus.attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
+from ..bus.can_log import STDIN, Frame, LogError, LogFormatError, LogStats, read_log
+from ..config import DEFAULT_CONFIG, Config, ConfigError, load_config
+from .accuracy import Accuracy, AccuracySums, TimeMatcher, iter_csv_rows
+from .progress_bar import ProgressBar
 
 CSV_HEADER = (
     "t,roll_deg,pitch_deg,roll_std_deg,pitch_std_deg,speed_mps,accel_mps2,status,baseline_roll_deg,nis,"
     "innov_ax_mps2,innov_ay_mps2,innov_az_mps2"
 )
 _DEG = 180.0 / math.pi
+EX_USAGE, EX_DATAERR, EX_UNAVAILABLE, EX_SOFTWARE, EX_IOERR, EX_CONFIG = 64, 65, 69, 70, 74, 78
+FRAME_SUFFIXES = (".log", ".blf", ".asc", ".mf4", ".trc", ".csv", ".db")
+
+
+class ReplayError(Exception):
+    """A replay that cannot be done or gave nothing: one line for stderr and a sysexits code."""
+
+    def __init__(self, message: str, exit_code: int = EX_DATAERR) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
 
 
 def run_frames(pipeline: AttitudePipeline, frames: Iterable[Frame]) -> Iterator[AttitudeResult]:
@@ -48,6 +66,7 @@ def format_row(r: AttitudeResult) -> str:
 
 
 def write_results(results: Iterable[AttitudeResult], out: TextIO) -> int:
+    """Header and one row per result, written in blocks; returns the number of rows."""
     out.write(CSV_HEADER + "\n")
     n = 0
     rows = []
@@ -61,22 +80,54 @@ def write_results(results: Iterable[AttitudeResult], out: TextIO) -> int:
     return n
 
 
+class TruthComparison:
+    """Accuracy of EKF roll/pitch and baseline roll against a truth CSV, accumulated step by step.
+
+    The truth is read row by row and joined on t (nearest within 1 ms); constant memory. The
+    first ``skip_s`` seconds after the first estimate are left out.
+    """
+
+    def __init__(self, truth_path: str | Path, skip_s: float = 0.0) -> None:
+        self.path = truth_path
+        header, rows = iter_csv_rows(truth_path, ("t", "roll_deg", "pitch_deg"))
+        self._roll_i, self._pitch_i = header.index("roll_deg"), header.index("pitch_deg")
+        self.matcher = TimeMatcher(truth_path, rows, header.index("t"))
+        self.skip_s = skip_s
+        self._start: float | None = None
+        self.sums = {"ekf_roll": AccuracySums(), "ekf_pitch": AccuracySums(), "baseline_roll": AccuracySums()}
+
+    def add(self, t: float, roll_deg: float, pitch_deg: float, baseline_roll_deg: float) -> None:
+        if self._start is None:
+            self._start = t
+        if t < self._start + self.skip_s:
+            return
+        ref = self.matcher.match(t)
+        if ref is None:
+            return
+        s = self.sums
+        s["ekf_roll"].add(roll_deg, ref[self._roll_i])
+        s["ekf_pitch"].add(pitch_deg, ref[self._pitch_i])
+        s["baseline_roll"].add(baseline_roll_deg, ref[self._roll_i])
+
+    def add_result(self, r: AttitudeResult) -> None:
+        self.add(r.t, r.roll * _DEG, r.pitch * _DEG, r.baseline_roll * _DEG)
+
+    def result(self) -> dict[str, Accuracy]:
+        """The accuracy table's values; ValueError if no truth sample matched."""
+        if self.matcher.prev is None and self.matcher.next is None or self.sums["ekf_roll"].n == 0:
+            raise ValueError(f"{self.path}: no truth sample matches the log's times (within 1 ms)")
+        return {k: v.result() for k, v in self.sums.items()}
+
+
 def compare_with_truth(
     estimate: dict[str, np.ndarray], truth_path: str | Path, skip_s: float = 0.0
 ) -> dict[str, Accuracy]:
-    """Accuracy of EKF roll/pitch and baseline roll against a truth CSV (joined on t)."""
-    truth = load_csv_columns(truth_path, ("t", "roll_deg", "pitch_deg"))
-    t = estimate["t"]
-    keep = t >= (t[0] + skip_s if t.size else 0.0)
-    i_est, i_ref = match_times(t[keep], truth["t"])
-    if i_est.size == 0:
-        raise ValueError(f"{truth_path}: no truth sample matches the log's times (within 1 ms)")
-    sel = {k: v[keep][i_est] for k, v in estimate.items()}
-    return {
-        "ekf_roll": accuracy(sel["roll_deg"], truth["roll_deg"][i_ref]),
-        "ekf_pitch": accuracy(sel["pitch_deg"], truth["pitch_deg"][i_ref]),
-        "baseline_roll": accuracy(sel["baseline_roll_deg"], truth["roll_deg"][i_ref]),
-    }
+    """Accuracy of EKF roll/pitch and baseline roll (columns in degrees) against a truth CSV (joined on t)."""
+    comparison = TruthComparison(truth_path, skip_s)
+    for t, roll, pitch, base in zip(estimate["t"], estimate["roll_deg"], estimate["pitch_deg"],
+                                    estimate["baseline_roll_deg"], strict=True):
+        comparison.add(float(t), float(roll), float(pitch), float(base))
+    return comparison.result()
 
 
 def format_accuracy_table(acc: dict[str, Accuracy]) -> str:
@@ -102,55 +153,313 @@ def results_to_columns(results: list[AttitudeResult]) -> dict[str, np.ndarray]:
     }
 
 
+def pipeline_counters(pipeline: AttitudePipeline) -> dict[str, int]:
+    """The pipeline's counters by DBC signal name, for the diagnostics frame."""
+    counters = getattr(pipeline, "counters", None)
+    if callable(counters):  # AttitudePipeline.counters(), where the pipeline has it
+        return counters()
+    c = pipeline.decoder.counters
+    return {"FramesReceived": c.received, "DecodeErrors": c.decode_errors, "Ignored": c.ignored,
+            "StaleEvents": pipeline.stats.stale_events, "Resets": pipeline.resets,
+            "RejectedSamples": pipeline.stats.rejected_samples}
+
+
+def _check_mf4(path: str | Path, what: str) -> None:
+    if Path(path).suffix.lower() == ".mf4":
+        import importlib.util
+
+        if importlib.util.find_spec("asammdf") is None:
+            raise ReplayError(f"{path}: {what} MF4 needs asammdf: install motoekf[mf4]", EX_UNAVAILABLE)
+
+
+class FrameRecorder:
+    """The log's frames with ours merged in, in time order, written by python-can's writer for the file's
+    extension: the attitude frame after each trigger frame (at its time), the diagnostics frame
+    every diagnostics period from the first frame, as the live service sends them."""
+
+    def __init__(self, path: str | Path, config: Config, pipeline: AttitudePipeline) -> None:
+        suffix = Path(path).suffix.lower()
+        if suffix not in FRAME_SUFFIXES:
+            raise ReplayError(f"{path}: --frames-out writes {', '.join(FRAME_SUFFIXES)}, not {suffix or 'no suffix'!r}",
+                              EX_USAGE)
+        _check_mf4(path, "writing")
+        self.attitude = AttitudeFrameEncoder(config.db, config.attitude_message)
+        self.diagnostics = DiagnosticsFrameEncoder(config.db, config.diagnostics_message)
+        self.period = config.diagnostics_period_s
+        self.pipeline = pipeline
+        self.channel: str | None = None
+        self.next_diag: float | None = None
+        self.written = 0
+        try:
+            self.writer = can.Logger(str(path))
+        except Exception as exc:  # noqa: BLE001 - python-can's writers raise OSError and others
+            raise ReplayError(f"{path}: cannot write: {exc}", EX_IOERR) from None
+
+    def _write(self, t: float, arb: int, data: bytes, ext: bool) -> None:
+        self.writer.on_message_received(can.Message(timestamp=t, arbitration_id=arb, data=data, is_extended_id=ext,
+                                                    channel=self.channel))
+        self.written += 1
+
+    def frame(self, t: float, arb: int, data: bytes, ext: bool) -> None:
+        """An input frame: first the diagnostics frames due before it, then the frame itself."""
+        if self.next_diag is None:
+            self.next_diag = t + self.period
+        elif math.isfinite(t):
+            while t >= self.next_diag:
+                enc = self.diagnostics
+                self._write(self.next_diag, enc.frame_id, enc.encode(pipeline_counters(self.pipeline)),
+                            enc.is_extended)
+                self.next_diag += self.period
+        self._write(t, arb, data, ext)
+
+    def result(self, r: AttitudeResult) -> None:
+        enc = self.attitude
+        self._write(r.t, enc.frame_id, enc.encode(r), enc.is_extended)
+
+    def close(self) -> None:
+        queue = getattr(self.writer, "buffer", None)  # python-can's SqliteWriter writes from a queue in a
+        while queue is not None and not queue.empty():  # thread and drops what is still queued at stop()
+            time.sleep(0.01)
+        self.writer.stop()
+
+
+@dataclass
+class ReplaySummary:
+    log: str
+    out: str
+    steps: int
+    stats: LogStats
+    decode_errors: int
+    rejected: int
+    resets: int
+    frames_out: str | None = None
+    frames_written: int = 0
+    accuracy: dict[str, Accuracy] | None = field(default=None)
+
+    def line(self) -> str:
+        extra = f"; {self.frames_written} frames -> {self.frames_out}" if self.frames_out else ""
+        return (f"{self.log}: {self.stats.frames} frames, {self.steps} estimator steps -> {self.out} "
+                f"(other IDs {self.stats.filtered}, decode errors {self.decode_errors}, rejected samples "
+                f"{self.rejected}, resets {self.resets}){extra}")
+
+
+def _hex_ids(ids: Iterable[int]) -> str:
+    return ", ".join(f"0x{i:X}" for i in ids)
+
+
+def no_step_reason(log: str, config: Config, stats: LogStats, decode_errors: int, channel: str | None) -> str:
+    """Why a replay gave no estimator step: the IDs the config expects and those the log has."""
+    where = f" on {channel}" if channel else ""
+    expected = f"expected frames on {_hex_ids(sorted(config.input_ids))} (trigger 0x{config.trigger_id:X})"
+    if not stats.ids:
+        seen = "the log has no CAN data frame"
+    else:
+        top = ", ".join(f"0x{i:X} ({n})" for i, n in stats.top_ids())
+        seen = f"the log has {top}" + (" ..." if len(stats.ids) > 8 else "")
+    if decode_errors:
+        seen += f"; {decode_errors} input frames did not decode (wrong length?)"
+    if stats.malformed:
+        seen += f"; {stats.malformed} malformed line(s), first {stats.first_errors[0]}"
+    return f"{log}: no estimator step: {expected}{where}; {seen}"
+
+
+def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str | None = None, skip_s: float = 0.0,
+               strict: bool = False, channel: str | None = None, frames_out: str | None = None) -> ReplaySummary:
+    """One log through a fresh pipeline: CSV rows to ``out``; ReplayError / LogError / LogFormatError on failure."""
+    pipeline = AttitudePipeline(config)
+    stats = LogStats()
+    ids = frozenset(config.input_ids)
+    comparison = None
+    if truth is not None:
+        try:
+            comparison = TruthComparison(truth, skip_s)
+        except (OSError, ValueError) as exc:
+            raise ReplayError(str(exc) if isinstance(exc, ValueError) else f"{truth}: {exc.strerror or exc}",
+                              EX_DATAERR if isinstance(exc, ValueError) else 66) from None
+    recorder = FrameRecorder(frames_out, config, pipeline) if frames_out else None
+    process = pipeline.process
+    steps = 0
+    rows: list[str] = []
+    name = "<stdin>" if log == STDIN else log
+    try:
+        out.write(CSV_HEADER + "\n")
+        # the live service's kernel filters pass only the input IDs; so does replay (the frames
+        # written to --frames-out are all the log's frames on the interface, so filter here)
+        frames = read_log(log, stats, None if recorder else ids, strict, channel)
+        for t, arb, data, ext in frames:
+            if recorder is not None:
+                if recorder.channel is None:
+                    recorder.channel = stats.channel
+                recorder.frame(t, arb, data, ext)
+                if arb not in ids:
+                    stats.filtered += 1
+                    continue
+            r = process(t, arb, data, ext)
+            if r is None:
+                continue
+            steps += 1
+            rows.append(format_row(r))
+            if len(rows) >= 4096:
+                out.write("".join(rows))
+                rows.clear()
+            if comparison is not None:
+                comparison.add_result(r)
+            if recorder is not None:
+                recorder.result(r)
+        out.write("".join(rows))
+        out.flush()
+    except ValueError as exc:  # the truth file went wrong mid-way (LogFormatError is raised as is)
+        if isinstance(exc, LogFormatError):
+            raise
+        raise ReplayError(str(exc)) from None
+    finally:
+        if recorder is not None:
+            recorder.close()
+    c = pipeline.decoder.counters
+    if steps == 0:
+        raise ReplayError(no_step_reason(name, config, stats, c.decode_errors, channel or stats.channel))
+    summary = ReplaySummary(name, out_name, steps, stats, c.decode_errors, pipeline.stats.rejected_samples,
+                            pipeline.resets, frames_out, recorder.written if recorder else 0)
+    if comparison is not None:
+        try:
+            summary.accuracy = comparison.result()
+        except ValueError as exc:
+            raise ReplayError(str(exc)) from None
+    return summary
+
+
 def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("log", help="recorded log: candump -L .log, or .asc/.blf/... (python-can)")
-    parser.add_argument("--out", "-o", help="CSV of estimates (default: LOG with .estimate.csv)")
+    parser.add_argument("logs", nargs="+", metavar="LOG",
+                        help="recorded log(s): candump -L or candump -ta text (.log, .txt; '-' = standard input), "
+                             ".asc, .blf, .trc, .csv, .db, .mf4 (motoekf[mf4])")
+    parser.add_argument("--out", "-o", help="CSV of estimates, '-' = standard output (default: LOG with .estimate.csv)")
+    parser.add_argument("--out-dir", metavar="DIR", help="write each LOG's CSV as DIR/NAME.estimate.csv")
+    parser.add_argument("--jobs", "-j", type=int, default=1, metavar="N",
+                        help="replay N logs at once, in separate processes (default 1)")
     parser.add_argument("--config", "-c", default=str(DEFAULT_CONFIG), help="config YAML (default: %(default)s)")
+    parser.add_argument("--channel", metavar="IF",
+                        help="the interface to replay in a multi-interface log (candump: can0; .asc/.blf: "
+                             "python-can's channel number, from 0); default: the only one in the log")
     parser.add_argument("--truth", help="truth CSV (t, roll_deg, pitch_deg) to compute accuracy against")
     parser.add_argument("--skip", type=float, default=0.0, metavar="SECONDS",
                         help="leave the first SECONDS out of the accuracy (default 0)")
+    parser.add_argument("--frames-out", metavar="FILE",
+                        help="write the log's frames with the attitude and diagnostics frames merged in "
+                             f"(by extension: {', '.join(FRAME_SUFFIXES)})")
     parser.add_argument("--strict", action="store_true",
                         help="stop at the first malformed log line (exit 65) instead of counting and skipping it")
 
 
-def replay_command(args: argparse.Namespace) -> int:
-    config = load_config(args.config)
-    log = Path(args.log)
-    if not log.is_file():
-        print(f"motoekf: {log}: no such log file", file=sys.stderr)
-        return 66  # EX_NOINPUT
-    out_path = Path(args.out) if args.out else log.with_suffix(".estimate.csv")
-    pipeline = AttitudePipeline(config)
-    stats = LogStats()
-    results: list[AttitudeResult] = []
+def _out_path(log: str, args: argparse.Namespace) -> str:
+    if args.out:
+        return args.out
+    if log == STDIN:
+        return STDIN
+    if args.out_dir:
+        return str(Path(args.out_dir) / (Path(log).stem + ".estimate.csv"))
+    return str(Path(log).with_suffix(".estimate.csv"))
+
+
+def _replay_one(log: str, out_path: str, config: Config, args: argparse.Namespace) -> tuple[int, list[str], str]:
+    """(exit status, lines for stdout, one line for stderr or '') of one log; never raises."""
+    err = ""
     try:
-        with open(out_path, "w") as out:
-            def collect() -> Iterator[AttitudeResult]:
-                # the live service's kernel filters pass only the input IDs; so does replay
-                for r in run_frames(pipeline, read_log(log, stats, frozenset(config.input_ids), args.strict)):
-                    results.append(r)
-                    yield r
-            n = write_results(collect(), out)
+        if out_path == STDIN:
+            summary = replay_log(log, config, sys.stdout, "<stdout>", args.truth, args.skip, args.strict,
+                                 args.channel, args.frames_out)
+        else:
+            if not (log == STDIN or Path(log).exists()):
+                raise LogError(f"{log}: no such log file", 66)
+            try:
+                out = open(out_path, "w")
+            except OSError as exc:
+                raise ReplayError(f"{out_path}: cannot write: {exc.strerror or exc}", 73) from None
+            with out:
+                summary = replay_log(log, config, out, out_path, args.truth, args.skip, args.strict, args.channel,
+                                     args.frames_out)
     except LogFormatError as exc:
-        print(f"motoekf: malformed line (--strict): {exc}", file=sys.stderr)
-        return 65  # EX_DATAERR
-    except (OSError, ValueError) as exc:
-        print(f"motoekf: {log}: {exc}", file=sys.stderr)
-        return 65
-    if stats.malformed:
-        print(f"motoekf: {log}: skipped {stats.malformed} malformed line(s); first: "
-              + "; ".join(stats.first_errors), file=sys.stderr)
-        if args.strict:
-            return 65
-    c = pipeline.decoder.counters
-    print(f"{log}: {stats.frames} frames, {n} estimator steps -> {out_path} "
-          f"(other IDs {stats.filtered}, decode errors {c.decode_errors}, rejected samples "
-          f"{pipeline.stats.rejected_samples}, resets {pipeline.resets})")
-    if args.truth:
+        return EX_DATAERR, [], f"motoekf: malformed line (--strict): {exc}"
+    except (LogError, ReplayError) as exc:
+        return exc.exit_code, [], f"motoekf: {exc}"
+    except OSError as exc:
+        return EX_IOERR, [], f"motoekf: {log}: {exc.strerror or exc}"
+    lines = [summary.line()]
+    if summary.stats.malformed:
+        err = (f"motoekf: {summary.log}: skipped {summary.stats.malformed} malformed line(s); first: "
+               + "; ".join(summary.stats.first_errors))
+    if summary.accuracy is not None:
+        lines.append(format_accuracy_table(summary.accuracy))
+    return (EX_DATAERR if args.strict and summary.stats.malformed else 0), lines, err
+
+
+def _replay_job(log: str, out_path: str, args: argparse.Namespace) -> tuple[int, list[str], str]:
+    """One log in a worker process (loads its own config)."""
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        return EX_CONFIG, [], f"motoekf: {exc}"
+    return _replay_one(log, out_path, config, args)
+
+
+def replay_command(args: argparse.Namespace) -> int:
+    logs: list[str] = args.logs
+    several = len(logs) > 1
+    usage = None
+    if several and (args.out or args.truth or args.frames_out):
+        usage = "--out, --truth and --frames-out take one LOG; with several, use --out-dir"
+    elif several and STDIN in logs:
+        usage = "'-' (standard input) cannot be one of several logs"
+    elif args.out and args.out_dir:
+        usage = "give --out or --out-dir, not both"
+    elif args.jobs < 1:
+        usage = f"--jobs must be >= 1, got {args.jobs}"
+    elif args.frames_out == STDIN:
+        usage = "--frames-out needs a file name (its extension chooses the format)"
+    if usage:
+        print(f"motoekf replay: {usage}", file=sys.stderr)
+        return EX_USAGE
+    config = load_config(args.config)
+    outs = [_out_path(log, args) for log in logs]
+    dupes = sorted({o for o in outs if outs.count(o) > 1})
+    if dupes:
+        print(f"motoekf replay: several logs would write {dupes[0]}: rename them or replay them apart", file=sys.stderr)
+        return EX_USAGE
+    if args.out_dir:
         try:
-            acc = compare_with_truth(results_to_columns(results), args.truth, args.skip)
-        except (OSError, ValueError) as exc:
-            print(f"motoekf: {exc}", file=sys.stderr)
-            return 65
-        print(format_accuracy_table(acc))
-    return 0
+            Path(args.out_dir).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            print(f"motoekf replay: {args.out_dir}: {exc.strerror or exc}", file=sys.stderr)
+            return 73  # EX_CANTCREAT
+    to_stdout = STDIN in outs  # the CSV goes to standard output: the summary goes to stderr
+    report: TextIO = sys.stderr if to_stdout else sys.stdout
+    status = 0
+
+    def show(code: int, lines: list[str], err: str) -> None:
+        nonlocal status
+        if lines:
+            print("\n".join(lines), file=report, flush=True)
+        if err:
+            print(err, file=sys.stderr, flush=True)
+        if code and not status:
+            status = code
+
+    if not several:
+        show(*_replay_one(logs[0], outs[0], config, args))
+        return status
+    bar = ProgressBar(f"replay {len(logs)} logs", len(logs))
+    if args.jobs == 1:
+        for i, (log, out) in enumerate(zip(logs, outs, strict=True)):
+            show(*_replay_one(log, out, config, args))
+            bar.update(i + 1)
+    else:
+        with cf.ProcessPoolExecutor(min(args.jobs, len(logs))) as pool:
+            futures = [pool.submit(_replay_job, log, out, args) for log, out in zip(logs, outs, strict=True)]
+            for i, fut in enumerate(futures):  # in the order given, so the report reads like one by one
+                try:
+                    show(*fut.result())
+                except Exception as exc:  # noqa: BLE001 - a worker that died: say which log, go on
+                    show(EX_SOFTWARE, [], f"motoekf: {logs[i]}: replay failed: {exc}")
+                bar.update(i + 1)
+    bar.close()
+    return status
+

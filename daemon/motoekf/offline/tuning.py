@@ -36,6 +36,7 @@ from ..config import DEFAULT_CONFIG, ConfigError, load_config
 from ..estimation.attitude_ekf import STANDARD_GRAVITY, EkfParams
 from ..estimation.attitude_ekf_bank import AttitudeEKFBank
 from .accuracy import load_csv_columns, match_times
+from .progress_bar import ProgressBar
 
 EX_USAGE = 64
 EX_DATAERR = 65
@@ -312,34 +313,6 @@ def _eval_unit(i_run: int, q: np.ndarray, r: np.ndarray, kq: np.ndarray, kr: np.
 
 def _extract_unit(spec: RunSpec, config_path: str, left: str, right: str, spacing: float) -> RunData:
     return extract_run(spec, config_path, left, right, spacing)
-
-
-class ProgressBar:
-    """A one-line text progress bar on a stream (stderr): label, bar, percent, elapsed time."""
-
-    def __init__(self, label: str, total: int, stream: TextIO | None = None, width: int = 30) -> None:
-        self.label, self.total, self.width = label, max(int(total), 1), width
-        self.stream = stream if stream is not None else sys.stderr
-        self.done = 0
-        self.start = time.perf_counter()
-        self._last = -1.0
-
-    def update(self, done: int, force: bool = False) -> None:
-        self.done = min(int(done), self.total)
-        now = time.perf_counter()
-        if not force and now - self._last < 0.2:
-            return
-        self._last = now
-        frac = self.done / self.total
-        fill = int(round(frac * self.width))
-        self.stream.write(f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {100 * frac:5.1f}% "
-                          f"{now - self.start:6.1f} s")
-        self.stream.flush()
-
-    def close(self) -> None:
-        self.update(self.total, force=True)
-        self.stream.write("\n")
-        self.stream.flush()
 
 
 class Evaluator:

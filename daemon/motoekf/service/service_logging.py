@@ -1,4 +1,8 @@
-"""Logging to stderr, with sd-daemon priority prefixes ('<3>') when stderr goes to journald."""
+"""Logging to stderr, with sd-daemon priority prefixes ('<3>') when stderr goes to journald.
+
+Every line names its logger (``motoekf``, or ``can.interfaces.socketcan`` for python-can's own
+lines), so a library's warning is never taken for the service's.
+"""
 
 from __future__ import annotations
 
@@ -31,9 +35,9 @@ class JournalPrefixFormatter(logging.Formatter):
 def setup_logging(verbose: bool = False) -> None:
     handler = logging.StreamHandler(sys.stderr)
     if stderr_is_journal():
-        handler.setFormatter(JournalPrefixFormatter("%(message)s"))  # journald adds time and unit
+        handler.setFormatter(JournalPrefixFormatter("%(name)s: %(message)s"))  # journald adds time and unit
     else:
-        handler.setFormatter(logging.Formatter("%(asctime)s motoekf %(levelname)s: %(message)s"))
+        handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s"))
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(logging.DEBUG if verbose else logging.INFO)
