@@ -1,17 +1,22 @@
-"""Replay throughput on a long simulated log, against python-can merely reading the same log.
+"""Replay throughput and memory on long simulated logs, against python-can merely reading the same log.
 
     python bench/bench_replay.py [--minutes 30] [--repeats 3]
 
 Prints, median of K runs: seconds, frames/s and x real time for (a) iterating the
 log with python-can's can.LogReader (baseline: no decoding at all) and (b) the
 full ``motoekf replay`` (parse, decode, wheel speed, EKF, baseline, CSV), and their ratio.
+Then the peak RSS of ``motoekf replay --truth`` on a 5-minute and a --minutes log, each in
+its own process (ru_maxrss of the child): flat, replay streams.
 """
 
 from __future__ import annotations
 
 import argparse
 import io
+import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -22,7 +27,7 @@ from motoekf.attitude_pipeline import AttitudePipeline
 from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, load_config
 from motoekf.offline.replay import run_frames, write_results
-from motoekf.sim.ride_simulator import simulate, write_candump
+from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
 
 def time_python_can(log: Path) -> tuple[float, int]:
@@ -42,6 +47,24 @@ def time_replay(log: Path, config) -> tuple[float, int]:
     return time.perf_counter() - start, steps
 
 
+def peak_rss_mb(argv: list[str]) -> float:
+    """Peak resident memory (MB) of a command run in a child process."""
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(argv)} exited {proc.returncode}")
+    return usage.ru_maxrss / 1024.0  # kB on Linux
+
+
+def make_log(directory: Path, minutes: float) -> tuple[Path, Path, int]:
+    log, truth = directory / f"ride{minutes:g}.log", directory / f"ride{minutes:g}.truth.csv"
+    ride = simulate("circuit", duration_s=minutes * 60.0, seed=3)
+    frames = write_candump(ride, log)
+    write_truth_csv(ride, truth)
+    return log, truth, frames
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=30.0)
@@ -49,11 +72,8 @@ def main() -> None:
     args = ap.parse_args()
     config = load_config(DEFAULT_CONFIG)
     with tempfile.TemporaryDirectory() as tmp:
-        log = Path(tmp) / "long.log"
         t0 = time.perf_counter()
-        ride = simulate("circuit", duration_s=args.minutes * 60.0, seed=3)
-        frames = write_candump(ride, log)
-        del ride
+        log, truth, frames = make_log(Path(tmp), args.minutes)
         print(f"simulated and wrote {args.minutes:g} min, {frames} frames in {time.perf_counter() - t0:.1f} s")
         base, full = [], []
         for _ in range(args.repeats):
@@ -66,6 +86,11 @@ def main() -> None:
         print(f"motoekf replay (full)     : {f:6.2f} s  {frames / f:9.0f} frames/s  {real / f:6.0f}x real time  "
               f"({steps} estimator steps)")
         print(f"ratio replay / LogReader  : {f / b:.2f}  (median of {args.repeats})")
+        short, short_truth, _ = make_log(Path(tmp), 5.0)
+        for minutes, lg, tr in ((5.0, short, short_truth), (args.minutes, log, truth)):
+            argv = [sys.executable, "-m", "motoekf", "replay", str(lg), "--out", os.devnull, "--truth", str(tr)]
+            rss = statistics.median(peak_rss_mb(argv) for _ in range(args.repeats))
+            print(f"peak RSS, replay --truth of {minutes:4g} min: {rss:6.1f} MB  (median of {args.repeats})")
 
 
 if __name__ == "__main__":

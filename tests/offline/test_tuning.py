@@ -237,7 +237,8 @@ def test_cli_end_to_end(logs, tmp_path, capsys):
                "--kq-grid", "0.5:2:2", "--kr-grid", "0.5:2:2", "--skip", "2", "-o", str(out), "--pitch"])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
-    assert "stage 1 (q, r)" not in captured.err and "\r" not in captured.err and "100.0%" not in captured.err  # stderr is no TTY here: no progress bar
+    # stderr is no TTY here: no progress bar
+    assert "stage 1 (q, r)" not in captured.err and "\r" not in captured.err and "100.0%" not in captured.err
     assert "vs telemeter" in captured.err and "vs truth" in captured.err
     snippet = (out / "tune.yaml").read_text()
     assert snippet in captured.out

@@ -42,7 +42,7 @@ EX_USAGE, EX_DATAERR, EX_NOINPUT, EX_UNAVAILABLE = 64, 65, 66, 69
 # Longest line a CAN frame can take in candump text: plain output of a 64-byte CAN FD frame with
 # -x, -a and a -tA date is about 330 characters; anything longer is not a frame.
 MAX_LINE = 512
-CHUNK_BYTES = 1 << 20  # read size: bounds the memory for any line length
+CHUNK_BYTES = 1 << 18  # read size (256 KiB): bounds the memory for any line length
 
 CANDUMP_SUFFIXES = {".log", ".txt", ".candump", ""}
 PYTHON_CAN_SUFFIXES = {".asc", ".blf", ".trc", ".csv", ".db", ".mf4"}
