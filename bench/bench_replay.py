@@ -47,14 +47,21 @@ def time_replay(log: Path, config) -> tuple[float, int]:
     return time.perf_counter() - start, steps
 
 
+_LAUNCHER = """import os, subprocess, sys
+p = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+_, status, usage = os.wait4(p.pid, 0)
+print(os.waitstatus_to_exitcode(status), usage.ru_maxrss)
+"""
+
+
 def peak_rss_mb(argv: list[str]) -> float:
-    """Peak resident memory (MB) of a command run in a child process."""
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    _, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode != 0:
-        raise SystemExit(f"{' '.join(argv)} exited {proc.returncode}")
-    return usage.ru_maxrss / 1024.0  # kB on Linux
+    """Peak resident memory (MB) of a command, started from a small launcher process: a child forked
+    straight from this one would count this process's own memory (the simulated ride) in ru_maxrss."""
+    out = subprocess.run([sys.executable, "-c", _LAUNCHER, *argv], capture_output=True, text=True, check=True)
+    code, kb = map(int, out.stdout.split())
+    if code != 0:
+        raise SystemExit(f"{' '.join(argv)} exited {code}")
+    return kb / 1024.0  # ru_maxrss is in kB on Linux
 
 
 def make_log(directory: Path, minutes: float) -> tuple[Path, Path, int]:
@@ -69,23 +76,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--rss-only", action="store_true", help="only the peak-RSS part")
     args = ap.parse_args()
     config = load_config(DEFAULT_CONFIG)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         log, truth, frames = make_log(Path(tmp), args.minutes)
         print(f"simulated and wrote {args.minutes:g} min, {frames} frames in {time.perf_counter() - t0:.1f} s")
-        base, full = [], []
-        for _ in range(args.repeats):
-            base.append(time_python_can(log)[0])
-            dt, steps = time_replay(log, config)
-            full.append(dt)
-        real = args.minutes * 60.0
-        b, f = statistics.median(base), statistics.median(full)
-        print(f"python-can LogReader only : {b:6.2f} s  {frames / b:9.0f} frames/s  {real / b:6.0f}x real time")
-        print(f"motoekf replay (full)     : {f:6.2f} s  {frames / f:9.0f} frames/s  {real / f:6.0f}x real time  "
-              f"({steps} estimator steps)")
-        print(f"ratio replay / LogReader  : {f / b:.2f}  (median of {args.repeats})")
+        if not args.rss_only:
+            base, full = [], []
+            for _ in range(args.repeats):
+                base.append(time_python_can(log)[0])
+                dt, steps = time_replay(log, config)
+                full.append(dt)
+            real = args.minutes * 60.0
+            b, f = statistics.median(base), statistics.median(full)
+            print(f"python-can LogReader only : {b:6.2f} s  {frames / b:9.0f} frames/s  {real / b:6.0f}x real time")
+            print(f"motoekf replay (full)     : {f:6.2f} s  {frames / f:9.0f} frames/s  {real / f:6.0f}x real time  "
+                  f"({steps} estimator steps)")
+            print(f"ratio replay / LogReader  : {f / b:.2f}  (median of {args.repeats})")
         short, short_truth, _ = make_log(Path(tmp), 5.0)
         for minutes, lg, tr in ((5.0, short, short_truth), (args.minutes, log, truth)):
             argv = [sys.executable, "-m", "motoekf", "replay", str(lg), "--out", os.devnull, "--truth", str(tr)]
