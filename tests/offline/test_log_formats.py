@@ -228,7 +228,8 @@ def test_frames_out_merges_our_frames_in_time_order(ride, tmp_path):
     root, log, _, est = ride
     config = load_config(DEFAULT_CONFIG)
     att = config.db.get_message_by_name(config.attitude_message)
-    diag = config.db.get_message_by_name(config.diagnostics_message)
+    diag = config.db.get_message_by_name(config.diagnostics_messages[0])
+    other_diag = {config.db.get_message_by_name(n).frame_id for n in config.diagnostics_messages[1:]}
     n_in = sum(1 for _ in open(log))
     rows = load_csv_columns(est, ("t", "roll_deg", "pitch_deg"))
     formats = [".log", ".blf", ".asc"] + ([".mf4"] if HAS_ASAMMDF else [])
@@ -242,7 +243,9 @@ def test_frames_out_merges_our_frames_in_time_order(ride, tmp_path):
         assert np.all(np.diff(t) >= -1e-9), suffix
         ours = [m for m in msgs if m.arbitration_id == att.frame_id]
         diags = [m for m in msgs if m.arbitration_id == diag.frame_id]
-        assert len(msgs) == n_in + len(ours) + len(diags)
+        others = [m for m in msgs if m.arbitration_id in other_diag]
+        assert len(others) == len(diags) * len(other_diag)  # every diagnostics message, each period
+        assert len(msgs) == n_in + len(ours) + len(diags) + len(others)
         assert len(ours) == rows["t"].size
         assert len(diags) == int(12.0 / config.diagnostics_period_s)  # one per period after the first frame
         roll = np.array([att.decode(m.data)["Roll"] for m in ours])

@@ -153,17 +153,6 @@ def results_to_columns(results: list[AttitudeResult]) -> dict[str, np.ndarray]:
     }
 
 
-def pipeline_counters(pipeline: AttitudePipeline) -> dict[str, int]:
-    """The pipeline's counters by DBC signal name, for the diagnostics frame."""
-    counters = getattr(pipeline, "counters", None)
-    if callable(counters):  # AttitudePipeline.counters(), where the pipeline has it
-        return counters()
-    c = pipeline.decoder.counters
-    return {"FramesReceived": c.received, "DecodeErrors": c.decode_errors, "Ignored": c.ignored,
-            "StaleEvents": pipeline.stats.stale_events, "Resets": pipeline.resets,
-            "RejectedSamples": pipeline.stats.rejected_samples}
-
-
 def _check_mf4(path: str | Path, what: str) -> None:
     if Path(path).suffix.lower() == ".mf4":
         import importlib.util
@@ -184,7 +173,7 @@ class FrameRecorder:
                               EX_USAGE)
         _check_mf4(path, "writing")
         self.attitude = AttitudeFrameEncoder(config.db, config.attitude_message)
-        self.diagnostics = DiagnosticsFrameEncoder(config.db, config.diagnostics_message)
+        self.diagnostics = [DiagnosticsFrameEncoder(config.db, name) for name in config.diagnostics_messages]
         self.period = config.diagnostics_period_s
         self.pipeline = pipeline
         self.channel: str | None = None
@@ -206,9 +195,9 @@ class FrameRecorder:
             self.next_diag = t + self.period
         elif math.isfinite(t):
             while t >= self.next_diag:
-                enc = self.diagnostics
-                self._write(self.next_diag, enc.frame_id, enc.encode(pipeline_counters(self.pipeline)),
-                            enc.is_extended)
+                counters = self.pipeline.counters()
+                for enc in self.diagnostics:  # every configured diagnostics message, as the live service
+                    self._write(self.next_diag, enc.frame_id, enc.encode(counters), enc.is_extended)
                 self.next_diag += self.period
         self._write(t, arb, data, ext)
 
