@@ -15,6 +15,24 @@ inputs:
   accel_z: MM7_TX3.AZ
   front_wheel: {speed: ABS_WHEEL_SPEED.FrontWheelSpeed}
   rear_wheel: {speed: ABS_WHEEL_SPEED.RearWheelSpeed}
+  # End-to-end protection of the IMU frames (README "E2E protection"): the three frames of one
+  # sample carry the same 4-bit alive counter (group imu), a CRC-8 SAE J1850 over bytes 0-6 and
+  # the message's data ID (here its frame ID, two bytes little-endian, after the data), and a
+  # status per signal (0 = OK). A frame failing a check is dropped and counted; the step whose
+  # sample lost a frame is InputRejected (not valid, no estimator step).
+  e2e:
+    MM7_TX1:
+      counter: {signal: TX1Counter, group: imu}
+      crc: {signal: TX1Crc, algorithm: CRC-8/SAE-J1850, data_id: 0x0174, bytes: [0, 6]}
+      status: {YawRateStatus: [0], AYStatus: [0]}
+    MM7_TX2:
+      counter: {signal: TX2Counter, group: imu}
+      crc: {signal: TX2Crc, algorithm: CRC-8/SAE-J1850, data_id: 0x0178, bytes: [0, 6]}
+      status: {RollRateStatus: [0], AXStatus: [0]}
+    MM7_TX3:
+      counter: {signal: TX3Counter, group: imu}
+      crc: {signal: TX3Crc, algorithm: CRC-8/SAE-J1850, data_id: 0x017C, bytes: [0, 6]}
+      status: {PitchRateStatus: [0], AZStatus: [0]}
 
 imu_mounting: {x: +x, y: +y, z: +z}
 trigger: MM7_TX3

@@ -22,8 +22,10 @@ SIGNALS = ("Roll", "Pitch", "RollStd", "PitchStd", "Valid", "ImuStale", "SpeedSt
            "WheelDisagree", "Standstill", "InputRejected")
 
 
-def live_frames(config, log, frame_id) -> list[can.Message]:
-    """Play every frame of the log (original timestamps kept) into the service; return what it sent."""
+def live_frames(config, log, frame_id, totals: dict | None = None) -> list[can.Message]:
+    """Play every frame of the log (original timestamps kept) into the service; return what it sent.
+
+    ``totals``, if given, receives the service's counter totals at the end."""
     channel = f"b2b-{time.time_ns()}"
     cfg = dataclasses.replace(config, interface="virtual", channel=channel, bus_options={})
     service = AttitudeService(cfg)
@@ -54,15 +56,20 @@ def live_frames(config, log, frame_id) -> list[can.Message]:
         player.shutdown()
         listener.shutdown()
     assert service.pipeline.stats.samples == n_triggers
+    if totals is not None:
+        totals.update(service.counter_totals())
     return got
 
 
-def check_back_to_back(config, log):
+def check_back_to_back(config, log, totals: dict | None = None, replay_totals: dict | None = None):
     enc = AttitudeFrameEncoder(config.db, config.attitude_message)
     msg = config.db.get_message_by_name(config.attitude_message)
-    replayed = list(run_frames(AttitudePipeline(config), read_log(log, ids=frozenset(config.input_ids))))
+    pipeline = AttitudePipeline(config)
+    replayed = list(run_frames(pipeline, read_log(log, ids=frozenset(config.input_ids))))
+    if replay_totals is not None:
+        replay_totals.update(pipeline.counters())
     expected = [msg.decode(enc.encode(r), decode_choices=False) for r in replayed]
-    got = [msg.decode(m.data, decode_choices=False) for m in live_frames(config, log, msg.frame_id)]
+    got = [msg.decode(m.data, decode_choices=False) for m in live_frames(config, log, msg.frame_id, totals)]
     # heartbeat frames ('not valid, IMU stale': no estimator step for 0.1 s, e.g. before the first frame
     # or while this process's player thread is descheduled) may come anywhere; every other frame must
     # be the next step of the replay, in order
@@ -92,6 +99,38 @@ def test_mm710_abs_bus_back_to_back(tmp_path):
     log = tmp_path / "mm.log"
     write_candump_for_config(simulate("circuit", duration_s=25.0, seed=4), log, config)
     check_back_to_back(config, log)
+
+
+def test_mm710_e2e_faults_back_to_back(tmp_path):
+    """E2E faults (random payloads, a lost, a duplicated and a corrupted frame) are dropped alike."""
+    import numpy as np
+
+    config = load_config(REPO_ROOT / "config" / "mm710_abs.yaml")
+    clean = tmp_path / "clean.log"
+    write_candump_for_config(simulate("circuit", duration_s=25.0, seed=4), clean, config)
+    frames = list(read_log(clean))
+    t0 = frames[0][0]
+    imu = {r.frame_id for r in config.imu.values()}
+    rng = np.random.default_rng(3)
+    lines = []
+    for t, arb, data, _ in frames:
+        dt = t - t0
+        if arb in imu and 12.0 <= dt < 12.3:
+            data = bytes(rng.integers(0, 256, len(data), dtype=np.uint8))
+        elif arb in imu and 15.0 <= dt < 15.01:
+            continue  # lost
+        elif arb in imu and 16.0 <= dt < 16.01:
+            data = data[:3] + bytes([data[3] ^ 0x40]) + data[4:]  # bad CRC
+        lines.append(f"({t:.6f}) can0 {arb:03X}#{data.hex().upper()}\n")
+        if arb in imu and 17.0 <= dt < 17.01:
+            lines.append(lines[-1])  # duplicated
+    log = tmp_path / "faults.log"
+    log.write_text("".join(lines))
+    live, replay = {}, {}
+    check_back_to_back(config, log, live, replay)
+    keys = ("E2eCounterErrors", "E2eCrcErrors", "E2eStatusErrors", "FramesReceived")
+    assert {k: live[k] for k in keys} == {k: replay[k] for k in keys}
+    assert replay["E2eCrcErrors"] > 80 and replay["E2eCounterErrors"] >= 2
 
 
 def test_mm710_abs_bus_accuracy(tmp_path):

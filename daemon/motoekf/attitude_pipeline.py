@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from .bus.e2e import E2eGuard
 from .bus.frame_decoder import FrameDecoder
 from .bus.sample_assembler import Sample, SampleAssembler
 from .config import Config
@@ -65,6 +66,7 @@ class AttitudePipeline:
         self.baseline = FrequencySeparationRoll(
             config.baseline_crossover_hz, gravity=config.gravity, max_gap_s=config.ekf.max_gap_s
         )
+        self.e2e = E2eGuard(config) if config.e2e else None  # inputs.e2e: CRC, alive counter, status
         self.stats = PipelineStats()
         self._was_stale = {"imu": True, "speed": True}  # not yet fresh at start is no event
         self._settle_s = config.settle_s
@@ -99,6 +101,8 @@ class AttitudePipeline:
         self.ekf.reinitialise()
         self.baseline.reset()
         self.gyro_bias.reset()
+        if self.e2e is not None:
+            self.e2e.reset()
         self._last_t = -math.inf
         self._was_stale = {"imu": True, "speed": True}
 
@@ -110,6 +114,7 @@ class AttitudePipeline:
         signals (Ignored, RejectedSamples) are for the service's status line.
         """
         c, s = self.decoder.counters, self.stats
+        e = self.e2e.counters if self.e2e is not None else None  # dropped frames count as decoded
         return {
             "FramesReceived": c.received + s.bad_timestamps,
             "Ignored": c.ignored,
@@ -118,6 +123,9 @@ class AttitudePipeline:
             "Resets": self.resets,
             "RejectedSamples": s.rejected_samples,
             "BadTimestamps": s.bad_timestamps,
+            "E2eCounterErrors": e.counter_errors if e else 0,
+            "E2eCrcErrors": e.crc_errors if e else 0,
+            "E2eStatusErrors": e.status_errors if e else 0,
         }
 
     def process(self, t: float, frame_id: int, data: bytes, is_extended: bool = False) -> AttitudeResult | None:
@@ -125,6 +133,15 @@ class AttitudePipeline:
 
         A frame whose t is not finite or beyond +-MAX_ABS_TIMESTAMP_S is counted
         (BadTimestamps) and dropped before anything else looks at it.
+        """
+        got = self.assemble(t, frame_id, data, is_extended)
+        return None if got is None else self.step(*got)
+
+    def assemble(self, t: float, frame_id: int, data: bytes, is_extended: bool = False) -> tuple[Sample, bool] | None:
+        """The frame entry: timestamp check, decode, E2E checks, assembly; (sample, input_lost) on the trigger.
+
+        ``input_lost``: an IMU frame of this sample was dropped by the E2E checks (or its
+        group disagrees): the sample must not be used (``step`` marks it InputRejected).
         """
         if not -MAX_ABS_TIMESTAMP_S <= t <= MAX_ABS_TIMESTAMP_S:  # also False for NaN
             self.stats.bad_timestamps += 1
@@ -139,10 +156,19 @@ class AttitudePipeline:
             # a frame a little out of order passes; the wheels and the EKF ignore what is older
         else:
             self._last_t = t
-        sample = self.assembler.add(t, frame_id, values)
+        e2e = self.e2e
+        if e2e is None:
+            sample = self.assembler.add(t, frame_id, values)
+            return None if sample is None else (sample, False)
+        if e2e.check(frame_id, data):
+            sample = self.assembler.add(t, frame_id, values)
+        elif frame_id == self.assembler.trigger_id:
+            sample = self.assembler.sample(t)  # its values are not used, but the step happens (rejected)
+        else:
+            return None  # dropped (counted) before it reaches the assembler
         if sample is None:
             return None
-        return self.step(sample)
+        return sample, not e2e.sample_ok()
 
     def estimator_inputs(
         self, sample: Sample
@@ -164,8 +190,12 @@ class AttitudePipeline:
         ratio = self._crown_ratio.get(speed.source, 0.0)
         return sample.t, gyro, sample.accel, speed.speed_mps, speed.accel_mps2, ratio, measure
 
-    def step(self, sample: Sample) -> AttitudeResult:
-        """Run the estimators on one sample and build its status."""
+    def step(self, sample: Sample, input_lost: bool = False) -> AttitudeResult:
+        """Run the estimators on one sample and build its status.
+
+        ``input_lost``: an input frame of this sample was dropped (E2E): no estimator step,
+        status ``InputRejected``.
+        """
         self.stats.samples += 1
         status = 0
         ekf = self.ekf
@@ -183,8 +213,10 @@ class AttitudePipeline:
         if speed.standstill:
             status |= STANDSTILL
         baseline_roll = self.baseline.roll
-        inputs = self.estimator_inputs(sample)
+        inputs = None if input_lost else self.estimator_inputs(sample)
         v = vdot = math.nan
+        if input_lost:
+            status |= INPUT_REJECTED
         if inputs is not None:
             t, gyro, accel, v_wheel, vdot_wheel, ratio, measure = inputs
             k = 1.0 - ratio * (1.0 - math.cos(ekf.roll))

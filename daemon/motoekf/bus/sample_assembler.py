@@ -106,9 +106,10 @@ class SampleAssembler:
             self._wheel_time[wheel] = t
         if frame_id != self.trigger_id:
             return None
-        return self._sample(t)
+        return self.sample(t)
 
-    def _sample(self, t: float) -> Sample:
+    def sample(self, t: float) -> Sample:
+        """The sample at host time t (s) from the latest values (normally at the trigger frame)."""
         limit = t - self._stale_imu
         imu_stale = min(self._times) < limit
         v = self._values

@@ -20,6 +20,7 @@ import yaml
 
 from ..estimation.attitude_ekf import PRESETS, STANDARD_GRAVITY, EkfParams
 from ..estimation.frequency_separation import DEFAULT_CROSSOVER_HZ
+from .e2e_settings import E2eSettings, read_e2e
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_CONFIG = REPO_ROOT / "config" / "motoekf.yaml"
@@ -129,6 +130,7 @@ class Config:
     standstill_s: float
     disagree_rel: float
     disagree_abs_mps: float
+    e2e: dict[str, E2eSettings] = field(default_factory=dict)  # input message name -> its E2E checks
 
     @property
     def input_ids(self) -> list[int]:
@@ -348,10 +350,11 @@ def _inputs(rd: _Reader, f: dict[str, Any]) -> None:
     if wheels["front"] is None and wheels["rear"] is None:
         raise rd.fail("inputs", "needs front_wheel or rear_wheel (or both)")
     for key in inputs:
-        if key not in IMU_INPUTS and key not in ("front_wheel", "rear_wheel"):
+        if key not in IMU_INPUTS and key not in ("front_wheel", "rear_wheel", "e2e"):
             raise rd.fail(f"inputs.{key}", "unknown input (known: " + ", ".join(IMU_INPUTS)
-                          + ", front_wheel, rear_wheel)")
+                          + ", front_wheel, rear_wheel, e2e)")
     f.update(imu=imu, wheels=wheels)
+    f["e2e"] = read_e2e(rd, f["db"], _input_messages(f), inputs.get("e2e"))
 
 
 def _wheel(rd: _Reader, f: dict[str, Any], wheel: str, node: Any) -> WheelInput | None:

@@ -235,9 +235,13 @@ class ReplaySummary:
     frames_out: str | None = None
     frames_written: int = 0
     accuracy: dict[str, Accuracy] | None = field(default=None)
+    e2e_errors: tuple[int, int, int] | None = None  # CRC, counter, status (inputs.e2e configured)
 
     def line(self) -> str:
         extra = f"; {self.frames_written} frames -> {self.frames_out}" if self.frames_out else ""
+        if self.e2e_errors is not None:
+            crc, counter, status = self.e2e_errors
+            extra = f"; E2E errors: CRC {crc}, counter {counter}, status {status}{extra}"
         return (f"{self.log}: {self.stats.frames} frames, {self.steps} estimator steps -> {self.out} "
                 f"(other IDs {self.stats.filtered}, decode errors {self.decode_errors}, rejected samples "
                 f"{self.rejected}, resets {self.resets}){extra}")
@@ -320,6 +324,9 @@ def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str 
         raise ReplayError(no_step_reason(name, config, stats, c.decode_errors, channel or stats.channel))
     summary = ReplaySummary(name, out_name, steps, stats, c.decode_errors, pipeline.stats.rejected_samples,
                             pipeline.resets, frames_out, recorder.written if recorder else 0)
+    if config.e2e:
+        e = pipeline.counters()
+        summary.e2e_errors = (e["E2eCrcErrors"], e["E2eCounterErrors"], e["E2eStatusErrors"])
     if comparison is not None:
         try:
             summary.accuracy = comparison.result()

@@ -536,6 +536,14 @@ def write_candump_for_config(ride: SimulatedRide, path: str | Path, config, chan
                 ride.rear_count, ride.rear_edge_us)
             per_message.setdefault(spec.tooth_count.frame_id, {})[spec.tooth_count.signal] = count
             per_message.setdefault(spec.edge_time.frame_id, {})[spec.edge_time.signal] = edge
+    e2e = {s.frame_id: s for s in config.e2e.values()}  # inputs.e2e: alive counters, OK status, CRC
+    for frame_id, spec in e2e.items():
+        values = per_message.setdefault(frame_id, {})
+        if spec.counter is not None:
+            values[spec.counter.signal] = np.arange(k) % (1 << spec.counter.bits)
+        for name, ok in spec.status:
+            sig = config.db.get_message_by_frame_id(frame_id).get_signal_by_name(name)
+            values[name] = np.full(k, min(ok) * sig.scale + sig.offset)  # an OK raw value, as physical
     others = sorted(i for i in per_message if i != config.trigger_id)
     order = [*others, config.trigger_id]
     cols = []
@@ -551,6 +559,11 @@ def write_candump_for_config(ride: SimulatedRide, path: str | Path, config, chan
             else:
                 full[sig.name] = np.zeros(k)
         hexes = _pack(msg, full, k)
+        if frame_id in e2e and e2e[frame_id].crc is not None:
+            from ..bus.e2e import MessageE2e  # the receiver's own CRC definition
+
+            seal = MessageE2e(e2e[frame_id], msg).seal
+            hexes = [seal(bytes.fromhex(hx)).hex().upper() for hx in hexes]
         us = t_trigger if frame_id == config.trigger_id else t_first + (t_trigger - t_first) * j // len(order)
         prefix = f") {channel} {msg.frame_id:03X}#" if not msg.is_extended_frame else f") {channel} {msg.frame_id:08X}#"
         cols.append([f"({_fmt_ts(int(u))}{prefix}{hx}\n" for u, hx in zip(us.tolist(), hexes, strict=True)])
