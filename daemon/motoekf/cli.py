@@ -12,6 +12,7 @@ from . import __version__
 
 def build_parser() -> argparse.ArgumentParser:
     from .config.check import add_check_config_arguments, check_config_command
+    from .offline.calibration import add_calibrate_arguments, calibrate_command
     from .offline.replay import add_replay_arguments, replay_command
     from .offline.tuning import add_tune_arguments, tune_command
     from .service.live_service import add_run_arguments, run_command
@@ -32,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
          demo_command),
         ("tune", "tune q, r, Kq, Kr on recorded runs (paper section 4, Fig. 6)", add_tune_arguments,
          tune_command),
+        ("calibrate", "IMU misalignment (roll, pitch, yaw) from a ride: a config snippet", add_calibrate_arguments,
+         calibrate_command),
     )
     for name, help_text, add_arguments, func in commands:
         p = sub.add_parser(name, help=help_text)

@@ -16,6 +16,8 @@ from .loader import (
     SignalRef,
     WheelInput,
     load_config,
+    misalignment_angles,
+    misalignment_matrix,
 )
 
 __all__ = [
@@ -30,4 +32,6 @@ __all__ = [
     "SignalRef",
     "WheelInput",
     "load_config",
+    "misalignment_angles",
+    "misalignment_matrix",
 ]

@@ -71,6 +71,18 @@ def _rz(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def misalignment_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """body = M @ sensor for a sensor turned by Euler ZXY angles (rad): M = Rz(yaw) Rx(roll) Ry(pitch)."""
+    return _rz(yaw) @ _rx(roll) @ _ry(pitch)
+
+
+def misalignment_angles(m: Any) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) in rad of a rotation matrix, the inverse of ``misalignment_matrix``."""
+    m = np.asarray(m, dtype=float)
+    roll = math.asin(max(-1.0, min(1.0, m[2, 1])))
+    return roll, math.atan2(-m[2, 0], m[2, 2]), math.atan2(-m[0, 1], m[1, 1])
+
+
 class ConfigError(ValueError):
     """A refused configuration: file, key and reason."""
 
@@ -131,6 +143,7 @@ class Config:
     disagree_rel: float
     disagree_abs_mps: float
     e2e: dict[str, E2eSettings] = field(default_factory=dict)  # input message name -> its E2E checks
+    imu_misalignment: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rad, roll pitch yaw (in imu_matrix)
 
     @property
     def input_ids(self) -> list[int]:
@@ -414,8 +427,9 @@ def _imu_mounting(rd: _Reader, f: dict[str, Any]) -> None:
     for key, value in zip(("roll", "pitch", "yaw"), mis, strict=True):
         if abs(value) > math.radians(30.0):
             raise rd.fail(f"imu_misalignment_deg.{key}", "must be within +-30 deg (use imu_mounting for the axes)")
-    matrix = _rz(mis[2]) @ _rx(mis[0]) @ _ry(mis[1]) @ perm
+    matrix = misalignment_matrix(*mis) @ perm
     f["imu_matrix"] = tuple(tuple(float(v) for v in row) for row in matrix)
+    f["imu_misalignment"] = (mis[0], mis[1], mis[2])
 
 
 def _input_messages(f: dict[str, Any]) -> set[str]:

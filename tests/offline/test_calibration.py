@@ -1,0 +1,151 @@
+"""motoekf calibrate: IMU misalignment from a simulated ride with a known one of (1.5, -2, 3) deg.
+
+The simulator writes a misaligned IMU through write_candump_for_config with a config that
+declares the misalignment (sensor = M^T body); the calibration then reads the log with a
+config that does not (or declares part of it).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from contextlib import redirect_stdout
+
+import numpy as np
+import pytest
+import yaml
+from test_replay import joined
+
+from motoekf.cli import main
+from motoekf.config import REPO_ROOT, load_config, misalignment_matrix
+from motoekf.offline.accuracy import accuracy
+from motoekf.offline.calibration import body_samples, estimate
+from motoekf.sim.ride_simulator import simulate, write_candump_for_config, write_truth_csv
+
+TRUE_DEG = (1.5, -2.0, 3.0)  # roll, pitch, yaw
+DEFAULT = REPO_ROOT / "config" / "motoekf.yaml"
+
+
+def config_file(path, **misalignment):
+    data = yaml.safe_load(DEFAULT.read_text())
+    data["dbc"] = str(REPO_ROOT / "dbc" / "motoekf.dbc")
+    if misalignment:
+        data["imu_misalignment_deg"] = misalignment
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    d = tmp_path_factory.mktemp("calib")
+    mis = config_file(d / "mis.yaml", roll=TRUE_DEG[0], pitch=TRUE_DEG[1], yaw=TRUE_DEG[2])
+    return d, mis
+
+
+def misaligned_log(work, name, **sim):
+    d, mis = work
+    ride = simulate(sim.pop("scenario", "urban"), **sim)
+    log, truth = d / f"{name}.log", d / f"{name}.truth.csv"
+    write_candump_for_config(ride, log, load_config(mis))
+    write_truth_csv(ride, truth)
+    return ride, log, truth
+
+
+def run_calibrate(*args):
+    out = io.StringIO()
+    with redirect_stdout(out):
+        code = main(["calibrate", *map(str, args)])
+    return code, out.getvalue()
+
+
+def test_noise_free_ride_gives_the_misalignment(work):
+    _, log, _ = misaligned_log(work, "clean", seed=1, noise=False)
+    cal = estimate(body_samples(load_config(DEFAULT), log))
+    # measured: 1.502, -2.001, 3.000 deg (the sensor's quantisation)
+    np.testing.assert_allclose(np.degrees(cal.total), TRUE_DEG, atol=0.02)
+    assert cal.stretches == 5 and cal.accel_samples > 1000  # the start and four stops (the track loops)
+
+
+@pytest.fixture(scope="module")
+def noisy(work):
+    return misaligned_log(work, "noisy", seed=2)
+
+
+def test_noisy_ride_within_the_bounds(noisy):
+    """With noise, vibration and biases: yaw to 0.2 deg; roll and pitch take up the accelerometer bias."""
+    ride, log, _ = noisy
+    cal = estimate(body_samples(load_config(DEFAULT), log))
+    roll, pitch, yaw = np.degrees(cal.total)
+    # measured over seeds 1-5: yaw 2.94-3.09 deg (standard error 0.055)
+    assert abs(yaw - TRUE_DEG[2]) < 0.2
+    assert abs(yaw - TRUE_DEG[2]) < 4 * math.degrees(cal.std_error[2])
+    # at rest an accelerometer bias b is indistinguishable from a misalignment (b/g rad, here up to
+    # 0.1 m/s^2 = 0.6 deg): what is determinable is the direction the biased sensor sees +g in
+    m = misalignment_matrix(*np.radians(TRUE_DEG))
+    f = m.T @ np.array([0.0, 0.0, 9.80665]) + ride.accel_bias
+    apparent = (math.degrees(math.asin(f[1] / np.linalg.norm(f))), math.degrees(math.atan2(-f[0], f[2])))
+    # measured over seeds 1-5: within 0.06 deg of the apparent angles (0.04 roll, 0.03 pitch for seed 2)
+    assert abs(roll - apparent[0]) < 0.15 and abs(pitch - apparent[1]) < 0.15, (roll, pitch, apparent)
+    bias_deg = math.degrees(np.abs(ride.accel_bias).max() / 9.80665)
+    assert abs(roll - TRUE_DEG[0]) < bias_deg + 0.15 and abs(pitch - TRUE_DEG[1]) < bias_deg + 0.15
+
+
+def test_snippet_applied_reduces_the_replay_error(work, noisy):
+    d, mis = work
+    _, log, truth = noisy
+    code, out = run_calibrate(log)
+    assert code == 0
+    snippet = yaml.safe_load(out)
+    assert set(snippet) == {"imu_misalignment_deg"} and set(snippet["imu_misalignment_deg"]) == {"roll", "pitch", "yaw"}
+    data = yaml.safe_load(DEFAULT.read_text())
+    data["dbc"] = str(REPO_ROOT / "dbc" / "motoekf.dbc")
+    data.update(snippet)
+    calibrated = d / "calibrated.yaml"
+    calibrated.write_text(yaml.safe_dump(data))
+    rmse = {}
+    for name, cfg in (("default", DEFAULT), ("calibrated", calibrated), ("true", mis)):
+        est = d / f"{name}.csv"
+        with redirect_stdout(io.StringIO()):
+            assert main(["replay", str(log), "--config", str(cfg), "--out", str(est)]) == 0
+        e, t = joined(est, truth)
+        rmse[name] = tuple(accuracy(e[k], t[k]).rmse_deg for k in ("roll_deg", "pitch_deg"))
+    # measured (seed 2): roll / pitch RMSE default 1.20 / 1.72, calibrated 0.49 / 0.33, true misalignment
+    # 0.53 / 0.44 deg (the calibration also takes up the accelerometer bias at rest)
+    assert rmse["calibrated"][0] < 0.6 * rmse["default"][0]
+    assert rmse["calibrated"][1] < 0.4 * rmse["default"][1]
+    assert rmse["calibrated"][0] < rmse["true"][0] + 0.15 and rmse["calibrated"][1] < rmse["true"][1] + 0.15
+
+
+def test_configured_misalignment_is_accounted_for(work, noisy):
+    """Reading the log with part of the misalignment configured: the same total, the rest as correction."""
+    d, _ = work
+    _, log, _ = noisy
+    partial = config_file(d / "partial.yaml", roll=1.0, yaw=2.0)
+    base = estimate(body_samples(load_config(DEFAULT), log))
+    cfg = load_config(partial)
+    cal = estimate(body_samples(cfg, log), cfg.imu_misalignment)
+    np.testing.assert_allclose(np.degrees(cal.total), np.degrees(base.total), atol=0.03)
+    np.testing.assert_allclose(np.degrees(cal.correction), np.degrees(base.total) - (1.0, 0.0, 2.0), atol=0.1)
+    code, out = run_calibrate(log, "--config", partial)
+    assert code == 0 and "configured 1.00, correction" in out
+    printed = yaml.safe_load(out)["imu_misalignment_deg"]
+    np.testing.assert_allclose([printed[k] for k in ("roll", "pitch", "yaw")], np.degrees(base.total), atol=0.02)
+
+
+def test_refused_without_standstill(work, capsys):
+    _, log, _ = misaligned_log(work, "rolling", scenario="circuit", duration_s=30.0, seed=1, start_still_s=0.0)
+    code, out = run_calibrate(log)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 65 and out == "" and len(err) == 1 and "no usable standstill" in err[0]
+
+
+def test_refused_without_straight_line_acceleration(work, capsys):
+    _, log, _ = misaligned_log(work, "parked", duration_s=6.0, seed=1, start_still_s=5.0)
+    code, out = run_calibrate(log)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 65 and len(err) == 1 and "no straight-line acceleration and braking" in err[0]
+
+
+def test_missing_log(tmp_path, capsys):
+    assert run_calibrate(tmp_path / "none.log")[0] == 66
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
