@@ -43,7 +43,7 @@ stale_after_s:
 
 outputs:
   attitude: MOTOEKF_ATTITUDE
-  diagnostics: MOTOEKF_DIAG
+  diagnostics: [MOTOEKF_DIAG, MOTOEKF_BUS_CHECKS]  # the E2E counters in MOTOEKF_BUS_CHECKS
 
 estimator:
   preset: experimental

@@ -186,6 +186,20 @@ def test_status_not_ok_is_dropped_and_counted(mm710, ride_frames):
     assert step_after(results, k).status & INPUT_REJECTED
 
 
+def test_counts_go_out_in_motoekf_bus_checks(mm710, ride_frames):
+    from motoekf.bus.attitude_frames import DiagnosticsFrameEncoder
+
+    assert "MOTOEKF_BUS_CHECKS" in mm710.diagnostics_messages
+    k = index_of(ride_frames, mm710, "MM7_TX2", 8.0)
+    frames = list(ride_frames)
+    frames[k] = reencode(mm710, frames[k], AXStatus=3)
+    frames[k + 4] = reencode(mm710, frames[k + 4], sealed=False, AX=1)
+    p, _ = run(mm710, frames)
+    enc = DiagnosticsFrameEncoder(mm710.db, "MOTOEKF_BUS_CHECKS")
+    got = mm710.db.get_message_by_name("MOTOEKF_BUS_CHECKS").decode(enc.encode(p.counters()))
+    assert (got["E2eCrcErrors"], got["E2eStatusErrors"]) == (1, 1)
+
+
 def test_without_e2e_the_same_faults_pass_unseen(mm710, ride_frames):
     """The checks are what catch them: with inputs.e2e removed nothing is counted or rejected."""
     k = index_of(ride_frames, mm710, "MM7_TX2", 8.0)

@@ -306,7 +306,8 @@ def test_diagnostics_default_skips_what_the_dbc_lacks(tmp_path):
     mm = yaml.safe_load((REPO_ROOT / "config" / "mm710_abs.yaml").read_text())
     mm["dbc"] = str(REPO_ROOT / "dbc" / "mm710_abs.dbc")
     del mm["outputs"]["diagnostics"]
-    assert load_config(write(tmp_path, mm)).diagnostics_messages == ("MOTOEKF_DIAG",)  # no *_CHECKS in that DBC
+    # that DBC has MOTOEKF_BUS_CHECKS (its E2E counters) but no MOTOEKF_INPUT_CHECKS: skipped
+    assert load_config(write(tmp_path, mm)).diagnostics_messages == ("MOTOEKF_DIAG", "MOTOEKF_BUS_CHECKS")
 
 
 def test_a_named_diagnostics_message_must_exist(tmp_path):

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ..attitude_pipeline import AttitudePipeline
-from ..bus.can_log import LogFormatError, LogStats, read_log
+from ..bus.can_log import LogError, LogFormatError, LogStats, read_log
 from ..config import DEFAULT_CONFIG, Config, load_config, misalignment_angles, misalignment_matrix
 
 EX_DATAERR, EX_NOINPUT = 65, 66
@@ -215,7 +215,7 @@ def calibrate_command(args: argparse.Namespace) -> int:
     try:
         samples = body_samples(config, log, stats)
         cal = estimate(samples, config.imu_misalignment)
-    except (CalibrationError, LogFormatError, OSError, ValueError) as exc:
+    except (CalibrationError, LogError, LogFormatError, OSError, ValueError) as exc:
         print(f"motoekf: {log}: {exc}", file=sys.stderr)
         return EX_DATAERR
     print(f"# {log}: {samples['t'].size} samples; {cal.stretches} standstill stretch(es), {cal.still_s:.1f} s"
