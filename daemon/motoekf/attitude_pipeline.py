@@ -13,9 +13,18 @@ from .bus.e2e import E2eGuard
 from .bus.frame_decoder import FrameDecoder
 from .bus.sample_assembler import Sample, SampleAssembler
 from .config import Config
-from .estimation.attitude_ekf import AttitudeEKF
+from .estimation import input_integrity
+from .estimation.attitude_bias_ekf import AttitudeBiasEKF
+from .estimation.attitude_ekf import AttitudeEKF, euler_rates
 from .estimation.attitude_result import (  # noqa: F401  (re-exported: the pipeline's result and status bits)
+    CHECK_FROZEN,
+    CHECK_GATED_X,
+    CHECK_INPUT_LOST,
+    CHECK_OUT_OF_RANGE,
+    CHECK_REPEATED,
+    CHECK_SPEED_JUMP,
     CONVERGING,
+    DEGRADED,
     IMU_STALE,
     INPUT_REJECTED,
     SPEED_STALE,
@@ -27,6 +36,7 @@ from .estimation.attitude_result import (  # noqa: F401  (re-exported: the pipel
 )
 from .estimation.frequency_separation import FrequencySeparationRoll
 from .estimation.gyro_bias import StandstillGyroBias
+from .estimation.innovation_monitor import InnovationMonitor
 
 CLOCK_STEP_S = 1.0  # a frame this much older than the newest one means the host clock stepped back
 # a receive time beyond this (s, either sign; 1e10 s is the year 2286 as a Unix time) is no time at all
@@ -47,6 +57,7 @@ class PipelineStats:
 # line here. The assembler's group holds the pipeline's own time state that belongs with it.
 STATE_OBJECTS: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
     (("ekf",), ("ekf", "gravity")),
+    (("bias_ekf", "monitor", "integrity", "_anchored"), ("bias_ekf", "gravity")),
     (("baseline",), ("baseline_crossover_hz", "gravity", "ekf")),
     (("gyro_bias",), ("initial_gyro_bias", "gyro_bias_min_s", "gyro_bias_at_standstill")),
     (("assembler", "_last_t", "_was_stale"),
@@ -62,7 +73,11 @@ class AttitudePipeline:
         self.config = config
         self.decoder = FrameDecoder(config)
         self.assembler = SampleAssembler(config, {i: self.decoder.keys(i) for i in self.decoder.frame_ids})
-        self.ekf = AttitudeEKF(config.ekf, gravity=config.gravity)
+        self.ekf = AttitudeEKF(config.ekf, gravity=config.gravity)  # the paper's, as published
+        self.bias_ekf = AttitudeBiasEKF(config.bias_ekf, gravity=config.gravity)  # the default
+        self.monitor = InnovationMonitor()
+        self.integrity = input_integrity.InputIntegrity()
+        self._anchored = 0  # standstill bias estimates given to the bias EKF so far
         self.baseline = FrequencySeparationRoll(
             config.baseline_crossover_hz, gravity=config.gravity, max_gap_s=config.ekf.max_gap_s
         )
@@ -78,7 +93,13 @@ class AttitudePipeline:
 
     @property
     def resets(self) -> int:
-        return self.ekf.resets
+        """(Re)initialisations of the filter that drives the outputs."""
+        return self.output_filter.resets
+
+    @property
+    def output_filter(self) -> AttitudeEKF | AttitudeBiasEKF:
+        """The filter the outputs come from (config estimator.model)."""
+        return self.ekf if self.config.model == "paper" else self.bias_ekf
 
     def adopt_state(self, old: AttitudePipeline) -> list[str]:
         """Take over old's objects with state over time (STATE_OBJECTS) whose settings are equal.
@@ -99,6 +120,9 @@ class AttitudePipeline:
         """Forget every time-dependent state (inputs, wheels, filters); keep counters and the gyro bias."""
         self.assembler.reset()
         self.ekf.reinitialise()
+        self.bias_ekf.reinitialise()
+        self.monitor.reset()
+        self.integrity.reset()
         self.baseline.reset()
         self.gyro_bias.reset()
         if self.e2e is not None:
@@ -123,6 +147,10 @@ class AttitudePipeline:
             "Resets": self.resets,
             "RejectedSamples": s.rejected_samples,
             "BadTimestamps": s.bad_timestamps,
+            "ImuFrozen": self.integrity.frozen,
+            "InputOutOfRange": self.integrity.out_of_range,
+            "SpeedJumps": self.integrity.speed_jumps,
+            "InnovationGated": sum(self.bias_ekf.gated),
             "E2eCounterErrors": e.counter_errors if e else 0,
             "E2eCrcErrors": e.crc_errors if e else 0,
             "E2eStatusErrors": e.status_errors if e else 0,
@@ -191,14 +219,16 @@ class AttitudePipeline:
         return sample.t, gyro, sample.accel, speed.speed_mps, speed.accel_mps2, ratio, measure
 
     def step(self, sample: Sample, input_lost: bool = False) -> AttitudeResult:
-        """Run the estimators on one sample and build its status.
+        """Run the input checks and the estimators on one sample and build its status.
 
         ``input_lost``: an input frame of this sample was dropped (E2E): no estimator step,
-        status ``InputRejected``.
+        status ``InputRejected``. Both EKFs run on every sample (the paper's as the reference,
+        beside the default); ``estimator.model`` chooses the one the outputs come from.
         """
         self.stats.samples += 1
         status = 0
-        ekf = self.ekf
+        checks = 0
+        ekf, bekf = self.ekf, self.bias_ekf
         speed = sample.speed
         if sample.imu_stale:
             status |= IMU_STALE
@@ -217,25 +247,91 @@ class AttitudePipeline:
         v = vdot = math.nan
         if input_lost:
             status |= INPUT_REJECTED
+            checks |= CHECK_INPUT_LOST
         if inputs is not None:
             t, gyro, accel, v_wheel, vdot_wheel, ratio, measure = inputs
-            k = 1.0 - ratio * (1.0 - math.cos(ekf.roll))
-            v, vdot = v_wheel * k, vdot_wheel * k
-            if ekf.step(t, gyro, accel, v, vdot, measure):
-                if measure:
-                    kb = 1.0 - ratio * (1.0 - math.cos(self.baseline.roll))
-                    baseline_roll = self.baseline.step(t, gyro[0], gyro[2], v_wheel * kb)
-            else:
+            verdict = self.integrity.check_imu(t, sample.gyro, accel, v_wheel if measure else 0.0)
+            if verdict == input_integrity.SKIP:
+                checks |= CHECK_REPEATED  # no new IMU data: no step, the last estimate stands
+            elif verdict != input_integrity.OK:
                 status |= INPUT_REJECTED
+                checks |= CHECK_FROZEN if verdict == input_integrity.FROZEN else CHECK_OUT_OF_RANGE
                 self.stats.rejected_samples += 1
+            else:
+                if measure and not self.integrity.speed_ok(t, v_wheel):
+                    measure = False  # this sample's speed is not believable: predict only
+                    status |= SPEED_STALE
+                    checks |= CHECK_SPEED_JUMP
+                v, vdot = self._speed_at_lean(ekf.roll, ekf.pitch, gyro, v_wheel, vdot_wheel, ratio)
+                if ekf.step(t, gyro, accel, v, vdot, measure):
+                    if measure:
+                        kb = 1.0 - ratio * (1.0 - math.cos(self.baseline.roll))
+                        baseline_roll = self.baseline.step(t, gyro[0], gyro[2], v_wheel * kb)
+                else:
+                    status |= INPUT_REJECTED
+                    self.stats.rejected_samples += 1
+                checks |= self._step_bias_ekf(sample, accel, v_wheel, vdot_wheel, ratio, measure)
+                if self.config.model != "paper":
+                    x = bekf.x
+                    raw = sample.gyro
+                    v, vdot = self._speed_at_lean(x[0], x[1], (raw[0] - x[2], raw[1] - x[3], raw[2] - x[4]),
+                                                  v_wheel, vdot_wheel, ratio)
         elif speed.source != "none":
             v, vdot = speed.speed_mps, speed.accel_mps2
-        roll_std = ekf.roll_std
-        if ekf.start_time is None or sample.t - ekf.start_time < self._settle_s:
-            status |= CONVERGING
-        if not status & (IMU_STALE | SPEED_STALE | CONVERGING | INPUT_REJECTED):
+        if self.config.model == "paper":
+            out = ekf
+            if ekf.start_time is None or sample.t - ekf.start_time < self._settle_s:
+                status |= CONVERGING
+        else:
+            out = bekf
+            if bekf.start_time is None or sample.t - bekf.start_time < self._settle_s:
+                status |= CONVERGING
+            if self.monitor.degraded(sample.t):
+                status |= DEGRADED
+            if max(bekf.roll_std, bekf.pitch_std) > self.config.max_valid_std:
+                status |= DEGRADED
+        if not status & (IMU_STALE | SPEED_STALE | CONVERGING | INPUT_REJECTED | DEGRADED):
             status |= VALID
         return AttitudeResult(
-            sample.t, ekf.roll, ekf.pitch, roll_std, ekf.pitch_std,
-            v, vdot, baseline_roll, status, ekf.nis, ekf.innovation,
+            sample.t, out.roll, out.pitch, out.roll_std, out.pitch_std,
+            v, vdot, baseline_roll, status, out.nis, out.innovation,
+            ekf.roll, ekf.pitch, bekf.bias, checks,
         )
+
+    def _speed_at_lean(self, roll: float, pitch: float, gyro: tuple[float, float, float], v_wheel: float,
+                       vdot_wheel: float, ratio: float) -> tuple[float, float]:
+        """V and dV/dt (m/s, m/s^2) of the vehicle from the wheel's, at this roll (rad).
+
+        The rolling radius shrinks with lean: V = k V_wheel with k = 1 - ratio (1 - cos roll), so
+        dV/dt = k dV_wheel/dt + V_wheel dk/dt, dk/dt = -ratio sin(roll) roll_rate (roll_rate from
+        eq. 5 with the bias-corrected gyro; ``estimator.lean_rate_term: false`` leaves it out).
+        """
+        k = 1.0 - ratio * (1.0 - math.cos(roll))
+        vdot = vdot_wheel * k
+        if self.config.lean_rate_term and ratio:
+            roll_rate = euler_rates(roll, pitch, gyro[0], gyro[1], gyro[2])[0]
+            vdot -= v_wheel * ratio * math.sin(roll) * roll_rate
+        return v_wheel * k, vdot
+
+    def _step_bias_ekf(self, sample: Sample, accel: tuple[float, float, float], v_wheel: float,
+                       vdot_wheel: float, ratio: float, measure: bool) -> int:
+        """The default filter's step with the raw gyro, its standstill anchor and the monitor; CHECK_* bits."""
+        bekf, gb = self.bias_ekf, self.gyro_bias
+        if gb.updates > self._anchored and not sample.speed.standstill:
+            bekf.anchor_bias(gb.bias)  # a standstill just ended with a bias estimate: anchor the bias states
+            self._anchored = gb.updates
+        x, raw = bekf.x, sample.gyro
+        v, vdot = self._speed_at_lean(x[0], x[1], (raw[0] - x[2], raw[1] - x[3], raw[2] - x[4]),
+                                      v_wheel, vdot_wheel, ratio)
+        if not bekf.step(sample.t, raw, accel, v, vdot, measure):
+            return 0
+        checks = 0
+        if measure and bekf.start_time != sample.t:
+            gated = bekf.gated_now
+            for i in range(3):
+                if gated[i]:
+                    checks |= CHECK_GATED_X << i
+            mon = self.monitor
+            mon.update(sample.t, bekf.innovation, gated)
+            bekf.open_bias(mon.open_roll, mon.open_pitch, sample.t + mon.params.hold_s)
+        return checks

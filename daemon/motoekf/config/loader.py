@@ -18,6 +18,7 @@ import cantools
 import numpy as np
 import yaml
 
+from ..estimation.attitude_bias_ekf import BiasEkfParams
 from ..estimation.attitude_ekf import PRESETS, STANDARD_GRAVITY, EkfParams
 from ..estimation.frequency_separation import DEFAULT_CROSSOVER_HZ
 from .e2e_settings import E2eSettings, read_e2e
@@ -132,6 +133,10 @@ class Config:
     diagnostics_messages: tuple[str, ...]  # each sent every diagnostics_period_s
     diagnostics_period_s: float
     ekf: EkfParams
+    model: str  # the estimator that drives the outputs: "extended" (default) or "paper"
+    bias_ekf: BiasEkfParams
+    max_valid_std: float  # rad: a larger roll or pitch standard deviation is not valid
+    lean_rate_term: bool  # dV/dt at lean includes V d(k)/dt of the lean-dependent rolling radius
     gravity: float
     gyro_bias_at_standstill: bool
     gyro_bias_min_s: float
@@ -515,6 +520,49 @@ def _estimator(rd: _Reader, f: dict[str, Any]) -> None:
     f["initial_gyro_bias"] = tuple(math.radians(b) for b in bias)
 
 
+MODELS = ("extended", "paper")
+
+
+def _estimator_model(rd: _Reader, f: dict[str, Any]) -> None:
+    """estimator.model and estimator.extended: the default filter (attitude_bias_ekf) and its noise levels."""
+    model = rd.get("estimator.model", "extended", str)
+    if model not in MODELS:
+        raise rd.fail("estimator.model", f"must be one of {', '.join(MODELS)}, got {model!r}"[:200])
+    f["model"] = model
+    d = BiasEkfParams()
+    deg = math.radians
+    ext = "estimator.extended."
+
+    def triple(key: str, default: tuple[float, float, float], lo: float, hi: float) -> tuple[float, float, float]:
+        value = rd.get(key, list(default), list)
+        try:
+            ok = len(value) == 3 and all(isinstance(v, int | float) and not isinstance(v, bool) and lo <= v <= hi
+                                         for v in value)
+        except (OverflowError, TypeError):
+            ok = False
+        if not ok:
+            raise rd.fail(key, f"must be three numbers in [{lo:g}, {hi:g}], got {value!r}"[:200])
+        return tuple(float(v) for v in value)  # type: ignore[return-value]
+
+    f["bias_ekf"] = BiasEkfParams(
+        gyro_noise=deg(rd.number(ext + "gyro_noise_dps_per_rt_s", math.degrees(d.gyro_noise), lo=1e-4, hi=10.0)),
+        roll_bias_walk=deg(rd.number(ext + "roll_bias_walk_dps_per_rt_s", math.degrees(d.roll_bias_walk),
+                                     lo=1e-6, hi=10.0)),
+        bias_walk=deg(rd.number(ext + "bias_walk_dps_per_rt_s", math.degrees(d.bias_walk), lo=1e-6, hi=10.0)),
+        bias_open_walk=deg(rd.number(ext + "bias_open_walk_dps_per_rt_s", math.degrees(d.bias_open_walk),
+                                     lo=1e-6, hi=10.0)),
+        accel_noise=triple(ext + "accel_noise_mps2", d.accel_noise, 0.01, 50.0),
+        accel_bias_std=rd.number(ext + "accel_bias_std_mps2", d.accel_bias_std, allow_zero=True, hi=5.0),
+        output_lead_s=rd.number(ext + "imu_delay_s", d.output_lead_s, allow_zero=True, hi=0.2),
+        imu_position_m=triple("vehicle.imu_position_m", d.imu_position_m, -3.0, 3.0),
+        gate_sigma=rd.number(ext + "gate_sigma", d.gate_sigma, lo=2.0, hi=100.0),
+        max_gap_s=rd.number("estimator.max_gap_s", 0.1, lo=1e-4, hi=3600.0),
+        max_abs_roll=deg(rd.number("estimator.max_abs_roll_deg", 80.0, lo=1.0, hi=89.0)),
+    )
+    f["max_valid_std"] = deg(rd.number(ext + "max_valid_std_deg", 2.0, lo=0.1, hi=30.0))
+    f["lean_rate_term"] = rd.get("estimator.lean_rate_term", True, bool)
+
+
 def _vehicle(rd: _Reader, f: dict[str, Any]) -> None:
     """vehicle.speed_source: the wheel that drives V (the other is the fallback)."""
     speed_source = rd.get("vehicle.speed_source", "front", str)
@@ -543,5 +591,6 @@ def _plain_settings(rd: _Reader, f: dict[str, Any]) -> None:
 # The section readers in the order they run, which is the order in which a file with several
 # errors reports them (the first one found). A new section: one function, added here.
 _SECTIONS: tuple[Callable[[_Reader, dict[str, Any]], None], ...] = (
-    _bus, _dbc, _inputs, _imu_mounting, _trigger, _outputs, _estimator, _vehicle, _plain_settings,
+    _bus, _dbc, _inputs, _imu_mounting, _trigger, _outputs, _estimator, _estimator_model, _vehicle,
+    _plain_settings,
 )

@@ -17,12 +17,12 @@ import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 import can
 import numpy as np
 
-from ..attitude_pipeline import AttitudePipeline, AttitudeResult
+from ..attitude_pipeline import VALID, AttitudePipeline, AttitudeResult
 from ..bus.attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
 from ..bus.can_log import STDIN, Frame, LogError, LogFormatError, LogStats, read_log
 from ..config import DEFAULT_CONFIG, Config, ConfigError, load_config
@@ -31,7 +31,8 @@ from .progress_bar import ProgressBar
 
 CSV_HEADER = (
     "t,roll_deg,pitch_deg,roll_std_deg,pitch_std_deg,speed_mps,accel_mps2,status,baseline_roll_deg,nis,"
-    "innov_ax_mps2,innov_ay_mps2,innov_az_mps2"
+    "innov_ax_mps2,innov_ay_mps2,innov_az_mps2,paper_roll_deg,paper_pitch_deg,"
+    "bias_x_dps,bias_y_dps,bias_z_dps,checks"
 )
 _DEG = 180.0 / math.pi
 EX_USAGE, EX_DATAERR, EX_UNAVAILABLE, EX_SOFTWARE, EX_IOERR, EX_CONFIG = 64, 65, 69, 70, 74, 78
@@ -57,11 +58,13 @@ def run_frames(pipeline: AttitudePipeline, frames: Iterable[Frame]) -> Iterator[
 
 def format_row(r: AttitudeResult) -> str:
     """One CSV row (degrees, m/s, m/s^2), fixed precision so replays compare byte for byte."""
-    e = r.innovation
+    e, b = r.innovation, r.gyro_bias
     return (
         f"{r.t:.6f},{r.roll * _DEG:.6f},{r.pitch * _DEG:.6f},{r.roll_std * _DEG:.6f},"
         f"{r.pitch_std * _DEG:.6f},{r.speed:.4f},{r.accel:.4f},{r.status},"
-        f"{r.baseline_roll * _DEG:.6f},{r.nis:.4f},{e[0]:.4f},{e[1]:.4f},{e[2]:.4f}\n"
+        f"{r.baseline_roll * _DEG:.6f},{r.nis:.4f},{e[0]:.4f},{e[1]:.4f},{e[2]:.4f},"
+        f"{r.paper_roll * _DEG:.6f},{r.paper_pitch * _DEG:.6f},{b[0] * _DEG:.5f},{b[1] * _DEG:.5f},"
+        f"{b[2] * _DEG:.5f},{r.checks}\n"
     )
 
 
@@ -81,22 +84,33 @@ def write_results(results: Iterable[AttitudeResult], out: TextIO) -> int:
 
 
 class TruthComparison:
-    """Accuracy of EKF roll/pitch and baseline roll against a truth CSV, accumulated step by step.
+    """Streaming accuracy of the estimates against a truth CSV (degrees; joined on t within 1 ms).
 
-    The truth is read row by row and joined on t (nearest within 1 ms); constant memory. The
-    first ``skip_s`` seconds after the first estimate are left out.
+    Rows: the filter that drives the outputs (``output``), the paper's EKF (``paper``), the
+    frequency-separation baseline (roll only); and for the output how far its Valid bit and its
+    standard deviation can be trusted: the share of valid samples, the seconds flagged valid
+    while |roll error| > 5 deg, the largest |roll error| while valid, the share of valid samples
+    within 3 sigma. The first ``skip_s`` seconds after the first estimate are left out.
     """
 
-    def __init__(self, truth_path: str | Path, skip_s: float = 0.0) -> None:
+    def __init__(self, truth_path: str | Path, skip_s: float = 0.0, sample_s: float = 0.01,
+                 model: str = "extended") -> None:
         self.path = truth_path
+        self.model = model
         header, rows = iter_csv_rows(truth_path, ("t", "roll_deg", "pitch_deg"))
         self._roll_i, self._pitch_i = header.index("roll_deg"), header.index("pitch_deg")
         self.matcher = TimeMatcher(truth_path, rows, header.index("t"))
         self.skip_s = skip_s
+        self.sample_s = sample_s
         self._start: float | None = None
-        self.sums = {"ekf_roll": AccuracySums(), "ekf_pitch": AccuracySums(), "baseline_roll": AccuracySums()}
+        self.sums = {k: AccuracySums() for k in ("output_roll", "output_pitch", "paper_roll", "paper_pitch",
+                                                  "baseline_roll")}
+        self.n = self.valid = self.valid_wrong = self.within_3sigma = 0
+        self.max_valid_error = 0.0
 
-    def add(self, t: float, roll_deg: float, pitch_deg: float, baseline_roll_deg: float) -> None:
+    def add(self, t: float, roll_deg: float, pitch_deg: float, baseline_roll_deg: float,
+            paper_roll_deg: float = math.nan, paper_pitch_deg: float = math.nan, status: int = 0,
+            roll_std_deg: float = math.nan) -> None:
         if self._start is None:
             self._start = t
         if t < self._start + self.skip_s:
@@ -105,42 +119,70 @@ class TruthComparison:
         if ref is None:
             return
         s = self.sums
-        s["ekf_roll"].add(roll_deg, ref[self._roll_i])
-        s["ekf_pitch"].add(pitch_deg, ref[self._pitch_i])
-        s["baseline_roll"].add(baseline_roll_deg, ref[self._roll_i])
+        roll_ref, pitch_ref = ref[self._roll_i], ref[self._pitch_i]
+        s["output_roll"].add(roll_deg, roll_ref)
+        s["output_pitch"].add(pitch_deg, pitch_ref)
+        s["paper_roll"].add(paper_roll_deg, roll_ref)
+        s["paper_pitch"].add(paper_pitch_deg, pitch_ref)
+        s["baseline_roll"].add(baseline_roll_deg, roll_ref)
+        self.n += 1
+        if status & VALID:
+            err = abs(roll_deg - roll_ref)
+            self.valid += 1
+            self.valid_wrong += err > 5.0
+            self.within_3sigma += err <= 3.0 * roll_std_deg
+            if err > self.max_valid_error:
+                self.max_valid_error = err
 
     def add_result(self, r: AttitudeResult) -> None:
-        self.add(r.t, r.roll * _DEG, r.pitch * _DEG, r.baseline_roll * _DEG)
+        self.add(r.t, r.roll * _DEG, r.pitch * _DEG, r.baseline_roll * _DEG, r.paper_roll * _DEG,
+                 r.paper_pitch * _DEG, r.status, r.roll_std * _DEG)
 
-    def result(self) -> dict[str, Accuracy]:
+    def result(self) -> dict[str, Any]:
         """The accuracy table's values; ValueError if no truth sample matched."""
-        if self.matcher.prev is None and self.matcher.next is None or self.sums["ekf_roll"].n == 0:
+        if self.matcher.prev is None and self.matcher.next is None or self.sums["output_roll"].n == 0:
             raise ValueError(f"{self.path}: no truth sample matches the log's times (within 1 ms)")
-        return {k: v.result() for k, v in self.sums.items()}
+        out: dict[str, Any] = {k: v.result() for k, v in self.sums.items()}
+        out["model"] = self.model
+        out["valid_pct"] = 100.0 * self.valid / max(self.n, 1)
+        out["valid_wrong_s"] = self.valid_wrong * self.sample_s
+        out["max_valid_error_deg"] = self.max_valid_error
+        out["within_3sigma_pct"] = 100.0 * self.within_3sigma / max(self.valid, 1)
+        return out
 
 
 def compare_with_truth(
-    estimate: dict[str, np.ndarray], truth_path: str | Path, skip_s: float = 0.0
-) -> dict[str, Accuracy]:
-    """Accuracy of EKF roll/pitch and baseline roll (columns in degrees) against a truth CSV (joined on t)."""
-    comparison = TruthComparison(truth_path, skip_s)
-    for t, roll, pitch, base in zip(estimate["t"], estimate["roll_deg"], estimate["pitch_deg"],
-                                    estimate["baseline_roll_deg"], strict=True):
-        comparison.add(float(t), float(roll), float(pitch), float(base))
+    estimate: dict[str, np.ndarray], truth_path: str | Path, skip_s: float = 0.0, model: str = "extended"
+) -> dict[str, Any]:
+    """``TruthComparison`` of result columns (``results_to_columns``, degrees) against a truth CSV."""
+    comparison = TruthComparison(truth_path, skip_s, model=model)
+    keys = ("t", "roll_deg", "pitch_deg", "baseline_roll_deg", "paper_roll_deg", "paper_pitch_deg", "status",
+            "roll_std_deg")
+    for row in zip(*(estimate[k] for k in keys), strict=True):
+        comparison.add(*(float(v) for v in row[:6]), int(row[6]), float(row[7]))
     return comparison.result()
 
 
-def format_accuracy_table(acc: dict[str, Accuracy]) -> str:
+def format_accuracy_table(acc: dict[str, Any]) -> str:
+    """The accuracy table: the output filter, the paper's EKF and the baseline side by side, then validity."""
+    model = acc.get("model", "extended")
     lines = [
-        f"{'':24}{'roll RMSE':>10}{'roll max':>10}{'roll ESR':>10}   {'pitch RMSE':>10}{'pitch max':>10}",
-        f"{'':24}{'[deg]':>10}{'[deg]':>10}{'[%]':>10}   {'[deg]':>10}{'[deg]':>10}",
+        f"{'':26}{'roll RMSE':>10}{'roll max':>10}{'roll ESR':>10}   {'pitch RMSE':>10}{'pitch max':>10}",
+        f"{'':26}{'[deg]':>10}{'[deg]':>10}{'[%]':>10}   {'[deg]':>10}{'[deg]':>10}",
     ]
-    e, p, b = acc["ekf_roll"], acc["ekf_pitch"], acc["baseline_roll"]
-    lines.append(f"{'EKF (this paper)':24}{e.rmse_deg:10.3f}{e.max_abs_deg:10.3f}{e.esr_pct:10.3f}   "
-                 f"{p.rmse_deg:10.3f}{p.max_abs_deg:10.3f}")
-    lines.append(f"{'frequency separation':24}{b.rmse_deg:10.3f}{b.max_abs_deg:10.3f}{b.esr_pct:10.3f}   "
+    rows = [("paper", "EKF (the paper's)")] if model == "paper" else [
+        ("output", "EKF (motoekf default)"), ("paper", "EKF (the paper's)")]
+    for key, label in rows:
+        e = acc["output_roll" if key == "output" or model == "paper" else "paper_roll"]
+        p = acc["output_pitch" if key == "output" or model == "paper" else "paper_pitch"]
+        lines.append(f"{label:26}{e.rmse_deg:10.3f}{e.max_abs_deg:10.3f}{e.esr_pct:10.3f}   "
+                     f"{p.rmse_deg:10.3f}{p.max_abs_deg:10.3f}")
+    b = acc["baseline_roll"]
+    lines.append(f"{'frequency separation':26}{b.rmse_deg:10.3f}{b.max_abs_deg:10.3f}{b.esr_pct:10.3f}   "
                  f"{'-':>10}{'-':>10}")
-    lines.append(f"({e.n} samples)")
+    lines.append(f"({acc['output_roll'].n} samples) output valid {acc['valid_pct']:.1f} %, valid while |roll error| "
+                 f"> 5 deg {acc['valid_wrong_s']:.2f} s, max |roll error| while valid "
+                 f"{acc['max_valid_error_deg']:.2f} deg, within 3 sigma {acc['within_3sigma_pct']:.1f} %")
     return "\n".join(lines)
 
 
@@ -149,7 +191,11 @@ def results_to_columns(results: list[AttitudeResult]) -> dict[str, np.ndarray]:
         "t": np.array([r.t for r in results]),
         "roll_deg": np.degrees([r.roll for r in results]),
         "pitch_deg": np.degrees([r.pitch for r in results]),
+        "roll_std_deg": np.degrees([r.roll_std for r in results]),
         "baseline_roll_deg": np.degrees([r.baseline_roll for r in results]),
+        "paper_roll_deg": np.degrees([r.paper_roll for r in results]),
+        "paper_pitch_deg": np.degrees([r.paper_pitch for r in results]),
+        "status": np.array([r.status for r in results]),
     }
 
 
@@ -265,7 +311,7 @@ def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str 
     comparison = None
     if truth is not None:
         try:
-            comparison = TruthComparison(truth, skip_s)
+            comparison = TruthComparison(truth, skip_s, model=config.model)
         except (OSError, ValueError) as exc:
             raise ReplayError(str(exc) if isinstance(exc, ValueError) else f"{truth}: {exc.strerror or exc}",
                               EX_DATAERR if isinstance(exc, ValueError) else 66) from None

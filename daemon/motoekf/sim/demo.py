@@ -128,7 +128,7 @@ def demo_command(args: argparse.Namespace) -> int:
     totals = service.counter_totals()
     print(f"3/4 service: {service.counters.attitude_sent} attitude frames sent, {totals['FramesReceived']} frames "
           f"received, {totals['DecodeErrors']} decode errors -> {est_csv}")
-    acc = compare_with_truth(results_to_columns(results), truth_path, skip_s=5.0)
+    acc = compare_with_truth(results_to_columns(results), truth_path, skip_s=5.0, model=config.model)
     print("4/4 accuracy against the simulator's truth (first 5 s left out):")
     print(format_accuracy_table(acc))
     png = out / f"{args.scenario}.png"

@@ -1,0 +1,77 @@
+"""Persistent inconsistency between the accelerometers and the model: degraded output, opened bias.
+
+A single-sample outlier is the filter's business (it gates it). What the gate cannot see is a
+small but persistent misfit: a gyro bias that stepped, a model that no longer holds. Those
+show as innovations (measured - predicted specific force, m/s^2) that keep one sign. The
+monitor low-passes each axis' innovation:
+
+- over ``tau_s`` (0.5 s): beyond ``limits`` (m/s^2; the lateral axis carries roll, about
+  g * 3 deg = 0.5 m/s^2) the output is *degraded* (not valid) for at least ``hold_s``;
+- over ``open_tau_s`` (1 s): beyond ``open_limits`` the roll-rate bias (lateral axis) or the
+  pitch-rate bias (longitudinal axis) is let to move fast for ``hold_s``, so that the filter
+  follows a bias step within seconds instead of minutes.
+
+Gated samples do not enter the averages (a kerb strike is no persistent misfit). Units: s, m/s^2.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class MonitorParams:
+    tau_s: float = 0.5
+    limits: tuple[float, float, float] = (1.5, 0.5, 1.5)  # m/s^2, body x, y, z
+    open_tau_s: float = 1.0
+    open_limits: tuple[float, float] = (0.8, 0.3)  # m/s^2, body x (pitch-rate bias), y (roll-rate bias)
+    hold_s: float = 2.0
+
+
+class InnovationMonitor:
+    """Feed ``update`` once per filter update; ``degraded`` says whether the output may be trusted."""
+
+    def __init__(self, params: MonitorParams | None = None) -> None:
+        self.params = params or MonitorParams()
+        self.alarms = 0  # times the output turned degraded
+        self.reset()
+
+    def reset(self) -> None:
+        self._fast = [0.0, 0.0, 0.0]
+        self._slow = [0.0, 0.0, 0.0]
+        self._prev_t: float | None = None
+        self.degraded_until = -math.inf
+        self.open_roll = self.open_pitch = False
+
+    def degraded(self, t: float) -> bool:
+        return t < self.degraded_until
+
+    def update(self, t: float, innovation: Sequence[float], gated: Sequence[bool]) -> None:
+        """One filter update at time t (s): its innovation (m/s^2) and which axes were gated."""
+        p = self.params
+        dt = 0.0 if self._prev_t is None else t - self._prev_t
+        self._prev_t = t
+        a_fast = min(1.0, max(0.0, dt) / p.tau_s)
+        a_slow = min(1.0, max(0.0, dt) / p.open_tau_s)
+        alarm = False
+        for i in range(3):
+            if gated[i]:
+                continue
+            e = innovation[i]
+            self._fast[i] += a_fast * (e - self._fast[i])
+            self._slow[i] += a_slow * (e - self._slow[i])
+            if abs(self._fast[i]) > p.limits[i]:
+                alarm = True
+        if alarm:
+            if not self.degraded(t):
+                self.alarms += 1
+            self.degraded_until = t + p.hold_s
+        self.open_pitch = abs(self._slow[0]) > p.open_limits[0]
+        self.open_roll = abs(self._slow[1]) > p.open_limits[1]
+
+    @property
+    def level(self) -> tuple[float, float, float]:
+        """The low-passed innovations (m/s^2) that ``limits`` apply to."""
+        return self._fast[0], self._fast[1], self._fast[2]
