@@ -332,6 +332,6 @@ class AttitudePipeline:
                 if gated[i]:
                     checks |= CHECK_GATED_X << i
             mon = self.monitor
-            mon.update(sample.t, bekf.innovation, gated)
+            mon.update(sample.t, bekf.innovation, gated, v, bekf.euler_rates(raw)[0], self.config.gravity)
             bekf.open_bias(mon.open_roll, mon.open_pitch, sample.t + mon.params.hold_s)
         return checks

@@ -6,7 +6,10 @@ show as innovations (measured - predicted specific force, m/s^2) that keep one s
 monitor low-passes each axis' innovation:
 
 - over ``tau_s`` (0.5 s): beyond ``limits`` (m/s^2; the lateral axis carries roll, about
-  g * 3 deg = 0.5 m/s^2) the output is *degraded* (not valid) for at least ``hold_s``;
+  g * 3 deg = 0.5 m/s^2) the output is *degraded* (not valid) for at least ``hold_s``. The
+  lateral limit grows while the bike rolls in or out of a corner: the sideslip the model
+  neglects builds up then, and its rate puts V d(beta)/dt ~ V slip_gain g roll_rate into the
+  lateral axis (the paper's largest model error), so the allowance is that, low-passed alike;
 - over ``open_tau_s`` (1 s): beyond ``open_limits`` the roll-rate bias (lateral axis) or the
   pitch-rate bias (longitudinal axis) is let to move fast for ``hold_s``, so that the filter
   follows a bias step within seconds instead of minutes.
@@ -28,6 +31,7 @@ class MonitorParams:
     open_tau_s: float = 1.0
     open_limits: tuple[float, float] = (0.8, 0.3)  # m/s^2, body x (pitch-rate bias), y (roll-rate bias)
     hold_s: float = 2.0
+    slip_gain: float = 0.004  # rad of sideslip per m/s^2 of lateral acceleration: allowance on the y limit
 
 
 class InnovationMonitor:
@@ -41,6 +45,7 @@ class InnovationMonitor:
     def reset(self) -> None:
         self._fast = [0.0, 0.0, 0.0]
         self._slow = [0.0, 0.0, 0.0]
+        self._slip = 0.0
         self._prev_t: float | None = None
         self.degraded_until = -math.inf
         self.open_roll = self.open_pitch = False
@@ -48,13 +53,16 @@ class InnovationMonitor:
     def degraded(self, t: float) -> bool:
         return t < self.degraded_until
 
-    def update(self, t: float, innovation: Sequence[float], gated: Sequence[bool]) -> None:
-        """One filter update at time t (s): its innovation (m/s^2) and which axes were gated."""
+    def update(self, t: float, innovation: Sequence[float], gated: Sequence[bool], speed: float = 0.0,
+               roll_rate: float = 0.0, gravity: float = 9.80665) -> None:
+        """One filter update at time t (s): innovation (m/s^2), gated axes, V (m/s), roll rate (rad/s)."""
         p = self.params
         dt = 0.0 if self._prev_t is None else t - self._prev_t
         self._prev_t = t
         a_fast = min(1.0, max(0.0, dt) / p.tau_s)
         a_slow = min(1.0, max(0.0, dt) / p.open_tau_s)
+        self._slip += a_fast * (p.slip_gain * gravity * abs(speed * roll_rate) - self._slip)
+        limits = (p.limits[0], p.limits[1] + self._slip, p.limits[2])
         alarm = False
         for i in range(3):
             if gated[i]:
@@ -62,7 +70,7 @@ class InnovationMonitor:
             e = innovation[i]
             self._fast[i] += a_fast * (e - self._fast[i])
             self._slow[i] += a_slow * (e - self._slow[i])
-            if abs(self._fast[i]) > p.limits[i]:
+            if abs(self._fast[i]) > limits[i]:
                 alarm = True
         if alarm:
             if not self.degraded(t):
