@@ -62,14 +62,18 @@ class _Builder:
         return self.seg(length, self.k[-1], None)
 
     def corner(self, radius: float, angle_deg: float, left: bool, l_in: float, l_out: float,
-               bank_deg: float = 0.0) -> _Builder:
-        """Clothoid in, constant-radius arc, clothoid out; total heading change angle_deg."""
+               bank_deg: float = 0.0, bank_out_deg: float = 0.0) -> _Builder:
+        """Clothoid in, constant-radius arc, clothoid out; total heading change angle_deg.
+
+        The bank goes to bank_deg along the entry clothoid and to bank_out_deg (the road's
+        cross-fall on the next straight) along the exit clothoid.
+        """
         kap = (1.0 if left else -1.0) / radius
         arc = math.radians(angle_deg) * radius - 0.5 * (l_in + l_out)
         if arc < 0.5:
             raise ValueError(f"corner R={radius} angle={angle_deg}: clothoids too long")
         self.seg(l_in, kap, bank_deg).hold(arc)
-        return self.seg(l_out, 0.0, 0.0)
+        return self.seg(l_out, 0.0, bank_out_deg)
 
     def build(self, name: str, grade_nodes: list[tuple[float, float]] | None = None,
               **limits: float | tuple) -> Track:
@@ -173,4 +177,55 @@ def urban() -> Track:
                    a_brk_max=4.5)
 
 
-TRACKS = {"circuit": circuit, "banked": banked, "slalom": slalom, "urban": urban}
+# the cross-fall of a two-lane road on the straights, riding on the right-hand lane: 2.5 %
+# falling to the right edge (right side lower: positive bank in the roll convention)
+_CROSS_FALL_DEG = math.degrees(math.atan(0.025))
+
+
+def mountain() -> Track:
+    """Mountain pass at road pace (12-25 m/s): 9 % climbs and descents of 30-60 s, hairpins,
+    corners banked into the turn and against it (adverse camber), crowned straights with a
+    2.5 % cross-fall, crests and dips, braking before the corners and two stops.
+
+    Grade nodes are placed on the horizontal arc length; the lap's net climb is zero.
+    """
+    cf = _CROSS_FALL_DEG
+    b = _Builder()
+    b.seg(40, 0.0, cf).straight(140)  # valley road, flat
+    b.corner(80, 50, left=True, l_in=30, l_out=30, bank_deg=-4.0, bank_out_deg=cf)  # into the turn
+    b.straight(120)  # the climb starts (sag at s ~ 230)
+    b.corner(12, 170, left=False, l_in=12, l_out=12, bank_deg=5.0, bank_out_deg=cf)  # hairpin on the climb
+    b.straight(130)
+    b.corner(14, 175, left=True, l_in=12, l_out=12, bank_deg=-3.0, bank_out_deg=cf)  # hairpin
+    b.straight(150)
+    b.corner(60, 70, left=False, l_in=30, l_out=30, bank_deg=-4.0, bank_out_deg=cf)  # adverse camber
+    b.straight(110)
+    b.corner(120, 45, left=True, l_in=35, l_out=35, bank_deg=3.0, bank_out_deg=cf)  # adverse, near the crest
+    b.straight(160)  # crest, then the junction (stop) at the top
+    b.corner(50, 90, left=False, l_in=25, l_out=25, bank_deg=6.0, bank_out_deg=cf)  # into the turn, descent
+    b.straight(170)
+    b.corner(70, 80, left=True, l_in=30, l_out=30, bank_deg=-5.0, bank_out_deg=cf)
+    b.straight(120)
+    b.corner(45, 100, left=False, l_in=25, l_out=25, bank_deg=-3.0, bank_out_deg=cf)  # adverse camber
+    b.straight(200)  # dip at the bottom of the descent
+    b.corner(13, 165, left=True, l_in=12, l_out=12, bank_deg=-4.0, bank_out_deg=cf)  # hairpin
+    b.straight(160)
+    b.corner(90, 60, left=False, l_in=35, l_out=35, bank_deg=4.0, bank_out_deg=cf)
+    b.straight(180)
+    b.corner(150, 45, left=True, l_in=40, l_out=40, bank_deg=-3.0, bank_out_deg=cf)  # fast, into the turn
+    b.straight(260)  # second descent, a village stop near the end
+    b.corner(35, 90, left=False, l_in=20, l_out=20, bank_deg=5.0, bank_out_deg=0.0)
+    b.straight(150)
+    length = b.s[-1]
+    grade = [(0.0, 0.0), (200.0, 0.0), (260.0, 0.07), (330.0, 0.09),  # sag, then the long climb
+             (980.0, 0.09), (1060.0, -0.03),  # crest
+             (1240.0, -0.03), (1300.0, -0.09),  # the stop at the top is on a 3 % slope
+             (1880.0, -0.09), (1940.0, 0.08),  # long descent, dip at the bottom
+             (2200.0, 0.08), (2260.0, -0.02),  # short climb, crest
+             (2400.0, -0.02), (2450.0, -0.085), (2710.0, -0.085), (2760.0, 0.0),  # second descent
+             (length, 0.0)]  # net climb over the lap: 0.1 m
+    stops = ((1180.0, 4.0), (2990.0, 3.0))
+    return b.build("mountain", grade, stops=stops, v_top=25.0, a_lat_max=4.5, a_acc_max=3.0, a_brk_max=5.0)
+
+
+TRACKS = {"circuit": circuit, "banked": banked, "slalom": slalom, "urban": urban, "mountain": mountain}
