@@ -55,7 +55,7 @@ def test_unknown_scenario_raises():
         simulate("moon")
     with pytest.raises(ValueError):
         simulate("circuit", 5.0, not_an_option=1)
-    assert SCENARIOS == ("circuit", "banked", "slalom", "urban")
+    assert SCENARIOS == ("circuit", "banked", "slalom", "urban", "mountain", "faults")
 
 
 def test_deterministic_for_a_seed(tmp_path: Path):
@@ -290,7 +290,7 @@ def test_truth_csv_joins_on_imu_accel_timestamp(tmp_path: Path):
     accel_ts = [ln.split(" ")[0][1:-1] for ln in (tmp_path / "r.log").read_text().splitlines()
                 if " 101#" in ln]
     rows = (tmp_path / "r.truth.csv").read_text().splitlines()
-    assert rows[0] == "t,roll_deg,pitch_deg,yaw_deg,roll_road_deg,speed_mps,accel_mps2"
+    assert rows[0] == "t,roll_deg,pitch_deg,yaw_deg,roll_road_deg,speed_mps,accel_mps2,bank_deg,grade_pct,fault"
     assert [r.split(",")[0] for r in rows[1:]] == accel_ts
     roll = np.array([float(r.split(",")[1]) for r in rows[1:]])
     np.testing.assert_allclose(roll, np.degrees(ride.roll), atol=1e-4)

@@ -24,16 +24,22 @@ from ..config import DEFAULT_CONFIG, load_config
 from ..offline.replay import compare_with_truth, format_accuracy_table, results_to_columns
 from ..service.live_service import AttitudeService
 
+SKIP_S = 5.0  # the accuracy leaves out the first seconds (standstill, the filter converging)
+
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
-    from .ride_simulator import SCENARIOS
+    from .ride_simulator import SCENARIOS, add_faults_argument
 
     parser.add_argument("--scenario", choices=SCENARIOS, default="circuit")
-    parser.add_argument("--duration", type=float, default=60.0, metavar="SECONDS", help="ride length (default 60)")
+    parser.add_argument("--duration", type=float, default=60.0, metavar="SECONDS",
+                        help=f"ride length (default 60, more than {SKIP_S:g})")
     parser.add_argument("--speedup", type=float, default=5.0, help="play the ride this many times faster (default 5)")
     parser.add_argument("--seed", type=int, default=1)
+    add_faults_argument(parser)
     parser.add_argument("--out-dir", default="motoekf-demo", help="log, truth, estimates and plot go here")
-    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="config YAML; the bus is replaced by virtual")
+    parser.add_argument("--config", default=None,
+                        help=f"config YAML (default {DEFAULT_CONFIG.relative_to(DEFAULT_CONFIG.parents[1])}); "
+                             "the ride is written in its bus layout, the bus is replaced by virtual")
 
 
 def _truth_roll_at(truth: dict, t: float) -> tuple[float, float]:
@@ -44,19 +50,39 @@ def _truth_roll_at(truth: dict, t: float) -> tuple[float, float]:
 
 
 def demo_command(args: argparse.Namespace) -> int:
-    from ..offline.accuracy import load_csv_columns
-    from .ride_simulator import simulate, write_candump, write_truth_csv
+    import math
 
-    config = load_config(args.config)
-    if args.speedup <= 0:
-        print("motoekf: --speedup must be > 0", file=sys.stderr)
-        return 64
+    from ..offline.accuracy import load_csv_columns
+    from .ride_simulator import (
+        EX_USAGE,
+        check_ride_arguments,
+        describe_faults,
+        simulate,
+        write_candump,
+        write_candump_for_config,
+        write_truth_csv,
+    )
+
+    problem = check_ride_arguments(args)
+    if problem is None and not args.duration > SKIP_S:
+        problem = f"--duration must be more than {SKIP_S:g} s (the accuracy leaves out the first {SKIP_S:g} s)"
+    if problem is None and not (math.isfinite(args.speedup) and args.speedup > 0):
+        problem = "--speedup must be > 0"
+    if problem:
+        print(f"motoekf: {problem}", file=sys.stderr)
+        return EX_USAGE
+    config = load_config(args.config or DEFAULT_CONFIG)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     log, truth_path = out / f"{args.scenario}.log", out / f"{args.scenario}.truth.csv"
     print(f"1/4 simulating a {args.duration:.0f} s '{args.scenario}' ride (seed {args.seed}) ...", flush=True)
-    ride = simulate(args.scenario, duration_s=args.duration, seed=args.seed)
-    n_frames = write_candump(ride, log, config.dbc_path)
+    ride = simulate(args.scenario, duration_s=args.duration, seed=args.seed, faults=args.faults)
+    for line in describe_faults(ride):
+        print(line)
+    if args.config is None:
+        n_frames = write_candump(ride, log, config.dbc_path)
+    else:  # the config's own bus layout (its DBC, inputs, IMU mounting)
+        n_frames = write_candump_for_config(ride, log, config)
     write_truth_csv(ride, truth_path)
     truth = load_csv_columns(truth_path, ("t", "roll_deg", "pitch_deg"))
 
@@ -128,8 +154,12 @@ def demo_command(args: argparse.Namespace) -> int:
     totals = service.counter_totals()
     print(f"3/4 service: {service.counters.attitude_sent} attitude frames sent, {totals['FramesReceived']} frames "
           f"received, {totals['DecodeErrors']} decode errors -> {est_csv}")
-    acc = compare_with_truth(results_to_columns(results), truth_path, skip_s=5.0)
-    print("4/4 accuracy against the simulator's truth (first 5 s left out):")
+    try:
+        acc = compare_with_truth(results_to_columns(results), truth_path, skip_s=SKIP_S)
+    except ValueError as exc:  # the service produced no estimate after the first seconds
+        print(f"motoekf: demo: no accuracy: {exc}", file=sys.stderr)
+        return 70
+    print(f"4/4 accuracy against the simulator's truth (first {SKIP_S:g} s left out):")
     print(format_accuracy_table(acc))
     png = out / f"{args.scenario}.png"
     if write_plot(results, truth, png):

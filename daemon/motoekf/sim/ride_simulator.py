@@ -14,7 +14,9 @@ IMU position at 1 kHz. They therefore contain what eq. (6) neglects: sideslip (l
 translation), heave, lever-arm (omega_dot x r, omega x omega x r), tyre-width offset, grade
 and bank. Then the sensor chain: causal 2nd-order 7 Hz Butterworth, 100 Hz sampling, noise,
 bias and engine vibration; 48-tooth wheel encoders with wrapping counters and edge times;
-two optical telemeters (paper eq. 1).
+two optical telemeters (paper eq. 1). Optionally, faults of a real installation
+(ride_faults.py: frozen IMU, bias steps, spikes, lost frames, timestamp jitter, encoder resets,
+lost wheels), each marked in the truth CSV's ``fault`` column.
 """
 
 from __future__ import annotations
@@ -22,15 +24,21 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from .ride_faults import FAULT_NAMES, FaultPlan, apply_faults, parse_faults, plan_faults
 from .ride_tracks import TRACKS, Track
 
-SCENARIOS: tuple[str, ...] = ("circuit", "banked", "slalom", "urban")
-DEFAULT_DURATION_S = {"circuit": 150.0, "banked": 150.0, "slalom": 60.0, "urban": 180.0}
+SCENARIOS: tuple[str, ...] = ("circuit", "banked", "slalom", "urban", "mountain", "faults")
+DEFAULT_DURATION_S = {"circuit": 150.0, "banked": 150.0, "slalom": 60.0, "urban": 180.0, "mountain": 180.0,
+                      "faults": 240.0}
+# the `faults` scenario: the circuit with every fault once (ride_faults.py)
+_SCENARIO_TRACK = {"faults": "circuit"}
+_SCENARIO_FAULTS = {"faults": tuple(FAULT_NAMES)}
 DEFAULT_DBC = Path(__file__).resolve().parents[3] / "dbc" / "motoekf.dbc"
 G = 9.80665
 FS_SIM = 1000.0  # internal simulation rate, Hz
@@ -114,6 +122,12 @@ class SimulatedRide:
     front_wheel_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # wheel rate x nominal radius
     rear_wheel_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (what an ABS unit reports)
     options: dict = field(default_factory=dict)
+    # faults (ride_faults.py); empty arrays mean none
+    fault: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint32))  # bits active per cycle
+    faults: tuple = ()  # the FaultEvents, in time order
+    frame_lost: np.ndarray = field(default_factory=lambda: np.zeros((0, 5), bool))  # (N, 5) in FRAME_ORDER
+    frame_counter: np.ndarray = field(default_factory=lambda: np.zeros((0, 5), np.int64))  # cycle the counter shows
+    frame_delay_us: np.ndarray = field(default_factory=lambda: np.zeros((0, 5), np.int64))  # extra receive delay
 
 
 # ---------------------------------------------------------------------------------------------
@@ -244,19 +258,24 @@ def _speed_profile(track: Track, n_laps: int, ds: float, start_still: float):
 
 
 def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: int = 1,
-             **options) -> SimulatedRide:
-    """Simulate a ride of duration_s seconds (default per scenario) with seed; see SimOptions."""
+             faults: str | Iterable[str] = (), **options) -> SimulatedRide:
+    """Simulate a ride of duration_s seconds (default per scenario) with seed; see SimOptions.
+
+    faults: names from ride_faults.FAULT_NAMES (a comma list, or 'all'); the `faults`
+    scenario has them all. Without faults the ride is exactly the same as before.
+    """
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known scenarios: {', '.join(SCENARIOS)}")
+    fault_names = parse_faults([*_SCENARIO_FAULTS.get(scenario, ()), *parse_faults(faults)])
     try:
         opt = SimOptions(**options)
     except TypeError as exc:
         raise ValueError(f"bad simulator option: {exc}") from None
     duration = DEFAULT_DURATION_S[scenario] if duration_s is None else float(duration_s)
-    if not duration > 0:
+    if not (duration > 0 and math.isfinite(duration)):
         raise ValueError("duration_s must be positive")
     rng = np.random.default_rng(seed)
-    track = TRACKS[scenario]()
+    track = TRACKS[_SCENARIO_TRACK.get(scenario, scenario)]()
     dt = 1.0 / FS_SIM
 
     # --- speed profile along the tiled track, then time parametrisation ----------------------
@@ -379,6 +398,8 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
         dist_left += opt.telemeter_noise_m * rng.standard_normal(n_out)
         dist_right += opt.telemeter_noise_m * rng.standard_normal(n_out)
 
+    plan = plan_faults(fault_names, seed, speed[idx], phi[idx]) if fault_names else FaultPlan()
+
     # --- wheel encoders ------------------------------------------------------------------
     acc_pos = np.clip(v_dot, 0.0, None)
     brk = np.clip(-v_dot, 0.0, None)
@@ -389,23 +410,37 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
     wheels = []
     wheel_mps = []  # what a wheel-speed sensor with the nominal radius reads (as ABS units report it)
     start_counts = rng.integers(0, 2**16, 2)
-    for v_w, slip, r0, tt, c0 in ((v_front, slip_f, opt.front_radius, opt.front_tyre_t, start_counts[0]),
-                                  (speed, slip_r, opt.rear_radius, opt.rear_tyre_t, start_counts[1])):
+    for wheel, v_w, slip, r0, tt, c0 in (
+            ("front", v_front, slip_f, opt.front_radius, opt.front_tyre_t, start_counts[0]),
+            ("rear", speed, slip_r, opt.rear_radius, opt.rear_tyre_t, start_counts[1])):
         r_eff = r0 - tt * (1.0 - np.cos(phi_rel))
         w = v_w * (1.0 + slip) / r_eff
         wheel_mps.append(w[idx] * r0)
         ang = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
-        wheels.append(_encoder(ang, t, idx, opt, int(c0)))
+        count, edge = _encoder(ang, t, idx, opt, int(c0))
+        power_up = plan.power_up_s(wheel)
+        if power_up is not None:  # the sensor restarts: count from 0, its clock from 0
+            j_on = int(round(power_up * FS_SIM))
+            pitch = _TWO_PI / opt.teeth
+            after = idx >= j_on
+            count[after], edge[after] = _encoder(
+                ang[j_on:] - math.floor(ang[j_on] / pitch) * pitch, t[j_on:] - t[j_on], idx[after] - j_on,
+                replace(opt, encoder_clock_start_us=0), 0)
+        wheels.append((count, edge))
     (front_count, front_edge), (rear_count, rear_edge) = wheels
 
     yaw_out = np.mod(psi[idx] + math.pi, _TWO_PI) - math.pi
-    return SimulatedRide(
+    ride = SimulatedRide(
         scenario=scenario, seed=seed, t=out_t, roll=phi[idx], pitch=theta[idx], yaw=yaw_out,
         roll_road=roll_road[idx], speed=speed[idx], accel=v_dot[idx], gyro=gyro, accel_meas=accel_meas,
         front_count=front_count, front_edge_us=front_edge, rear_count=rear_count, rear_edge_us=rear_edge,
         dist_left=dist_left, dist_right=dist_right, gyro_true=gyro_true, accel_true=accel_true,
         yaw_rate=dpsi[idx], bank=bank[idx], grade=grade[idx], gyro_bias=gyro_bias, accel_bias=accel_bias,
-        front_wheel_mps=wheel_mps[0], rear_wheel_mps=wheel_mps[1], options=asdict(opt))
+        front_wheel_mps=wheel_mps[0], rear_wheel_mps=wheel_mps[1], options=asdict(opt),
+        fault=np.zeros(n_out, np.uint32))
+    if plan.events:
+        apply_faults(ride, plan)
+    return ride
 
 
 def _encoder(ang: np.ndarray, t: np.ndarray, idx: np.ndarray, opt: SimOptions, c0: int):
@@ -430,13 +465,41 @@ def _encoder(ang: np.ndarray, t: np.ndarray, idx: np.ndarray, opt: SimOptions, c
 # output: candump log and truth CSV
 
 
-def _frame_times_us(ride: SimulatedRide, t0: float) -> np.ndarray:
-    """(K, 5) integer log timestamps (us) of the frames of each cycle, in FRAME_ORDER."""
+def _frame_times_us(ride: SimulatedRide, t0: float, faulted: bool = True) -> np.ndarray:
+    """(K, 5) integer log timestamps (us) of the frames of each cycle, in FRAME_ORDER.
+
+    faulted: include the receive delays of the time-jitter fault (ride.frame_delay_us).
+    """
     rng = np.random.default_rng([ride.seed, 0x5CA1AB1E])
     k = len(ride.t)
     base = int(round(t0 * 1e6)) + np.round(ride.t * 1e6).astype(np.int64)
     jitter = rng.integers(0, _JITTER_MAX_US, size=(k, len(FRAME_ORDER)))
-    return base[:, None] + np.asarray(_LATENCY_US, np.int64)[None, :] + jitter
+    times = base[:, None] + np.asarray(_LATENCY_US, np.int64)[None, :] + jitter
+    if faulted and ride.frame_delay_us.size:
+        times = times + ride.frame_delay_us
+    return times
+
+
+def _write_lines(path: str | Path, cols: list[list[str]], times: np.ndarray, lost: np.ndarray | None) -> int:
+    """Write the frame lines cols[j][k] (message j of cycle k) in arrival order; returns the count.
+
+    Without lost frames or receive delays (times non-decreasing in cycle order) that is the
+    cycle order; otherwise the frames that were sent, sorted by time (stable).
+    """
+    k = len(cols[0]) if cols else 0
+    with open(path, "w", encoding="ascii", newline="\n") as fh:
+        if lost is None and (k == 0 or np.all(np.diff(times.reshape(-1)) >= 0)):
+            for start in range(0, k, 20000):
+                fh.write("".join(line for row in zip(*(c[start:start + 20000] for c in cols), strict=True)
+                                 for line in row))
+            return k * len(cols)
+        flat = times.reshape(-1)
+        sent = np.ones(flat.size, bool) if lost is None else ~lost.reshape(-1)
+        order = np.nonzero(sent)[0]
+        order = order[np.argsort(flat[order], kind="stable")]
+        m = len(cols)
+        fh.write("".join(cols[i % m][i // m] for i in order.tolist()))
+        return int(order.size)
 
 
 def _fmt_ts(us: int) -> str:
@@ -465,27 +528,39 @@ def _pack(msg, values: dict[str, np.ndarray], k: int) -> list[str]:
     return [h[i * w:(i + 1) * w] for i in range(k)]
 
 
+def _cycle_counter(ride: SimulatedRide, col: int) -> np.ndarray:
+    """The cycle number a frame's rolling counter shows (frozen by the imu-frozen fault)."""
+    return ride.frame_counter[:, col] if ride.frame_counter.size else np.arange(len(ride.t))
+
+
 def _signal_values(ride: SimulatedRide) -> dict[str, dict[str, np.ndarray]]:
-    k = len(ride.t)
-    ctr = np.arange(k) % 16
+    ctr = [_cycle_counter(ride, j) % 16 for j in range(len(FRAME_ORDER))]
     gyro = np.degrees(ride.gyro)
     return {
         "WHEEL_FRONT": {"FrontToothCount": ride.front_count, "FrontEdgeTime": ride.front_edge_us,
-                        "FrontCounter": ctr},
+                        "FrontCounter": ctr[0]},
         "WHEEL_REAR": {"RearToothCount": ride.rear_count, "RearEdgeTime": ride.rear_edge_us,
-                       "RearCounter": ctr},
+                       "RearCounter": ctr[1]},
         "OPTICAL_TELEMETER": {"DistLeft": ride.dist_left, "DistRight": ride.dist_right},
-        "IMU_GYRO": {"GyroX": gyro[:, 0], "GyroY": gyro[:, 1], "GyroZ": gyro[:, 2], "GyroCounter": ctr},
+        "IMU_GYRO": {"GyroX": gyro[:, 0], "GyroY": gyro[:, 1], "GyroZ": gyro[:, 2], "GyroCounter": ctr[3]},
         "IMU_ACCEL": {"AccelX": ride.accel_meas[:, 0], "AccelY": ride.accel_meas[:, 1],
-                      "AccelZ": ride.accel_meas[:, 2], "AccelCounter": ctr},
+                      "AccelZ": ride.accel_meas[:, 2], "AccelCounter": ctr[4]},
     }
 
 
 def write_candump(ride: SimulatedRide, path: str | Path, dbc_path: str | Path = DEFAULT_DBC,
                   channel: str = "can0", t0: float = 1_700_000_000.0) -> int:
-    """Write the ride as a `candump -L` log (frames encoded per the DBC); returns the frame count."""
+    """Write the ride as a `candump -L` log (frames encoded per the DBC); returns the frame count.
+
+    The DBC must define the motoekf input messages (FRAME_ORDER); ValueError saying why
+    otherwise (check_simulator_dbc). Lost frames (faults) are left out, delayed ones written where
+    they arrive.
+    """
     import cantools
 
+    problem = check_simulator_dbc(dbc_path)
+    if problem:
+        raise ValueError(problem)
     db = cantools.database.load_file(str(dbc_path))
     k = len(ride.t)
     values = _signal_values(ride)
@@ -497,11 +572,7 @@ def write_candump(ride: SimulatedRide, path: str | Path, dbc_path: str | Path = 
         prefix = f") {channel} {msg.frame_id:03X}#"
         cols.append([f"({_fmt_ts(int(us))}{prefix}{hx}\n" for us, hx in zip(ts[:, j].tolist(), hexes,
                                                                                   strict=True)])
-    with open(path, "w", encoding="ascii", newline="\n") as fh:
-        for start in range(0, k, 20000):
-            fh.write("".join(line for row in zip(*(c[start:start + 20000] for c in cols), strict=True)
-                             for line in row))
-    return k * len(FRAME_ORDER)
+    return _write_lines(path, cols, ts, ride.frame_lost if ride.frame_lost.size else None)
 
 
 def write_candump_for_config(ride: SimulatedRide, path: str | Path, config, channel: str = "can0",
@@ -513,49 +584,63 @@ def write_candump_for_config(ride: SimulatedRide, path: str | Path, config, chan
     gets that wheel's circumferential speed at the nominal radius (slip and lean included,
     as an ABS unit reports it); signals named ...Counter count cycles; other signals
     are 0 (clipped into range). The trigger message is the last of each cycle and carries
-    the time of the truth CSV's row, so write_truth_csv's t still joins. Returns the frame count.
+    the time of the truth CSV's row, so write_truth_csv's t still joins. Faults map onto the
+    layout by the frames whose signals a message carries (ride_faults.py). Returns the frame count.
     """
     k = len(ride.t)
-    times = _frame_times_us(ride, t0)
-    t_first, t_trigger = times[:, 0], times[:, FRAME_ORDER.index("IMU_ACCEL")]
+    times = _frame_times_us(ride, t0, faulted=False)
+    i_gyro, i_accel = FRAME_ORDER.index("IMU_GYRO"), FRAME_ORDER.index("IMU_ACCEL")
+    t_first, t_trigger = times[:, 0], times[:, i_accel]
     # body = M sensor  =>  sensor = M^T body (M is a rotation)
     m = np.asarray(config.imu_matrix, dtype=float)
     sensor = {"gyro": ride.gyro @ m, "accel": ride.accel_meas @ m}
     per_message: dict[int, dict[str, np.ndarray]] = {}
+    sources: dict[int, set[int]] = {}  # FRAME_ORDER columns whose signals each message carries
     for key, ref in config.imu.items():
         kind, axis = key.split("_")
         per_message.setdefault(ref.frame_id, {})[ref.signal] = sensor[kind][:, "xyz".index(axis)] / ref.factor
+        sources.setdefault(ref.frame_id, set()).add(i_gyro if kind == "gyro" else i_accel)
     for name, spec in config.wheels.items():
         if spec is None:
             continue
+        col = FRAME_ORDER.index("WHEEL_FRONT" if name == "front" else "WHEEL_REAR")
         if spec.speed is not None:
             wheel_mps = ride.front_wheel_mps if name == "front" else ride.rear_wheel_mps
             per_message.setdefault(spec.speed.frame_id, {})[spec.speed.signal] = wheel_mps / spec.speed.factor
+            sources.setdefault(spec.speed.frame_id, set()).add(col)
         else:
             count, edge = (ride.front_count, ride.front_edge_us) if name == "front" else (
                 ride.rear_count, ride.rear_edge_us)
             per_message.setdefault(spec.tooth_count.frame_id, {})[spec.tooth_count.signal] = count
             per_message.setdefault(spec.edge_time.frame_id, {})[spec.edge_time.signal] = edge
+            sources.setdefault(spec.tooth_count.frame_id, set()).add(col)
+            sources.setdefault(spec.edge_time.frame_id, set()).add(col)
     e2e = {s.frame_id: s for s in config.e2e.values()}  # inputs.e2e: alive counters, OK status, CRC
     for frame_id, spec in e2e.items():
         values = per_message.setdefault(frame_id, {})
-        if spec.counter is not None:
-            values[spec.counter.signal] = np.arange(k) % (1 << spec.counter.bits)
+        if spec.counter is not None:  # the alive counter freezes with a frozen IMU
+            src = sorted(sources.get(frame_id, ()), reverse=True)
+            cycle = _cycle_counter(ride, src[0]) if src else np.arange(k)
+            values[spec.counter.signal] = cycle % (1 << spec.counter.bits)
         for name, ok in spec.status:
             sig = config.db.get_message_by_frame_id(frame_id).get_signal_by_name(name)
             values[name] = np.full(k, min(ok) * sig.scale + sig.offset)  # an OK raw value, as physical
     others = sorted(i for i in per_message if i != config.trigger_id)
     order = [*others, config.trigger_id]
+    lost = np.zeros((k, len(order)), bool) if ride.frame_lost.size else None
     cols = []
+    all_us = np.zeros((k, len(order)), np.int64)
     for j, frame_id in enumerate(order):
         msg = config.db.get_message_by_frame_id(frame_id)
         values = per_message.get(frame_id, {})
+        src = sorted(sources.get(frame_id, ()), reverse=True)  # IMU columns first
+        cycle = _cycle_counter(ride, src[0]) if src else np.arange(k)
         full = {}
         for sig in msg.signals:
             if sig.name in values:
                 full[sig.name] = values[sig.name]
             elif sig.name.lower().endswith("counter"):
-                full[sig.name] = np.arange(k) % (1 << sig.length)
+                full[sig.name] = cycle % (1 << sig.length)
             else:
                 full[sig.name] = np.zeros(k)
         hexes = _pack(msg, full, k)
@@ -565,29 +650,49 @@ def write_candump_for_config(ride: SimulatedRide, path: str | Path, config, chan
             seal = MessageE2e(e2e[frame_id], msg).seal
             hexes = [seal(bytes.fromhex(hx)).hex().upper() for hx in hexes]
         us = t_trigger if frame_id == config.trigger_id else t_first + (t_trigger - t_first) * j // len(order)
+        if src and ride.frame_delay_us.size:  # the trigger keeps IMU_ACCEL's time: the truth's t
+            us = us + ride.frame_delay_us[:, i_accel if frame_id == config.trigger_id else src[0]]
+        if lost is not None and src:
+            lost[:, j] = ride.frame_lost[:, src].any(axis=1)
+        all_us[:, j] = us
         prefix = f") {channel} {msg.frame_id:03X}#" if not msg.is_extended_frame else f") {channel} {msg.frame_id:08X}#"
         cols.append([f"({_fmt_ts(int(u))}{prefix}{hx}\n" for u, hx in zip(us.tolist(), hexes, strict=True)])
-    with open(path, "w", encoding="ascii", newline="\n") as fh:
-        for row in zip(*cols, strict=True):
-            fh.write("".join(row))
-    return k * len(order)
+    return _write_lines(path, cols, all_us, lost)
+
+
+TRUTH_COLUMNS = ("t", "roll_deg", "pitch_deg", "yaw_deg", "roll_road_deg", "speed_mps", "accel_mps2",
+                 "bank_deg", "grade_pct", "fault")
 
 
 def write_truth_csv(ride: SimulatedRide, path: str | Path, t0: float = 1_700_000_000.0) -> None:
-    """Truth per cycle; t is exactly the log timestamp string of that cycle's IMU_ACCEL frame."""
+    """Truth per cycle (TRUTH_COLUMNS); t is exactly the log timestamp string of that cycle's
+    IMU_ACCEL frame (its nominal time when the fault imu-gap lost it).
+
+    roll/pitch/yaw: Euler ZXY of the body, gravity-referenced (pitch includes the grade);
+    roll_road: lean relative to the road surface (telemeters); bank_deg: the road's
+    cross-slope under the bike (roll convention, right side lower > 0); grade_pct: 100 dz/ds;
+    fault: bit field of the faults active on that cycle (ride_faults.Fault), 0 for none.
+    """
     ts = _frame_times_us(ride, t0)[:, FRAME_ORDER.index("IMU_ACCEL")]
+    k = len(ride.t)
+    bank = ride.bank if ride.bank.size else np.zeros(k)
+    grade = ride.grade if ride.grade.size else np.zeros(k)
+    fault = ride.fault if ride.fault.size else np.zeros(k, np.uint32)
     cols = np.column_stack([np.degrees(ride.roll), np.degrees(ride.pitch), np.degrees(ride.yaw),
-                            np.degrees(ride.roll_road), ride.speed, ride.accel])
-    lines = ["t,roll_deg,pitch_deg,yaw_deg,roll_road_deg,speed_mps,accel_mps2\n"]
-    for us, row in zip(ts.tolist(), cols.tolist(), strict=True):
+                            np.degrees(ride.roll_road), ride.speed, ride.accel, np.degrees(bank), 100.0 * grade])
+    lines = [",".join(TRUTH_COLUMNS) + "\n"]
+    for us, row, bits in zip(ts.tolist(), cols.tolist(), fault.tolist(), strict=True):
         lines.append(f"{_fmt_ts(us)},{row[0]:.5f},{row[1]:.5f},{row[2]:.5f},{row[3]:.5f},"
-                     f"{row[4]:.5f},{row[5]:.5f}\n")
+                     f"{row[4]:.5f},{row[5]:.5f},{row[6]:.5f},{row[7]:.5f},{bits}\n")
     with open(path, "w", encoding="ascii", newline="\n") as fh:
         fh.write("".join(lines))
 
 
 # ---------------------------------------------------------------------------------------------
 # CLI
+
+EX_USAGE = 64  # sysexits.h
+EX_CONFIG = 78
 
 
 def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
@@ -596,6 +701,7 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, metavar="SECONDS",
                         help="ride duration in s (default per scenario; the track loops)")
     parser.add_argument("--seed", type=int, default=1, metavar="N", help="random seed (default 1)")
+    add_faults_argument(parser)
     parser.add_argument("--out", default="ride.log", metavar="LOG", help="candump -L log to write")
     parser.add_argument("--truth", default=None, metavar="CSV",
                         help="truth CSV to write (default: LOG with .truth.csv)")
@@ -604,20 +710,77 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the log in this config's bus layout (its DBC and inputs) instead")
 
 
+def add_faults_argument(parser: argparse.ArgumentParser) -> None:
+    """--faults LIST (simulate and demo)."""
+    parser.add_argument("--faults", default="", metavar="LIST",
+                        help=f"inject faults, a comma list or 'all' ({', '.join(FAULT_NAMES)}); "
+                             "each is marked in the truth CSV's fault column")
+
+
+def check_ride_arguments(args: argparse.Namespace) -> str | None:
+    """A one-line usage error for --duration / --faults, or None."""
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        return f"--duration must be a positive number of seconds, not {args.duration:g}"
+    try:
+        parse_faults(args.faults)
+    except ValueError as exc:
+        return f"--faults: {exc}"
+    return None
+
+
+def check_simulator_dbc(dbc_path: str | Path) -> str | None:
+    """Why write_candump cannot use this DBC (one line naming the file), or None."""
+    import cantools
+
+    try:
+        db = cantools.database.load_file(str(dbc_path))
+    except FileNotFoundError:
+        return f"{dbc_path}: file not found"
+    except (OSError, cantools.database.Error) as exc:
+        return f"{dbc_path}: cannot load: {' '.join(str(exc).split())}"
+    missing = [name for name in FRAME_ORDER if name not in {m.name for m in db.messages}]
+    if missing:
+        return (f"{dbc_path}: no message {', '.join(missing)}: the log is written in the motoekf bus layout "
+                "(dbc/motoekf.dbc); for another bus use --config FILE")
+    return None
+
+
+def describe_faults(ride: SimulatedRide) -> list[str]:
+    """One line per injected fault: name, bit, cycles and time, what it does."""
+    return [f"  fault {ev.name} (bit {ev.bit}): {ev.start_s:.2f}-{ev.stop_s:.2f} s, {ev.detail}"
+            for ev in ride.faults]
+
+
 def simulate_command(args: argparse.Namespace) -> int:
     """Run `motoekf simulate`: simulate, write log and truth, print a one-line summary."""
+    import sys
+
     t_start = time.perf_counter()
-    ride = simulate(args.scenario, args.duration, args.seed)
-    out = Path(args.out)
-    truth = Path(args.truth) if args.truth else out.with_suffix(".truth.csv")
+    problem = check_ride_arguments(args)
+    if problem:
+        print(f"motoekf: {problem}", file=sys.stderr)
+        return EX_USAGE
+    config = None
     if args.config:
         from ..config import load_config
 
-        frames = write_candump_for_config(ride, out, load_config(args.config))
+        config = load_config(args.config)  # a bad config: ConfigError, exit 78 in cli.main
+    else:
+        problem = check_simulator_dbc(args.dbc)
+        if problem:
+            print(f"motoekf: --dbc {problem}", file=sys.stderr)
+            return EX_CONFIG
+    ride = simulate(args.scenario, args.duration, args.seed, faults=args.faults)
+    out = Path(args.out)
+    truth = Path(args.truth) if args.truth else out.with_suffix(".truth.csv")
+    if config is not None:
+        frames = write_candump_for_config(ride, out, config)
     else:
         frames = write_candump(ride, out, args.dbc)
     write_truth_csv(ride, truth)
     print(f"{args.scenario}: {frames} frames, {ride.t[-1]:.2f} s, max |roll| "
           f"{np.degrees(np.abs(ride.roll)).max():.1f} deg, max speed {ride.speed.max():.1f} m/s -> {out}, "
           f"{truth} ({time.perf_counter() - t_start:.1f} s)")
+    for line in describe_faults(ride):
+        print(line)
     return 0
