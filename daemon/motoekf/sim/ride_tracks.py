@@ -213,7 +213,7 @@ def mountain() -> Track:
     b.corner(90, 60, left=False, l_in=35, l_out=35, bank_deg=4.0, bank_out_deg=cf)
     b.straight(180)
     b.corner(150, 45, left=True, l_in=40, l_out=40, bank_deg=-3.0, bank_out_deg=cf)  # fast, into the turn
-    b.straight(260)  # second descent, a village stop near the end
+    b.straight(260)  # second descent
     b.corner(35, 90, left=False, l_in=20, l_out=20, bank_deg=5.0, bank_out_deg=0.0)
     b.straight(150)
     length = b.s[-1]
@@ -222,9 +222,9 @@ def mountain() -> Track:
              (1240.0, -0.03), (1300.0, -0.09),  # the stop at the top is on a 3 % slope
              (1880.0, -0.09), (1940.0, 0.08),  # long descent, dip at the bottom
              (2200.0, 0.08), (2260.0, -0.02),  # short climb, crest
-             (2400.0, -0.02), (2450.0, -0.085), (2710.0, -0.085), (2760.0, 0.0),  # second descent
+             (2400.0, -0.02), (2450.0, -0.085), (2710.0, -0.085), (2760.0, 0.0),  # second descent, a stop
              (length, 0.0)]  # net climb over the lap: 0.1 m
-    stops = ((1180.0, 4.0), (2990.0, 3.0))
+    stops = ((1180.0, 4.0), (2560.0, 3.0))
     return b.build("mountain", grade, stops=stops, v_top=25.0, a_lat_max=4.5, a_acc_max=3.0, a_brk_max=5.0)
 
 

@@ -1,0 +1,81 @@
+"""`motoekf simulate` and `motoekf demo` on the command line: errors are one line with a sysexits code."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from motoekf.cli import main
+from motoekf.config import REPO_ROOT
+from motoekf.offline.accuracy import load_csv_columns
+
+MM710 = str(REPO_ROOT / "config" / "mm710_abs.yaml")
+
+
+def _one_line_error(capsys, *needles: str) -> str:
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("motoekf: ") and "Traceback" not in err, err
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+@pytest.mark.parametrize(("argv", "code", "needles"), [
+    (["--dbc", str(REPO_ROOT / "dbc" / "mm710_abs.dbc")], 78, ("mm710_abs.dbc", "WHEEL_FRONT", "--config")),
+    (["--dbc", "no/such.dbc"], 78, ("no/such.dbc", "not found")),
+    (["--duration", "0"], 64, ("--duration",)),
+    (["--duration", "nan"], 64, ("--duration",)),
+    (["--faults", "imu-frozen,frozen-wheel"], 64, ("frozen-wheel", "imu-frozen")),
+    (["--config", "no/such.yaml"], 78, ("no/such.yaml",)),
+])
+def test_simulate_errors(tmp_path: Path, capsys, argv, code, needles):
+    out = tmp_path / "x.log"
+    assert main(["simulate", "--duration", "2", "--out", str(out), *argv]) == code
+    _one_line_error(capsys, *needles)
+    assert not out.exists()
+
+
+def test_simulate_bad_dbc_file(tmp_path: Path, capsys):
+    bad = tmp_path / "bad.dbc"
+    bad.write_text("not a dbc\n")
+    assert main(["simulate", "--duration", "2", "--out", str(tmp_path / "x.log"), "--dbc", str(bad)]) == 78
+    _one_line_error(capsys, "bad.dbc", "cannot load")
+
+
+def test_simulate_faults_scenario_and_list(tmp_path: Path, capsys):
+    out = tmp_path / "f.log"
+    assert main(["simulate", "--scenario", "faults", "--duration", "40", "--seed", "2", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].startswith("faults: ")
+    assert sum(line.startswith("  fault ") for line in printed) == 19  # 13 faults, some several times
+    truth = load_csv_columns(tmp_path / "f.truth.csv", ("t", "fault"))
+    assert int(truth["fault"].max()) > 0
+    assert main(["simulate", "--faults", "wheel-lost-rear", "--duration", "20", "--out", str(out),
+                 "--config", MM710]) == 0
+    assert "fault wheel-lost-rear (bit 4096)" in capsys.readouterr().out
+
+
+def test_demo_errors(tmp_path: Path, capsys):
+    base = ["demo", "--out-dir", str(tmp_path / "d")]
+    assert main([*base, "--duration", "2"]) == 64
+    _one_line_error(capsys, "--duration", "5 s")
+    assert main([*base, "--speedup", "0"]) == 64
+    _one_line_error(capsys, "--speedup")
+    assert main([*base, "--faults", "everything"]) == 64
+    _one_line_error(capsys, "everything")
+    assert main([*base, "--config", str(tmp_path / "none.yaml")]) == 78
+    _one_line_error(capsys, "none.yaml")
+    assert not (tmp_path / "d").exists()
+
+
+def test_demo_with_the_mm710_layout(tmp_path: Path, capsys):
+    """demo --config writes the ride in that config's bus layout, and the service reads it."""
+    out = tmp_path / "d"
+    assert main(["demo", "--config", MM710, "--duration", "8", "--speedup", "40", "--out-dir", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "0 decode errors" in text and "EKF (this paper)" in text
+    ids = {line.split(" ")[2].split("#")[0] for line in (out / "circuit.log").read_text().splitlines()}
+    assert ids == {"174", "178", "17C", "1A0"}  # MM7_TX1..3, ABS_WHEEL_SPEED
+    live = load_csv_columns(out / "circuit.live.csv", ("t", "roll_deg", "speed_mps"))
+    assert live["speed_mps"].max() > 10.0  # the wheel speeds were understood
