@@ -41,12 +41,17 @@ def test_long_grades_up_to_nine_percent(mountain):
     climbs = [(b - a) / 100 for a, b in _runs(r.grade > 0.06)]
     descents = [(b - a) / 100 for a, b in _runs(r.grade < -0.06)]
     assert any(30 <= c <= 60 for c in climbs) and any(30 <= d <= 60 for d in descents)
-    # the truth pitch is gravity-referenced: it includes the grade (nose up uphill), here upright
-    # at nearly constant speed (seed 11: 3382 samples, within 0.64 deg: suspension 0.4 deg per m/s^2
-    # of dV/dt, road excitation 0.15 deg)
+    # the truth pitch is gravity-referenced: it includes the grade (nose up uphill), plus the
+    # suspension's response to the longitudinal tyre force m (dV/dt + g sin(grade angle)), 0.4 deg
+    # per m/s^2 (SimOptions.pitch_per_accel): a steady climb squats. Upright, near-constant speed:
     steady = (np.abs(r.accel) < 1.0) & (np.abs(r.roll) < math.radians(3)) & (r.speed > 10)
-    err = np.degrees(r.pitch + np.arctan(r.grade))[steady]
-    assert steady.sum() > 2000 and np.max(np.abs(err)) < 0.8
+    err = np.degrees(r.pitch + np.arctan(r.grade))
+    quasi_static = err + 0.4 * (r.accel + G * r.grade / np.sqrt(1 + r.grade**2))
+    for part in (r.grade > 0.08, r.grade < -0.08, np.abs(r.grade) < 0.005):
+        sel = steady & part
+        # seed 11: > 400 samples each, mean residual within 0.03 deg (filter lag, 0.15 deg road excitation)
+        assert sel.sum() > 300 and abs(quasi_static[sel].mean()) < 0.1 and np.abs(quasi_static[sel]).max() < 1.0
+    assert err[steady & (r.grade > 0.08)].mean() < -0.3  # seed 11: -0.66 deg nose up beyond the grade
     assert np.degrees(r.pitch).min() < -5.0 and np.degrees(r.pitch).max() > 5.0
 
 
@@ -111,3 +116,18 @@ def test_deterministic_by_seed(tmp_path: Path):
     assert (tmp_path / "a.log").read_bytes() == (tmp_path / "b.log").read_bytes()
     assert (tmp_path / "a.log").read_bytes() != (tmp_path / "c.log").read_bytes()
     np.testing.assert_array_equal(a.roll, c.roll)  # the road is the same; the sensors differ
+
+
+def test_balanced_on_grades_while_accelerating():
+    """Thin tyre, IMU at the contact point, quick lean: the specific force stays in the bike's plane.
+
+    The lean is about the road's inclined x axis, so the balance resolves the force on the road's
+    normal (the along-road acceleration on a grade lifts nothing). Seed 11, steady roll: 0.011 m/s^2
+    at most (numerical derivatives); resolving (g + a_z) on the vertical instead gave 0.064.
+    """
+    r = simulate("mountain", 180.0, seed=11, noise=False, lowpass=False, tyre_t=0.0, imu_pos=(0.0, 0.0, 0.0),
+                 lean_hz=25.0, heave_m=0.0, sideslip_per_alat=0.0, pitch_per_accel=0.0)
+    calm = (r.speed > 3) & (np.abs(r.gyro_true[:, 0]) < math.radians(3))
+    on_grade = calm & (np.abs(r.grade) > 0.05) & (np.abs(r.roll) > math.radians(10)) & (np.abs(r.accel) > 1.0)
+    assert on_grade.sum() > 20
+    assert np.abs(r.accel_true[calm, 1]).max() < 0.025

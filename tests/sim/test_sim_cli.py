@@ -72,7 +72,7 @@ def test_demo_errors(tmp_path: Path, capsys):
 def test_demo_with_the_mm710_layout(tmp_path: Path, capsys):
     """demo --config writes the ride in that config's bus layout, and the service reads it."""
     out = tmp_path / "d"
-    assert main(["demo", "--config", MM710, "--duration", "8", "--speedup", "40", "--out-dir", str(out)]) == 0
+    assert main(["demo", "--config", MM710, "--duration", "8", "--speedup", "10", "--out-dir", str(out)]) == 0
     text = capsys.readouterr().out
     assert "0 decode errors" in text and "EKF (this paper)" in text
     ids = {line.split(" ")[2].split("#")[0] for line in (out / "circuit.log").read_text().splitlines()}

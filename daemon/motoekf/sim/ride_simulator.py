@@ -64,7 +64,8 @@ class SimOptions:
     lean_hz: float = 2.0  # roll lag natural frequency, Hz
     lean_zeta: float = 0.75
     sideslip_per_alat: float = 0.003  # rad of sideslip per m/s^2 of lateral acceleration
-    pitch_per_accel: float = math.radians(0.4)  # rad of suspension pitch per m/s^2 (nose down braking)
+    pitch_per_accel: float = math.radians(0.4)  # rad of suspension pitch per m/s^2 of longitudinal tyre
+    #                                              force / mass (nose down braking, and descending)
     pitch_hz: float = 1.5
     pitch_zeta: float = 0.6
     heave_m: float = 0.008  # amplitude of the largest heave component, m (scaled with speed)
@@ -317,7 +318,14 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
     # --- attitude relative to the road -----------------------------------------------------
     a_lat = kap * vh * vh  # horizontal centripetal acceleration, left > 0
     t_tyre, h = opt.tyre_t, opt.cog_h
-    phi_thin_rel = -np.arctan2(a_lat, G + ac[:, 2]) - bank
+    # balance: the specific force lies in the bike's plane; the lean is about the road's (inclined)
+    # x axis, so the force is resolved on the road's lateral axis (horizontal) and on its normal
+    # before bank: (g + a_z) cos(grade angle) - a_horizontal_forward sin(grade angle), which leaves
+    # out the along-road acceleration on a grade (its vertical part is no lift)
+    cos_g = 1.0 / np.sqrt(1.0 + grade * grade)
+    a_fwd_h = ac[:, 0] * np.cos(psi_p) + ac[:, 1] * np.sin(psi_p)
+    f_normal = (G + ac[:, 2] - grade * a_fwd_h) * cos_g
+    phi_thin_rel = -np.arctan2(a_lat, f_normal) - bank
     phi_qs = phi_thin_rel + np.arcsin(np.clip(t_tyre * np.sin(phi_thin_rel) / (h - t_tyre), -1, 1))
     phi_rel = _causal_filter(phi_qs, opt.lean_hz, opt.lean_zeta)
     beta = _causal_filter(opt.sideslip_per_alat * a_lat, opt.lean_hz, opt.lean_zeta)
@@ -332,7 +340,10 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
             pitch_road += math.radians(0.15) * amp * np.sin(_TWO_PI * 1.3 * f_k * t + rng.uniform(0, _TWO_PI))
     heave *= m
     pitch_road *= m
-    theta_s = _causal_filter(-opt.pitch_per_accel * v_dot, opt.pitch_hz, opt.pitch_zeta) + pitch_road
+    # suspension pitch from the load transfer of the longitudinal tyre force m (dV/dt + g sin(grade
+    # angle)): a steady climb squats like accelerating, a steady descent dives like braking
+    f_long = v_dot + G * grade * cos_g
+    theta_s = _causal_filter(-opt.pitch_per_accel * f_long, opt.pitch_hz, opt.pitch_zeta) + pitch_road
 
     theta_g = -np.arctan(grade)
     r_road = _rot("z", psi_p) @ _rot("y", theta_g) @ _rot("x", bank)
