@@ -80,8 +80,14 @@ def test_fault_column_is_the_events_and_every_fault_is_there(faulted):
     expected = np.zeros(len(ride.t), np.int64)
     for ev in ride.faults:
         expected[ev.start:ev.stop] |= ev.bit
-    np.testing.assert_array_equal(bits, expected)
-    np.testing.assert_array_equal(bits, ride.fault)
+    np.testing.assert_array_equal(expected, ride.fault)
+    # rows are in time order: with receive-time jitter a late cycle moves down a row or two
+    assert np.all(np.diff(truth["t"]) >= 0)
+    (jitter,) = _events(ride, Fault.TIME_JITTER)
+    away = np.ones(len(bits), bool)
+    away[jitter.start - 3:jitter.stop + 3] = False
+    np.testing.assert_array_equal(bits[away], expected[away])
+    np.testing.assert_array_equal(np.sort(bits), np.sort(expected))
     assert {ev.bit for ev in ride.faults} == {int(f) for f in Fault}
     # 240 s: the faults do not overlap, except the two bias steps that stay to the end
     lasting = int(Fault.GYRO_BIAS_X | Fault.GYRO_BIAS_Y)

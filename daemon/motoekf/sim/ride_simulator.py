@@ -677,7 +677,8 @@ TRUTH_COLUMNS = ("t", "roll_deg", "pitch_deg", "yaw_deg", "roll_road_deg", "spee
 
 def write_truth_csv(ride: SimulatedRide, path: str | Path, t0: float = 1_700_000_000.0) -> None:
     """Truth per cycle (TRUTH_COLUMNS); t is exactly the log timestamp string of that cycle's
-    IMU_ACCEL frame (its nominal time when the fault imu-gap lost it).
+    IMU_ACCEL frame (its nominal time when the fault imu-gap lost it). Rows in time order: with
+    the time-jitter fault, a cycle whose IMU_ACCEL arrived late moves down a row or two.
 
     roll/pitch/yaw: Euler ZXY of the body, gravity-referenced (pitch includes the grade);
     roll_road: lean relative to the road surface (telemeters); bank_deg: the road's
@@ -691,6 +692,9 @@ def write_truth_csv(ride: SimulatedRide, path: str | Path, t0: float = 1_700_000
     fault = ride.fault if ride.fault.size else np.zeros(k, np.uint32)
     cols = np.column_stack([np.degrees(ride.roll), np.degrees(ride.pitch), np.degrees(ride.yaw),
                             np.degrees(ride.roll_road), ride.speed, ride.accel, np.degrees(bank), 100.0 * grade])
+    if np.any(np.diff(ts) < 0):
+        order = np.argsort(ts, kind="stable")
+        ts, cols, fault = ts[order], cols[order], fault[order]
     lines = [",".join(TRUTH_COLUMNS) + "\n"]
     for us, row, bits in zip(ts.tolist(), cols.tolist(), fault.tolist(), strict=True):
         lines.append(f"{_fmt_ts(us)},{row[0]:.5f},{row[1]:.5f},{row[2]:.5f},{row[3]:.5f},"
