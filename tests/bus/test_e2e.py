@@ -252,8 +252,10 @@ def test_corrupted_burst_is_never_valid_and_does_not_disturb(mm710, tmp_path):
     assert c["E2eCrcErrors"] + c["E2eCounterErrors"] + c["E2eStatusErrors"] >= 299
     assert c["E2eCrcErrors"] > 280
     # and without the checks the same burst is flagged valid with large errors (the test can fail)
-    _, tn, rn, sn = series(dataclasses.replace(mm710, e2e={}), burst)
-    assert ((sn[in_burst] & VALID) > 0).sum() > 50
+    # (the paper's filter, without a monitor; the plausibility checks before both filters already reject
+    # most random samples: 26 of the 100 burst steps stayed valid, measured)
+    _, tn, rn, sn = series(dataclasses.replace(mm710, e2e={}, model="paper"), burst)
+    assert ((sn[in_burst] & VALID) > 0).sum() > 10
     assert np.abs(rn - rc)[(tn >= b0) & ((sn & VALID) > 0)].max() > 5.0
 
 

@@ -7,7 +7,10 @@
   rejected as frozen. One axis unchanged for ``stuck_s`` while the vehicle moves is rejected
   too (a dead channel).
 - Out of range: a rate beyond ``max_rate`` (rad/s) or a specific force beyond ``max_accel``
-  (m/s^2) on any axis is no motorcycle's.
+  (m/s^2) on any axis is no motorcycle's; nor is a rate that changed since the last accepted
+  sample faster than ``max_rate_change`` rad/s^2 (plus ``rate_step`` rad/s) allows: a body with
+  a rider does not spin up that fast, least of all through the IMU's own low-pass (random
+  payloads, a sensor glitch).
 - Speed jump: a wheel speed that changes faster than any tyre can (``max_dvdt`` m/s^2 plus
   ``jump_mps``) between two samples is not used for this sample (the filter predicts only).
 
@@ -31,6 +34,8 @@ OUT_OF_RANGE = 3
 class IntegrityParams:
     max_rate: float = math.radians(300.0)  # rad/s
     max_accel: float = 80.0  # m/s^2 (kerb strikes reach 40)
+    max_rate_change: float = 60.0  # rad/s^2 between accepted samples
+    rate_step: float = 0.5  # rad/s allowed on top, whatever the interval
     stuck_s: float = 0.5
     moving_mps: float = 3.0
     max_dvdt: float = 20.0  # m/s^2
@@ -51,6 +56,7 @@ class InputIntegrity:
         self._prev: tuple[float, ...] | None = None
         self._repeats = 0
         self._changed_at = [-math.inf] * 6
+        self._accepted: tuple[float, float, float, float] | None = None  # t, gyro of the last accepted
         self._prev_v: float | None = None
         self._prev_t = -math.inf
         self.frozen_run = 0  # consecutive frozen samples so far
@@ -61,11 +67,16 @@ class InputIntegrity:
         values = (gyro[0], gyro[1], gyro[2], accel[0], accel[1], accel[2])
         prev = self._prev
         self._prev = values
-        if any(abs(v) > p.max_rate for v in values[:3]) or any(abs(v) > p.max_accel for v in values[3:]):
+        acc = self._accepted
+        allowed = math.inf if acc is None else p.max_rate_change * max(0.0, t - acc[0]) + p.rate_step
+        if (any(abs(v) > p.max_rate for v in values[:3]) or any(abs(v) > p.max_accel for v in values[3:])
+                or (acc is not None and max(abs(values[0] - acc[1]), abs(values[1] - acc[2]),
+                                            abs(values[2] - acc[3])) > allowed)):
             self.out_of_range += 1
             return OUT_OF_RANGE
         if prev is None:
             self._changed_at = [t] * 6
+            self._accepted = (t, values[0], values[1], values[2])
             return OK
         changed = self._changed_at
         for i in range(6):
@@ -82,6 +93,7 @@ class InputIntegrity:
             return SKIP
         self._repeats = 0
         self.frozen_run = 0
+        self._accepted = (t, values[0], values[1], values[2])
         return OK
 
     def speed_ok(self, t: float, speed: float) -> bool:
