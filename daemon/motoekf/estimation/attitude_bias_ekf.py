@@ -49,7 +49,7 @@ class BiasEkfParams:
     gyro_noise: float = math.radians(0.05)  # roll/pitch random walk, rad/sqrt(s)
     roll_bias_walk: float = math.radians(0.02)  # roll-rate bias random walk, rad/s/sqrt(s)
     bias_walk: float = math.radians(0.003)  # pitch- and yaw-rate bias random walk, rad/s/sqrt(s)
-    bias_open_walk: float = math.radians(0.1)  # roll/pitch-rate bias walk while the monitor opened it
+    bias_open_walk: float = math.radians(0.3)  # roll/pitch-rate bias walk while the monitor opened it
     accel_noise: tuple[float, float, float] = (1.0, 2.0, 1.0)  # m/s^2, error of eq. (6) per body axis
     accel_bias_std: float = 0.1  # m/s^2, accelerometer bias the filter cannot see (std floor = this / g)
     initial_roll_std: float = math.radians(5.0)  # after an initialisation from the measurements

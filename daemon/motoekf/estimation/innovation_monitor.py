@@ -6,7 +6,7 @@ show as innovations (measured - predicted specific force, m/s^2) that keep one s
 monitor low-passes each axis' innovation:
 
 - over ``tau_s`` (0.5 s): beyond ``limits`` (m/s^2; the lateral axis carries roll, about
-  g * 3 deg = 0.5 m/s^2) the output is *degraded* (not valid) for at least ``hold_s``. The
+  g * 2.6 deg = 0.45 m/s^2) the output is *degraded* (not valid) for at least ``hold_s``. The
   lateral limit grows while the bike rolls in or out of a corner: the sideslip the model
   neglects builds up then, and its rate puts V d(beta)/dt ~ V slip_gain g roll_rate into the
   lateral axis (the paper's largest model error), so the allowance is that, low-passed alike;
@@ -27,11 +27,11 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class MonitorParams:
     tau_s: float = 0.5
-    limits: tuple[float, float, float] = (1.5, 0.5, 1.5)  # m/s^2, body x, y, z
+    limits: tuple[float, float, float] = (1.0, 0.45, 1.2)  # m/s^2, body x, y, z
     open_tau_s: float = 1.0
-    open_limits: tuple[float, float] = (0.8, 0.3)  # m/s^2, body x (pitch-rate bias), y (roll-rate bias)
+    open_limits: tuple[float, float] = (0.5, 0.25)  # m/s^2, body x (pitch-rate bias), y (roll-rate bias)
     hold_s: float = 2.0
-    slip_gain: float = 0.004  # rad of sideslip per m/s^2 of lateral acceleration: allowance on the y limit
+    slip_gain: float = 0.006  # rad of sideslip per m/s^2 of lateral acceleration: allowance on the y limit
 
 
 class InnovationMonitor:
