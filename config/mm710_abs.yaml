@@ -4,7 +4,7 @@ bus:
   interface: socketcan
   channel: can0
 
-dbc: ../dbc/mm710_abs.dbc
+dbc: mm710_abs.dbc              # beside this file, else the one packaged with motoekf
 
 inputs:
   gyro_x: MM7_TX2.RollRate

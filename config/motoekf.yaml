@@ -5,11 +5,18 @@ bus:
   channel: can0
   options: {}                   # extra keyword arguments for can.Bus (bitrate, fd, ...)
 
-dbc: ../dbc/motoekf.dbc
+# The bus definition(s), by file name: beside this file first, else the ones packaged with
+# motoekf (motoekf.dbc, mm710_abs.dbc). A list merges several (DBC or ARXML) into one bus,
+# e.g. a vendor's and ours: [bike.dbc, motoekf.dbc]; a frame ID or message name defined
+# twice is refused.
+dbc: motoekf.dbc
 
 # Which message and signal feeds each input. Units come from the DBC unit
 # strings (deg/s, rad/s, m/s^2, g, m/s, km/h); an unknown unit needs
-# {signal: MSG.SIG, scale: FACTOR_TO_SI}.
+# {signal: MSG.SIG, scale: FACTOR_TO_SI}. A negative scale negates a signal: a
+# Bosch-style roll rate of the opposite sign in deg/s is
+#   gyro_x: {signal: MM7_TX2.RollRate, scale: -0.017453292519943295}
+# Multiplexed signals cannot be inputs.
 inputs:
   gyro_x: IMU_GYRO.GyroX
   gyro_y: IMU_GYRO.GyroY
@@ -38,7 +45,11 @@ stale_after_s:
   wheels: 0.10
 
 outputs:
-  attitude: MOTOEKF_ATTITUDE
+  attitude: MOTOEKF_ATTITUDE    # our signal names; another message names its signals per quantity:
+  #   attitude: {message: BIKE_ATTITUDE, signals: {roll: LeanAngle, pitch: PitchAngle,
+  #              roll_std: ..., pitch_std: ..., valid: ..., counter: ..., imu_stale: ...}}
+  # (status bits: valid, imu_stale, speed_stale, converging, wheel_disagree, standstill,
+  # input_rejected); a quantity not mapped is not sent; angles in each signal's unit
   diagnostics: [MOTOEKF_DIAG, MOTOEKF_INPUT_CHECKS, MOTOEKF_BUS_CHECKS]  # each every period
   diagnostics_period_s: 1.0
 

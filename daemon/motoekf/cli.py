@@ -1,4 +1,4 @@
-"""The ``motoekf`` command line: simulate, replay, run, check-config, demo, tune."""
+"""The ``motoekf`` command line: simulate, replay, run, check-config, config-example, demo, tune."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from . import __version__
 
 def build_parser() -> argparse.ArgumentParser:
     from .config.check import add_check_config_arguments, check_config_command
+    from .config.examples import add_config_example_arguments, config_example_command
     from .offline.calibration import add_calibrate_arguments, calibrate_command
     from .offline.replay import add_replay_arguments, replay_command
     from .offline.tuning import add_tune_arguments, tune_command
@@ -27,8 +28,10 @@ def build_parser() -> argparse.ArgumentParser:
         ("simulate", "simulate a ride: candump log + truth CSV", add_simulate_arguments, simulate_command),
         ("replay", "run a recorded log through the estimator", add_replay_arguments, replay_command),
         ("run", "the live service: CAN in, roll and pitch out", add_run_arguments, run_command),
-        ("check-config", "validate a config file and its DBC (exit 78 if bad)", add_check_config_arguments,
-         check_config_command),
+        ("check-config", "validate config files and their DBCs (exit 78 if any is bad)",
+         add_check_config_arguments, check_config_command),
+        ("config-example", "print a packaged example config (a starting file that works as is)",
+         add_config_example_arguments, config_example_command),
         ("demo", "no hardware: simulated ride -> virtual bus -> live service -> accuracy", add_demo_arguments,
          demo_command),
         ("tune", "tune q, r, Kq, Kr on recorded runs (paper section 4, Fig. 6)", add_tune_arguments,

@@ -5,22 +5,29 @@ decodes frames as a ``Config`` describes them.
 """
 
 from .loader import (
+    ATTITUDE_QUANTITIES,
+    ATTITUDE_VALUES,
     DEFAULT_CONFIG,
     DEFAULT_DBC,
     EX_CONFIG,
     IMU_INPUTS,
     REPO_ROOT,
+    STATUS_SIGNALS,
     WHEELS,
     Config,
     ConfigError,
     SignalRef,
     WheelInput,
+    angle_factor,
+    default_attitude_signals,
     load_config,
     misalignment_angles,
     misalignment_matrix,
 )
 
 __all__ = [
+    "ATTITUDE_QUANTITIES",
+    "ATTITUDE_VALUES",
     "DEFAULT_CONFIG",
     "DEFAULT_DBC",
     "EX_CONFIG",
@@ -29,8 +36,11 @@ __all__ = [
     "WHEELS",
     "Config",
     "ConfigError",
+    "STATUS_SIGNALS",
     "SignalRef",
     "WheelInput",
+    "angle_factor",
+    "default_attitude_signals",
     "load_config",
     "misalignment_angles",
     "misalignment_matrix",

@@ -1,27 +1,41 @@
-"""``motoekf check-config``: validate a config file and its DBC, print what it resolves to."""
+"""``motoekf check-config``: validate config files and their bus definitions, print what each resolves to."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
-from .loader import DEFAULT_CONFIG, load_config
+from .loader import DEFAULT_CONFIG, EX_CONFIG, Config, ConfigError, load_config
 
 
 def add_check_config_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``motoekf check-config``."""
-    p.add_argument("config", nargs="?", default=str(DEFAULT_CONFIG))
+    p.add_argument("config", nargs="*", default=[str(DEFAULT_CONFIG)], metavar="FILE",
+                   help="config YAML file(s) (default: the packaged motoekf.yaml)")
 
 
 def check_config_command(args: argparse.Namespace) -> int:
-    """Load the config (ConfigError propagates to the CLI, exit 78); print a summary; 0 if good."""
-    c = load_config(args.config)
+    """Load each config; a summary on stdout for a good one, one line on stderr for a bad one; 78 if any is bad."""
+    bad = 0
+    for path in args.config:
+        try:
+            c = load_config(path)
+        except ConfigError as exc:
+            print(f"motoekf: {exc}", file=sys.stderr)
+            bad += 1
+            continue
+        print_summary(c)
+    return EX_CONFIG if bad else 0
+
+
+def print_summary(c: Config) -> None:
+    """What a good config resolves to, in four lines."""
     wheels = ", ".join(
         f"{name}: {'speed ' + w.speed.message + '.' + w.speed.signal if w.speed else f'{w.teeth} teeth'}"
         for name, w in c.wheels.items() if w is not None
     )
     print(f"{c.path}: OK")
-    print(f"  bus {c.interface} {c.channel}; DBC {c.dbc_path}")
+    print(f"  bus {c.interface} {c.channel}; DBC {', '.join(map(str, c.dbc_paths))}")
     print(f"  inputs 0x{', 0x'.join(f'{i:X}' for i in c.input_ids)}; trigger {c.trigger}; wheels {wheels}")
     print(f"  EKF q={c.ekf.q:g} r={c.ekf.r:g} Kq={c.ekf.kq:g} Kr={c.ekf.kr:g}; outputs {c.attitude_message}, "
-          ", ".join(c.diagnostics_messages))
-    return 0
+          + ", ".join(c.diagnostics_messages))

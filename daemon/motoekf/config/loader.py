@@ -1,13 +1,17 @@
 """Configuration: YAML file -> validated, immutable settings.
 
-Every error names the file, the key and the reason (ConfigError). Paths inside a
-config file are relative to the file. Units of input signals come from the DBC's
-unit strings; an unknown unit needs an explicit ``scale`` (to SI).
+Every error names the file, the key and the reason (ConfigError), and echoes a value
+only as a short prefix. Paths inside a config file are relative to the file; a bare
+file name of a bus definition may also be one shipped with motoekf. Units of input
+signals come from the DBC's unit strings; an unknown unit needs an explicit ``scale``
+(to SI). Every number has a physical range. YAML aliases and anchors are refused (no
+alias bombs, no recursive structures), and so are deep nesting and huge integers.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,13 +24,24 @@ import yaml
 
 from ..estimation.attitude_bias_ekf import BiasEkfParams
 from ..estimation.attitude_ekf import PRESETS, STANDARD_GRAVITY, EkfParams
+from ..estimation.attitude_result import STATUS_BITS
 from ..estimation.frequency_separation import DEFAULT_CROSSOVER_HZ
 from .e2e_settings import E2eSettings, read_e2e
+from .source_files import (
+    BUS_DEFINITION_FORMATS,
+    PACKAGED_CONFIG_DIR,
+    PACKAGED_DBC_DIR,
+    UnreadableFile,
+    read_regular_file,
+    resolve_bus_definition,
+)
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
-DEFAULT_CONFIG = REPO_ROOT / "config" / "motoekf.yaml"
-DEFAULT_DBC = REPO_ROOT / "dbc" / "motoekf.dbc"
+REPO_ROOT = Path(__file__).resolve().parents[3]  # the checkout (tests, bench); not part of an installed package
+DEFAULT_CONFIG = PACKAGED_CONFIG_DIR / "motoekf.yaml"
+DEFAULT_DBC = PACKAGED_DBC_DIR / "motoekf.dbc"
 EX_CONFIG = 78  # sysexits.h: configuration error
+MAX_NESTING = 32  # YAML mappings/lists inside each other; a config needs 4
+MAX_INT_CHARS = 1000  # longer integer literals are refused before Python's int() limit (4300 digits) raises
 
 IMU_INPUTS = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
 WHEELS = ("front", "rear")
@@ -55,6 +70,40 @@ _KIND_WORDS = {
     "count": "a tooth count (no unit, tooth, counts)",
     "time_us": "a time in microseconds (us, µs)",
 }
+
+
+# outputs.attitude: our quantities -> the DBC signal names of MOTOEKF_ATTITUDE (the short form)
+ATTITUDE_VALUES = {"roll": "Roll", "pitch": "Pitch", "roll_std": "RollStd", "pitch_std": "PitchStd"}
+STATUS_SIGNALS = {re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower(): name for name in STATUS_BITS}  # valid: Valid
+ATTITUDE_QUANTITIES = (*ATTITUDE_VALUES, *STATUS_SIGNALS, "counter")
+_ANGLE_UNITS = {"deg": 1.0, "°": 1.0, "degree": 1.0, "degrees": 1.0, "rad": _DEG, "mrad": _DEG * 1000.0}
+
+
+def default_attitude_signals(message: Any) -> dict[str, str]:
+    """Our quantities -> signals of an attitude message under our own names (``outputs.attitude: NAME``)."""
+    names = {s.name for s in message.signals}
+    mapping = {q: s for q, s in {**ATTITUDE_VALUES, **STATUS_SIGNALS}.items() if s in names}
+    counter = next((s.name for s in message.signals if s.name.endswith("Counter")), None)
+    if counter is not None:
+        mapping["counter"] = counter
+    return mapping
+
+
+def angle_factor(unit: str | None) -> float | None:
+    """Factor from degrees to an output signal's angle unit (deg, °, rad, mrad); None if not an angle."""
+    return _ANGLE_UNITS.get((unit or "").strip().lower())
+
+
+def short(value: Any, limit: int = 60) -> str:
+    """A value as echoed in an error message: its repr, cut to ``limit`` characters."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "…"
+
+
+def short_key(key: Any) -> str:
+    """A mapping key as part of a dotted key in an error message (cut like a value)."""
+    text = str(key)
+    return text if len(text) <= 60 else text[:60] + "…"
 
 
 def _rx(a: float) -> np.ndarray:
@@ -120,7 +169,8 @@ class Config:
     interface: str
     channel: str
     bus_options: dict[str, Any]
-    dbc_path: Path
+    dbc_path: Path  # the first of dbc_paths
+    dbc_paths: tuple[Path, ...]  # the bus definitions merged into db
     db: Any = field(repr=False, compare=False)
     imu: dict[str, SignalRef]  # keys IMU_INPUTS, sensor axes
     imu_matrix: tuple[tuple[float, float, float], ...]  # body = imu_matrix @ sensor (rows: body x, y, z)
@@ -130,6 +180,7 @@ class Config:
     stale_imu_s: float
     stale_wheel_s: float
     attitude_message: str
+    attitude_signals: dict[str, str]  # our quantity (ATTITUDE_QUANTITIES) -> its signal in attitude_message
     diagnostics_messages: tuple[str, ...]  # each sent every diagnostics_period_s
     diagnostics_period_s: float
     ekf: EkfParams
@@ -173,7 +224,9 @@ class _Reader:
     def __init__(self, path: Path, data: Any) -> None:
         self.path = path
         self.data = data
-        self.used: set[str] = set()
+        self.used: set[str] = set()  # keys whose value was read
+        self.asked: set[str] = set()  # keys looked up, given or not (their parents are known mappings)
+        self.unbounded: set[str] = set()  # numbers read without a range (tests keep this empty)
 
     def fail(self, key: str, reason: str) -> ConfigError:
         return ConfigError(self.path, key, reason)
@@ -181,6 +234,7 @@ class _Reader:
     def get(self, key: str, default: Any = ..., kind: type | tuple[type, ...] | None = None) -> Any:
         node: Any = self.data
         parts = key.split(".")
+        self.asked.add(key)
         for i, part in enumerate(parts):
             if not isinstance(node, dict):
                 raise self.fail(".".join(parts[:i]), "must be a mapping")
@@ -191,28 +245,56 @@ class _Reader:
             node = node[part]
         self.used.add(key)
         if kind is not None and not isinstance(node, kind) or isinstance(node, bool) and kind in (int, float):
-            raise self.fail(key, f"must be {_kind_name(kind)}, got {node!r}")
+            raise self.fail(key, f"must be {_kind_name(kind)}, got {short(node)}")
         return node
 
     def number(self, key: str, default: float, positive: bool = True, allow_zero: bool = False,
                lo: float | None = None, hi: float | None = None) -> float:
+        """A finite number within [lo, hi] and within its physical range (PHYSICAL_RANGES), if it has one."""
         value = self.get(key, default)
         if isinstance(value, str):  # YAML 1.1 reads 1e-6 (no dot) as a string; take it as the number meant
             try:
                 value = float(value)
             except ValueError:
-                raise self.fail(key, f"must be a finite number, got {value!r}") from None
+                raise self.fail(key, f"must be a finite number, got {short(value)}") from None
         try:
             ok = not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
         except OverflowError:  # an integer too large for a float
             ok = False
         if not ok:
-            raise self.fail(key, f"must be a finite number, got {str(value)[:40]!r}")
+            raise self.fail(key, f"must be a finite number, got {short(str(value))}")
         if positive and (value < 0 or (value == 0 and not allow_zero)):
-            raise self.fail(key, f"must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+            raise self.fail(key, f"must be {'>= 0' if allow_zero else '> 0'}, got {short(value)}")
+        table_lo, table_hi, unit = PHYSICAL_RANGES.get(key, (None, None, ""))
+        lo = table_lo if lo is None else lo if table_lo is None else max(lo, table_lo)  # both: the tighter
+        hi = table_hi if hi is None else hi if table_hi is None else min(hi, table_hi)
+        if lo is None and hi is None:
+            self.unbounded.add(key)
         if (lo is not None and value < lo) or (hi is not None and value > hi):
-            raise self.fail(key, f"must lie in [{lo:g}, {hi:g}], got {value!r}")
+            lo_text = f"{lo:g}" if lo is not None else "-inf"
+            hi_text = f"{hi:g}" if hi is not None else "inf"
+            raise self.fail(key, f"must lie in [{lo_text}, {hi_text}]{' ' + unit if unit else ''}, got {short(value)}")
         return float(value)
+
+
+# key -> (lowest, highest, unit) of every number a config may give: what a motorcycle, its sensors and
+# its bus can physically be (estimator tuning and initial state keep their EkfParams bounds in _estimator).
+PHYSICAL_RANGES: dict[str, tuple[float, float, str]] = {
+    "stale_after_s.imu": (0.001, 10.0, "s"),
+    "stale_after_s.wheels": (0.001, 10.0, "s"),
+    "outputs.diagnostics_period_s": (0.01, 10.0, "s"),
+    "estimator.gravity_mps2": (9.7, 9.9, "m/s^2"),  # 9.76 (equator, high) .. 9.83 (poles)
+    "estimator.gyro_bias_min_s": (0.01, 60.0, "s"),
+    "estimator.settle_s": (0.0, 60.0, "s"),
+    "estimator.max_gap_s": (0.001, 10.0, "s"),
+    "baseline.crossover_hz": (0.001, 5.0, "Hz"),
+    "vehicle.standstill_s": (0.01, 10.0, "s"),
+    "vehicle.disagree_rel": (0.01, 2.0, "(relative)"),
+    "vehicle.disagree_abs_mps": (0.05, 20.0, "m/s"),
+    **{f"vehicle.{w}.radius_m": (0.15, 0.5, "m") for w in ("front", "rear")},
+    **{f"vehicle.{w}.crown_radius_m": (0.0, 0.2, "m") for w in ("front", "rear")},
+}
+INPUT_SCALE_RANGE = (1e-9, 1e9)  # |scale| of an input signal (physical value -> SI); negative flips the sign
 
 
 def _kind_name(kind: Any) -> str:
@@ -228,26 +310,67 @@ _KNOWN_TOP = {
 }
 
 
+class _ConfigYamlLoader(yaml.SafeLoader):
+    """PyYAML's SafeLoader without aliases and anchors, with nesting and integer literals capped.
+
+    An alias makes a config a graph (8 nested levels of aliases expand to gigabytes; an alias
+    inside its own anchor is a recursive structure); a config never needs one.
+    """
+
+    _depth = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent):
+            raise yaml.composer.ComposerError(None, None, f"aliases (*{short_key(event.anchor)}) are not allowed "
+                                              "in a motoekf config", event.start_mark)
+        if getattr(event, "anchor", None) is not None:
+            raise yaml.composer.ComposerError(None, None, f"anchors (&{short_key(event.anchor)}) are not allowed "
+                                              "in a motoekf config", event.start_mark)
+        if self._depth >= MAX_NESTING:
+            raise yaml.composer.ComposerError(None, None, f"nested more than {MAX_NESTING} levels deep",
+                                              event.start_mark)
+        self._depth += 1
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_yaml_int(self, node: Any) -> int:
+        if len(node.value) > MAX_INT_CHARS:
+            raise yaml.constructor.ConstructorError(None, None, f"an integer of {len(node.value)} characters "
+                                                    f"(at most {MAX_INT_CHARS})", node.start_mark)
+        return super().construct_yaml_int(node)
+
+
+_ConfigYamlLoader.add_constructor("tag:yaml.org,2002:int", _ConfigYamlLoader.construct_yaml_int)
+
+
 def load_config(path: str | Path) -> Config:
-    """Read and validate a config file (and its DBC). Raises ConfigError."""
+    """Read and validate a config file (and its bus definitions). Raises ConfigError."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(path, "", f"cannot read: {exc.strerror or exc}") from None
+        raw = read_regular_file(path)
+    except UnreadableFile as exc:
+        raise ConfigError(path, "", str(exc)) from None
+    try:
+        text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ConfigError(path, "", f"not UTF-8 text (byte {exc.start})") from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_ConfigYamlLoader)  # noqa: S506 (a SafeLoader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise ConfigError(path, "", f"not valid YAML{where}: {getattr(exc, 'problem', exc)}") from None
+        problem = str(getattr(exc, "problem", None) or exc)
+        raise ConfigError(path, "", f"not valid YAML{where}: {problem[:200]}") from None
+    except (RecursionError, ValueError, MemoryError) as exc:  # defence in depth: never a traceback
+        raise ConfigError(path, "", f"not a usable YAML file ({type(exc).__name__})") from None
     if not isinstance(data, dict):
         raise ConfigError(path, "", "must be a YAML mapping at the top level")
     for key in data:
         if key not in _KNOWN_TOP:
-            raise ConfigError(path, str(key), f"unknown key (known: {', '.join(sorted(_KNOWN_TOP))})")
+            raise ConfigError(path, short_key(key), f"unknown key (known: {', '.join(sorted(_KNOWN_TOP))})")
     reader = _Reader(path, data)
     config = _build(reader)
     _refuse_unknown_keys(reader)
@@ -255,15 +378,19 @@ def load_config(path: str | Path) -> Config:
 
 
 def _refuse_unknown_keys(rd: _Reader) -> None:
-    """Every leaf key under the sections must have been read: a typo is an error, not a default."""
+    """Every key under the sections, at any depth, must have been read: a typo is an error, not a default.
+
+    A mapping is known when some key below it was looked up; anything else not read is unknown,
+    an (empty) mapping included.
+    """
 
     def walk(node: Any, prefix: str) -> None:
         if prefix in rd.used:
             return
-        if not isinstance(node, dict):
+        if not (isinstance(node, dict) and any(k.startswith(prefix + ".") for k in rd.asked)):
             raise rd.fail(prefix, "unknown key")
         for key, value in node.items():
-            walk(value, f"{prefix}.{key}")
+            walk(value, f"{prefix}.{short_key(key)}")
 
     for section in ("bus", "imu_mounting", "imu_misalignment_deg", "stale_after_s", "outputs", "estimator",
                     "baseline", "vehicle"):
@@ -285,55 +412,103 @@ def _bus(rd: _Reader, f: dict[str, Any]) -> None:
     """bus.interface, bus.channel, bus.options (python-can)."""
     interface = rd.get("bus.interface", "socketcan", str)
     if interface not in can.VALID_INTERFACES:
-        raise rd.fail("bus.interface", f"unknown python-can interface {interface!r} (known: "
+        raise rd.fail("bus.interface", f"unknown python-can interface {short(interface)} (known: "
                       + ", ".join(sorted(can.VALID_INTERFACES)) + ")")
     channel = rd.get("bus.channel", "can0", (str, int))
     bus_options = rd.get("bus.options", {}, dict)
     for key in bus_options:
         if not isinstance(key, str) or not key.isidentifier():
-            raise rd.fail("bus.options", f"option names must be identifiers, got {key!r}")
+            raise rd.fail("bus.options", f"option names must be identifiers, got {short(key)}")
         if key in ("interface", "bustype", "channel", "can_filters", "ignore_config", "config_context"):
             raise rd.fail(f"bus.options.{key}", "is set by motoekf itself (use bus.interface / bus.channel)")
     f.update(interface=interface, channel=str(channel), bus_options=bus_options)
 
 
 def _dbc(rd: _Reader, f: dict[str, Any]) -> None:
-    """dbc: the DBC file (relative to the config file), loaded strictly."""
-    dbc_value = rd.get("dbc", str(DEFAULT_DBC), str)
-    dbc_path = (Path(dbc_value) if Path(dbc_value).is_absolute() else (rd.path.parent / dbc_value)).resolve()
-    try:
-        db = cantools.database.load_file(str(dbc_path), strict=True)
-    except FileNotFoundError:
-        raise rd.fail("dbc", f"file not found: {dbc_path}") from None
-    except Exception as exc:  # cantools raises several kinds on a bad file
-        raise rd.fail("dbc", f"cannot load {dbc_path}: {exc}") from None
-    f.update(dbc_path=dbc_path, db=db)
+    """dbc: one bus definition (DBC, ARXML, KCD, SYM) or a list, each relative to the config file or a
+    packaged one by name; loaded strictly and merged into one database (no frame ID or name twice)."""
+    value = rd.get("dbc", str(DEFAULT_DBC), (str, list))
+    names = [value] if isinstance(value, str) else value
+    if not names:
+        raise rd.fail("dbc", "must name at least one file")
+    loaded: list[tuple[Path, Any]] = []
+    for i, name in enumerate(names):
+        key = "dbc" if isinstance(value, str) else f"dbc[{i}]"
+        if not isinstance(name, str):
+            raise rd.fail(key, f"must be a file name, got {short(name)}")
+        try:
+            path = resolve_bus_definition(name, rd.path.parent)
+            raw = read_regular_file(path)
+        except UnreadableFile as exc:
+            raise rd.fail(key, str(exc)) from None
+        if any(path == p for p, _ in loaded):
+            raise rd.fail(key, f"{path} is listed twice")
+        fmt, encoding = BUS_DEFINITION_FORMATS.get(path.suffix.lower(), (None, "utf-8"))
+        try:
+            db = cantools.database.load_string(raw.decode(encoding, errors="replace"), database_format=fmt,
+                                               strict=True)
+        except Exception as exc:  # cantools raises several kinds on a bad file
+            raise rd.fail(key, f"cannot load {path}: {str(exc)[:200]}") from None
+        if not isinstance(db, cantools.database.can.Database):
+            raise rd.fail(key, f"cannot load {path}: not a CAN database")
+        loaded.append((path, db))
+    f.update(dbc_path=loaded[0][0], dbc_paths=tuple(p for p, _ in loaded), db=_merged(rd, loaded))
+
+
+def _merged(rd: _Reader, loaded: list[tuple[Path, Any]]) -> Any:
+    """One cantools database of several; a message name or frame ID in two files is refused."""
+    if len(loaded) == 1:
+        return loaded[0][1]
+    by_name: dict[str, Path] = {}
+    by_id: dict[tuple[int, bool], tuple[str, Path]] = {}
+    messages, nodes = [], []
+    for path, db in loaded:
+        for m in db.messages:
+            if m.name in by_name:
+                raise rd.fail("dbc", f"message {m.name} is defined in both {by_name[m.name]} and {path}")
+            frame = (m.frame_id, bool(m.is_extended_frame))
+            if frame in by_id:
+                other, other_path = by_id[frame]
+                raise rd.fail("dbc", f"frame ID 0x{m.frame_id:X} is {other} in {other_path} and {m.name} in {path}")
+            by_name[m.name], by_id[frame] = path, (m.name, path)
+            messages.append(m)
+        nodes += [n for n in db.nodes if n.name not in {k.name for k in nodes}]
+    return cantools.database.can.Database(messages=messages, nodes=nodes, dbc_specifics=loaded[0][1].dbc,
+                                          strict=True)
+
+
+def _dbc_names(f: dict[str, Any]) -> str:
+    """The bus definition file name(s), for 'is not in ...'."""
+    return ", ".join(p.name for p in f["dbc_paths"])
 
 
 def _signal(rd: _Reader, f: dict[str, Any], key: str, kind: str, node: Any) -> SignalRef:
     """One input signal ('MESSAGE.SIGNAL' or {signal, scale}) of the DBC; its factor to SI from its unit."""
-    db, dbc_path = f["db"], f["dbc_path"]
+    db = f["db"]
     scale = None
     if isinstance(node, dict):
         unknown = set(node) - {"signal", "scale"}
         if unknown:
-            raise rd.fail(key, f"unknown key {sorted(unknown)[0]!r} (known: signal, scale)")
+            raise rd.fail(key, f"unknown key {short(sorted(map(str, unknown))[0])} (known: signal, scale)")
         scale = node.get("scale")
         node = node.get("signal")
         skey = f"{key}.signal"
     else:
         skey = key
     if not isinstance(node, str) or "." not in node:
-        raise rd.fail(skey, f"must be 'MESSAGE.SIGNAL', got {node!r}")
+        raise rd.fail(skey, f"must be 'MESSAGE.SIGNAL', got {short(node)}")
     msg_name, sig_name = node.split(".", 1)
     try:
         message = db.get_message_by_name(msg_name)
     except KeyError:
-        raise rd.fail(skey, f"message {msg_name!r} is not in {dbc_path.name}") from None
+        raise rd.fail(skey, f"message {short(msg_name)} is not in {_dbc_names(f)}") from None
     try:
         sig = message.get_signal_by_name(sig_name)
     except KeyError:
-        raise rd.fail(skey, f"message {msg_name} has no signal {sig_name!r}") from None
+        raise rd.fail(skey, f"message {msg_name} has no signal {short(sig_name)}") from None
+    if sig.multiplexer_ids is not None:
+        raise rd.fail(skey, f"{node} is multiplexed (sent only when the multiplexer is "
+                      f"{', '.join(map(str, sig.multiplexer_ids))}); motoekf reads plain signals only")
     if scale is not None:
         try:
             bad = isinstance(scale, bool) or not isinstance(scale, int | float) or not math.isfinite(scale) \
@@ -341,7 +516,10 @@ def _signal(rd: _Reader, f: dict[str, Any], key: str, kind: str, node: Any) -> S
         except OverflowError:
             bad = True
         if bad:
-            raise rd.fail(f"{key}.scale", f"must be a non-zero finite number, got {str(scale)[:40]!r}")
+            raise rd.fail(f"{key}.scale", f"must be a non-zero finite number, got {short(str(scale))}")
+        lo, hi = INPUT_SCALE_RANGE
+        if not lo <= abs(scale) <= hi:
+            raise rd.fail(f"{key}.scale", f"must lie in [{lo:g}, {hi:g}] or [{-hi:g}, {-lo:g}], got {short(scale)}")
         factor = float(scale)
     else:
         unit = (sig.unit or "").strip().lower().replace(" ", "")
@@ -349,7 +527,7 @@ def _signal(rd: _Reader, f: dict[str, Any], key: str, kind: str, node: Any) -> S
         if unit not in table:
             raise rd.fail(
                 skey,
-                f"unit {sig.unit!r} of {node} is not {_KIND_WORDS[kind]}; "
+                f"unit {short(sig.unit)} of {node} is not {_KIND_WORDS[kind]}; "
                 f"give an explicit 'scale' (factor to SI)",
             )
         factor = table[unit]
@@ -369,7 +547,7 @@ def _inputs(rd: _Reader, f: dict[str, Any]) -> None:
         raise rd.fail("inputs", "needs front_wheel or rear_wheel (or both)")
     for key in inputs:
         if key not in IMU_INPUTS and key not in ("front_wheel", "rear_wheel", "e2e"):
-            raise rd.fail(f"inputs.{key}", "unknown input (known: " + ", ".join(IMU_INPUTS)
+            raise rd.fail(f"inputs.{short_key(key)}", "unknown input (known: " + ", ".join(IMU_INPUTS)
                           + ", front_wheel, rear_wheel, e2e)")
     f.update(imu=imu, wheels=wheels)
     f["e2e"] = read_e2e(rd, f["db"], _input_messages(f), inputs.get("e2e"))
@@ -380,7 +558,7 @@ def _wheel(rd: _Reader, f: dict[str, Any], wheel: str, node: Any) -> WheelInput 
     key = f"inputs.{wheel}_wheel"
     teeth = rd.get(f"vehicle.{wheel}.teeth", 48, int)
     if not 1 <= teeth <= 1000:
-        raise rd.fail(f"vehicle.{wheel}.teeth", f"must lie in [1, 1000], got {str(teeth)[:40]}")
+        raise rd.fail(f"vehicle.{wheel}.teeth", f"must lie in [1, 1000], got {short(str(teeth))}")
     radius = rd.number(f"vehicle.{wheel}.radius_m", 0.30 if wheel == "front" else 0.31)
     crown = rd.number(f"vehicle.{wheel}.crown_radius_m", 0.06 if wheel == "front" else 0.08, allow_zero=True)
     if crown >= radius:
@@ -391,7 +569,7 @@ def _wheel(rd: _Reader, f: dict[str, Any], wheel: str, node: Any) -> WheelInput 
         raise rd.fail(key, "must be a mapping with tooth_count and edge_time, or speed")
     unknown = set(node) - {"tooth_count", "edge_time", "speed"}
     if unknown:
-        raise rd.fail(key, f"unknown key {sorted(unknown)[0]!r} (known: tooth_count, edge_time, speed)")
+        raise rd.fail(key, f"unknown key {short(sorted(map(str, unknown))[0])} (known: tooth_count, edge_time, speed)")
     if "speed" in node:
         if "tooth_count" in node or "edge_time" in node:
             raise rd.fail(key, "give either speed or tooth_count + edge_time, not both")
@@ -415,7 +593,7 @@ def _imu_mounting(rd: _Reader, f: dict[str, Any]) -> None:
         sign = -1.0 if spec.startswith("-") else 1.0
         axis = spec.lstrip("+-")
         if axis not in axes:
-            raise rd.fail(f"imu_mounting.{body}", f"must be one of +x -x +y -y +z -z, got {spec!r}")
+            raise rd.fail(f"imu_mounting.{body}", f"must be one of +x -x +y -y +z -z, got {short(spec)}")
         mounting.append((axes[axis], sign))
     if sorted(m[0] for m in mounting) != [0, 1, 2]:
         raise rd.fail("imu_mounting", "must use each sensor axis exactly once")
@@ -427,8 +605,8 @@ def _imu_mounting(rd: _Reader, f: dict[str, Any]) -> None:
         raise rd.fail("imu_mounting", "is a reflection, not a rotation (flip one sign)")
     # a small misalignment left after the axis mapping: the (mapped) sensor's orientation in the
     # body frame as Euler ZXY angles, like the paper's attitude: body = Rz(yaw) Rx(roll) Ry(pitch) sensor
-    mis = [math.radians(rd.number(f"imu_misalignment_deg.{k}", 0.0, positive=False)) for k in ("roll", "pitch",
-                                                                                               "yaw")]
+    mis = [math.radians(rd.number(f"imu_misalignment_deg.{k}", 0.0, positive=False, lo=-180.0, hi=180.0))
+           for k in ("roll", "pitch", "yaw")]
     for key, value in zip(("roll", "pitch", "yaw"), mis, strict=True):
         if abs(value) > math.radians(30.0):
             raise rd.fail(f"imu_misalignment_deg.{key}", "must be within +-30 deg (use imu_mounting for the axes)")
@@ -449,11 +627,11 @@ def _trigger(rd: _Reader, f: dict[str, Any]) -> None:
     try:
         trigger_id = f["db"].get_message_by_name(trigger).frame_id
     except KeyError:
-        raise rd.fail("trigger", f"message {trigger!r} is not in {f['dbc_path'].name}") from None
+        raise rd.fail("trigger", f"message {short(trigger)} is not in {_dbc_names(f)}") from None
     input_messages = _input_messages(f)
     if trigger not in input_messages:
         raise rd.fail("trigger", f"must be one of the input messages ({', '.join(sorted(input_messages))}), "
-                      f"got {trigger!r}")
+                      f"got {short(trigger)}")
     f.update(trigger=trigger, trigger_id=trigger_id)
 
 
@@ -464,23 +642,24 @@ def _outputs(rd: _Reader, f: dict[str, Any]) -> None:
     """outputs.attitude (one message with the attitude signals), outputs.diagnostics (a message name
     or a list of them, default DEFAULT_DIAGNOSTICS less those the DBC lacks): our output messages."""
     input_messages = _input_messages(f)
-    db, dbc_name = f["db"], f["dbc_path"].name
+    db = f["db"]
 
     def output(key: str, name: Any) -> str:
         if not isinstance(name, str):
-            raise rd.fail(key, f"must be a message name, got {name!r}"[:200])
+            raise rd.fail(key, f"must be a message name, got {short(name)}")
         try:
             db.get_message_by_name(name)
         except KeyError:
-            raise rd.fail(key, f"message {name!r} is not in {dbc_name}") from None
+            raise rd.fail(key, f"message {short(name)} is not in {_dbc_names(f)}") from None
         if name in input_messages:
             raise rd.fail(key, f"{name} is an input message")
         return name
 
-    attitude = output("outputs.attitude", rd.get("outputs.attitude", "MOTOEKF_ATTITUDE", str))
-    missing = {"Roll", "Pitch", "RollStd", "PitchStd"} - {s.name for s in db.get_message_by_name(attitude).signals}
-    if missing:
-        raise rd.fail("outputs.attitude", f"{attitude} lacks the signal(s) {', '.join(sorted(missing))}")
+    value = rd.get("outputs.attitude", "MOTOEKF_ATTITUDE", (str, dict))
+    if isinstance(value, dict) and not isinstance(value.get("message"), str):
+        raise rd.fail("outputs.attitude.message", "is required: the name of the attitude message")
+    attitude = output("outputs.attitude", value["message"] if isinstance(value, dict) else value)
+    f["attitude_signals"] = _attitude_signals(rd, db.get_message_by_name(attitude), value)
     names = {m.name for m in db.messages}
     value = rd.get("outputs.diagnostics", [n for n in DEFAULT_DIAGNOSTICS if n in names], (str, list))
     diagnostics = [value] if isinstance(value, str) else value
@@ -491,11 +670,51 @@ def _outputs(rd: _Reader, f: dict[str, Any]) -> None:
     f.update(attitude_message=attitude, diagnostics_messages=tuple(diagnostics))
 
 
+def _attitude_signals(rd: _Reader, message: Any, value: str | dict) -> dict[str, str]:
+    """Our quantities -> the attitude message's signals: our names for ``attitude: NAME``, else the
+    mapping of ``attitude: {message: NAME, signals: {roll: SIGNAL, ...}}`` (what is not mapped is not sent)."""
+    if isinstance(value, str):
+        missing = {"Roll", "Pitch", "RollStd", "PitchStd"} - {sig.name for sig in message.signals}
+        if missing:
+            raise rd.fail("outputs.attitude", f"{message.name} lacks the signal(s) {', '.join(sorted(missing))}")
+        mapping = default_attitude_signals(message)
+    else:
+        for k in value:
+            if k not in ("message", "signals"):
+                raise rd.fail(f"outputs.attitude.{short_key(k)}", "unknown key (known: message, signals)")
+        given = value.get("signals")
+        if not isinstance(given, dict) or not given:
+            raise rd.fail("outputs.attitude.signals", "is required: a mapping of our quantities to the message's "
+                          f"signals ({', '.join(ATTITUDE_QUANTITIES)})")
+        names = {s.name for s in message.signals}
+        mapping = {}
+        for quantity, signal in given.items():
+            key = f"outputs.attitude.signals.{short_key(quantity)}"
+            if quantity not in ATTITUDE_QUANTITIES:
+                raise rd.fail(key, f"unknown quantity (known: {', '.join(ATTITUDE_QUANTITIES)})")
+            if not isinstance(signal, str) or signal not in names:
+                raise rd.fail(key, f"{message.name} has no signal {short(signal)}")
+            if signal in mapping.values():
+                raise rd.fail(key, f"{signal} is already mapped")
+            mapping[quantity] = signal
+        if not {"roll", "pitch"} & set(mapping):
+            raise rd.fail("outputs.attitude.signals", "must map roll or pitch (or both)")
+    for quantity, signal in mapping.items():
+        sig = message.get_signal_by_name(signal)
+        if sig.multiplexer_ids is not None or sig.is_multiplexer:
+            raise rd.fail("outputs.attitude", f"{message.name}.{signal} is multiplexed; motoekf sends plain "
+                          "signals only")
+        if quantity in ATTITUDE_VALUES and angle_factor(sig.unit) is None:
+            raise rd.fail("outputs.attitude", f"unit {short(sig.unit or '')} of {message.name}.{signal} ({quantity}) "
+                          "is not an angle (deg, °, rad, mrad)")
+    return mapping
+
+
 def _estimator(rd: _Reader, f: dict[str, Any]) -> None:
     """estimator: preset, q, r, Kq, Kr, initial state and limits -> EkfParams; initial gyro bias (deg/s)."""
     preset = rd.get("estimator.preset", "experimental", str)
     if preset not in PRESETS:
-        raise rd.fail("estimator.preset", f"unknown preset {preset!r} (known: {', '.join(sorted(PRESETS))})")
+        raise rd.fail("estimator.preset", f"unknown preset {short(preset)} (known: {', '.join(sorted(PRESETS))})")
     bounds = {"q": (1e-15, 1e6), "r": (1e-9, 1e12), "kq": (1e-6, 1e6), "kr": (1e-6, 1e6)}
     tuning = {k: rd.number(f"estimator.{k}", PRESETS[preset][k], lo=lo, hi=hi) for k, (lo, hi) in bounds.items()}
     deg = math.radians
@@ -516,7 +735,7 @@ def _estimator(rd: _Reader, f: dict[str, Any]) -> None:
     except OverflowError:
         ok = False
     if not ok:
-        raise rd.fail("estimator.initial_gyro_bias_dps", f"must be three numbers [x, y, z] (deg/s), got {bias!r}"[:200])
+        raise rd.fail("estimator.initial_gyro_bias_dps", f"must be three numbers [x, y, z] (deg/s), got {short(bias)}")
     f["initial_gyro_bias"] = tuple(math.radians(b) for b in bias)
 
 
@@ -567,7 +786,7 @@ def _vehicle(rd: _Reader, f: dict[str, Any]) -> None:
     """vehicle.speed_source: the wheel that drives V (the other is the fallback)."""
     speed_source = rd.get("vehicle.speed_source", "front", str)
     if speed_source not in WHEELS:
-        raise rd.fail("vehicle.speed_source", f"must be front or rear, got {speed_source!r}")
+        raise rd.fail("vehicle.speed_source", f"must be front or rear, got {short(speed_source)}")
     f["speed_source"] = speed_source
 
 

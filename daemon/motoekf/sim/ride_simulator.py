@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import DEFAULT_DBC
 from .ride_faults import FAULT_NAMES, FaultPlan, apply_faults, parse_faults, plan_faults
 from .ride_tracks import TRACKS, Track
 
@@ -39,7 +40,6 @@ DEFAULT_DURATION_S = {"circuit": 150.0, "banked": 150.0, "slalom": 60.0, "urban"
 # the `faults` scenario: the circuit with every fault once (ride_faults.py)
 _SCENARIO_TRACK = {"faults": "circuit"}
 _SCENARIO_FAULTS = {"faults": tuple(FAULT_NAMES)}
-DEFAULT_DBC = Path(__file__).resolve().parents[3] / "dbc" / "motoekf.dbc"
 G = 9.80665
 FS_SIM = 1000.0  # internal simulation rate, Hz
 FS_OUT = 100.0  # ECU sampling rate, Hz
