@@ -4,6 +4,7 @@ attitude frames that decode to exactly what `motoekf replay` computes for the sa
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 import time
 
@@ -17,9 +18,6 @@ from motoekf.config import REPO_ROOT, load_config
 from motoekf.offline.replay import run_frames
 from motoekf.service.live_service import AttitudeService
 from motoekf.sim.ride_simulator import simulate, write_candump, write_candump_for_config
-
-SIGNALS = ("Roll", "Pitch", "RollStd", "PitchStd", "Valid", "ImuStale", "SpeedStale", "Converging",
-           "WheelDisagree", "Standstill", "InputRejected")
 
 
 def live_frames(config, log, frame_id, totals: dict | None = None) -> list[can.Message]:
@@ -62,8 +60,11 @@ def live_frames(config, log, frame_id, totals: dict | None = None) -> list[can.M
 
 
 def check_back_to_back(config, log, totals: dict | None = None, replay_totals: dict | None = None):
-    enc = AttitudeFrameEncoder(config.db, config.attitude_message)
+    enc = AttitudeFrameEncoder(config.db, config.attitude_message, config.attitude_signals)
     msg = config.db.get_message_by_name(config.attitude_message)
+    names = config.attitude_signals  # our quantity -> the message's signal
+    signals = [s for q, s in names.items() if q != "counter"]
+    valid, imu_stale = names["valid"], names["imu_stale"]
     pipeline = AttitudePipeline(config)
     replayed = list(run_frames(pipeline, read_log(log, ids=frozenset(config.input_ids))))
     if replay_totals is not None:
@@ -75,15 +76,16 @@ def check_back_to_back(config, log, totals: dict | None = None, replay_totals: d
     # be the next step of the replay, in order
     j = heartbeats = 0
     for k, g in enumerate(got):
-        if j < len(expected) and {s: g[s] for s in SIGNALS} == {s: expected[j][s] for s in SIGNALS}:
+        if j < len(expected) and {s: g[s] for s in signals} == {s: expected[j][s] for s in signals}:
             j += 1
-        elif g["ImuStale"] == 1 and g["Valid"] == 0:
+        elif g[imu_stale] == 1 and g[valid] == 0:
             heartbeats += 1
         else:
             raise AssertionError(f"live frame {k} is neither replay step {j} nor a heartbeat: {g} vs {expected[j]}")
     assert j == len(expected) > 100
     assert heartbeats < 0.05 * len(expected)
-    assert sum(e["Valid"] for e in expected) > 0.7 * len(expected)
+    assert sum(e[valid] for e in expected) > 0.7 * len(expected)
+    return expected, got
 
 
 def test_default_bus_back_to_back(tmp_path):
@@ -133,6 +135,50 @@ def test_mm710_e2e_faults_back_to_back(tmp_path):
     assert replay["E2eCrcErrors"] > 80 and replay["E2eCounterErrors"] >= 2
 
 
+VENDOR = REPO_ROOT / "tests" / "vendor" / "bike.yaml"
+
+
+def test_vendor_bus_with_our_dbc_back_to_back(tmp_path):
+    """Two DBCs merged (a vendor's with IMU, ABS and its own attitude message, plus ours for the
+    diagnostics); the attitude goes out in the vendor's message under its signal names."""
+    config = load_config(VENDOR)
+    assert [p.name for p in config.dbc_paths] == ["bike.dbc", "motoekf.dbc"]
+    log = tmp_path / "bike.log"
+    write_candump_for_config(simulate("circuit", duration_s=25.0, seed=4), log, config)
+    expected, got = check_back_to_back(config, log)
+    # what the mapping lacks is not sent: the unmapped signals keep their DBC start values
+    assert {g["AttSource"] for g in got} == {5} and {g["AttSpare"] for g in got} == {0}
+    assert {g["AttAlive"] for g in got} == set(range(16))  # the rolling counter, 4 bits
+
+
+def test_vendor_bus_accuracy_with_a_negated_roll_rate(tmp_path):
+    """The vendor's roll rate has the opposite sign (scale < 0 in the config): replayed, roll is as
+    accurate as on our own bus, in the vendor's attitude message (pitch in rad)."""
+    from motoekf.cli import main
+    from motoekf.offline.accuracy import accuracy
+    from motoekf.sim.ride_simulator import write_truth_csv
+    from offline.test_replay import joined
+
+    config = load_config(VENDOR)
+    ride = simulate("banked", duration_s=60.0, seed=6)
+    log, truth, out = tmp_path / "bike.log", tmp_path / "bike.truth.csv", tmp_path / "bike.csv"
+    write_candump_for_config(ride, log, config)
+    write_truth_csv(ride, truth)
+    assert main(["replay", str(log), "--config", str(VENDOR), "--out", str(out)]) == 0
+    e, t = joined(out, truth)
+    roll = accuracy(e["roll_deg"], t["roll_deg"])
+    # measured (seed 6, 60 s): roll RMSE 0.74 deg; with the scale's sign dropped (the vendor's rate
+    # taken as ours) it is 35.7 deg
+    assert roll.rmse_deg < 1.2, roll
+    # the frame: the same replay encoded into BIKE_ATTITUDE, pitch in rad
+    enc = AttitudeFrameEncoder(config.db, config.attitude_message, config.attitude_signals)
+    msg = config.db.get_message_by_name("BIKE_ATTITUDE")
+    results = list(run_frames(AttitudePipeline(config), read_log(log, ids=frozenset(config.input_ids))))
+    last = msg.decode(enc.encode(results[-1]))
+    assert last["PitchAngle"] == pytest.approx(results[-1].pitch, abs=1e-4)
+    assert last["LeanAngle"] == pytest.approx(math.degrees(results[-1].roll), abs=0.01)
+
+
 def test_mm710_abs_bus_accuracy(tmp_path):
     """End to end on the foreign bus layout: replay accuracy against the truth."""
     from motoekf.cli import main
@@ -145,9 +191,8 @@ def test_mm710_abs_bus_accuracy(tmp_path):
     write_truth_csv(ride, truth)
     out = tmp_path / "mm.csv"
     assert main(["replay", str(log), "--config", str(config_path), "--out", str(out)]) == 0
-    from test_replay import joined
-
     from motoekf.offline.accuracy import accuracy
+    from offline.test_replay import joined
 
     e, t = joined(out, truth)
     roll = accuracy(e["roll_deg"], t["roll_deg"])
@@ -169,11 +214,11 @@ def test_misaligned_imu_is_corrected_by_the_config(tmp_path):
     """An IMU mounted 4 deg nose-down and 2 deg yawed: with the misalignment configured, the estimate
     is as good as for an aligned IMU; without it, pitch is off by about the misalignment."""
     import yaml
-    from test_replay import joined
 
     from motoekf.cli import main
     from motoekf.offline.accuracy import accuracy
     from motoekf.sim.ride_simulator import write_truth_csv
+    from offline.test_replay import joined
 
     default = REPO_ROOT / "config" / "motoekf.yaml"
     data = yaml.safe_load(default.read_text())

@@ -218,7 +218,7 @@ class FrameRecorder:
             raise ReplayError(f"{path}: --frames-out writes {', '.join(FRAME_SUFFIXES)}, not {suffix or 'no suffix'!r}",
                               EX_USAGE)
         _check_mf4(path, "writing")
-        self.attitude = AttitudeFrameEncoder(config.db, config.attitude_message)
+        self.attitude = AttitudeFrameEncoder(config.db, config.attitude_message, config.attitude_signals)
         self.diagnostics = [DiagnosticsFrameEncoder(config.db, name) for name in config.diagnostics_messages]
         self.period = config.diagnostics_period_s
         self.pipeline = pipeline

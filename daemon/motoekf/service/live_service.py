@@ -134,7 +134,7 @@ class _Outputs(NamedTuple):
 
 def build_outputs(config: Config) -> _Outputs:
     """Pipeline and encoders for a config (no I/O, no service state: safe in a worker thread)."""
-    attitude = AttitudeFrameEncoder(config.db, config.attitude_message)
+    attitude = AttitudeFrameEncoder(config.db, config.attitude_message, config.attitude_signals)
     diagnostics = tuple(DiagnosticsFrameEncoder(config.db, name) for name in config.diagnostics_messages)
     ids = frozenset((e.frame_id, e.is_extended) for e in (attitude, *diagnostics))
     return _Outputs(config, AttitudePipeline(config), attitude, diagnostics, ids)

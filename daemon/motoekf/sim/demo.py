@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import threading
 import time
@@ -99,6 +100,7 @@ def demo_command(args: argparse.Namespace) -> int:
         time.sleep(0.01)
 
     attitude = config.db.get_message_by_name(config.attitude_message)
+    names = config.attitude_signals  # angles in the signals' own units (deg in our DBC)
     player = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     # no receive filter here: with a filter, recv(0) gives up at the first non-matching frame
     watcher = can.Bus(interface="virtual", channel=channel)
@@ -126,10 +128,11 @@ def demo_command(args: argparse.Namespace) -> int:
                         frame = m
                 if frame is not None:
                     d = attitude.decode(frame.data, decode_choices=False)
+                    roll, pitch, valid = (d.get(names.get(q, ""), math.nan) for q in ("roll", "pitch", "valid"))
                     tr, tp = _truth_roll_at(truth, sent_t)
-                    line = (f"  t {sent_t - t_first:6.1f} s | roll {d['Roll']:+6.1f} deg (truth {tr:+6.1f}) | "
-                            f"pitch {d['Pitch']:+5.1f} (truth {tp:+5.1f}) | "
-                            f"{'valid' if d.get('Valid') else 'NOT valid'}  ")
+                    line = (f"  t {sent_t - t_first:6.1f} s | roll {roll:+6.1f} deg (truth {tr:+6.1f}) | "
+                            f"pitch {pitch:+5.1f} (truth {tp:+5.1f}) | "
+                            f"{'valid' if valid == 1 else 'NOT valid'}  ")
                     if tty:
                         print("\r" + line, end="", flush=True)
                     elif now - last_printed >= 1.0:  # a log, not a terminal: one line a second
