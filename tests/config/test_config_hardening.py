@@ -277,3 +277,10 @@ def test_plain_signal_of_a_multiplexed_message_is_fine(tmp_path):
     d["dbc"] = [str(REPO_ROOT / "dbc" / "motoekf.dbc"), str(REPO_ROOT / "tests" / "vendor" / "bike.dbc")]
     d["inputs"]["gyro_z"] = {"signal": "BIKE_ENGINE.Page", "scale": 1.0}  # absurd, but decodable
     assert load_config(write(tmp_path, d)).imu["gyro_z"].message == "BIKE_ENGINE"
+
+
+def test_simulate_dbc_option_is_read_the_same_way(tmp_path, capsys):
+    from motoekf.cli import main
+
+    assert main(["simulate", "--duration", "1", "--out", str(tmp_path / "r.log"), "--dbc", "/dev/zero"]) == 78
+    assert "--dbc /dev/zero: cannot read: not a regular file (a character device)" in capsys.readouterr().err

@@ -438,21 +438,28 @@ def _dbc(rd: _Reader, f: dict[str, Any]) -> None:
             raise rd.fail(key, f"must be a file name, got {short(name)}")
         try:
             path = resolve_bus_definition(name, rd.path.parent)
-            raw = read_regular_file(path)
+            if any(path == p for p, _ in loaded):
+                raise UnreadableFile(f"{path} is listed twice")
+            loaded.append((path, load_bus_definition(path)))
         except UnreadableFile as exc:
             raise rd.fail(key, str(exc)) from None
-        if any(path == p for p, _ in loaded):
-            raise rd.fail(key, f"{path} is listed twice")
-        fmt, encoding = BUS_DEFINITION_FORMATS.get(path.suffix.lower(), (None, "utf-8"))
-        try:
-            db = cantools.database.load_string(raw.decode(encoding, errors="replace"), database_format=fmt,
-                                               strict=True)
-        except Exception as exc:  # cantools raises several kinds on a bad file
-            raise rd.fail(key, f"cannot load {path}: {str(exc)[:200]}") from None
-        if not isinstance(db, cantools.database.can.Database):
-            raise rd.fail(key, f"cannot load {path}: not a CAN database")
-        loaded.append((path, db))
     f.update(dbc_path=loaded[0][0], dbc_paths=tuple(p for p, _ in loaded), db=_merged(rd, loaded))
+
+
+def load_bus_definition(path: Path) -> Any:
+    """One bus definition file (DBC, ARXML, KCD, SYM by suffix), read boundedly, loaded strictly.
+
+    Raises UnreadableFile with the reason ("cannot read: ...", "cannot load PATH: ...").
+    """
+    raw = read_regular_file(path)
+    fmt, encoding = BUS_DEFINITION_FORMATS.get(path.suffix.lower(), (None, "utf-8"))
+    try:
+        db = cantools.database.load_string(raw.decode(encoding, errors="replace"), database_format=fmt, strict=True)
+    except Exception as exc:  # cantools raises several kinds on a bad file
+        raise UnreadableFile(f"cannot load {path}: {str(exc)[:200]}") from None
+    if not isinstance(db, cantools.database.can.Database):
+        raise UnreadableFile(f"cannot load {path}: not a CAN database")
+    return db
 
 
 def _merged(rd: _Reader, loaded: list[tuple[Path, Any]]) -> Any:

@@ -51,7 +51,6 @@ def _truth_roll_at(truth: dict, t: float) -> tuple[float, float]:
 
 
 def demo_command(args: argparse.Namespace) -> int:
-    import math
 
     from ..offline.accuracy import load_csv_columns
     from .ride_simulator import (

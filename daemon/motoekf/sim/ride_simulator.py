@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from ..config import DEFAULT_DBC
+from ..config.loader import load_bus_definition
+from ..config.source_files import UnreadableFile
 from .ride_faults import FAULT_NAMES, FaultPlan, apply_faults, parse_faults, plan_faults
 from .ride_tracks import TRACKS, Track
 
@@ -567,12 +569,10 @@ def write_candump(ride: SimulatedRide, path: str | Path, dbc_path: str | Path = 
     otherwise (check_simulator_dbc). Lost frames (faults) are left out, delayed ones written where
     they arrive.
     """
-    import cantools
-
     problem = check_simulator_dbc(dbc_path)
     if problem:
         raise ValueError(problem)
-    db = cantools.database.load_file(str(dbc_path))
+    db = load_bus_definition(Path(dbc_path))
     k = len(ride.t)
     values = _signal_values(ride)
     ts = _frame_times_us(ride, t0)
@@ -744,15 +744,19 @@ def check_ride_arguments(args: argparse.Namespace) -> str | None:
 
 
 def check_simulator_dbc(dbc_path: str | Path) -> str | None:
-    """Why write_candump cannot use this DBC (one line naming the file), or None."""
-    import cantools
+    """Why write_candump cannot use this DBC (one line naming the file), or None.
 
-    try:
-        db = cantools.database.load_file(str(dbc_path))
-    except FileNotFoundError:
+    Read like a config's DBC (config.loader.load_bus_definition): a regular file of at most 16 MiB,
+    so a FIFO or /dev/zero is refused at once instead of blocking or reading forever.
+    """
+    import os
+
+    if not os.path.lexists(dbc_path):
         return f"{dbc_path}: file not found"
-    except (OSError, cantools.database.Error) as exc:
-        return f"{dbc_path}: cannot load: {' '.join(str(exc).split())}"
+    try:
+        db = load_bus_definition(Path(dbc_path))
+    except UnreadableFile as exc:
+        return f"{dbc_path}: {' '.join(str(exc).split())}"
     missing = [name for name in FRAME_ORDER if name not in {m.name for m in db.messages}]
     if missing:
         return (f"{dbc_path}: no message {', '.join(missing)}: the log is written in the motoekf bus layout "
