@@ -45,7 +45,7 @@ def main() -> None:
     log = tmp / "ride.log"
     write_candump(simulate("circuit", duration_s=args.seconds, seed=3), log)
     channel = f"footprint-{time.time_ns()}"
-    text = DEFAULT_CONFIG.read_text().replace("../dbc/motoekf.dbc", str(REPO_ROOT / "dbc" / "motoekf.dbc"))
+    text = DEFAULT_CONFIG.read_text().replace("dbc: motoekf.dbc", f"dbc: {REPO_ROOT / 'dbc' / 'motoekf.dbc'}")
     cfg_path = tmp / "svc.yaml"
     cfg_path.write_text(text.replace("interface: socketcan", "interface: virtual")
                         .replace("channel: can0", f"channel: {channel}"))

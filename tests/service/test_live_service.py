@@ -14,7 +14,7 @@ import can
 import pytest
 
 from motoekf.attitude_pipeline import IMU_STALE, SPEED_STALE, VALID
-from motoekf.config import DEFAULT_CONFIG, load_config
+from motoekf.config import DEFAULT_CONFIG, DEFAULT_DBC, load_config
 from motoekf.service.live_service import AttitudeService, bus_filters
 from motoekf.service.sd_notify import SystemdNotifier
 from synthetic_frames import steady_turn_frames
@@ -258,7 +258,7 @@ def test_heartbeat_says_not_valid_when_trigger_stops(config):
 
 def test_reload_keeps_old_config_when_new_one_is_bad(tmp_path, config, caplog):
     path = tmp_path / "c.yaml"
-    text = DEFAULT_CONFIG.read_text().replace("../dbc/motoekf.dbc", str(config.dbc_path))
+    text = DEFAULT_CONFIG.read_text().replace("dbc: motoekf.dbc", f"dbc: {config.dbc_path}")
     path.write_text(text)
     cfg = load_config(path)
     bus = FakeBus([None] * 10)
@@ -651,8 +651,7 @@ def test_diagnostics_messages_are_all_sent_from_one_counters_dict(config):
 
 
 def config_file(tmp_path, dbc=None, settle_s=1.0, preset="experimental"):
-    text = DEFAULT_CONFIG.read_text().replace("../dbc/motoekf.dbc", str(dbc or DEFAULT_CONFIG.parents[1] / "dbc"
-                                                                         / "motoekf.dbc"))
+    text = DEFAULT_CONFIG.read_text().replace("dbc: motoekf.dbc", f"dbc: {dbc or DEFAULT_DBC}")
     text = text.replace("settle_s: 3.0", f"settle_s: {settle_s}").replace("preset: experimental", f"preset: {preset}")
     path = tmp_path / "reload.yaml"
     path.write_text(text)
@@ -723,7 +722,7 @@ def test_reload_of_a_5000_message_dbc_does_not_stop_attitude_frames(tmp_path):
                     .replace("channel: can0", f"channel: {channel}"))
     service = AttitudeService(load_config(path))
     big = write_big_dbc(tmp_path / "big.dbc", 5000)
-    path.write_text(path.read_text().replace(str(DEFAULT_CONFIG.parents[1] / "dbc" / "motoekf.dbc"), str(big)))
+    path.write_text(path.read_text().replace(f"dbc: {DEFAULT_DBC}", f"dbc: {big}"))
     bike = can.Bus(interface="virtual", channel=channel)
     frames = steady_turn_frames(service.config.db, 60.0)
     stop = threading.Event()

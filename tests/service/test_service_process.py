@@ -17,7 +17,7 @@ from motoekf.config import DEFAULT_CONFIG, REPO_ROOT
 
 
 def service_config(tmp_path: Path, preset: str = "experimental") -> Path:
-    text = DEFAULT_CONFIG.read_text().replace("../dbc/motoekf.dbc", str(REPO_ROOT / "dbc" / "motoekf.dbc"))
+    text = DEFAULT_CONFIG.read_text().replace("dbc: motoekf.dbc", f"dbc: {REPO_ROOT / 'dbc' / 'motoekf.dbc'}")
     text = text.replace("interface: socketcan", "interface: virtual").replace("channel: can0", "channel: proc")
     path = tmp_path / "svc.yaml"
     path.write_text(text.replace("preset: experimental", f"preset: {preset}"))
