@@ -138,6 +138,8 @@ def test_empty_known_sections_still_load(tmp_path):
     (("estimator", "initial_gyro_bias_dps"), list(range(10_000))),
     (("inputs", "gyro_x"), "NOPE" * 10_000 + ".X"),
     (("estimator", "q"), "1" * 100_000 + "x"),
+    (("inputs", "e2e"), {"M" * 100_000: {"counter": {"signal": "X"}}}),
+    (("inputs", "e2e"), {"IMU_GYRO": {"status": {"S" * 100_000: [0]}}}),
 ])
 def test_echoed_values_are_cut_short(tmp_path, key, value):
     d = default_data()

@@ -31,6 +31,8 @@ from typing import TYPE_CHECKING, Any
 
 import crccheck.crc
 
+from .echoed_values import short, short_key
+
 if TYPE_CHECKING:  # the loader's reader; imported only for type hints (the loader imports this module)
     from .loader import _Reader
 
@@ -84,7 +86,7 @@ class E2eSettings:
 
 def _int(rd: _Reader, key: str, value: Any, lo: int, hi: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise rd.fail(key, f"must be an integer in [{lo}, {hi}], got {str(value)[:40]!r}")
+        raise rd.fail(key, f"must be an integer in [{lo}, {hi}], got {short(str(value))}")
     return value
 
 
@@ -93,7 +95,7 @@ def _keys(rd: _Reader, key: str, node: Any, known: set[str], required: set[str])
         raise rd.fail(key, f"must be a mapping with {', '.join(sorted(known))}")
     for k in node:
         if k not in known:
-            raise rd.fail(f"{key}.{k}", f"unknown key (known: {', '.join(sorted(known))})")
+            raise rd.fail(f"{key}.{short_key(k)}", f"unknown key (known: {', '.join(sorted(known))})")
     for k in sorted(required):
         if k not in node:
             raise rd.fail(f"{key}.{k}", "is required")
@@ -101,11 +103,11 @@ def _keys(rd: _Reader, key: str, node: Any, known: set[str], required: set[str])
 
 def _signal(rd: _Reader, key: str, message: Any, name: Any) -> Any:
     if not isinstance(name, str):
-        raise rd.fail(key, f"must be a signal name of {message.name}, got {name!r}")
+        raise rd.fail(key, f"must be a signal name of {message.name}, got {short(name)}")
     try:
         return message.get_signal_by_name(name)
     except KeyError:
-        raise rd.fail(key, f"message {message.name} has no signal {name!r}") from None
+        raise rd.fail(key, f"message {message.name} has no signal {short(name)}") from None
 
 
 def _counter(rd: _Reader, key: str, message: Any, node: Any) -> CounterCheck:
@@ -116,7 +118,7 @@ def _counter(rd: _Reader, key: str, message: Any, node: Any) -> CounterCheck:
     bits = _int(rd, f"{key}.bits", node.get("bits", sig.length), 1, sig.length)
     group = node.get("group")
     if group is not None and (not isinstance(group, str) or not group):
-        raise rd.fail(f"{key}.group", f"must be a name, got {group!r}")
+        raise rd.fail(f"{key}.group", f"must be a name, got {short(group)}")
     return CounterCheck(sig.name, bits, group)
 
 
@@ -126,7 +128,7 @@ def _crc(rd: _Reader, key: str, message: Any, node: Any) -> CrcCheck:
     sig = _signal(rd, f"{key}.signal", message, node["signal"])
     cls = crc_algorithm(node["algorithm"]) if isinstance(node["algorithm"], str) else None
     if cls is None:
-        raise rd.fail(f"{key}.algorithm", f"{node['algorithm']!r} is not in the crccheck catalogue "
+        raise rd.fail(f"{key}.algorithm", f"{short(node['algorithm'])} is not in the crccheck catalogue "
                       "(e.g. CRC-8/SAE-J1850, CRC-8/AUTOSAR, CRC-16/CCITT-FALSE)")
     width = cls._width
     aligned = sig.start % 8 == (0 if sig.byte_order == "little_endian" else 7)
@@ -138,7 +140,7 @@ def _crc(rd: _Reader, key: str, message: Any, node: Any) -> CrcCheck:
     if "bytes" in node:
         span = node["bytes"]
         if not (isinstance(span, list) and len(span) == 2):
-            raise rd.fail(f"{key}.bytes", f"must be [first, last] (inclusive byte indices), got {span!r}"[:200])
+            raise rd.fail(f"{key}.bytes", f"must be [first, last] (inclusive byte indices), got {short(span)}")
         lo = _int(rd, f"{key}.bytes", span[0], 0, message.length - 1)
         hi = _int(rd, f"{key}.bytes", span[1], lo, message.length - 1)
         if crc_bytes & set(range(lo, hi + 1)):
@@ -156,7 +158,7 @@ def _crc(rd: _Reader, key: str, message: Any, node: Any) -> CrcCheck:
         raise rd.fail(f"{key}.data_id", f"{data_id:#x} does not fit in data_id_bytes = {id_bytes}")
     at = node.get("data_id_at", "end")
     if at not in ("start", "end"):
-        raise rd.fail(f"{key}.data_id_at", f"must be start or end, got {at!r}")
+        raise rd.fail(f"{key}.data_id_at", f"must be start or end, got {short(at)}")
     return CrcCheck(sig.name, cls._names[0], lo, hi, data_id, id_bytes, at)
 
 
@@ -165,14 +167,14 @@ def _status(rd: _Reader, key: str, message: Any, node: Any) -> tuple[tuple[str, 
         raise rd.fail(key, "must be a mapping from status signal to its OK raw values, e.g. {AXStatus: [0]}")
     out = []
     for name, ok in node.items():
-        sig = _signal(rd, f"{key}.{name}", message, name)
+        sig = _signal(rd, f"{key}.{short_key(name)}", message, name)
         lo = -(1 << (sig.length - 1)) if sig.is_signed else 0
         hi = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1
         if not isinstance(ok, list) or not ok:
-            raise rd.fail(f"{key}.{name}", f"must be a non-empty list of raw values, got {ok!r}"[:200])
+            raise rd.fail(f"{key}.{short_key(name)}", f"must be a non-empty list of raw values, got {short(ok)}")
         if sig.is_float:
-            raise rd.fail(f"{key}.{name}", f"{name} is a float signal, not a status")
-        out.append((sig.name, frozenset(_int(rd, f"{key}.{name}", v, lo, hi) for v in ok)))
+            raise rd.fail(f"{key}.{short_key(name)}", f"{name} is a float signal, not a status")
+        out.append((sig.name, frozenset(_int(rd, f"{key}.{short_key(name)}", v, lo, hi) for v in ok)))
     return tuple(out)
 
 
@@ -184,9 +186,9 @@ def read_e2e(rd: _Reader, db: Any, input_messages: set[str], node: Any) -> dict[
         raise rd.fail("inputs.e2e", "must be a mapping from input message name to its checks")
     out = {}
     for name, spec in node.items():
-        key = f"inputs.e2e.{name}"
+        key = f"inputs.e2e.{short_key(name)}"
         if name not in input_messages:
-            raise rd.fail(key, f"{name!r} is not an input message (inputs: {', '.join(sorted(input_messages))})")
+            raise rd.fail(key, f"{short(name)} is not an input message (inputs: {', '.join(sorted(input_messages))})")
         message = db.get_message_by_name(name)
         _keys(rd, key, spec, {"counter", "crc", "status"}, set())
         if not spec:
@@ -205,5 +207,5 @@ def read_e2e(rd: _Reader, db: Any, input_messages: set[str], node: Any) -> dict[
     for group, members in groups.items():
         if len({m.counter.bits for m in members}) > 1:  # type: ignore[union-attr]
             raise rd.fail(f"inputs.e2e.{members[0].message}.counter.group",
-                          f"the counters of group {group!r} must have the same bits")
+                          f"the counters of group {short(group)} must have the same bits")
     return out

@@ -27,6 +27,7 @@ from ..estimation.attitude_ekf import PRESETS, STANDARD_GRAVITY, EkfParams
 from ..estimation.attitude_result import STATUS_BITS
 from ..estimation.frequency_separation import DEFAULT_CROSSOVER_HZ
 from .e2e_settings import E2eSettings, read_e2e
+from .echoed_values import short, short_key
 from .source_files import (
     BUS_DEFINITION_FORMATS,
     PACKAGED_CONFIG_DIR,
@@ -92,18 +93,6 @@ def default_attitude_signals(message: Any) -> dict[str, str]:
 def angle_factor(unit: str | None) -> float | None:
     """Factor from degrees to an output signal's angle unit (deg, °, rad, mrad); None if not an angle."""
     return _ANGLE_UNITS.get((unit or "").strip().lower())
-
-
-def short(value: Any, limit: int = 60) -> str:
-    """A value as echoed in an error message: its repr, cut to ``limit`` characters."""
-    text = repr(value)
-    return text if len(text) <= limit else text[:limit] + "…"
-
-
-def short_key(key: Any) -> str:
-    """A mapping key as part of a dotted key in an error message (cut like a value)."""
-    text = str(key)
-    return text if len(text) <= 60 else text[:60] + "…"
 
 
 def _rx(a: float) -> np.ndarray:
