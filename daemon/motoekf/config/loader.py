@@ -742,7 +742,7 @@ def _estimator_model(rd: _Reader, f: dict[str, Any]) -> None:
     """estimator.model and estimator.extended: the default filter (attitude_bias_ekf) and its noise levels."""
     model = rd.get("estimator.model", "extended", str)
     if model not in MODELS:
-        raise rd.fail("estimator.model", f"must be one of {', '.join(MODELS)}, got {model!r}"[:200])
+        raise rd.fail("estimator.model", f"must be one of {', '.join(MODELS)}, got {short(model)}")
     f["model"] = model
     d = BiasEkfParams()
     deg = math.radians
@@ -756,7 +756,7 @@ def _estimator_model(rd: _Reader, f: dict[str, Any]) -> None:
         except (OverflowError, TypeError):
             ok = False
         if not ok:
-            raise rd.fail(key, f"must be three numbers in [{lo:g}, {hi:g}], got {value!r}"[:200])
+            raise rd.fail(key, f"must be three numbers in [{lo:g}, {hi:g}], got {short(value)}")
         return tuple(float(v) for v in value)  # type: ignore[return-value]
 
     f["bias_ekf"] = BiasEkfParams(
