@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import random
 
 import can
 
@@ -14,8 +15,11 @@ def steady_turn_frames(db, seconds: float, t0: float = 1000.0, roll_deg: float =
                        drop_until: float = math.inf) -> list[can.Message]:
     """100 Hz cycles of WHEEL_FRONT, WHEEL_REAR, IMU_GYRO, IMU_ACCEL for a steady coordinated turn.
 
-    Messages whose name is in ``drop`` are left out for drop_from <= t - t0 < drop_until.
+    Messages whose name is in ``drop`` are left out for drop_from <= t - t0 < drop_until. The IMU
+    values carry a little deterministic noise (0.05 deg/s, 0.02 m/s^2), as every real sensor's do:
+    bit-identical readings are what a frozen sensor sends (input_integrity rejects them).
     """
+    rng = random.Random(7)
     phi = math.radians(roll_deg)
     psi_dot = -STANDARD_GRAVITY * math.tan(phi) / speed
     w = body_rates(phi, 0.0, 0.0, 0.0, psi_dot)
@@ -32,9 +36,11 @@ def steady_turn_frames(db, seconds: float, t0: float = 1000.0, roll_deg: float =
             edge_us = int(round((teeth * pitch / speed) * 1e6)) + 5_000_000
             values[f"WHEEL_{prefix.upper()}"] = {f"{prefix}ToothCount": teeth % 65536,
                                                  f"{prefix}EdgeTime": edge_us % 2**32, f"{prefix}Counter": k % 16}
-        values["IMU_GYRO"] = {"GyroX": math.degrees(w[0]), "GyroY": math.degrees(w[1]),
-                              "GyroZ": math.degrees(w[2]), "GyroCounter": k % 16}
-        values["IMU_ACCEL"] = {"AccelX": acc[0], "AccelY": acc[1], "AccelZ": acc[2], "AccelCounter": k % 16}
+        gn, an = (rng.gauss(0.0, 0.05) for _ in range(3)), (rng.gauss(0.0, 0.02) for _ in range(3))
+        values["IMU_GYRO"] = {"GyroX": math.degrees(w[0]) + next(gn), "GyroY": math.degrees(w[1]) + next(gn),
+                              "GyroZ": math.degrees(w[2]) + next(gn), "GyroCounter": k % 16}
+        values["IMU_ACCEL"] = {"AccelX": acc[0] + next(an), "AccelY": acc[1] + next(an), "AccelZ": acc[2] + next(an),
+                               "AccelCounter": k % 16}
         for i, (name, message) in enumerate(msgs.items()):
             if name in drop and drop_from <= t < drop_until:
                 continue

@@ -250,7 +250,8 @@ class AttitudePipeline:
             checks |= CHECK_INPUT_LOST
         if inputs is not None:
             t, gyro, accel, v_wheel, vdot_wheel, ratio, measure = inputs
-            verdict = self.integrity.check_imu(t, sample.gyro, accel, v_wheel if measure else 0.0)
+            verdict = self.integrity.check_imu(t, sample.gyro, accel, v_wheel if measure else 0.0,
+                                               sample.imu_updated)
             if verdict == input_integrity.SKIP:
                 checks |= CHECK_REPEATED  # no new IMU data: no step, the last estimate stands
             elif verdict != input_integrity.OK:
@@ -284,7 +285,8 @@ class AttitudePipeline:
                 status |= CONVERGING
         else:
             out = bekf
-            if bekf.start_time is None or sample.t - bekf.start_time < self._settle_s:
+            settle = self._settle_s if bekf.resets == 0 else min(self._settle_s, self.config.resettle_s)
+            if bekf.start_time is None or sample.t - bekf.start_time < settle:
                 status |= CONVERGING
             if self.monitor.degraded(sample.t):
                 status |= DEGRADED
@@ -332,6 +334,6 @@ class AttitudePipeline:
                 if gated[i]:
                     checks |= CHECK_GATED_X << i
             mon = self.monitor
-            mon.update(sample.t, bekf.innovation, gated, v, bekf.euler_rates(raw)[0], self.config.gravity)
+            mon.update(sample.t, bekf.innovation, gated, v, bekf.euler_rates(raw)[0], self.config.gravity, vdot)
             bekf.open_bias(mon.open_roll, mon.open_pitch, sample.t + mon.params.hold_s)
         return checks

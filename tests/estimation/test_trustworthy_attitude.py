@@ -190,8 +190,8 @@ def test_input_integrity_verdicts():
     ii = InputIntegrity()
     g, a = (0.1, 0.0, 0.2), (0.0, 0.0, 9.8)
     assert ii.check_imu(0.00, g, a, 20.0) == OK
-    assert ii.check_imu(0.01, g, (0.1, 0.0, 9.8), 20.0) == SKIP  # one repeat: no new data
-    assert ii.check_imu(0.02, g, (0.2, 0.0, 9.8), 20.0) == FROZEN  # a second: frozen
+    assert ii.check_imu(0.01, g, (0.1, 0.0, 9.8), 20.0, updated=False) == SKIP  # a frame lost: no new data
+    assert ii.check_imu(0.02, g, (0.2, 0.0, 9.8), 20.0) == FROZEN  # received again, bit-identical: frozen
     assert ii.check_imu(0.03, (0.11, 0.01, 0.2), (0.3, 0.1, 9.7), 20.0) == OK
     assert ii.check_imu(0.04, (math.radians(400), 0.0, 0.0), a, 20.0) == OUT_OF_RANGE
     assert ii.check_imu(0.05, (3.0, 0.0, 0.2), (0.4, 0.1, 9.7), 20.0) == OUT_OF_RANGE  # 3 rad/s in 20 ms

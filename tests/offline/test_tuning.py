@@ -132,7 +132,7 @@ def test_samples_are_the_live_pipelines(logs):
     for t, arb, data, ext in read_log(log):
         res = pipe.process(t, arb, data, ext)
         if res is not None:
-            roll.append((res.t, res.roll, res.pitch))
+            roll.append((res.t, res.paper_roll, res.paper_pitch))  # the paper's EKF, which tune tunes
     ref = np.array(roll)
     assert run.n == len(ref) and np.array_equal(run.t, ref[:, 0])
     e = config.ekf

@@ -698,9 +698,11 @@ def test_reload_with_new_estimator_settings_starts_the_filter_afresh(tmp_path):
     service = AttitudeService(cfg, bus_factory=lambda c: bus, clock=clock, on_result=results.append)
     drive(service, clock, 800, dt=0.0025)
     old = service.pipeline
-    path.write_text(path.read_text().replace("preset: experimental", "preset: simulation"))
+    # the paper's filter with another preset drives the outputs now
+    path.write_text(path.read_text().replace("preset: experimental", "preset: simulation\n  model: paper"))
     reload_now(service, clock)
     assert service.pipeline.ekf is not old.ekf and service.pipeline.baseline is not old.baseline
+    assert service.pipeline.bias_ekf is old.bias_ekf  # its settings did not change: it goes on
     assert service.pipeline.gyro_bias is old.gyro_bias and service.pipeline.assembler is old.assembler
     drive(service, clock, 10, dt=0.0025)
     assert not results[-1].status & VALID  # converging again with the new filter

@@ -74,7 +74,7 @@ def test_demo_with_the_mm710_layout(tmp_path: Path, capsys):
     out = tmp_path / "d"
     assert main(["demo", "--config", MM710, "--duration", "8", "--speedup", "10", "--out-dir", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "0 decode errors" in text and "EKF (this paper)" in text
+    assert "0 decode errors" in text and "EKF (motoekf default)" in text and "EKF (the paper's)" in text
     ids = {line.split(" ")[2].split("#")[0] for line in (out / "circuit.log").read_text().splitlines()}
     assert ids == {"174", "178", "17C", "1A0"}  # MM7_TX1..3, ABS_WHEEL_SPEED
     live = load_csv_columns(out / "circuit.live.csv", ("t", "roll_deg", "speed_mps"))

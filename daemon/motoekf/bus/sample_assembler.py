@@ -23,6 +23,7 @@ class Sample(NamedTuple):
     speed: SpeedEstimate
     imu_stale: bool
     speed_stale: bool
+    imu_updated: bool = True  # every IMU value was received again since the previous sample
 
 
 def make_vehicle_speed(config: Config) -> VehicleSpeed:
@@ -58,6 +59,7 @@ class SampleAssembler:
         self.vehicle_speed = make_vehicle_speed(config)
         self._values = [math.nan] * 6
         self._times = [-math.inf] * 6
+        self._last_sample_t = -math.inf
         self._wheel_time = {"front": -math.inf, "rear": -math.inf}
         m = config.imu_matrix
         # a signed axis permutation (the usual case) needs no multiplications
@@ -85,6 +87,7 @@ class SampleAssembler:
     def reset(self) -> None:
         self._values = [math.nan] * 6
         self._times = [-math.inf] * 6
+        self._last_sample_t = -math.inf
         self._wheel_time = {"front": -math.inf, "rear": -math.inf}
         self.vehicle_speed.reset()
         for wheel in (self.vehicle_speed.front, self.vehicle_speed.rear):
@@ -111,7 +114,10 @@ class SampleAssembler:
     def sample(self, t: float) -> Sample:
         """The sample at host time t (s) from the latest values (normally at the trigger frame)."""
         limit = t - self._stale_imu
-        imu_stale = min(self._times) < limit
+        oldest = min(self._times)
+        imu_stale = oldest < limit
+        imu_updated = oldest > self._last_sample_t
+        self._last_sample_t = t
         v = self._values
         if self._permutation is not None:
             (gx, sx), (gy, sy), (gz, sz) = self._permutation
@@ -130,4 +136,4 @@ class SampleAssembler:
             or not math.isfinite(speed.speed_mps)
             or not math.isfinite(speed.accel_mps2)
         )
-        return Sample(t, gyro, accel, speed, imu_stale, speed_stale)
+        return Sample(t, gyro, accel, speed, imu_stale, speed_stale, imu_updated)

@@ -182,6 +182,7 @@ class Config:
     gyro_bias_min_s: float
     initial_gyro_bias: tuple[float, float, float]  # rad/s, body axes
     settle_s: float  # 'converging' (not valid) this long after each (re)initialisation
+    resettle_s: float  # the default filter after a re-initialisation from the measurements (not the start)
     baseline_crossover_hz: float
     speed_source: str
     standstill_s: float
@@ -776,6 +777,7 @@ def _estimator_model(rd: _Reader, f: dict[str, Any]) -> None:
     )
     f["max_valid_std"] = deg(rd.number(ext + "max_valid_std_deg", 2.0, lo=0.1, hi=30.0))
     f["lean_rate_term"] = rd.get("estimator.lean_rate_term", True, bool)
+    f["resettle_s"] = rd.number(ext + "resettle_s", 1.0, allow_zero=True, hi=60.0)
 
 
 def _vehicle(rd: _Reader, f: dict[str, Any]) -> None:

@@ -317,8 +317,8 @@ class AttitudeBiasEKF:
 
         Returns False (counted in ``rejected``) for a non-finite input or a time that does not
         advance. The first sample after a (re)start or a gap longer than ``max_gap_s``
-        initialises roll and pitch from its measurements. ``measure=False`` (no valid speed):
-        predict only.
+        with a speed initialises roll and pitch from its measurements (until then there is no
+        estimate: ``start_time`` is None). ``measure=False`` (no valid speed): predict only.
         """
         w = (float(gyro[0]), float(gyro[1]), float(gyro[2]))
         total = w[0] + w[1] + w[2] + accel[0] + accel[1] + accel[2] + t + ((speed + accel_long) if measure else 0.0)
@@ -335,6 +335,8 @@ class AttitudeBiasEKF:
                 self.reinitialise()
                 prev_t = None
         if prev_t is None:
+            if not measure:  # without V the centripetal term is unknown: wait for a sample with a speed
+                return True
             wc = (w[0] - self.x[2], w[1] - self.x[3], w[2] - self.x[4])
             self._initialise(t, wc, accel, speed, accel_long, measure)
         else:

@@ -54,7 +54,9 @@ class AttitudeEKFBank:
         kr: float | Sequence[float] | np.ndarray = 1.0,
         params: EkfParams | None = None,
         gravity: float = STANDARD_GRAVITY,
+        lean_rate_term: bool = True,
     ) -> None:
+        self.lean_rate_term = lean_rate_term  # the pipeline's dV/dt lean-rate term (config estimator.lean_rate_term)
         sizes = {np.size(v) for v in (q, r, kq, kr)} - {1}
         if len(sizes) > 1:
             raise ValueError(f"q, r, kq, kr must have one common length (or be scalars), got sizes {sorted(sizes)}")
@@ -260,8 +262,13 @@ class AttitudeEKFBank:
         if not math.isfinite(total):
             self.rejected += 1
             return False
+        vdot_lean = None
         if measure and crown_ratio:
             k0 = 1.0 - crown_ratio * (1.0 - np.cos(self._x[0]))  # roll before the prediction, as the pipeline
+            if self.lean_rate_term:  # + V_wheel dk/dt, dk/dt = -ratio sin(roll) roll_rate (eq. 5), as the pipeline
+                phi, theta = self._x[0], self._x[1]
+                vdot_lean = accel_long * k0 - speed * crown_ratio * np.sin(phi) * (np.cos(theta) * wx
+                                                                                  + np.sin(theta) * wz)
         else:
             k0 = None
         prev_t = self._prev_t
@@ -277,7 +284,8 @@ class AttitudeEKFBank:
                 self.predict(pwx, pwy, pwz, ts)
         if measure:
             if k0 is not None:
-                self.update(ax, ay, az, wx, wz, accel_long * k0, speed * k0)  # type: ignore[arg-type]
+                vdot = accel_long * k0 if vdot_lean is None else vdot_lean
+                self.update(ax, ay, az, wx, wz, vdot, speed * k0)  # type: ignore[arg-type]
             else:
                 self.update(ax, ay, az, wx, wz, float(accel_long), float(speed))
         if self._prev_t is None:

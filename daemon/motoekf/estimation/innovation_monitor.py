@@ -10,6 +10,8 @@ monitor low-passes each axis' innovation:
   lateral limit grows while the bike rolls in or out of a corner: the sideslip the model
   neglects builds up then, and its rate puts V d(beta)/dt ~ V slip_gain g roll_rate into the
   lateral axis (the paper's largest model error), so the allowance is that, low-passed alike;
+  the longitudinal limit grows with |dV/dt| (``long_gain``): tyre slip and the lag of a
+  wheel-speed signal put a share of the acceleration into the x axis;
 - over ``open_tau_s`` (1 s): beyond ``open_limits`` the roll-rate bias (lateral axis) or the
   pitch-rate bias (longitudinal axis) is let to move fast for ``hold_s``, so that the filter
   follows a bias step within seconds instead of minutes.
@@ -32,6 +34,7 @@ class MonitorParams:
     open_limits: tuple[float, float] = (0.5, 0.25)  # m/s^2, body x (pitch-rate bias), y (roll-rate bias)
     hold_s: float = 2.0
     slip_gain: float = 0.006  # rad of sideslip per m/s^2 of lateral acceleration: allowance on the y limit
+    long_gain: float = 0.1  # m/s^2 of allowance on the x limit per m/s^2 of |dV/dt| (tyre slip, speed-signal lag)
 
 
 class InnovationMonitor:
@@ -46,6 +49,7 @@ class InnovationMonitor:
         self._fast = [0.0, 0.0, 0.0]
         self._slow = [0.0, 0.0, 0.0]
         self._slip = 0.0
+        self._long = 0.0
         self._prev_t: float | None = None
         self.degraded_until = -math.inf
         self.open_roll = self.open_pitch = False
@@ -54,15 +58,16 @@ class InnovationMonitor:
         return t < self.degraded_until
 
     def update(self, t: float, innovation: Sequence[float], gated: Sequence[bool], speed: float = 0.0,
-               roll_rate: float = 0.0, gravity: float = 9.80665) -> None:
-        """One filter update at time t (s): innovation (m/s^2), gated axes, V (m/s), roll rate (rad/s)."""
+               roll_rate: float = 0.0, gravity: float = 9.80665, accel_long: float = 0.0) -> None:
+        """One filter update at time t (s): innovation (m/s^2), gated axes, V (m/s), roll rate (rad/s), dV/dt."""
         p = self.params
         dt = 0.0 if self._prev_t is None else t - self._prev_t
         self._prev_t = t
         a_fast = min(1.0, max(0.0, dt) / p.tau_s)
         a_slow = min(1.0, max(0.0, dt) / p.open_tau_s)
         self._slip += a_fast * (p.slip_gain * gravity * abs(speed * roll_rate) - self._slip)
-        limits = (p.limits[0], p.limits[1] + self._slip, p.limits[2])
+        self._long += a_fast * (p.long_gain * abs(accel_long) - self._long)
+        limits = (p.limits[0] + self._long, p.limits[1] + self._slip, p.limits[2])
         alarm = False
         for i in range(3):
             if gated[i]:

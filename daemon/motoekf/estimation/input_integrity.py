@@ -1,11 +1,11 @@
 """Plausibility of one estimator sample before it reaches any filter.
 
-- Frozen IMU: real sensor noise makes bit-identical readings implausible. The three rates,
-  or the three accelerations, identical to the previous sample's (the frames keep coming
-  but their payload stopped changing, or a frame was lost and its old value reused): the first
-  such sample is merely skipped (no new data), a second in a row and every one after it are
-  rejected as frozen. One axis unchanged for ``stuck_s`` while the vehicle moves is rejected
-  too (a dead channel).
+- No new data: a sample whose IMU values were not all received again since the previous
+  sample (a lost frame, its old value reused) is skipped: no step, no error (``SKIP``).
+- Frozen IMU: real sensor noise makes bit-identical readings implausible. Freshly received
+  rates, or accelerations, identical on all three axes to the previous sample's (the frames keep
+  coming but their payload stopped changing) are rejected as frozen. One axis unchanged for
+  ``stuck_s`` while the vehicle moves is rejected too (a dead channel).
 - Out of range: a rate beyond ``max_rate`` (rad/s) or a specific force beyond ``max_accel``
   (m/s^2) on any axis is no motorcycle's; nor is a rate that changed since the last accepted
   sample faster than ``max_rate_change`` rad/s^2 (plus ``rate_step`` rad/s) allows: a body with
@@ -54,16 +54,21 @@ class InputIntegrity:
 
     def reset(self) -> None:
         self._prev: tuple[float, ...] | None = None
-        self._repeats = 0
         self._changed_at = [-math.inf] * 6
+        self._checked_t = -math.inf
         self._accepted: tuple[float, float, float, float] | None = None  # t, gyro of the last accepted
         self._prev_v: float | None = None
         self._prev_t = -math.inf
-        self.frozen_run = 0  # consecutive frozen samples so far
 
-    def check_imu(self, t: float, gyro: Sequence[float], accel: Sequence[float], speed: float) -> int:
-        """Verdict for this sample's IMU values: OK, SKIP, FROZEN or OUT_OF_RANGE."""
+    def check_imu(self, t: float, gyro: Sequence[float], accel: Sequence[float], speed: float,
+                  updated: bool = True) -> int:
+        """Verdict for this sample's IMU values: OK, SKIP, FROZEN or OUT_OF_RANGE.
+
+        ``updated``: every IMU value was received again since the previous sample (else SKIP).
+        """
         p = self.params
+        if not updated and self._prev is not None:
+            return SKIP
         values = (gyro[0], gyro[1], gyro[2], accel[0], accel[1], accel[2])
         prev = self._prev
         self._prev = values
@@ -76,23 +81,21 @@ class InputIntegrity:
             return OUT_OF_RANGE
         if prev is None:
             self._changed_at = [t] * 6
+            self._checked_t = t
             self._accepted = (t, values[0], values[1], values[2])
             return OK
         changed = self._changed_at
+        if t - self._checked_t > 0.1:  # samples missed in between: what did not change then is unknown
+            changed[:] = [t] * 6
+        self._checked_t = t
         for i in range(6):
             if values[i] != prev[i]:
                 changed[i] = t
         repeated = values[:3] == prev[:3] or values[3:] == prev[3:]
         stuck = speed > p.moving_mps and min(changed) < t - p.stuck_s
         if repeated or stuck:
-            self._repeats += 1
-            if self._repeats >= 2 or stuck:
-                self.frozen += 1
-                self.frozen_run += 1
-                return FROZEN
-            return SKIP
-        self._repeats = 0
-        self.frozen_run = 0
+            self.frozen += 1
+            return FROZEN
         self._accepted = (t, values[0], values[1], values[2])
         return OK
 
