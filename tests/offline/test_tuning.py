@@ -22,6 +22,7 @@ from motoekf.offline.tuning import (
     RunArgumentError,
     RunSpec,
     add_tune_arguments,
+    estimate_imu_delay,
     extract_run,
     log_grid,
     parse_run,
@@ -243,22 +244,82 @@ def test_cli_end_to_end(logs, tmp_path, capsys):
     snippet = (out / "tune.yaml").read_text()
     assert snippet in captured.out
     est = yaml.safe_load(snippet)["estimator"]
+    ext = est.pop("extended")
     assert set(est) == {"q", "r", "kq", "kr"} and all(isinstance(v, float) for v in est.values())
+    assert set(ext) == {"imu_delay_s"} and isinstance(ext["imu_delay_s"], float)
+    assert f"IMU delay: {ext['imu_delay_s']:.3f} s (best-fit lag of the default filter" in captured.out
     assert est["q"] in log_grid(1e-7, 1e-2, 3) and est["r"] in log_grid(10.0, 1000.0, 3)
     # the snippet pastes into the config format
     data = yaml.safe_load(Path(DEFAULT_CONFIG).read_text())
     data["estimator"].update(est)
+    data["estimator"].setdefault("extended", {}).update(ext)
     data["dbc"] = str(REPO_ROOT / "dbc" / "motoekf.dbc")
     cfg_path = tmp_path / "tuned.yaml"
     cfg_path.write_text(yaml.safe_dump(data))
-    ekf = load_config(cfg_path).ekf
+    tuned = load_config(cfg_path)
+    ekf = tuned.ekf
     assert (ekf.q, ekf.r, ekf.kq, ekf.kr) == (est["q"], est["r"], est["kq"], est["kr"])
+    assert tuned.bias_ekf.output_lead_s == ext["imu_delay_s"]
     assert len((out / "tune_results.csv").read_text().splitlines()) == 1 + 9 + 4
     if importlib.util.find_spec("matplotlib") is not None:
         for name in ("tune_q_r.png", "tune_kq_kr.png"):
             assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     else:
         assert "heat maps: skipped" in captured.out
+
+
+# --- the IMU delay --------------------------------------------------------------------------
+
+
+def _paste_estimator_block(config_text: str, snippet: str) -> str:
+    """config_text with its top-level ``estimator:`` block replaced by the snippet, as a user pastes it."""
+    lines = config_text.splitlines(True)
+    start = next(i for i, line in enumerate(lines) if line.startswith("estimator:"))
+    stop = next(i for i in range(start + 1, len(lines)) if lines[i][:1].isalpha())
+    return "".join(lines[:start]) + snippet + "".join(lines[stop:])
+
+
+def test_cli_imu_delay_on_a_simulated_circuit(tmp_path, capsys):
+    """``motoekf simulate --scenario circuit --duration 40``, then tune: the IMU delay of the 7 Hz filter."""
+    from motoekf.cli import main
+
+    log = tmp_path / "circuit.log"
+    assert main(["simulate", "--scenario", "circuit", "--duration", "40", "--out", str(log)]) == 0
+    out = tmp_path / "out"
+    rc = _cli([f"{log}:{log.with_suffix('.truth.csv')}", "--q-grid", "1e-7:1e-3:2", "--r-grid", "10:1000:2",
+               "--kq-grid", "1:1:1", "--kr-grid", "1:1:1", "-q", "--no-plots", "-o", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    snippet = (out / "tune.yaml").read_text()
+    delay = yaml.safe_load(snippet)["estimator"]["extended"]["imu_delay_s"]
+    # measured 0.030 s (seed 1; seeds 1-6 of the 40 s circuit: 25.5-33.1 ms, without sensor noise 32.9 ms):
+    # the 7 Hz Butterworth's group delay is 32 ms
+    assert 0.022 <= delay <= 0.038
+    line = next(x for x in captured.out.splitlines() if x.startswith("IMU delay: "))
+    before, after = (float(v) for v in line.split("roll RMSE ")[1].split(" deg")[0].split(" -> "))
+    assert after < 0.85 * before  # measured 0.69 -> 0.47 deg
+    assert "edge of its grid [0, 0.15]" not in captured.err
+    # the snippet pasted over the config's estimator block passes check-config and sets the lead
+    cfg = tmp_path / "tuned.yaml"
+    cfg.write_text(_paste_estimator_block(Path(DEFAULT_CONFIG).read_text(), snippet))
+    assert "  extended:\n    imu_delay_s: " in cfg.read_text()
+    assert main(["check-config", str(cfg)]) == 0
+    assert load_config(cfg).bias_ekf.output_lead_s == delay
+
+
+def test_imu_delay_comes_from_the_imu_filter(tmp_path):
+    """Without the simulator's IMU low-pass the best-fit lag is 0 (the edge); at half the cut-off, twice 7 Hz's."""
+    lags = []
+    for name, options in (("none", {"lowpass": False}), ("7hz", {}), ("3.5hz", {"lowpass_hz": 3.5})):
+        ride = simulate("circuit", 40.0, seed=1, **options)
+        log, truth = tmp_path / f"{name}.log", tmp_path / f"{name}.truth.csv"
+        write_candump(ride, log)
+        write_truth_csv(ride, truth)
+        lags.append(estimate_imu_delay([extract_run(RunSpec(log, truth))], [log]))
+    none, f7, f35 = lags
+    assert none.on_edge and none.lag_s == 0.0 and none.rmse_at_lag == none.rmse_at_0
+    assert not f7.on_edge and not f35.on_edge
+    assert 1.5 < f35.lag_s / f7.lag_s < 2.5  # measured 54.2 / 29.9 ms = 1.8 (group delay ~ 1 / cut-off)
 
 
 def test_bad_run_arguments(logs, tmp_path, capsys):

@@ -9,6 +9,9 @@ Stage 2: q, r fixed at the stage-1 optimum, a log grid over Kq and Kr (eq. 18).
 Objective: the mean over runs of the roll MSE in deg^2 (``--pitch``: plus the pitch MSE for
 runs whose reference has pitch), over the samples the filter accepted, at least ``--skip``
 seconds after the run's first sample, where the reference is finite.
+IMU delay: the default filter (estimator.extended, its output lead set to 0) runs once through
+the pipeline over each log; the lag (0 .. 0.15 s) that best fits its valid roll to the
+reference, pooled over the runs (offline/delay_estimation.py), is ``estimator.extended.imu_delay_s``.
 
 The estimator inputs come from the live pipeline's decoder and sample assembler, once per
 run; every grid point of a stage is then one member of an ``AttitudeEKFBank`` and all of them
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import dataclasses
 import math
 import multiprocessing as mp
 import os
@@ -36,6 +40,7 @@ from ..config import DEFAULT_CONFIG, ConfigError, load_config
 from ..estimation.attitude_ekf import STANDARD_GRAVITY, EkfParams
 from ..estimation.attitude_ekf_bank import AttitudeEKFBank
 from .accuracy import load_csv_columns, match_times
+from .delay_estimation import DEFAULT_LAG_STEP_S, DEFAULT_MAX_LAG_S, LagFit, pooled_best_fit_lag
 from .progress_bar import ProgressBar
 
 EX_USAGE = 64
@@ -467,6 +472,54 @@ def tune(runs: list[RunData], q_grid: np.ndarray, r_grid: np.ndarray, kq_grid: n
     return TuneResult(s1, s2, q_best, r_best, kq_best, kr_best, best, [run.name for run in runs])
 
 
+# --- IMU delay ------------------------------------------------------------------------------
+
+
+def default_filter_roll(log: str | Path, config_path: str | Path = DEFAULT_CONFIG) -> tuple[np.ndarray, np.ndarray]:
+    """(t (s), roll (rad)) of the default filter over a log, through the pipeline, without its IMU-delay lead.
+
+    ``estimator.model`` is taken as ``extended`` and ``estimator.extended.imu_delay_s`` as 0; roll is
+    NaN where the sample is not valid (stale, converging, rejected, degraded).
+    """
+    from ..attitude_pipeline import AttitudePipeline
+    from .replay import run_frames
+
+    config = load_config(config_path)
+    config = dataclasses.replace(config, model="extended",
+                                 bias_ekf=dataclasses.replace(config.bias_ekf, output_lead_s=0.0))
+    results = [(r.t, r.roll if r.valid else math.nan)
+               for r in run_frames(AttitudePipeline(config), read_log(log, LogStats()))]
+    arr = np.array(results, dtype=float).reshape(-1, 2)
+    return arr[:, 0].copy(), arr[:, 1].copy()
+
+
+def estimate_imu_delay(runs: Sequence[RunData], logs: Sequence[str | Path], config_path: str | Path = DEFAULT_CONFIG,
+                       skip_s: float = 5.0, jobs: int = 1, max_lag_s: float = DEFAULT_MAX_LAG_S,
+                       step_s: float = DEFAULT_LAG_STEP_S) -> LagFit:
+    """IMU delay (s): best-fit lag of the default filter (no lead) behind each run's reference roll, pooled.
+
+    One pipeline pass per log (in ``jobs`` processes); the reference counts from ``skip_s`` after the
+    run's first sample. ValueError if no valid estimate meets the reference.
+    """
+    if jobs <= 1 or len(logs) <= 1:
+        estimates = [default_filter_roll(log, config_path) for log in logs]
+    else:
+        with cf.ProcessPoolExecutor(min(jobs, len(logs))) as pool:
+            futures = [pool.submit(default_filter_roll, str(log), str(config_path)) for log in logs]
+            estimates = [f.result() for f in futures]
+    segments = []
+    for run, (t, roll) in zip(runs, estimates, strict=True):
+        ref = np.where(run.t >= run.t[0] + skip_s, run.ref_roll, math.nan)
+        segments.append((t, roll, run.t, ref))
+    return pooled_best_fit_lag(segments, max_lag_s, step_s)
+
+
+def format_imu_delay(fit: LagFit, n_runs: int) -> str:
+    """The line ``motoekf tune`` prints for the IMU delay (RMSEs in deg)."""
+    return (f"IMU delay: {fit.lag_s:.3f} s (best-fit lag of the default filter against the reference over "
+            f"{n_runs} run(s); roll RMSE {fit.rmse_at_0 * _DEG:.2f} -> {fit.rmse_at_lag * _DEG:.2f} deg)")
+
+
 # --- output ---------------------------------------------------------------------------------
 
 
@@ -482,10 +535,10 @@ def _yaml_float(v: float) -> str:
     return text if "." in text else text + ".0"
 
 
-def format_snippet(result: TuneResult, skip_s: float) -> str:
-    """Ready-to-paste ``estimator:`` block in the format of config/motoekf.yaml."""
+def format_snippet(result: TuneResult, skip_s: float, imu_delay: LagFit | None = None) -> str:
+    """Ready-to-paste ``estimator:`` block in the format of config/motoekf.yaml (+ extended.imu_delay_s)."""
     rmse = math.sqrt(result.objective)
-    return (
+    text = (
         f"# motoekf tune: {len(result.run_names)} run(s) ({', '.join(result.run_names)}), skip {skip_s:g} s, "
         f"objective {result.objective:.6g} deg^2 (RMSE {rmse:.4g} deg)\n"
         "estimator:\n"
@@ -494,6 +547,10 @@ def format_snippet(result: TuneResult, skip_s: float) -> str:
         f"  kq: {_yaml_float(result.kq):<25}# Q = q diag(1, kq)\n"
         f"  kr: {_yaml_float(result.kr):<25}# R = r diag(1, kr, 1)\n"
     )
+    if imu_delay is not None:
+        text += ("  extended:\n"
+                 f"    imu_delay_s: {imu_delay.lag_s:<14.3f}# s, best-fit lag of the default filter\n")
+    return text
 
 
 def format_top_table(stage: StageResult, top: int = 10) -> str:
@@ -657,14 +714,21 @@ def tune_command(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"motoekf tune: {exc}", file=err)
         return EX_DATAERR
+    try:
+        delay: LagFit | None = estimate_imu_delay(runs, [s.log for s in specs], args.config, args.skip, jobs)
+    except ValueError as exc:
+        delay = None
+        print(f"motoekf tune: IMU delay not estimated ({exc}); the snippet leaves imu_delay_s out", file=err)
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    snippet = format_snippet(result, args.skip)
+    snippet = format_snippet(result, args.skip, delay)
     (out_dir / "tune.yaml").write_text(snippet)
     write_results_csv(result, out_dir / "tune_results.csv")
     print(f"best: q = {result.q:.4g} (rad/s)^2, r = {result.r:.4g} (m/s^2)^2, Kq = {result.kq:.4g}, "
           f"Kr = {result.kr:.4g}; objective {result.objective:.6g} deg^2 (RMSE {math.sqrt(result.objective):.4f} deg)"
           f" in {time.perf_counter() - t_start:.1f} s")
+    if delay is not None:
+        print(format_imu_delay(delay, len(runs)))
     print("\nstage 1, Kq = Kr = 1:")
     print(format_top_table(result.stage1, args.top))
     print(f"\nstage 2, q = {result.q:.4g}, r = {result.r:.4g}:")
@@ -675,6 +739,9 @@ def tune_command(args: argparse.Namespace) -> int:
         if len(grid) > 1 and value in (grid[0], grid[-1]):
             print(f"note: the best {name} = {value:.4g} lies on the edge of its grid "
                   f"[{grid[0]:.4g}, {grid[-1]:.4g}]; widen the grid to be sure it is the optimum", file=err)
+    if delay is not None and delay.on_edge:
+        print(f"note: the IMU delay {delay.lag_s:.3f} s lies on the edge of its grid [0, {DEFAULT_MAX_LAG_S:g}] s; "
+              "the best-fit lag may lie beyond it", file=err)
     written = [out_dir / "tune.yaml", out_dir / "tune_results.csv"]
     if args.no_plots:
         print("heat maps: skipped (--no-plots)")
