@@ -15,7 +15,7 @@ from .bus.sample_assembler import Sample, SampleAssembler
 from .config import Config
 from .estimation import input_integrity
 from .estimation.attitude_bias_ekf import AttitudeBiasEKF
-from .estimation.attitude_ekf import AttitudeEKF, euler_rates
+from .estimation.attitude_ekf import AttitudeEKF
 from .estimation.attitude_result import (  # noqa: F401  (re-exported: the pipeline's result and status bits)
     CHECK_FROZEN,
     CHECK_GATED_X,
@@ -37,7 +37,11 @@ from .estimation.attitude_result import (  # noqa: F401  (re-exported: the pipel
 from .estimation.frequency_separation import FrequencySeparationRoll
 from .estimation.gyro_bias import StandstillGyroBias
 from .estimation.innovation_monitor import InnovationMonitor
+from .estimation.wheel_speed import speed_at_lean
 
+DVDT_SLIP = 0.1  # relative uncertainty of dV/dt from the wheels (tyre slip)
+DVDT_CLIP_MPS2 = 14.9  # the wheel-speed derivative is clipped at 15 m/s^2 (wheel_speed.py): at the clip it is unknown
+DVDT_AT_CLIP_STD = 10.0  # m/s^2
 CLOCK_STEP_S = 1.0  # a frame this much older than the newest one means the host clock stepped back
 # a receive time beyond this (s, either sign; 1e10 s is the year 2286 as a Unix time) is no time at all
 MAX_ABS_TIMESTAMP_S = 1e10
@@ -302,18 +306,8 @@ class AttitudePipeline:
 
     def _speed_at_lean(self, roll: float, pitch: float, gyro: tuple[float, float, float], v_wheel: float,
                        vdot_wheel: float, ratio: float) -> tuple[float, float]:
-        """V and dV/dt (m/s, m/s^2) of the vehicle from the wheel's, at this roll (rad).
-
-        The rolling radius shrinks with lean: V = k V_wheel with k = 1 - ratio (1 - cos roll), so
-        dV/dt = k dV_wheel/dt + V_wheel dk/dt, dk/dt = -ratio sin(roll) roll_rate (roll_rate from
-        eq. 5 with the bias-corrected gyro; ``estimator.lean_rate_term: false`` leaves it out).
-        """
-        k = 1.0 - ratio * (1.0 - math.cos(roll))
-        vdot = vdot_wheel * k
-        if self.config.lean_rate_term and ratio:
-            roll_rate = euler_rates(roll, pitch, gyro[0], gyro[1], gyro[2])[0]
-            vdot -= v_wheel * ratio * math.sin(roll) * roll_rate
-        return v_wheel * k, vdot
+        """``speed_at_lean`` with this config's ``estimator.lean_rate_term``."""
+        return speed_at_lean(roll, pitch, gyro, v_wheel, vdot_wheel, ratio, self.config.lean_rate_term)
 
     def _step_bias_ekf(self, sample: Sample, accel: tuple[float, float, float], v_wheel: float,
                        vdot_wheel: float, ratio: float, measure: bool) -> int:
@@ -325,7 +319,10 @@ class AttitudePipeline:
         x, raw = bekf.x, sample.gyro
         v, vdot = self._speed_at_lean(x[0], x[1], (raw[0] - x[2], raw[1] - x[3], raw[2] - x[4]),
                                       v_wheel, vdot_wheel, ratio)
-        if not bekf.step(sample.t, raw, accel, v, vdot, measure):
+        # dV/dt from the wheels is as good as the tyre's slip allows (10 % of it), and unknown at the clip of
+        # the wheel-speed derivative (a locked or spinning wheel, a coarse speed signal)
+        vdot_var = (DVDT_SLIP * vdot) ** 2 + (DVDT_AT_CLIP_STD**2 if abs(vdot_wheel) >= DVDT_CLIP_MPS2 else 0.0)
+        if not bekf.step(sample.t, raw, accel, v, vdot, measure, vdot_var):
             return 0
         checks = 0
         if measure and bekf.start_time != sample.t:
@@ -334,6 +331,7 @@ class AttitudePipeline:
                 if gated[i]:
                     checks |= CHECK_GATED_X << i
             mon = self.monitor
-            mon.update(sample.t, bekf.innovation, gated, v, bekf.euler_rates(raw)[0], self.config.gravity, vdot)
+            mon.update(sample.t, bekf.innovation, gated, v, bekf.euler_rates(raw)[0], self.config.gravity,
+                       math.sqrt(vdot_var))
             bekf.open_bias(mon.open_roll, mon.open_pitch, sample.t + mon.params.hold_s)
         return checks

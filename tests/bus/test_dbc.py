@@ -40,8 +40,8 @@ def test_candump_lines_decode_with_the_cantools_cli(tmp_path):
     db = cantools.database.load_file(str(REPO_ROOT / "dbc" / "motoekf.dbc"))
     att = db.get_message_by_name("MOTOEKF_ATTITUDE")
     data = att.encode({"Roll": -31.25, "Pitch": 1.5, "RollStd": 0.4, "PitchStd": 0.2, "Valid": 1, "ImuStale": 0,
-                       "SpeedStale": 0, "Converging": 0, "WheelDisagree": 0, "Standstill": 0, "InputRejected": 0, "Degraded": 0,
-                       "AttitudeCounter": 7})
+                       "SpeedStale": 0, "Converging": 0, "WheelDisagree": 0, "Standstill": 0, "InputRejected": 0,
+                       "Degraded": 0, "AttitudeCounter": 7})
     line = f"  vcan0  300   [8]  {' '.join(f'{b:02X}' for b in data)}\n"
     r = subprocess.run([sys.executable, "-m", "cantools", "decode", str(REPO_ROOT / "dbc" / "motoekf.dbc")],
                        input=line, capture_output=True, text=True, timeout=120)

@@ -143,7 +143,7 @@ def test_short_form_keeps_our_names():
         "roll": "Roll", "pitch": "Pitch", "roll_std": "RollStd", "pitch_std": "PitchStd", "valid": "Valid",
         "imu_stale": "ImuStale", "speed_stale": "SpeedStale", "converging": "Converging",
         "wheel_disagree": "WheelDisagree", "standstill": "Standstill", "input_rejected": "InputRejected",
-        "counter": "AttitudeCounter"}
+        "degraded": "Degraded", "counter": "AttitudeCounter"}
 
 
 def mapping(**signals) -> dict:

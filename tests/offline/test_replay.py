@@ -103,7 +103,8 @@ def test_accuracy_table_with_truth(rides, capsys):
     assert main(["replay", str(log), "--out", str(log.with_suffix(".t.csv")), "--truth", str(truth),
                  "--skip", "5"]) == 0
     out = capsys.readouterr().out
-    assert "EKF (motoekf default)" in out and "EKF (the paper's)" in out and "frequency separation" in out and "roll ESR" in out
+    assert "EKF (motoekf default)" in out and "EKF (the paper's)" in out
+    assert "frequency separation" in out and "roll ESR" in out
 
 
 def test_python_can_log_formats_replay_to_the_same_estimates(rides, tmp_path):

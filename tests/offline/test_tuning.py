@@ -17,6 +17,7 @@ from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
 from motoekf.estimation.attitude_ekf import AttitudeEKF, EkfParams
 from motoekf.estimation.attitude_ekf_bank import AttitudeEKFBank
+from motoekf.estimation.wheel_speed import speed_at_lean
 from motoekf.offline.progress_bar import ProgressBar
 from motoekf.offline.tuning import (
     RunArgumentError,
@@ -63,8 +64,7 @@ def _scalar_trajectory(params: EkfParams, t, gyro, accel, speed, accel_long, mea
         if feed is None or feed[i]:
             v, vdot = speed[i], accel_long[i]
             if crown is not None and measure[i]:
-                k = 1.0 - crown[i] * (1.0 - math.cos(f.roll))
-                v, vdot = v * k, vdot * k
+                v, vdot = speed_at_lean(f.roll, f.pitch, gyro[i], v, vdot, crown[i])
             ok[i] = f.step(t[i], gyro[i], accel[i], v, vdot, bool(measure[i]))
         x[i] = (f.roll, f.pitch)
     return x, ok, f

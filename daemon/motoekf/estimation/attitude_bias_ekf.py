@@ -263,10 +263,16 @@ class AttitudeBiasEKF:
         self.P[4, 4] += p.bias_walk**2 * ts
 
     def update(self, t: float, w: Sequence[float], wdot: Sequence[float], accel: Sequence[float],
-               v: float, vdot: float) -> None:
-        """A posteriori step: this sample's specific force (m/s^2), raw rates, V (m/s), dV/dt (m/s^2)."""
+               v: float, vdot: float, vdot_var: float = 0.0) -> None:
+        """A posteriori step: this sample's specific force (m/s^2), raw rates, V (m/s), dV/dt (m/s^2).
+
+        ``vdot_var`` ((m/s^2)^2): the uncertainty of dV/dt, which enters a_x as cos(theta) dV/dt and a_z
+        as sin(theta) dV/dt (eq. 6): added to those axes' R.
+        """
         p = self.params
         x = self.x
+        ct, st = math.cos(x[1]), math.sin(x[1])
+        r_axes = (self._r[0] + ct * ct * vdot_var, self._r[1], self._r[2] + st * st * vdot_var)
         wc = (w[0] - x[2], w[1] - x[3], w[2] - x[4])
         lever = lever_arm_accel(wc, wdot, p.imu_position_m)
         y, h = measurement_model(x[0], x[1], wc, v, vdot, self.gravity)
@@ -278,7 +284,7 @@ class AttitudeBiasEKF:
         for i in range(3):
             hi = h[i]
             ph = self.P @ hi
-            s = float(hi @ ph) + self._r[i]
+            s = float(hi @ ph) + r_axes[i]
             # sequential processing: the innovation of axis i after the updates of the axes before it
             ei = e[i] - float(hi @ (x - x_prior))
             if ei * ei > p.gate_sigma**2 * s:
@@ -292,7 +298,7 @@ class AttitudeBiasEKF:
                 self.P[0, 0] += p.initial_roll_std**2
                 self.P[1, 1] += p.initial_pitch_std**2
                 ph = self.P @ hi
-                s = float(hi @ ph) + self._r[i]
+                s = float(hi @ ph) + r_axes[i]
             self._gated_since[i] = math.inf
             nis += ei * ei / s
             k = ph / s
@@ -312,8 +318,11 @@ class AttitudeBiasEKF:
         speed: float,
         accel_long: float,
         measure: bool = True,
+        accel_long_var: float = 0.0,
     ) -> bool:
         """One sample at time t (s): raw gyro (rad/s), accel (m/s^2), V (m/s), dV/dt (m/s^2), body axes.
+
+        ``accel_long_var``: the variance of dV/dt ((m/s^2)^2; see ``update``).
 
         Returns False (counted in ``rejected``) for a non-finite input or a time that does not
         advance. The first sample after a (re)start or a gap longer than ``max_gap_s``
@@ -344,7 +353,7 @@ class AttitudeBiasEKF:
             if measure:
                 wdot = ((w[0] - self._prev_w[0]) / ts, (w[1] - self._prev_w[1]) / ts,  # type: ignore[index]
                         (w[2] - self._prev_w[2]) / ts)  # type: ignore[index]
-                self.update(t, w, wdot, accel, speed, accel_long)
+                self.update(t, w, wdot, accel, speed, accel_long, accel_long_var)
         self._prev_t = t
         self._prev_w = w
         # the output: roll and pitch predicted over the IMU's delay with this sample's rates

@@ -10,8 +10,8 @@ monitor low-passes each axis' innovation:
   lateral limit grows while the bike rolls in or out of a corner: the sideslip the model
   neglects builds up then, and its rate puts V d(beta)/dt ~ V slip_gain g roll_rate into the
   lateral axis (the paper's largest model error), so the allowance is that, low-passed alike;
-  the longitudinal limit grows with |dV/dt| (``long_gain``): tyre slip and the lag of a
-  wheel-speed signal put a share of the acceleration into the x axis;
+  the longitudinal limit grows with the uncertainty of dV/dt the filter was given (tyre slip,
+  a derivative at its clip), low-passed alike;
 - over ``open_tau_s`` (1 s): beyond ``open_limits`` the roll-rate bias (lateral axis) or the
   pitch-rate bias (longitudinal axis) is let to move fast for ``hold_s``, so that the filter
   follows a bias step within seconds instead of minutes.
@@ -33,8 +33,8 @@ class MonitorParams:
     open_tau_s: float = 1.0
     open_limits: tuple[float, float] = (0.5, 0.25)  # m/s^2, body x (pitch-rate bias), y (roll-rate bias)
     hold_s: float = 2.0
+    degrade_limit: float = 0.2  # m/s^2: the 1 s lateral misfit beyond this plus the roll-in allowance degrades
     slip_gain: float = 0.006  # rad of sideslip per m/s^2 of lateral acceleration: allowance on the y limit
-    long_gain: float = 0.1  # m/s^2 of allowance on the x limit per m/s^2 of |dV/dt| (tyre slip, speed-signal lag)
 
 
 class InnovationMonitor:
@@ -58,15 +58,16 @@ class InnovationMonitor:
         return t < self.degraded_until
 
     def update(self, t: float, innovation: Sequence[float], gated: Sequence[bool], speed: float = 0.0,
-               roll_rate: float = 0.0, gravity: float = 9.80665, accel_long: float = 0.0) -> None:
-        """One filter update at time t (s): innovation (m/s^2), gated axes, V (m/s), roll rate (rad/s), dV/dt."""
+               roll_rate: float = 0.0, gravity: float = 9.80665, accel_long_std: float = 0.0) -> None:
+        """One filter update at time t (s): innovation (m/s^2), gated axes, V (m/s), roll rate (rad/s), and the
+        uncertainty of dV/dt (m/s^2, std) the filter was given."""
         p = self.params
         dt = 0.0 if self._prev_t is None else t - self._prev_t
         self._prev_t = t
         a_fast = min(1.0, max(0.0, dt) / p.tau_s)
         a_slow = min(1.0, max(0.0, dt) / p.open_tau_s)
         self._slip += a_fast * (p.slip_gain * gravity * abs(speed * roll_rate) - self._slip)
-        self._long += a_fast * (p.long_gain * abs(accel_long) - self._long)
+        self._long += a_fast * (accel_long_std - self._long)
         limits = (p.limits[0] + self._long, p.limits[1] + self._slip, p.limits[2])
         alarm = False
         for i in range(3):
@@ -77,12 +78,14 @@ class InnovationMonitor:
             self._slow[i] += a_slow * (e - self._slow[i])
             if abs(self._fast[i]) > limits[i]:
                 alarm = True
+        self.open_pitch = abs(self._slow[0]) > p.open_limits[0]
+        self.open_roll = abs(self._slow[1]) > p.open_limits[1]
+        if abs(self._slow[1]) > p.degrade_limit + self._slip:
+            alarm = True  # a roll-rate bias moving outside a roll-in: roll itself is moving
         if alarm:
             if not self.degraded(t):
                 self.alarms += 1
             self.degraded_until = t + p.hold_s
-        self.open_pitch = abs(self._slow[0]) > p.open_limits[0]
-        self.open_roll = abs(self._slow[1]) > p.open_limits[1]
 
     @property
     def level(self) -> tuple[float, float, float]:

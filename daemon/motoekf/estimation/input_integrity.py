@@ -12,7 +12,9 @@
   a rider does not spin up that fast, least of all through the IMU's own low-pass (random
   payloads, a sensor glitch).
 - Speed jump: a wheel speed that changes faster than any tyre can (``max_dvdt`` m/s^2 plus
-  ``jump_mps``) between two samples is not used for this sample (the filter predicts only).
+  ``jump_mps``) from the last accepted one, and from the sample before, is not used for this
+  sample (the filter predicts only): a one-sample glitch is dropped, a new level (the other
+  wheel taking over) is taken from its second sample on.
 
 Units: rad/s, m/s^2, m/s, s. Values are compared exactly as they arrive (decoded, body axes).
 """
@@ -58,6 +60,7 @@ class InputIntegrity:
         self._checked_t = -math.inf
         self._accepted: tuple[float, float, float, float] | None = None  # t, gyro of the last accepted
         self._prev_v: float | None = None
+        self._seen_v: float | None = None
         self._prev_t = -math.inf
 
     def check_imu(self, t: float, gyro: Sequence[float], accel: Sequence[float], speed: float,
@@ -103,7 +106,9 @@ class InputIntegrity:
         """False for a wheel speed (m/s) that jumped implausibly since the last accepted one."""
         p = self.params
         prev, dt = self._prev_v, t - self._prev_t
-        if prev is not None and 0.0 < dt < 1.0 and abs(speed - prev) > p.max_dvdt * dt + p.jump_mps:
+        seen, self._seen_v = self._seen_v, speed
+        if prev is not None and 0.0 < dt < 1.0 and abs(speed - prev) > p.max_dvdt * dt + p.jump_mps and not (
+                seen is not None and abs(speed - seen) <= p.jump_mps):
             self.speed_jumps += 1
             return False
         self._prev_v, self._prev_t = speed, t

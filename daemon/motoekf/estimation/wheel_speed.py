@@ -605,3 +605,20 @@ class VehicleSpeed:
         a, amax = self._x2, self.max_accel_mps2
         a = -amax if a < -amax else (amax if a > amax else a)
         return SpeedEstimate(v, a, vf, vr, src, disagree, standstill)
+
+
+def speed_at_lean(roll: float, pitch: float, gyro: tuple[float, float, float], v_wheel: float, vdot_wheel: float,
+                  ratio: float, lean_rate_term: bool = True) -> tuple[float, float]:
+    """V and dV/dt (m/s, m/s^2) of the vehicle from the wheel's, at this roll and pitch (rad).
+
+    The rolling radius shrinks with lean: V = k V_wheel with k = 1 - ratio (1 - cos roll), ratio the
+    tyre's crown radius over its rolling radius, so dV/dt = k dV_wheel/dt + V_wheel dk/dt with
+    dk/dt = -ratio sin(roll) roll_rate, roll_rate = cos(pitch) wx + sin(pitch) wz (eq. 5, corrected
+    first row; gyro in rad/s, bias-corrected). ``lean_rate_term=False`` leaves the dk/dt part out.
+    """
+    k = 1.0 - ratio * (1.0 - math.cos(roll))
+    vdot = vdot_wheel * k
+    if lean_rate_term and ratio:
+        roll_rate = math.cos(pitch) * gyro[0] + math.sin(pitch) * gyro[2]
+        vdot -= v_wheel * ratio * math.sin(roll) * roll_rate
+    return v_wheel * k, vdot
