@@ -225,3 +225,29 @@ def test_cantools_loads_degraded_bit(config):
     msg = config.db.get_message_by_name("MOTOEKF_ATTITUDE")
     assert "Degraded" in {s.name for s in msg.signals}
     assert isinstance(config.db, cantools.database.can.Database)
+
+
+def test_paper_mode_reproduces_the_replay_before_the_default_filter(tmp_path):
+    """estimator.model: paper with estimator.lean_rate_term: false gives, byte for byte, the replay CSV
+    that motoekf wrote before the default filter and the input checks existed (reference made with the
+    previous release on `motoekf simulate --scenario circuit --duration 12 --seed 3`)."""
+    import gzip
+
+    from motoekf.cli import main
+    from motoekf.config import REPO_ROOT
+
+    log = tmp_path / "ride.log"
+    assert main(["simulate", "--scenario", "circuit", "--duration", "12", "--seed", "3", "--out", str(log)]) == 0
+    text = (REPO_ROOT / "config" / "motoekf.yaml").read_text()
+    assert "  preset: experimental" in text
+    cfg = tmp_path / "paper.yaml"
+    cfg.write_text(text.replace("  preset: experimental", "  preset: experimental\n  model: paper\n"
+                                "  lean_rate_term: false", 1).replace("dbc: ", f"dbc: {REPO_ROOT / 'dbc'}/", 1))
+    out = tmp_path / "est.csv"
+    assert main(["replay", str(log), "--config", str(cfg), "--out", str(out)]) == 0
+    before = gzip.decompress((REPO_ROOT / "tests" / "data" / "paper_circuit_12s_seed3_before.csv.gz").read_bytes())
+    old_rows = before.decode().splitlines()
+    new_rows = out.read_text().splitlines()
+    assert len(new_rows) == len(old_rows) == 1202
+    n_old = old_rows[0].count(",") + 1  # the columns of then; the ones added since follow them
+    assert [",".join(r.split(",")[:n_old]) for r in new_rows] == old_rows
