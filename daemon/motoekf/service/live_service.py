@@ -41,7 +41,7 @@ from typing import Any, NamedTuple
 
 import can
 
-from ..attitude_pipeline import IMU_STALE, VALID, AttitudePipeline, AttitudeResult
+from ..attitude_pipeline import DEGRADED, IMU_STALE, INPUT_REJECTED, VALID, AttitudePipeline, AttitudeResult
 from ..bus.attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
 from ..config import EX_CONFIG, Config, load_config
 from .sd_notify import SystemdNotifier
@@ -198,6 +198,8 @@ class AttitudeService:
         self._foreign_logged = False
         self._sent_recently: deque[tuple[int, bytes]] = deque(maxlen=16)
         self.last_result: AttitudeResult | None = None
+        self._trust_flags = 0  # DEGRADED | INPUT_REJECTED of the last result that was valid or flagged
+        self._trust_since = 0.0
         self._install(build_outputs(dataclasses.replace(config, **self.overrides)))
 
     # --- configuration -----------------------------------------------------------------
@@ -406,6 +408,7 @@ class AttitudeService:
     def _publish(self, result: AttitudeResult, now: float) -> None:
         enc = self.attitude_encoder
         self._last_output = now
+        self._log_trust(result)
         try:
             data = enc.encode(result)
         except Exception as exc:  # noqa: BLE001 - say 'not valid' rather than nothing
@@ -415,6 +418,21 @@ class AttitudeService:
             self.counters.attitude_sent += 1
         if self.on_result is not None:
             self.on_result(result)
+
+    def _log_trust(self, result: AttitudeResult) -> None:
+        """One log line when the output turns degraded or input-rejected, and one when it is trusted again."""
+        bad = result.status & (DEGRADED | INPUT_REJECTED)
+        was = self._trust_flags
+        if bad and not was:
+            what = " and ".join(w for w, bit in (("degraded: the accelerometers and the model disagree persistently",
+                                                   DEGRADED), ("inputs rejected by the checks", INPUT_REJECTED))
+                                if bad & bit)
+            log.info("attitude not valid: %s (checks 0x%X)", what, result.checks)
+            self._trust_since = result.t
+        elif was and not bad and result.status & VALID:
+            log.info("attitude valid again after %.1f s", result.t - self._trust_since)
+        if bad or result.status & VALID:
+            self._trust_flags = bad
 
     def _heartbeat(self, now: float) -> None:
         """No estimator step for a while: say 'not valid, IMU stale' with the last estimate."""
