@@ -17,6 +17,7 @@ from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
 from motoekf.estimation.attitude_ekf import AttitudeEKF, EkfParams
 from motoekf.estimation.attitude_ekf_bank import AttitudeEKFBank
+from motoekf.estimation.jit_compiler import numba_missing_reason
 from motoekf.estimation.wheel_speed import speed_at_lean
 from motoekf.offline.progress_bar import ProgressBar
 from motoekf.offline.tuning import (
@@ -73,8 +74,17 @@ def _scalar_trajectory(params: EkfParams, t, gyro, accel, speed, accel_long, mea
 # --- the bank -------------------------------------------------------------------------------
 
 
-def test_bank_equals_scalar_filter_per_member(ride):
-    """Every member's roll and pitch equal a scalar AttitudeEKF with its parameters (<= 1e-12 rad)."""
+KERNELS = [
+    pytest.param(False, id="python"),
+    pytest.param(True, id="numba", marks=pytest.mark.skipif(bool(numba_missing_reason()),
+                                                            reason=numba_missing_reason() or "numba")),
+]
+
+
+@pytest.mark.parametrize("compiled", KERNELS)
+def test_bank_equals_scalar_filter_per_member(ride, compiled):
+    """Every member's roll and pitch equal a scalar AttitudeEKF with its parameters (<= 1e-12 rad),
+    with the kernel run as Python and compiled by numba."""
     n = len(ride.t)
     t = ride.t.copy()
     t[3000:] += 0.4  # a gap > max_gap_s: re-initialisation
@@ -88,7 +98,8 @@ def test_bank_equals_scalar_filter_per_member(ride):
     kq = np.array([1.0, 0.1, 3.0, 10.0, 1.0, 0.5])
     kr = np.array([1.0, 10.0, 0.3, 0.1, 1.0, 2.0])
     base = EkfParams(initial_roll=0.05, max_abs_roll=math.radians(60.0))
-    bank = AttitudeEKFBank(q, r, kq, kr, params=base)
+    bank = AttitudeEKFBank(q, r, kq, kr, params=base, compiled=compiled)
+    assert bank.compiled == compiled
     rec = np.empty((n, 2, len(q)))
 
     def keep(start, stop, states, accepted):
@@ -107,8 +118,9 @@ def test_bank_equals_scalar_filter_per_member(ride):
     assert bank.x.shape == (len(q), 2)
 
 
-def test_bank_step_api_and_validation():
-    bank = AttitudeEKFBank([1e-6, 1e-3], 100.0)
+@pytest.mark.parametrize("compiled", KERNELS)
+def test_bank_step_api_and_validation(compiled):
+    bank = AttitudeEKFBank([1e-6, 1e-3], 100.0, compiled=compiled)
     assert len(bank) == 2 and bank.r.tolist() == [100.0, 100.0]
     assert bank.step(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665), 10.0, 0.0)
     assert not bank.step(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 9.80665), 10.0, 0.0)  # time does not advance

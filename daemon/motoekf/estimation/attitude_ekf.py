@@ -19,7 +19,9 @@ and the normalised innovation squared NIS = e^T S^-1 e follows from Woodbury's
 identity as sum(e_i^2 / r_i) - b^T P+ b with b = C^T R^-1 e. P+ is the inverse of a
 symmetric positive definite 2x2 matrix built symmetrically, so it stays symmetric
 positive definite by construction (no Joseph form needed), and the whole step is a
-few hundred float operations with no numpy call.
+few hundred float operations with no numpy call. The step itself is defined once, in
+attitude_ekf_step.py, as plain functions on floats that numba can also compile for the
+filter bank (attitude_ekf_bank.py).
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from .attitude_ekf_step import predict_step, update_step
 
 STANDARD_GRAVITY = 9.80665  # m/s^2
 
@@ -182,6 +186,8 @@ class AttitudeEKF:
         p = self.params
         self._q11, self._q22 = p.q, p.q * p.kq
         self._ir1, self._ir2, self._ir3 = 1.0 / p.r, 1.0 / (p.r * p.kr), 1.0 / p.r
+        self._p0_11, self._p0_22 = p.initial_roll_std**2, p.initial_pitch_std**2
+        self._max_roll, self._max_pitch = p.max_abs_roll, p.max_abs_pitch
         self.resets = 0
         self.rejected = 0
         self.reset()
@@ -229,9 +235,9 @@ class AttitudeEKF:
         p = self.params
         self._phi = p.initial_roll if roll is None else float(roll)
         self._theta = p.initial_pitch if pitch is None else float(pitch)
-        self._p11 = p.initial_roll_std**2
+        self._p11 = self._p0_11
         self._p12 = 0.0
-        self._p22 = p.initial_pitch_std**2
+        self._p22 = self._p0_22
         self._innovation = (0.0, 0.0, 0.0)
         self.nis = 0.0
         self._prev_t: float | None = None
@@ -245,91 +251,22 @@ class AttitudeEKF:
 
     def predict(self, wx: float, wy: float, wz: float, ts: float) -> None:
         """A priori step over ts seconds with the body rates of the previous sample (eq. 12, 14, 15)."""
-        phi, theta = self._phi, self._theta
-        sp, cp = math.sin(phi), math.cos(phi)
-        st, ct = math.sin(theta), math.cos(theta)
-        tp = sp / cp
-        h = -st * wx + ct * wz
-        # Ac = [[0, a12], [a21, a22]]
-        a12 = h
-        a21 = -h / (cp * cp)
-        a22 = tp * (ct * wx + st * wz)
-        # Euler forward on the state
-        phi = phi + (ct * wx + st * wz) * ts
-        theta = theta + (tp * st * wx + wy - tp * ct * wz) * ts
-        lim = self.params.max_abs_roll
-        self._phi = lim if phi > lim else (-lim if phi < -lim else phi)
-        lim = self.params.max_abs_pitch
-        self._theta = lim if theta > lim else (-lim if theta < -lim else theta)
-        # A = I + M + M^2/2 with M = Ac ts
-        m12, m21, m22 = a12 * ts, a21 * ts, a22 * ts
-        b = 0.5 * m12 * m21
-        A11 = 1.0 + b  # noqa: N806
-        A12 = m12 + 0.5 * m12 * m22  # noqa: N806
-        A21 = m21 + 0.5 * m22 * m21  # noqa: N806
-        A22 = 1.0 + m22 + b + 0.5 * m22 * m22  # noqa: N806
-        p11, p12, p22 = self._p11, self._p12, self._p22
-        # P = A P A^T + Q
-        t11 = A11 * p11 + A12 * p12
-        t12 = A11 * p12 + A12 * p22
-        t21 = A21 * p11 + A22 * p12
-        t22 = A21 * p12 + A22 * p22
-        self._p11 = t11 * A11 + t12 * A12 + self._q11
-        self._p12 = t11 * A21 + t12 * A22
-        self._p22 = t21 * A21 + t22 * A22 + self._q22
+        self._phi, self._theta, self._p11, self._p12, self._p22 = predict_step(
+            self._phi, self._theta, self._p11, self._p12, self._p22, wx, wy, wz, ts,
+            self._q11, self._q22, self._max_roll, self._max_pitch)
 
     def update(
         self, ax: float, ay: float, az: float, wx: float, wz: float, vdot: float, v: float
     ) -> None:
         """A posteriori step with the measured specific force and this sample's inputs (eq. 12, 13, 15)."""
-        phi, theta, grav = self._phi, self._theta, self.gravity
-        sp, cp = math.sin(phi), math.cos(phi)
-        st, ct = math.sin(theta), math.cos(theta)
-        tp = sp / cp
-        sec2 = 1.0 / (cp * cp)
-        hv = (-st * wx + ct * wz) * v
-        hv_t = (-ct * wx - st * wz) * v
-        cpg = cp * grav
-        # innovation e = y - g(x-, u)
-        e1 = ax - (-cpg * st + ct * vdot + tp * st * hv)
-        e2 = ay - (sp * grav + hv)
-        e3 = az - (cpg * ct + st * vdot - tp * ct * hv)
-        # C (3x2)
-        c11 = sp * st * grav + sec2 * st * hv
-        c12 = -cpg * ct - st * vdot + tp * (ct * hv + st * hv_t)
-        c21 = cpg
-        c22 = hv_t
-        c31 = -sp * ct * grav - sec2 * ct * hv
-        c32 = -cpg * st + ct * vdot - tp * (-st * hv + ct * hv_t)
-        ir1, ir2, ir3 = self._ir1, self._ir2, self._ir3
-        # information matrix: P-^-1 + C^T R^-1 C
-        p11, p12, p22 = self._p11, self._p12, self._p22
-        det = p11 * p22 - p12 * p12
-        if not det > 0.0:  # cannot happen with the parameter bounds; never divide by it if it did
+        (phi, theta, p11, p12, p22, e1, e2, e3, nis, restarted) = update_step(
+            self._phi, self._theta, self._p11, self._p12, self._p22, ax, ay, az, wx, wz, vdot, v,
+            self.gravity, self._ir1, self._ir2, self._ir3, self._p0_11, self._p0_22, self._max_roll, self._max_pitch)
+        if restarted:
             self.reinitialise()
-            p11, p12, p22 = self._p11, self._p12, self._p22
-            det = p11 * p22 - p12 * p12
-        idet = 1.0 / det
-        i11 = p22 * idet + c11 * c11 * ir1 + c21 * c21 * ir2 + c31 * c31 * ir3
-        i12 = -p12 * idet + c11 * c12 * ir1 + c21 * c22 * ir2 + c31 * c32 * ir3
-        i22 = p11 * idet + c12 * c12 * ir1 + c22 * c22 * ir2 + c32 * c32 * ir3
-        jdet = 1.0 / (i11 * i22 - i12 * i12)
-        n11, n12, n22 = i22 * jdet, -i12 * jdet, i11 * jdet
-        # b = C^T R^-1 e ; dx = P+ b
-        w1, w2, w3 = e1 * ir1, e2 * ir2, e3 * ir3
-        b1 = c11 * w1 + c21 * w2 + c31 * w3
-        b2 = c12 * w1 + c22 * w2 + c32 * w3
-        d1 = n11 * b1 + n12 * b2
-        d2 = n12 * b1 + n22 * b2
-        phi = phi + d1
-        theta = theta + d2
-        lim = self.params.max_abs_roll
-        self._phi = lim if phi > lim else (-lim if phi < -lim else phi)
-        lim = self.params.max_abs_pitch
-        self._theta = lim if theta > lim else (-lim if theta < -lim else theta)
-        self._p11, self._p12, self._p22 = n11, n12, n22
+        self._phi, self._theta, self._p11, self._p12, self._p22 = phi, theta, p11, p12, p22
         self._innovation = (e1, e2, e3)
-        self.nis = e1 * w1 + e2 * w2 + e3 * w3 - (b1 * d1 + b2 * d2)
+        self.nis = nis
 
     def step(
         self,
@@ -366,9 +303,20 @@ class AttitudeEKF:
                 self.reinitialise()
             else:
                 pwx, pwy, pwz = self._prev_u  # type: ignore[misc]
-                self.predict(pwx, pwy, pwz, ts)
+                # predict() and update() inlined: one call each into attitude_ekf_step on the live path
+                self._phi, self._theta, self._p11, self._p12, self._p22 = predict_step(
+                    self._phi, self._theta, self._p11, self._p12, self._p22, pwx, pwy, pwz, ts,
+                    self._q11, self._q22, self._max_roll, self._max_pitch)
         if measure:
-            self.update(ax, ay, az, wx, wz, accel_long, speed)
+            (phi, theta, p11, p12, p22, e1, e2, e3, nis, restarted) = update_step(
+                self._phi, self._theta, self._p11, self._p12, self._p22, ax, ay, az, wx, wz, accel_long, speed,
+                self.gravity, self._ir1, self._ir2, self._ir3, self._p0_11, self._p0_22,
+                self._max_roll, self._max_pitch)
+            if restarted:
+                self.reinitialise()
+            self._phi, self._theta, self._p11, self._p12, self._p22 = phi, theta, p11, p12, p22
+            self._innovation = (e1, e2, e3)
+            self.nis = nis
         if self._prev_t is None:
             self.start_time = t
         self._prev_t = t

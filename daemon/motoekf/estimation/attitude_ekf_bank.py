@@ -1,29 +1,126 @@
-"""A bank of M attitude EKFs with different (q, r, Kq, Kr), advanced together with numpy.
+"""A bank of M attitude EKFs with different (q, r, Kq, Kr), advanced over the same samples.
 
-Every member sees the same inputs; only the tuning differs. The formulas, and the order
-of the floating-point operations, are those of the scalar ``AttitudeEKF`` (attitude_ekf.py):
-Euler-forward prediction with the previous sample's gyro, second-order transition
-A = I + Ac Ts + (Ac Ts)^2 / 2, information-form update, roll/pitch clamping, re-initialisation
-after a gap > ``max_gap_s``, predict-only samples (``measure=False``) and rejection of
-non-finite samples or non-advancing times. The results equal a scalar filter per member to
-rounding (a few ulp). A few rewrites are exact in IEEE arithmetic (``-a + b == b - a``,
-``(-a) * b == a * (-b)``) and save numpy calls.
+Every member sees the same inputs; only the tuning differs. Each member is exactly the scalar
+``AttitudeEKF``: the kernel below runs, per member, the same ``predict_step`` and ``update_step``
+(attitude_ekf_step.py, the one definition of the filter step) with the same sample rules as
+``AttitudeEKF.step``: Euler-forward prediction with the previous sample's gyro, information-form
+update, re-initialisation after a gap > ``max_gap_s``, predict-only samples (``measure=False``),
+rejection of non-finite samples and non-advancing times, plus the pipeline's lean correction of V.
+
+With numba (the ``motoekf[fast]`` extra) the kernel is compiled, members in parallel (prange);
+without it the same source runs as Python, one member after the other (slower: about the scalar
+filter's cost per member-step).
 
 Shapes: ``q, r, kq, kr`` (M,); state ``x`` (M, 2) = [roll, pitch] in rad; covariance as three
-arrays ``p11, p12, p22`` (M,) in rad^2. Each ``step`` is a fixed number of numpy operations on
-arrays of length M whatever M is; the control flow (gap, rejection) is shared by all members.
+arrays ``p11, p12, p22`` (M,) in rad^2.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
 from .attitude_ekf import STANDARD_GRAVITY, EkfParams
+from .attitude_ekf_step import predict_step, update_step
+from .jit_compiler import compile_kernel, numba_missing_reason
 
 ChunkCallback = Callable[[int, int, np.ndarray, np.ndarray], None]
+
+# per-member state row: the scalar filter's attributes, as floats
+_PHI, _THETA, _P11, _P12, _P22, _PREV_T, _PWX, _PWY, _PWZ, _HAS_PREV = range(10)
+_E1, _E2, _E3, _NIS, _RESETS, _REJECTED, _START = range(10, 17)
+_STATE_SIZE = 17
+
+
+def make_bank_kernel(predict: Callable[..., Any], update: Callable[..., Any], prange: Callable[..., Any]
+                     ) -> Callable[..., None]:
+    """The bank kernel over ``predict``/``update`` (the step functions, plain or compiled).
+
+    ``bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown, q11, q22, ir1, ir2,
+    ir3, consts, state, out, accepted)`` advances every member j (``prange``) through samples
+    i0..i1-1: per sample exactly ``AttitudeEKF.step`` (after the pipeline's V, dV/dt lean correction
+    by ``crown``), updating ``state[j]`` (the row layout above) and writing roll and pitch to
+    ``out[j][0][i - i0]``, ``out[j][1][i - i0]``; member 0 writes ``accepted[i]``. ``consts`` =
+    [gravity, max_roll, max_pitch, max_gap_s, initial roll, initial pitch, initial p11, initial p22].
+    Indexing is ``a[i][k]`` throughout so the same source runs on numpy arrays (compiled) and on
+    nested Python lists (plain Python, much faster there than numpy element access).
+    """
+
+    def bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown,  # noqa: PLR0913
+                   q11, q22, ir1, ir2, ir3, consts, state, out, accepted):
+        grav, max_roll, max_pitch, max_gap = consts[0], consts[1], consts[2], consts[3]
+        phi0, theta0, p0_11, p0_22 = consts[4], consts[5], consts[6], consts[7]
+        for j in prange(len(q11)):
+            s = state[j]
+            phi, theta, p11, p12, p22 = s[0], s[1], s[2], s[3], s[4]
+            prev_t, pwx, pwy, pwz, has_prev = s[5], s[6], s[7], s[8], s[9] != 0.0
+            e1, e2, e3, nis = s[10], s[11], s[12], s[13]
+            resets, rejected, start = s[14], s[15], s[16]
+            jq11, jq22, jir1, jir2, jir3 = q11[j], q22[j], ir1[j], ir2[j], ir3[j]
+            roll_out, pitch_out = out[j][0], out[j][1]
+            for i in range(i0, i1):
+                ok = False
+                if feed[i]:
+                    ti = t[i]
+                    g, a = gyro[i], accel[i]
+                    wx, wy, wz = g[0], g[1], g[2]
+                    ax, ay, az = a[0], a[1], a[2]
+                    meas = measure[i]
+                    v, vd = speed[i], accel_long[i]
+                    cr = crown[i]
+                    if meas and cr != 0.0:  # the pipeline's lean correction, with the roll before this step
+                        k = 1.0 - cr * (1.0 - math.cos(phi))
+                        v, vd = v * k, vd * k
+                    # --- AttitudeEKF.step ---
+                    total = wx + wy + wz + ax + ay + az + ti + ((v + vd) if meas else 0.0)
+                    ok = math.isfinite(total)
+                    if not ok:
+                        rejected += 1.0
+                    elif has_prev:
+                        ts = ti - prev_t
+                        if ts <= 0.0:
+                            rejected += 1.0
+                            ok = False
+                        elif ts > max_gap:
+                            resets += 1.0
+                            phi, theta, p11, p12, p22 = phi0, theta0, p0_11, 0.0, p0_22
+                            e1, e2, e3, nis = 0.0, 0.0, 0.0, 0.0
+                            has_prev = False
+                        else:
+                            phi, theta, p11, p12, p22 = predict(phi, theta, p11, p12, p22, pwx, pwy, pwz, ts,
+                                                                jq11, jq22, max_roll, max_pitch)
+                    if ok:
+                        if meas:
+                            (phi, theta, p11, p12, p22, e1, e2, e3, nis, restarted) = update(
+                                phi, theta, p11, p12, p22, ax, ay, az, wx, wz, vd, v, grav, jir1, jir2, jir3,
+                                p0_11, p0_22, max_roll, max_pitch)
+                            if restarted:
+                                resets += 1.0
+                                has_prev = False
+                        if not has_prev:
+                            start = ti
+                        prev_t, pwx, pwy, pwz, has_prev = ti, wx, wy, wz, True
+                if j == 0:
+                    accepted[i] = ok
+                roll_out[i - i0] = phi
+                pitch_out[i - i0] = theta
+            s[0], s[1], s[2], s[3], s[4] = phi, theta, p11, p12, p22
+            s[5], s[6], s[7], s[8], s[9] = prev_t, pwx, pwy, pwz, 1.0 if has_prev else 0.0
+            s[10], s[11], s[12], s[13] = e1, e2, e3, nis
+            s[14], s[15], s[16] = resets, rejected, start
+
+    return bank_chunk
+
+
+def _compiled_kernel() -> Callable[..., None] | None:
+    return compile_kernel("attitude_ekf_bank", lambda njit, prange: make_bank_kernel(
+        njit(predict_step), njit(update_step), prange), parallel=True)
+
+
+_python_kernel = make_bank_kernel(predict_step, update_step, range)
 
 
 def _member_array(name: str, value: float | Sequence[float] | np.ndarray, m: int | None) -> np.ndarray:
@@ -43,7 +140,8 @@ class AttitudeEKFBank:
     ``q`` in (rad/s)^2 and ``r`` in (m/s^2)^2, ``kq``, ``kr`` dimensionless (paper eq. 18);
     scalars broadcast to the length of the others. ``params`` gives the initial state,
     the initial standard deviations, ``max_gap_s`` and the roll/pitch limits (its own q, r,
-    kq, kr are ignored).
+    kq, kr are ignored). ``compiled``: True needs numba, False runs the kernel as Python,
+    None (default) compiles when numba is installed.
     """
 
     def __init__(
@@ -54,9 +152,8 @@ class AttitudeEKFBank:
         kr: float | Sequence[float] | np.ndarray = 1.0,
         params: EkfParams | None = None,
         gravity: float = STANDARD_GRAVITY,
-        lean_rate_term: bool = True,
+        compiled: bool | None = None,
     ) -> None:
-        self.lean_rate_term = lean_rate_term  # the pipeline's dV/dt lean-rate term (config estimator.lean_rate_term)
         sizes = {np.size(v) for v in (q, r, kq, kr)} - {1}
         if len(sizes) > 1:
             raise ValueError(f"q, r, kq, kr must have one common length (or be scalars), got sizes {sorted(sizes)}")
@@ -75,12 +172,13 @@ class AttitudeEKFBank:
         self._ir2 = 1.0 / (self.r * self.kr)
         self._ir3 = 1.0 / self.r
         p = self.params
-        self._lim = np.array([[p.max_abs_roll], [p.max_abs_pitch]])
-        self._nlim = -self._lim
-        self.resets = 0
-        self.rejected = 0
-        self._x = np.empty((2, m))  # rows: roll, pitch (contiguous); x is its (M, 2) transpose
-        self._dx = np.empty((2, m))
+        self._consts = np.array([self.gravity, p.max_abs_roll, p.max_abs_pitch, p.max_gap_s, p.initial_roll,
+                                 p.initial_pitch, p.initial_roll_std**2, p.initial_pitch_std**2])
+        if compiled and numba_missing_reason():
+            raise RuntimeError(numba_missing_reason())
+        self._kernel = _compiled_kernel() if compiled is None or compiled else None
+        self.compiled = self._kernel is not None
+        self._state = np.empty((m, _STATE_SIZE))
         self.reset()
 
     # --- views ---------------------------------------------------------------------------
@@ -90,153 +188,81 @@ class AttitudeEKFBank:
 
     @property
     def x(self) -> np.ndarray:
-        """States (M, 2): [roll, pitch] in rad (a view; copy it to keep it)."""
-        return self._x.T
+        """States (M, 2): [roll, pitch] in rad (a copy)."""
+        return self._state[:, _PHI:_THETA + 1].copy()
 
     @property
     def roll(self) -> np.ndarray:
         """Roll estimates (M,), rad."""
-        return self._x[0]
+        return self._state[:, _PHI].copy()
 
     @property
     def pitch(self) -> np.ndarray:
         """Pitch estimates (M,), rad."""
-        return self._x[1]
+        return self._state[:, _THETA].copy()
+
+    @property
+    def p11(self) -> np.ndarray:
+        """Roll variance (M,), rad^2."""
+        return self._state[:, _P11].copy()
+
+    @property
+    def p12(self) -> np.ndarray:
+        """Roll-pitch covariance (M,), rad^2."""
+        return self._state[:, _P12].copy()
+
+    @property
+    def p22(self) -> np.ndarray:
+        """Pitch variance (M,), rad^2."""
+        return self._state[:, _P22].copy()
 
     @property
     def nis(self) -> np.ndarray:
         """Normalised innovation squared of the last update (M,), as AttitudeEKF.nis."""
-        if self._last is None:
-            return np.zeros(self.size)
-        e1, e2, e3, w1, w2, w3, b1, b2, d1, d2 = self._last
-        return e1 * w1 + e2 * w2 + e3 * w3 - (b1 * d1 + b2 * d2)
+        return self._state[:, _NIS].copy()
+
+    @property
+    def resets(self) -> int:
+        """Re-initialisations (gaps), as AttitudeEKF.resets (member 0's; the sample rules are common)."""
+        return int(self._state[0, _RESETS]) + self._extra_resets
+
+    @property
+    def rejected(self) -> int:
+        """Refused samples, as AttitudeEKF.rejected (member 0's)."""
+        return int(self._state[0, _REJECTED])
+
+    @property
+    def start_time(self) -> float | None:
+        """Time of the first sample since the last (re)start (member 0's), s."""
+        v = float(self._state[0, _START])
+        return None if math.isnan(v) or not self._state[0, _HAS_PREV] else v
 
     # --- state ---------------------------------------------------------------------------
 
-    def reset(self) -> None:
-        """Back to the configured initial state and covariance for every member."""
+    def _initial_state(self) -> None:
         p = self.params
-        m = self.size
-        self._x[0].fill(p.initial_roll)
-        self._x[1].fill(p.initial_pitch)
-        self.p11 = np.full(m, p.initial_roll_std**2)
-        self.p12 = np.zeros(m)
-        self.p22 = np.full(m, p.initial_pitch_std**2)
-        self._last: tuple[np.ndarray, ...] | None = None
-        self._prev_t: float | None = None
-        self._prev_u: tuple[float, float, float] | None = None
-        self.start_time: float | None = None
+        st = self._state
+        st[:] = 0.0
+        st[:, _PHI] = p.initial_roll
+        st[:, _THETA] = p.initial_pitch
+        st[:, _P11] = p.initial_roll_std**2
+        st[:, _P22] = p.initial_pitch_std**2
+        st[:, _PREV_T] = math.nan
+        st[:, _START] = math.nan
+
+    def reset(self) -> None:
+        """Back to the configured initial state and covariance for every member; counters to 0."""
+        self._initial_state()
+        self._extra_resets = 0
 
     def reinitialise(self) -> None:
-        """Re-initialise after a gap or on request; counted in ``resets``."""
-        self.resets += 1
-        self.reset()
+        """Re-initialise on request (as after a gap); counted in ``resets``."""
+        counts = self._state[:, _RESETS:_REJECTED + 1].copy()
+        self._initial_state()
+        self._state[:, _RESETS:_REJECTED + 1] = counts
+        self._extra_resets += 1
 
     # --- the filter ----------------------------------------------------------------------
-
-    def predict(self, wx: float, wy: float, wz: float, ts: float) -> None:
-        """A priori step over ts seconds with the previous sample's body rates (rad/s)."""
-        x = self._x
-        s = np.sin(x)
-        c = np.cos(x)
-        sp, st = s
-        cp, ct = c
-        tp = sp / cp
-        h = ct * wz - st * wx  # = -st*wx + ct*wz
-        u = ct * wx + st * wz
-        a21 = h / (cp * cp)  # Ac[1,0] is -a21
-        a22 = tp * u
-        dx = self._dx
-        np.multiply(u, ts, out=dx[0])
-        np.add(x[0], dx[0], out=dx[0])
-        th = tp * st * wx
-        th += wy
-        th -= tp * ct * wz
-        th *= ts
-        np.add(x[1], th, out=dx[1])
-        np.clip(dx, self._nlim, self._lim, out=x)
-        m12 = h * ts
-        m21 = a21 * -ts
-        m22 = a22 * ts
-        hm12 = 0.5 * m12
-        b = hm12 * m21
-        a11 = 1.0 + b
-        a12 = m12 + hm12 * m22
-        hm22 = 0.5 * m22
-        a21_ = m21 + hm22 * m21
-        a22_ = 1.0 + m22
-        a22_ += b
-        a22_ += hm22 * m22
-        p11, p12, p22 = self.p11, self.p12, self.p22
-        t11 = a11 * p11 + a12 * p12
-        t12 = a11 * p12 + a12 * p22
-        t21 = a21_ * p11 + a22_ * p12
-        t22 = a21_ * p12 + a22_ * p22
-        n11 = t11 * a11
-        n11 += t12 * a12
-        n11 += self._q11
-        n12 = t11 * a21_
-        n12 += t12 * a22_
-        n22 = t21 * a21_
-        n22 += t22 * a22_
-        n22 += self._q22
-        self.p11, self.p12, self.p22 = n11, n12, n22
-
-    def update(self, ax: float, ay: float, az: float, wx: float, wz: float, vdot: float | np.ndarray,
-               v: float | np.ndarray) -> None:
-        """A posteriori step with the measured specific force (m/s^2) and this sample's inputs (V, dV/dt
-        scalars or per-member arrays (M,))."""
-        x = self._x
-        grav = self.gravity
-        s = np.sin(x)
-        c = np.cos(x)
-        sp, st = s
-        cp, ct = c
-        tp = sp / cp
-        sec2 = 1.0 / (cp * cp)
-        hv = ct * wz - st * wx
-        hv *= v
-        hv_t = ct * wx + st * wz
-        hv_t *= -v  # = (-ct*wx - st*wz) * v
-        cpg = cp * grav
-        k1 = ct * vdot - cpg * st  # = -cpg*st + ct*vdot
-        k3 = cpg * ct + st * vdot
-        tps_hv = tp * st * hv
-        tpc_hv = tp * ct * hv
-        e1 = ax - (k1 + tps_hv)
-        e2 = ay - (sp * grav + hv)
-        e3 = az - (k3 - tpc_hv)
-        c11 = sp * st * grav + sec2 * st * hv
-        c12 = tp * (ct * hv + st * hv_t) - k3  # = -cpg*ct - st*vdot + tp*(...)
-        c21 = cpg
-        c22 = hv_t
-        c31 = -(sp * ct * grav + sec2 * ct * hv)  # = -sp*ct*grav - sec2*ct*hv
-        c32 = k1 - tp * (ct * hv_t - st * hv)  # = k1 - tp*(-st*hv + ct*hv_t)
-        ir1, ir2, ir3 = self._ir1, self._ir2, self._ir3
-        p11, p12, p22 = self.p11, self.p12, self.p22
-        idet = 1.0 / (p11 * p22 - p12 * p12)
-        i11 = p22 * idet + c11 * c11 * ir1 + c21 * c21 * ir2 + c31 * c31 * ir3
-        i12 = c11 * c12 * ir1 - p12 * idet + c21 * c22 * ir2 + c31 * c32 * ir3
-        i22 = p11 * idet + c12 * c12 * ir1 + c22 * c22 * ir2 + c32 * c32 * ir3
-        jdet = 1.0 / (i11 * i22 - i12 * i12)
-        n11 = i22 * jdet
-        n12 = i12 * -jdet
-        n22 = i11 * jdet
-        w1 = e1 * ir1
-        w2 = e2 * ir2
-        w3 = e3 * ir3
-        b1 = c11 * w1 + c21 * w2 + c31 * w3
-        b2 = c12 * w1 + c22 * w2 + c32 * w3
-        dx = self._dx
-        d1 = n11 * b1
-        d1 += n12 * b2
-        d2 = n12 * b1
-        d2 += n22 * b2
-        np.add(x[0], d1, out=dx[0])
-        np.add(x[1], d2, out=dx[1])
-        np.clip(dx, self._nlim, self._lim, out=x)
-        self.p11, self.p12, self.p22 = n11, n12, n22
-        self._last = (e1, e2, e3, w1, w2, w3, b1, b2, d1, d2)
 
     def step(
         self,
@@ -256,43 +282,11 @@ class AttitudeEKFBank:
         Returns False (counted in ``rejected``) for a refused sample: non-finite input or a
         time that does not advance. A gap > ``params.max_gap_s`` re-initialises all members.
         """
-        wx, wy, wz = float(gyro[0]), float(gyro[1]), float(gyro[2])
-        ax, ay, az = float(accel[0]), float(accel[1]), float(accel[2])
-        total = wx + wy + wz + ax + ay + az + t + ((speed + accel_long) if measure else 0.0)
-        if not math.isfinite(total):
-            self.rejected += 1
-            return False
-        vdot_lean = None
-        if measure and crown_ratio:
-            k0 = 1.0 - crown_ratio * (1.0 - np.cos(self._x[0]))  # roll before the prediction, as the pipeline
-            if self.lean_rate_term:  # + V_wheel dk/dt, dk/dt = -ratio sin(roll) roll_rate (eq. 5), as the pipeline
-                phi, theta = self._x[0], self._x[1]
-                vdot_lean = accel_long * k0 - speed * crown_ratio * np.sin(phi) * (np.cos(theta) * wx
-                                                                                  + np.sin(theta) * wz)
-        else:
-            k0 = None
-        prev_t = self._prev_t
-        if prev_t is not None:
-            ts = t - prev_t
-            if ts <= 0.0:
-                self.rejected += 1
-                return False
-            if ts > self.params.max_gap_s:
-                self.reinitialise()
-            else:
-                pwx, pwy, pwz = self._prev_u  # type: ignore[misc]
-                self.predict(pwx, pwy, pwz, ts)
-        if measure:
-            if k0 is not None:
-                vdot = accel_long * k0 if vdot_lean is None else vdot_lean
-                self.update(ax, ay, az, wx, wz, vdot, speed * k0)  # type: ignore[arg-type]
-            else:
-                self.update(ax, ay, az, wx, wz, float(accel_long), float(speed))
-        if self._prev_t is None:
-            self.start_time = t
-        self._prev_t = t
-        self._prev_u = (wx, wy, wz)
-        return True
+        accepted = self.run(np.array([t], dtype=float), np.array([gyro], dtype=float).reshape(1, 3),
+                            np.array([accel], dtype=float).reshape(1, 3), np.array([speed], dtype=float),
+                            np.array([accel_long], dtype=float), np.array([measure], dtype=bool),
+                            crown=np.array([crown_ratio], dtype=float))
+        return bool(accepted[0])
 
     def run(
         self,
@@ -318,29 +312,39 @@ class AttitudeEKFBank:
         acceptance flags. Returns a bool (N,) array: True where the sample was fed and accepted.
         """
         n = len(t)
-        tl = np.asarray(t, dtype=float).tolist()
-        g = np.asarray(gyro, dtype=float).tolist()
-        a = np.asarray(accel, dtype=float).tolist()
-        v = np.asarray(speed, dtype=float).tolist()
-        vd = np.asarray(accel_long, dtype=float).tolist()
-        meas = [True] * n if measure is None else np.asarray(measure, dtype=bool).tolist()
-        fed = [True] * n if feed is None else np.asarray(feed, dtype=bool).tolist()
-        cr = [0.0] * n if crown is None else np.asarray(crown, dtype=float).tolist()
+        cols = (
+            np.ascontiguousarray(t, dtype=float),
+            np.ascontiguousarray(gyro, dtype=float).reshape(n, 3),
+            np.ascontiguousarray(accel, dtype=float).reshape(n, 3),
+            np.ascontiguousarray(speed, dtype=float),
+            np.ascontiguousarray(accel_long, dtype=float),
+            np.ones(n, dtype=bool) if measure is None else np.ascontiguousarray(measure, dtype=bool),
+            np.ones(n, dtype=bool) if feed is None else np.ascontiguousarray(feed, dtype=bool),
+            np.zeros(n) if crown is None else np.ascontiguousarray(crown, dtype=float),
+        )
+        members = (self._q11, self._q22, self._ir1, self._ir2, self._ir3)
         accepted = np.zeros(n, dtype=bool)
-        buf = np.empty((max(1, min(chunk, n)), 2, self.size))
-        start = 0
-        k = 0
-        step = self.step
-        for i in range(n):
-            if fed[i]:
-                accepted[i] = step(tl[i], g[i], a[i], v[i], vd[i], meas[i], cr[i])
-            buf[k] = self._x
-            k += 1
-            if k == len(buf):
-                if on_chunk is not None:
-                    on_chunk(start, i + 1, buf, accepted[start:i + 1])
-                start = i + 1
-                k = 0
-        if k and on_chunk is not None:
-            on_chunk(start, n, buf[:k], accepted[start:n])
+        size = max(1, min(chunk, n))
+        buf = np.empty((self.size, 2, size))  # member-major for the kernel; handed out as (samples, 2, M)
+        kernel = self._kernel
+        if kernel is None:  # plain Python: nested lists index far faster than numpy elements
+            cols = tuple(c.tolist() for c in cols)
+            members = tuple(c.tolist() for c in members)
+            consts: Any = self._consts.tolist()
+        else:
+            consts = self._consts
+        acc = [False] * n
+        for start in range(0, n, size):
+            stop = min(n, start + size)
+            if kernel is None:
+                state = self._state.tolist()
+                out = [[[0.0] * (stop - start), [0.0] * (stop - start)] for _ in range(self.size)]
+                _python_kernel(start, stop, *cols, *members, consts, state, out, acc)
+                self._state[:] = state
+                buf[:, :, :stop - start] = out
+                accepted[start:stop] = acc[start:stop]
+            else:
+                kernel(start, stop, *cols, *members, consts, self._state, buf, accepted)
+            if on_chunk is not None:
+                on_chunk(start, stop, buf[:, :, :stop - start].transpose(2, 1, 0), accepted[start:stop])
         return accepted

@@ -15,7 +15,8 @@ reference, pooled over the runs (offline/delay_estimation.py), is ``estimator.ex
 
 The estimator inputs come from the live pipeline's decoder and sample assembler, once per
 run; every grid point of a stage is then one member of an ``AttitudeEKFBank`` and all of them
-advance together through the samples. Runs (and slices of the grid) go to ``--jobs`` processes.
+advance together through the samples: compiled with numba (``motoekf[fast]``) on ``--jobs``
+threads, else as Python with runs (and slices of the grid) in ``--jobs`` processes.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from ..bus.can_log import LogStats, read_log
 from ..config import DEFAULT_CONFIG, ConfigError, load_config
 from ..estimation.attitude_ekf import STANDARD_GRAVITY, EkfParams
 from ..estimation.attitude_ekf_bank import AttitudeEKFBank
+from ..estimation.jit_compiler import numba_missing_reason, set_kernel_threads
 from .accuracy import load_csv_columns, match_times
 from .delay_estimation import DEFAULT_LAG_STEP_S, DEFAULT_MAX_LAG_S, LagFit, pooled_best_fit_lag
 from .progress_bar import ProgressBar
@@ -330,7 +332,12 @@ class Evaluator:
         self.stream, self.quiet = stream, quiet
         self._pool: cf.ProcessPoolExecutor | None = None
         self._counter: Any = None
-        if self.jobs > 1:
+        # with numba the bank runs its members on ``jobs`` threads in this process (no pool: no
+        # pickling, one compile); without it, runs and slices of the grid go to ``jobs`` processes
+        self.compiled = not numba_missing_reason()
+        if self.compiled:
+            set_kernel_threads(self.jobs)
+        elif self.jobs > 1:
             ctx = mp.get_context()
             self._counter = ctx.Value("q", 0)
             self._pool = cf.ProcessPoolExecutor(self.jobs, mp_context=ctx, initializer=_init_worker,
@@ -707,6 +714,9 @@ def tune_command(args: argparse.Namespace) -> int:
     print(f"{len(runs)} run(s), {n_samples} samples "
           f"({', '.join(f'{r.name}: {r.n} vs {r.reference}' for r in runs)}), "
           f"read in {time.perf_counter() - t_start:.1f} s; {jobs} process(es)", file=err)
+    if numba_missing_reason():
+        print(f"note: the filter bank runs as plain Python, one member after the other (much slower): "
+              f"{numba_missing_reason()}", file=err)
     grids = [log_grid(*g) for g in (args.q_grid, args.r_grid, args.kq_grid, args.kr_grid)]
     try:
         result = tune(runs, *grids, params=config.ekf, gravity=config.gravity, skip_s=args.skip,

@@ -1,0 +1,115 @@
+"""The one definition of the attitude EKF's step, as plain functions on floats.
+
+``predict_step`` and ``update_step`` are the paper's eq. (11)-(15) in closed form (see
+attitude_ekf.py for the model and the information-form update). They take and return plain
+floats (state phi, theta in rad; covariance p11, p12, p22 in rad^2) and use nothing but
+``math`` and arithmetic, so that:
+
+- the live filter (``AttitudeEKF``) runs them as ordinary Python, and
+- numba's ``njit`` compiles the very same source into the bank and batch kernels
+  (estimation/compiled_kernels.py), when numba (the ``motoekf[fast]`` extra) is installed.
+
+Do not call numpy here, do not raise, do not allocate: numba must type every line, and the
+live path pays for every call.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+def predict_step(
+    phi: float, theta: float, p11: float, p12: float, p22: float,
+    wx: float, wy: float, wz: float, ts: float,
+    q11: float, q22: float, max_roll: float, max_pitch: float,
+) -> tuple[float, float, float, float, float]:
+    """A priori step over ts (s) with the previous sample's body rates (rad/s), eq. (12), (14), (15).
+
+    Returns (phi, theta, p11, p12, p22): Euler-forward state clamped to +-max_roll, +-max_pitch (rad),
+    P = A P A^T + Q with A = I + Ac ts + (Ac ts)^2 / 2 and Q = diag(q11, q22).
+    """
+    sp, cp = math.sin(phi), math.cos(phi)
+    st, ct = math.sin(theta), math.cos(theta)
+    tp = sp / cp
+    h = -st * wx + ct * wz
+    # Ac = [[0, a12], [a21, a22]]
+    a12 = h
+    a21 = -h / (cp * cp)
+    a22 = tp * (ct * wx + st * wz)
+    # Euler forward on the state
+    phi = phi + (ct * wx + st * wz) * ts
+    theta = theta + (tp * st * wx + wy - tp * ct * wz) * ts
+    phi = max_roll if phi > max_roll else (-max_roll if phi < -max_roll else phi)
+    theta = max_pitch if theta > max_pitch else (-max_pitch if theta < -max_pitch else theta)
+    # A = I + M + M^2/2 with M = Ac ts
+    m12, m21, m22 = a12 * ts, a21 * ts, a22 * ts
+    b = 0.5 * m12 * m21
+    A11 = 1.0 + b  # noqa: N806
+    A12 = m12 + 0.5 * m12 * m22  # noqa: N806
+    A21 = m21 + 0.5 * m22 * m21  # noqa: N806
+    A22 = 1.0 + m22 + b + 0.5 * m22 * m22  # noqa: N806
+    # P = A P A^T + Q
+    t11 = A11 * p11 + A12 * p12
+    t12 = A11 * p12 + A12 * p22
+    t21 = A21 * p11 + A22 * p12
+    t22 = A21 * p12 + A22 * p22
+    return (phi, theta, t11 * A11 + t12 * A12 + q11, t11 * A21 + t12 * A22, t21 * A21 + t22 * A22 + q22)
+
+
+def update_step(
+    phi: float, theta: float, p11: float, p12: float, p22: float,
+    ax: float, ay: float, az: float, wx: float, wz: float, vdot: float, v: float,
+    grav: float, ir1: float, ir2: float, ir3: float,
+    p0_11: float, p0_22: float, max_roll: float, max_pitch: float,
+) -> tuple[float, float, float, float, float, float, float, float, float, bool]:
+    """A posteriori step with the measured specific force (m/s^2) and this sample's inputs, eq. (12), (13), (15).
+
+    ``ir1..ir3`` are the diagonal of R^-1; ``p0_11, p0_22`` the initial covariance, used instead of
+    P- if P- is not positive definite (impossible within EkfParams' bounds; then the last value
+    is True and the caller re-initialises its other state). Returns (phi, theta, p11, p12, p22,
+    e1, e2, e3, nis, restarted): the clamped posterior state, P+, the innovation y - g(x-, u)
+    (m/s^2) and the normalised innovation squared.
+    """
+    sp, cp = math.sin(phi), math.cos(phi)
+    st, ct = math.sin(theta), math.cos(theta)
+    tp = sp / cp
+    sec2 = 1.0 / (cp * cp)
+    hv = (-st * wx + ct * wz) * v
+    hv_t = (-ct * wx - st * wz) * v
+    cpg = cp * grav
+    # innovation e = y - g(x-, u)
+    e1 = ax - (-cpg * st + ct * vdot + tp * st * hv)
+    e2 = ay - (sp * grav + hv)
+    e3 = az - (cpg * ct + st * vdot - tp * ct * hv)
+    # C (3x2)
+    c11 = sp * st * grav + sec2 * st * hv
+    c12 = -cpg * ct - st * vdot + tp * (ct * hv + st * hv_t)
+    c21 = cpg
+    c22 = hv_t
+    c31 = -sp * ct * grav - sec2 * ct * hv
+    c32 = -cpg * st + ct * vdot - tp * (-st * hv + ct * hv_t)
+    # information matrix: P-^-1 + C^T R^-1 C
+    det = p11 * p22 - p12 * p12
+    restarted = False
+    if not det > 0.0:  # cannot happen with the parameter bounds; never divide by it if it did
+        p11, p12, p22 = p0_11, 0.0, p0_22
+        det = p11 * p22 - p12 * p12
+        restarted = True
+    idet = 1.0 / det
+    i11 = p22 * idet + c11 * c11 * ir1 + c21 * c21 * ir2 + c31 * c31 * ir3
+    i12 = -p12 * idet + c11 * c12 * ir1 + c21 * c22 * ir2 + c31 * c32 * ir3
+    i22 = p11 * idet + c12 * c12 * ir1 + c22 * c22 * ir2 + c32 * c32 * ir3
+    jdet = 1.0 / (i11 * i22 - i12 * i12)
+    n11, n12, n22 = i22 * jdet, -i12 * jdet, i11 * jdet
+    # b = C^T R^-1 e ; dx = P+ b
+    w1, w2, w3 = e1 * ir1, e2 * ir2, e3 * ir3
+    b1 = c11 * w1 + c21 * w2 + c31 * w3
+    b2 = c12 * w1 + c22 * w2 + c32 * w3
+    d1 = n11 * b1 + n12 * b2
+    d2 = n12 * b1 + n22 * b2
+    phi = phi + d1
+    theta = theta + d2
+    phi = max_roll if phi > max_roll else (-max_roll if phi < -max_roll else phi)
+    theta = max_pitch if theta > max_pitch else (-max_pitch if theta < -max_pitch else theta)
+    nis = e1 * w1 + e2 * w2 + e3 * w3 - (b1 * d1 + b2 * d2)
+    return phi, theta, n11, n12, n22, e1, e2, e3, nis, restarted

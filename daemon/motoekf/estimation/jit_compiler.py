@@ -1,0 +1,68 @@
+"""numba, when it is installed (the ``motoekf[fast]`` extra), for the offline kernels only.
+
+Nothing imports numba until an offline kernel is first asked for (``compile_kernel``); the
+live service never asks. Kernels are compiled once per process with numba's on-disk cache
+off (``cache=False``): the systemd unit's file system is read-only, and the first compile of
+the bank kernel takes about a second (bench/bench_tune.py prints it), small against any tuning.
+Without numba, ``compile_kernel`` returns None and callers run the same source as Python.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+_compiled: dict[str, Callable[..., Any]] = {}
+_missing: list[str] = []
+
+
+def numba_missing_reason() -> str:
+    """'' when numba can be imported, else why not (for skips and notes)."""
+    if not _missing:
+        try:
+            import numba  # noqa: F401
+        except ImportError as exc:  # pragma: no cover - depends on the environment
+            _missing.append(f"numba is not installed ({exc}); install the 'fast' extra: pip install 'motoekf[fast]'")
+        else:
+            _missing.append("")
+    return _missing[0]
+
+
+def compile_kernel(name: str, factory: Callable[..., Callable[..., Any]], parallel: bool = False
+                   ) -> Callable[..., Any] | None:
+    """``factory(njit, prange)`` compiled with numba (cached per process), or None without numba.
+
+    The factory gets numba's ``njit`` (to compile the plain step functions it closes over) and
+    ``prange`` (numba's parallel range, or ``range`` when ``parallel`` is False) and returns the
+    plain-Python kernel, which is then compiled with ``njit(parallel=parallel)``.
+    """
+    if name in _compiled:
+        return _compiled[name]
+    if numba_missing_reason():
+        return None
+    import os
+
+    import numba
+
+    if parallel and "NUMBA_THREADING_LAYER" not in os.environ:
+        # GNU OpenMP, numba's default where present, aborts a process that forks after using it
+        # (``motoekf tune`` extracts runs in a process pool): take a fork-safe layer instead
+        numba.config.THREADING_LAYER = "forksafe"
+
+    def njit(func: Callable[..., Any]) -> Callable[..., Any]:
+        return numba.njit(cache=False)(func)
+
+    kernel = numba.njit(cache=False, parallel=parallel)(factory(njit, numba.prange if parallel else range))
+    _compiled[name] = kernel
+    return kernel
+
+
+def set_kernel_threads(n: int) -> int:
+    """Threads for the parallel kernels (at most numba's maximum); returns the number set (1 without numba)."""
+    if numba_missing_reason():
+        return 1
+    import numba
+
+    n = max(1, min(int(n), numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(n)
+    return n
