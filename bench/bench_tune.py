@@ -2,11 +2,12 @@
 
 1. Filter-steps per second: ``AttitudeEKFBank`` with M members vs the scalar ``AttitudeEKF``
    in a Python loop, same machine, same run (the first ``--steps`` samples of run 1), median of
-   ``--repeats``; prints the ratio.
+   ``--repeats``; prints the ratio, for the numba kernel on 1 and on ``--jobs`` threads (with the
+   ``fast`` extra; its first compile is timed separately) and for the same kernel run as Python.
 2. Wall time of a 20x20 (q, r) grid over four 5-minute simulated runs (sample extraction
    through the live pipeline's decoder/assembler timed separately), ``--jobs`` processes.
 
-    /tmp/v/bin/python bench/bench_tune.py [--duration 300] [--members 225 400 1600] [--jobs 2]
+    python bench/bench_tune.py [--duration 300] [--members 225 400 1600] [--jobs 2]
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import numpy as np
 from motoekf.config import DEFAULT_CONFIG, load_config
 from motoekf.estimation.attitude_ekf import AttitudeEKF
 from motoekf.estimation.attitude_ekf_bank import AttitudeEKFBank
+from motoekf.estimation.jit_compiler import numba_missing_reason, set_kernel_threads
 from motoekf.offline.tuning import Evaluator, RunSpec, load_runs, log_grid
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
@@ -39,10 +41,10 @@ def scalar_steps_per_s(run, n: int, params) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def bank_steps_per_s(run, n: int, params, m: int) -> float:
+def bank_steps_per_s(run, n: int, params, m: int, compiled: bool) -> float:
     side = int(round(m**0.5))
     qq, rr = np.meshgrid(log_grid(1e-8, 1e-1, side), log_grid(1.0, 1e4, m // side), indexing="ij")
-    bank = AttitudeEKFBank(qq.ravel(), rr.ravel(), 1.0, 1.0, params=params)
+    bank = AttitudeEKFBank(qq.ravel(), rr.ravel(), 1.0, 1.0, params=params, compiled=compiled)
     t0 = time.perf_counter()
     bank.run(run.t[:n], run.gyro[:n], run.accel[:n], run.speed[:n], run.accel_long[:n], ~run.speed_stale[:n])
     return bank.size * n / (time.perf_counter() - t0)
@@ -79,14 +81,26 @@ def main() -> int:
         scalar = statistics.median(scalar_steps_per_s(run, n, config.ekf) for _ in range(args.repeats))
         print(f"\nfilter-steps/s on {n} samples of {run.name}, median of {args.repeats}:")
         print(f"  scalar AttitudeEKF loop: {scalar / 1e6:8.3f} M/s ({1e6 / scalar:.2f} us/step)")
-        for m in args.members:
-            bank = statistics.median(bank_steps_per_s(run, n, config.ekf, m) for _ in range(args.repeats))
-            print(f"  bank M={m:5d}:            {bank / 1e6:8.3f} M/s ({1e6 * m / bank:.1f} us/time step)  "
-                  f"ratio {bank / scalar:6.1f}x")
+        kernels = [("python kernel", False, 1)]
+        if not numba_missing_reason():
+            t0 = time.perf_counter()
+            AttitudeEKFBank([1e-6], [1.0], compiled=True).step(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 9.8), 1.0, 0.0)
+            print(f"  numba: first compile of the bank kernel {time.perf_counter() - t0:.2f} s")
+            kernels = [("numba, 1 thread", True, 1), (f"numba, {args.jobs} threads", True, args.jobs)] + kernels
+        else:
+            print(f"  ({numba_missing_reason()})")
+        for label, compiled, threads in kernels:
+            set_kernel_threads(threads)
+            for m in args.members if compiled else args.members[:1]:
+                bank = statistics.median(bank_steps_per_s(run, n, config.ekf, m, compiled)
+                                         for _ in range(args.repeats if compiled else 1))
+                print(f"  bank M={m:5d} {label:18s}: {bank / 1e6:8.3f} M/s ({1e6 * m / bank:.1f} us/time step)  "
+                      f"ratio {bank / scalar:6.1f}x")
 
         q, r = log_grid(1e-8, 1e-1, args.grid), log_grid(1.0, 1e4, args.grid)
         qq, rr = np.meshgrid(q, r, indexing="ij")
         ones = np.ones(qq.size)
+        set_kernel_threads(args.jobs)
         t0 = time.perf_counter()
         with Evaluator(runs, config.ekf, config.gravity, 5.0, False, args.jobs, quiet=True) as ev:
             obj, _ = ev.evaluate(qq.ravel(), rr.ravel(), ones, ones, "grid")

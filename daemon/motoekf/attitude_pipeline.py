@@ -7,6 +7,7 @@ replay`` from a log file; the same frames give the same results.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from .bus.e2e import E2eGuard
@@ -181,6 +182,11 @@ class AttitudePipeline:
         values = self.decoder.decode(frame_id, data, is_extended)
         if values is None:
             return None
+        return self.process_decoded(t, frame_id, values)
+
+    def process_decoded(self, t: float, frame_id: int, values: Sequence[float]) -> AttitudeResult | None:
+        """The rest of ``process`` for a frame already decoded (``decoder.decode``'s non-None values, or the
+        same from bus/bulk_decoder.py): clock checks, assembly, estimation."""
         if t < self._last_t:
             if t < self._last_t - CLOCK_STEP_S:
                 self.restart()  # the host clock was stepped back (NTP, RTC): old times mean nothing now

@@ -146,6 +146,10 @@ class FrameDecoder:
     def keys(self, frame_id: int) -> tuple[str, ...]:
         return self._plans[frame_id].keys
 
+    def plan(self, frame_id: int) -> _Plan | None:
+        """How frames of ``frame_id`` are decoded (message, length, signal names, scaling), or None."""
+        return self._plans.get(frame_id)
+
     def decode(self, frame_id: int, data: bytes, is_extended: bool = False) -> tuple[float, ...] | None:
         """SI values of one frame in ``keys(frame_id)`` order, or None (counted) when it is not used."""
         c = self.counters

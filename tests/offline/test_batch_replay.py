@@ -1,0 +1,83 @@
+"""Replay's batch path (bulk parse + vectorised decode) against the streaming path, the reference."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+
+import pytest
+
+from motoekf.attitude_pipeline import AttitudePipeline
+from motoekf.bus.can_log import LogFormatError, LogStats
+from motoekf.cli import main
+from motoekf.config import REPO_ROOT, load_config
+from motoekf.offline.batch_replay import replay_results
+from motoekf.offline.replay import write_results
+from motoekf.sim.ride_simulator import SCENARIOS, simulate, write_candump, write_candump_for_config
+from odd_candump_lines import ODD_LINES
+
+
+def replay_both(config, log, strict: bool = False):
+    """(CSV, stats, decoder counters, pipeline stats, error) for the streaming and the batch path."""
+    out = []
+    for batch in (False, True):
+        pipeline = AttitudePipeline(config)
+        stats = LogStats()
+        csv = io.StringIO()
+        error = None
+        try:
+            write_results(replay_results(pipeline, log, stats, frozenset(config.input_ids), strict, batch=batch), csv)
+        except LogFormatError as exc:
+            error = str(exc)
+        out.append((csv.getvalue(), dataclasses.asdict(stats), dataclasses.asdict(pipeline.decoder.counters),
+                    dataclasses.asdict(pipeline.stats), pipeline.resets, error))
+    return out
+
+
+@pytest.mark.parametrize("config_name", ["motoekf.yaml", "mm710_abs.yaml"])
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_batch_and_streaming_write_identical_csvs(tmp_path, scenario, config_name):
+    config = load_config(REPO_ROOT / "config" / config_name)
+    ride = simulate(scenario, duration_s=20.0, seed=4)
+    log = tmp_path / f"{scenario}.log"
+    if config_name == "motoekf.yaml":
+        write_candump(ride, log)
+    else:
+        write_candump_for_config(ride, log, config)
+    streaming, batch = replay_both(config, log)
+    assert streaming[0].count("\n") > 1900  # one row per 100 Hz cycle, header included
+    assert batch == streaming
+
+
+def test_malformed_and_odd_lines_are_counted_identically(tmp_path):
+    """Bad lines of every kind in a simulated log: the same rows, the same counts and reasons."""
+    config = load_config(REPO_ROOT / "config" / "motoekf.yaml")
+    log = tmp_path / "odd.log"
+    write_candump(simulate("urban", duration_s=8.0, seed=2), log)
+    lines = log.read_text().splitlines()
+    for k, odd in enumerate(ODD_LINES):
+        lines.insert(37 * k + 5, odd)
+    lines.insert(400, "(1700000000.3) can0 101#0102")  # an input frame of the wrong length: decode error
+    log.write_bytes(("\n".join(lines) + "\n").encode())
+    streaming, batch = replay_both(config, log)
+    assert batch == streaming
+    assert streaming[1]["malformed"] >= 6 and streaming[2]["wrong_length"] >= 1
+    strict_streaming, strict_batch = replay_both(config, log, strict=True)
+    assert strict_streaming[5] and strict_batch == strict_streaming
+
+
+def test_replay_command_takes_the_batch_path_for_candump(tmp_path, monkeypatch):
+    """`motoekf replay` on a .log file goes through the batch path and writes the streaming path's CSV."""
+    import motoekf.offline.batch_replay as batch_replay
+
+    log = tmp_path / "c.log"
+    write_candump(simulate("circuit", duration_s=6.0, seed=8), log)
+    calls = []
+    real = batch_replay.run_log_batch
+    monkeypatch.setattr(batch_replay, "run_log_batch", lambda *a, **k: calls.append(1) or real(*a, **k))
+    assert main(["replay", str(log), "--out", str(tmp_path / "batch.csv")]) == 0
+    assert calls == [1]
+    config = load_config(REPO_ROOT / "config" / "motoekf.yaml")
+    csv = io.StringIO()
+    write_results(replay_results(AttitudePipeline(config), log, None, frozenset(config.input_ids), batch=False), csv)
+    assert (tmp_path / "batch.csv").read_text() == csv.getvalue()
