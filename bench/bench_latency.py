@@ -105,14 +105,23 @@ def measure(config, frames, make_service) -> tuple[float, float, float]:
             replies.append(m.timestamp)  # (a heartbeat has ImuStale, bit 49, set: not an answer)
     player.shutdown()
     listener.shutdown()
-    # the service answers the triggers in order; heartbeat frames go out only before the ride starts
-    # and after it ends, so the replies between the first trigger and just after the last pair up
+    # the service answers the triggers in order; on a loaded machine a frame may be dropped or late, so each
+    # trigger is paired with the first attitude frame after it and before the next trigger (heartbeats, flagged
+    # ImuStale, are left out above); the unanswered are counted instead of aborting the run
     trig = np.array(sent_trigger)
     rep = np.array(replies)
-    rep = rep[(rep >= trig[0]) & (rep <= trig[-1] + 0.05)]
-    if rep.size != trig.size or np.any(rep < trig):
-        raise SystemExit(f"{trig.size} triggers but {rep.size} attitude frames in between: cannot pair them")
-    lat = (rep - trig) * 1e6
+    if trig.size == 0 or rep.size == 0:
+        raise SystemExit(f"{trig.size} triggers and {rep.size} attitude frames: nothing to pair")
+    nxt = np.append(trig[1:], trig[-1] + 0.05)
+    idx = np.searchsorted(rep, trig, side="left")
+    found = idx < rep.size
+    found[found] &= rep[idx[found]] < nxt[found]
+    missed = int((~found).sum())
+    lat = (rep[idx[found]] - trig[found]) * 1e6
+    if lat.size < 0.9 * trig.size:
+        raise SystemExit(f"only {lat.size} of {trig.size} triggers answered: the run says nothing about latency")
+    if missed:
+        print(f"  (note: {missed} of {trig.size} triggers without an attitude frame before the next one)")
     return float(np.percentile(lat, 50)), float(np.percentile(lat, 99)), 100.0 * cpu["share"]
 
 

@@ -34,6 +34,8 @@ from motoekf.offline.tuning import (
 )
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
+pytestmark = pytest.mark.numba  # the bank and the tuner run on the numba kernel where it is installed
+
 
 @pytest.fixture(scope="module")
 def ride():
