@@ -81,3 +81,29 @@ def test_replay_command_takes_the_batch_path_for_candump(tmp_path, monkeypatch):
     csv = io.StringIO()
     write_results(replay_results(AttitudePipeline(config), log, None, frozenset(config.input_ids), batch=False), csv)
     assert (tmp_path / "batch.csv").read_text() == csv.getvalue()
+
+
+@pytest.mark.parametrize("with_truth", [True, False])
+def test_tuning_samples_are_the_same_on_both_paths(tmp_path, monkeypatch, with_truth):
+    """`motoekf tune` extracts its samples (and the telemeter reference) through the batch path: the same arrays."""
+    import numpy as np
+
+    import motoekf.offline.batch_replay as batch_replay
+    from motoekf.offline.tuning import RunSpec, extract_run
+    from motoekf.sim.ride_simulator import write_truth_csv
+
+    ride = simulate("banked", duration_s=12.0, seed=5)
+    log, truth = tmp_path / "b.log", tmp_path / "b.truth.csv"
+    write_candump(ride, log)
+    write_truth_csv(ride, truth)
+    spec = RunSpec(log, truth if with_truth else None)
+    batch = extract_run(spec)
+    monkeypatch.setattr(batch_replay, "batch_readable", lambda path: False)
+    streaming = extract_run(spec)
+    for name, value in vars(streaming).items():
+        other = getattr(batch, name)
+        if isinstance(value, np.ndarray):
+            assert np.array_equal(value, other, equal_nan=value.dtype.kind == "f"), name
+        else:
+            assert value == other, name
+    assert batch.n > 1000 and (batch.reference == "truth") == with_truth

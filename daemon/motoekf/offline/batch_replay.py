@@ -22,11 +22,13 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from ..attitude_pipeline import AttitudePipeline, AttitudeResult
 from ..bus.bulk_decoder import BulkDecoder
 from ..bus.can_log import LogStats, read_log
 from ..bus.candump_bulk import read_candump_blocks
+from ..bus.frame_decoder import FrameDecoder
 
 
 def batch_readable(path: str | Path) -> bool:
@@ -46,6 +48,24 @@ def run_log_batch(pipeline: AttitudePipeline, path: str | Path, stats: LogStats 
                 result = process(t, frame_id, values)
                 if result is not None:
                     yield result
+
+
+def decoded_frames(decoder: FrameDecoder, path: str | Path, stats: LogStats | None = None,
+                   keep_data: frozenset[int] = frozenset()) -> Iterator[tuple[float, int, bytes | None, Any]]:
+    """(t, frame ID, data if the ID is in ``keep_data`` else None, ``decoder.decode``'s values or None) for every
+    frame of a log, in order: the batch path for candump logs, else read_log + decode."""
+    if not batch_readable(path):
+        decode = decoder.decode
+        for t, arb, data, ext in read_log(path, stats):
+            yield t, arb, (data if arb in keep_data else None), decode(arb, data, ext)
+        return
+    bulk = BulkDecoder(decoder)
+    for block in read_candump_blocks(path, stats):
+        values = bulk.decode_block(block)
+        arb = block.arb.tolist()
+        for i, t in enumerate(block.t.tolist()):
+            a = arb[i]
+            yield t, a, (block.data(i) if a in keep_data else None), values[i]
 
 
 def replay_results(pipeline: AttitudePipeline, path: str | Path, stats: LogStats | None = None,

@@ -36,12 +36,13 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from ..bus.can_log import LogStats, read_log
+from ..bus.can_log import LogStats
 from ..config import DEFAULT_CONFIG, ConfigError, load_config
 from ..estimation.attitude_ekf import STANDARD_GRAVITY, EkfParams
 from ..estimation.attitude_ekf_bank import AttitudeEKFBank
 from ..estimation.jit_compiler import numba_missing_reason, set_kernel_threads
 from .accuracy import load_csv_columns, match_times
+from .batch_replay import decoded_frames
 from .delay_estimation import DEFAULT_LAG_STEP_S, DEFAULT_MAX_LAG_S, LagFit, pooled_best_fit_lag
 from .progress_bar import ProgressBar
 
@@ -155,7 +156,7 @@ def extract_run(
 
     config = load_config(config_path)
     pipeline = AttitudePipeline(config)
-    decode, add = pipeline.decoder.decode, pipeline.assembler.add
+    add = pipeline.assembler.add
     bias = getattr(pipeline, "gyro_bias", None)
     crown_ratio = {name: (getattr(w, "crown_radius_m", 0.0) / w.radius_m if w else 0.0)
                    for name, w in config.wheels.items()}
@@ -169,17 +170,17 @@ def extract_run(
     rows: list[tuple[float, ...]] = []
     tel: list[tuple[float, float]] = []
     stats = LogStats()
-    for t, arb, data, ext in read_log(spec.log, stats):
-        if want_tel and arb in tel_msgs:
+    for t, arb, data, values in decoded_frames(pipeline.decoder, spec.log, stats,
+                                               frozenset(tel_msgs) if want_tel else frozenset()):
+        if data is not None:
             try:
-                values = tel_msgs[arb].decode(data, decode_choices=False)
+                tel_values = tel_msgs[arb].decode(data, decode_choices=False)
             except Exception:  # noqa: BLE001 - a bad telemeter frame just leaves the last value
-                values = {}
-            if arb == left[0] and left[1] in values:
-                d_latest["l"] = float(values[left[1]]) * left[2]
-            if arb == right[0] and right[1] in values:
-                d_latest["r"] = float(values[right[1]]) * right[2]
-        values = decode(arb, data, ext)
+                tel_values = {}
+            if arb == left[0] and left[1] in tel_values:
+                d_latest["l"] = float(tel_values[left[1]]) * left[2]
+            if arb == right[0] and right[1] in tel_values:
+                d_latest["r"] = float(tel_values[right[1]]) * right[2]
         if values is None:
             continue
         s = add(t, arb, values)
