@@ -74,15 +74,46 @@ def test_strict_stops_at_the_same_line(tmp_path, chunk_bytes):
     assert stats_dict(stats) == stats_dict(ref_stats)
 
 
-def test_timestamps_are_the_correctly_rounded_decimal(tmp_path):
-    """N / 10^d in one IEEE division is float(text), over many random 16-digit times."""
-    rnd = np.random.default_rng(1)
-    us = rnd.integers(0, 10**15, 20000)
+@pytest.fixture
+def reference_calls(monkeypatch):
+    """Counts the lines the bulk reader hands to the reference parser."""
+    import motoekf.bus.candump_bulk as bulk
+
+    calls = []
+    real = bulk.parse_candump_line
+    monkeypatch.setattr(bulk, "parse_candump_line", lambda line, ids=None: calls.append(line) or real(line, ids))
+    return calls
+
+
+@pytest.mark.parametrize("digits", [(10, 6), (4, 9), (1, 3), (13, 3), (0, 6)])
+def test_timestamps_are_the_correctly_rounded_decimal(tmp_path, reference_calls, digits):
+    """N / 10^d in one IEEE division is float(text), over random times of up to 16 digits (all on the fast path)."""
+    whole, frac = digits
+    rnd = np.random.default_rng(whole * 10 + frac)
+    n = rnd.integers(0, min(10 ** (whole + frac), 2**53), 20000, dtype=np.int64)  # beyond 2^53: reference parser
     log = tmp_path / "t.log"
-    log.write_text("".join(f"({u // 10**6:010d}.{u % 10**6:06d}) can0 100#00\n" for u in us.tolist()))
+    text = "".join(f"({int(u) // 10**frac:0{whole}d}.{int(u) % 10**frac:0{frac}d}) can0 100#00\n".replace("(.", "(0.")
+                   if whole else f"(.{int(u):0{frac}d}) can0 100#00\n" for u in n.tolist())
+    log.write_text(text)
     got = np.concatenate([b.t for b in read_candump_blocks(log)])
     ref = [f[0] for f in read_candump(log)]
-    assert got.tolist() == ref
+    assert got.tolist() == ref and len(ref) == 20000
+    assert reference_calls == []
+
+
+def test_canonical_lines_take_the_fast_path(tmp_path, reference_calls):
+    """A simulated log goes through numpy entirely; the odd lines of odd_log, and only those, are handed over."""
+    from motoekf.sim.ride_simulator import simulate, write_candump
+
+    log = tmp_path / "sim.log"
+    write_candump(simulate("urban", duration_s=5.0, seed=1), log)
+    assert sum(len(b) for b in read_candump_blocks(log)) == 2505
+    assert reference_calls == []
+    odd = odd_log(tmp_path / "odd.log")
+    list(read_candump_blocks(odd))
+    handed = {line.rstrip("\n") for line in reference_calls if "\ufffd" not in line}  # less the non-ASCII one
+    assert handed <= set(ODD_LINES) and len(handed) >= 20
+    assert ODD_LINES[0] not in handed and ODD_LINES[1] not in handed
 
 
 def narrowed(dec: FrameDecoder) -> FrameDecoder:

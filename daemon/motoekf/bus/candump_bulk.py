@@ -4,12 +4,12 @@ The streaming reader (can_log.read_candump) is the reference: this one gives the
 the same ``LogStats`` and the same malformed-line reports, only faster. A file is read in chunks
 of about ``chunk_bytes`` (cut at a line end); in each chunk the lines of the canonical form
 ``(DIGITS.DIGITS) IFACE ID#HEX`` (printable ASCII, single spaces, 3- or 8-digit hex ID, up to 8
-data bytes, at most 15 timestamp digits) are parsed together with numpy over fixed-width fields
+data bytes, timestamp digits forming an integer below 2^53) are parsed together with numpy over fixed-width fields
 (lines grouped by their field widths). Every other line (remote, error and CAN FD frames,
 comments, blank and malformed lines, other spacing) goes through ``parse_candump_line``, the
 streaming reader's own parser, so its result and its counting cannot differ.
 
-Timestamps: the digits form an integer N < 10^15 (exact in float64) divided by 10^d (exact), one
+Timestamps: the digits form an integer N < 2^53 (exact in float64) divided by 10^d (exact), one
 correctly rounded IEEE division: the same double as ``float(text)``.
 """
 
@@ -29,7 +29,8 @@ for _i, _c in enumerate(b"0123456789abcdef"):
     _HEX[_c] = _i
 for _i, _c in enumerate(b"ABCDEF", 10):
     _HEX[_c] = _i
-_MAX_TS_DIGITS = 15
+_MAX_TS_DIGITS = 18  # int64 holds them; rows with N >= 2^53 (not exact in float64) go to the reference parser
+_EXACT = 2**53
 
 
 @dataclass
@@ -89,7 +90,9 @@ def _parse_group(m: np.ndarray, sp1: int, sp2: int, hash_pos: int) -> tuple[np.n
     ok &= (ident != 255).all(axis=1) & (data != 255).all(axis=1)
     # timestamp: N / 10^d, exact N, one rounding (see the module docstring)
     powers = 10 ** np.arange(digit_cols.size - 1, -1, -1, dtype=np.int64)
-    t = (np.where(ok[:, None], digits, 0) @ powers).astype(np.float64) / 10.0 ** (ts_w - 1 - dot)
+    whole = np.where(ok[:, None], digits, 0) @ powers
+    ok &= whole < _EXACT
+    t = whole.astype(np.float64) / 10.0 ** (ts_w - 1 - dot)
     arb = np.zeros(n, dtype=np.int64)
     for k in range(id_w):
         arb = (arb << 4) | ident[:, k]
@@ -146,10 +149,13 @@ class _ChunkParser:
             rows = np.flatnonzero(cand)
             key = np.stack([lengths[rows], first_sp[rows] - starts[rows], second_sp[rows] - starts[rows],
                             hash_at[rows] - starts[rows]], axis=1)
-            layouts, inverse = np.unique(key, axis=0, return_inverse=True)
-            inverse = inverse.reshape(-1)
+            if (key == key[0]).all():  # the usual case: one layout for the whole chunk
+                layouts, inverse = key[:1], np.zeros(rows.size, dtype=np.int64)
+            else:
+                layouts, inverse = np.unique(key, axis=0, return_inverse=True)
+                inverse = inverse.reshape(-1)
             for g, (width, sp1, sp2, hpos) in enumerate(layouts.tolist()):
-                grows = rows[inverse == g]
+                grows = rows if layouts.shape[0] == 1 else rows[inverse == g]
                 m = a[starts[grows, None] + np.arange(width)]
                 parsed = _parse_group(m, sp1, sp2, hpos)
                 if parsed is None:
@@ -228,10 +234,9 @@ class _ChunkParser:
             for k, f in enumerate(extra):
                 if len(f[2]) > CLASSIC_MAX:
                     long_data[int(position[base + k])] = f[2]
-        else:
+        elif row.size > 1 and not (row[1:] > row[:-1]).all():  # several layouts: back into line order
             order = np.argsort(row, kind="stable")
-            if not np.array_equal(order, np.arange(order.size)):
-                t, arb, ext, dlc, payload = t[order], arb[order], ext[order], dlc[order], payload[order]
+            t, arb, ext, dlc, payload = t[order], arb[order], ext[order], dlc[order], payload[order]
         return FrameBlock(t, arb, ext, dlc, payload, long_data)
 
 
