@@ -2,8 +2,9 @@
 
 1. Filter-steps per second: ``AttitudeEKFBank`` with M members vs the scalar ``AttitudeEKF``
    in a Python loop, same machine, same run (the first ``--steps`` samples of run 1), median of
-   ``--repeats``; prints the ratio, for the numba kernel on 1 and on ``--jobs`` threads (with the
-   ``fast`` extra; its first compile is timed separately) and for the same kernel run as Python.
+   ``--repeats`` (each bank run paired with a scalar run just before it); prints the median ratio,
+   for the numba kernel on 1 and on ``--jobs`` threads (with the ``fast`` extra; its first compile
+   is timed separately) and for the same kernel run as Python.
 2. Wall time of a 20x20 (q, r) grid over four 5-minute simulated runs (sample extraction
    through the live pipeline's decoder/assembler timed separately), ``--jobs`` processes.
 
@@ -92,10 +93,13 @@ def main() -> int:
         for label, compiled, threads in kernels:
             set_kernel_threads(threads)
             for m in args.members if compiled else args.members[:1]:
-                bank = statistics.median(bank_steps_per_s(run, n, config.ekf, m, compiled)
-                                         for _ in range(args.repeats if compiled else 1))
+                # the scalar loop right before each bank run: on a shared machine the load changes by the second
+                pairs = [(scalar_steps_per_s(run, n, config.ekf), bank_steps_per_s(run, n, config.ekf, m, compiled))
+                         for _ in range(args.repeats if compiled else 1)]
+                bank = statistics.median(b for _, b in pairs)
+                ratio = statistics.median(b / s for s, b in pairs)
                 print(f"  bank M={m:5d} {label:18s}: {bank / 1e6:8.3f} M/s ({1e6 * m / bank:.1f} us/time step)  "
-                      f"ratio {bank / scalar:6.1f}x")
+                      f"ratio {ratio:6.1f}x")
 
         q, r = log_grid(1e-8, 1e-1, args.grid), log_grid(1.0, 1e4, args.grid)
         qq, rr = np.meshgrid(q, r, indexing="ij")
