@@ -1,12 +1,14 @@
-"""Replay throughput and memory on long simulated logs, against python-can merely reading the same log.
+"""Replay throughput and memory on long simulated logs: the batch path vs the streaming path, side by side.
 
     python bench/bench_replay.py [--minutes 30] [--repeats 3]
 
-Prints, median of K runs: seconds, frames/s and x real time for (a) iterating the
-log with python-can's can.LogReader (baseline: no decoding at all) and (b) the
-full ``motoekf replay`` (parse, decode, wheel speed, EKF, baseline, CSV), and their ratio.
-Then the peak RSS of ``motoekf replay --truth`` on a 5-minute and a --minutes log, each in
-its own process (ru_maxrss of the child): flat, replay streams.
+Prints, median of K runs (the two paths alternate in each run): seconds, frames/s and x real
+time for (a) iterating the log with python-can's can.LogReader (no decoding at all), the full
+replay (parse, decode, wheel speed, EKF, baseline, CSV) on (b) the streaming path (read_log +
+AttitudePipeline.process, the reference) and (c) the batch path of ``motoekf replay`` (numpy
+bulk parse and decode + AttitudePipeline.process_decoded); checks that (b) and (c) wrote the
+same CSV and prints the ratios. Then the peak RSS of ``motoekf replay --truth`` on a 5-minute
+and a --minutes log, each in its own process (ru_maxrss of the child): flat, replay streams.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import can
 from motoekf.attitude_pipeline import AttitudePipeline
 from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, load_config
+from motoekf.offline.batch_replay import run_log_batch
 from motoekf.offline.replay import run_frames, write_results
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
@@ -39,12 +42,14 @@ def time_python_can(log: Path) -> tuple[float, int]:
     return time.perf_counter() - start, n
 
 
-def time_replay(log: Path, config) -> tuple[float, int]:
+def time_replay(log: Path, config, batch: bool) -> tuple[float, int, str]:
     start = time.perf_counter()
     pipeline = AttitudePipeline(config)
     out = io.StringIO()
-    steps = write_results(run_frames(pipeline, read_log(log)), out)
-    return time.perf_counter() - start, steps
+    ids = frozenset(config.input_ids)  # as motoekf replay: the live service's kernel filters
+    results = run_log_batch(pipeline, log, None, ids) if batch else run_frames(pipeline, read_log(log, None, ids))
+    steps = write_results(results, out)
+    return time.perf_counter() - start, steps, out.getvalue()
 
 
 _LAUNCHER = """import os, subprocess, sys
@@ -84,17 +89,25 @@ def main() -> None:
         log, truth, frames = make_log(Path(tmp), args.minutes)
         print(f"simulated and wrote {args.minutes:g} min, {frames} frames in {time.perf_counter() - t0:.1f} s")
         if not args.rss_only:
-            base, full = [], []
-            for _ in range(args.repeats):
+            base, stream, batch = [], [], []
+            for k in range(args.repeats):
                 base.append(time_python_can(log)[0])
-                dt, steps = time_replay(log, config)
-                full.append(dt)
+                csv = {}
+                for b in ((False, True) if k % 2 == 0 else (True, False)):
+                    dt, steps, csv[b] = time_replay(log, config, b)
+                    (batch if b else stream).append(dt)
+                if csv[True] != csv[False]:
+                    raise SystemExit("the batch and the streaming path wrote different CSVs")
+                del csv
             real = args.minutes * 60.0
-            b, f = statistics.median(base), statistics.median(full)
+            b, s, f = statistics.median(base), statistics.median(stream), statistics.median(batch)
             print(f"python-can LogReader only : {b:6.2f} s  {frames / b:9.0f} frames/s  {real / b:6.0f}x real time")
-            print(f"motoekf replay (full)     : {f:6.2f} s  {frames / f:9.0f} frames/s  {real / f:6.0f}x real time  "
+            print(f"replay, streaming path    : {s:6.2f} s  {frames / s:9.0f} frames/s  {real / s:6.0f}x real time  "
                   f"({steps} estimator steps)")
-            print(f"ratio replay / LogReader  : {f / b:.2f}  (median of {args.repeats})")
+            print(f"replay, batch path        : {f:6.2f} s  {frames / f:9.0f} frames/s  {real / f:6.0f}x real time  "
+                  "(same CSV)")
+            print(f"ratio batch / streaming   : {f / s:.2f}  (median of {args.repeats}; streaming / LogReader "
+                  f"{s / b:.2f}, batch / LogReader {f / b:.2f})")
         short, short_truth, _ = make_log(Path(tmp), 5.0)
         for minutes, lg, tr in ((5.0, short, short_truth), (args.minutes, log, truth)):
             argv = [sys.executable, "-m", "motoekf", "replay", str(lg), "--out", os.devnull, "--truth", str(tr)]

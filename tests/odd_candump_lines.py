@@ -3,7 +3,7 @@
 # every kind of line the streaming reader distinguishes, and forms only its parser accepts
 ODD_LINES = [
     "(1700000000.000100) can0 100#0A0B0C0D0E0F1011",
-    "(1700000000.000200) vcan12 101#0a0b0c0d0e0f1011",  # lowercase hex, other interface
+    "(1700000000.000200) can0 101#0a0b0c0d0e0f1011",  # lowercase hex
     "",  # blank
     "   ",
     "# a comment",
@@ -31,7 +31,15 @@ ODD_LINES = [
     "(1700000000.001600) can0 100#01020304050607080910",  # 10 bytes, classic syntax
     "(1700000000.001700) can0 100#0102030405060708 extra",
     "(1700000000.001800) can0 110#0102",  # wrong length for the decoder
-    "(1700000000.001900) cän0 100#0102030405060708",  # non-ASCII
+    "(1700000000.001900) can0 100#0102030405060708 ä",  # non-ASCII
+    "(1700000000.002100) can0 100#0102030405060708 R",  # python-can's direction field
+    "(1700000000.002200) can0 101#0102030405060708 T",
+    " (1700000000.002300)  can0  100   [8]  01 02 03 04 05 06 07 08",  # plain candump -ta output
+    " (1700000000.002400)  can0  1ABCDEF0   [2]  01 02",
+    " (1700000000.002500)  can0  123   [0]  remote request",
+    " (1700000000.002600)  can0  100   [8]  01 02 03",  # too few bytes
+    "(1700000000.002700) can0 100#" + "00" * 300,  # overlong: not a frame
+    "(1700000000.002800) can0 100#0102030405060708",
     "(9999999999999999.9) can0 100#0102030405060708",  # 17 digits: beyond the exact fast path
     "(0000000000.000001) can0 111#0102030405060708",
     "(1700000000.002000) can0 100#0102030405060708\r",  # CR LF

@@ -170,6 +170,12 @@ class AttitudePipeline:
         got = self.assemble(t, frame_id, data, is_extended)
         return None if got is None else self.step(*got)
 
+    def process_decoded(self, t: float, frame_id: int, values: Sequence[float], data: bytes = b""
+                        ) -> AttitudeResult | None:
+        """``process`` for a frame whose timestamp passed the check and that is decoded already (the batch replay)."""
+        got = self.assemble_decoded(t, frame_id, values, data)
+        return None if got is None else self.step(*got)
+
     def assemble(self, t: float, frame_id: int, data: bytes, is_extended: bool = False) -> tuple[Sample, bool] | None:
         """The frame entry: timestamp check, decode, E2E checks, assembly; (sample, input_lost) on the trigger.
 
@@ -182,11 +188,12 @@ class AttitudePipeline:
         values = self.decoder.decode(frame_id, data, is_extended)
         if values is None:
             return None
-        return self.process_decoded(t, frame_id, values)
+        return self.assemble_decoded(t, frame_id, values, data)
 
-    def process_decoded(self, t: float, frame_id: int, values: Sequence[float]) -> AttitudeResult | None:
-        """The rest of ``process`` for a frame already decoded (``decoder.decode``'s non-None values, or the
-        same from bus/bulk_decoder.py): clock checks, assembly, estimation."""
+    def assemble_decoded(self, t: float, frame_id: int, values: Sequence[float], data: bytes = b""
+                         ) -> tuple[Sample, bool] | None:
+        """``assemble`` after the timestamp check and the decoding: ``values`` as ``decoder.decode`` gives them
+        (or bus/bulk_decoder.py, the same); ``data`` is needed only for the E2E checks (``self.e2e``)."""
         if t < self._last_t:
             if t < self._last_t - CLOCK_STEP_S:
                 self.restart()  # the host clock was stepped back (NTP, RTC): old times mean nothing now

@@ -8,29 +8,37 @@ import io
 import pytest
 
 from motoekf.attitude_pipeline import AttitudePipeline
-from motoekf.bus.can_log import LogFormatError, LogStats
+from motoekf.bus.can_log import LogError, LogFormatError, LogStats, read_log
 from motoekf.cli import main
 from motoekf.config import REPO_ROOT, load_config
-from motoekf.offline.batch_replay import replay_results
+from motoekf.offline.batch_replay import run_log_batch
 from motoekf.offline.replay import write_results
 from motoekf.sim.ride_simulator import SCENARIOS, simulate, write_candump, write_candump_for_config
 from odd_candump_lines import ODD_LINES
 
 
-def replay_both(config, log, strict: bool = False):
-    """(CSV, stats, decoder counters, pipeline stats, error) for the streaming and the batch path."""
+def streaming_results(pipeline, log, stats, ids, strict=False, channel=None):
+    """The reference: read_log frame by frame into AttitudePipeline.process."""
+    for t, arb, data, ext in read_log(log, stats, ids, strict, channel):
+        r = pipeline.process(t, arb, data, ext)
+        if r is not None:
+            yield r
+
+
+def replay_both(config, log, strict: bool = False, channel: str | None = None):
+    """(CSV, stats, decoder counters, pipeline counters, pipeline stats, resets, error): streaming, batch."""
     out = []
-    for batch in (False, True):
+    for run in (streaming_results, run_log_batch):
         pipeline = AttitudePipeline(config)
         stats = LogStats()
         csv = io.StringIO()
         error = None
         try:
-            write_results(replay_results(pipeline, log, stats, frozenset(config.input_ids), strict, batch=batch), csv)
-        except LogFormatError as exc:
-            error = str(exc)
+            write_results(run(pipeline, log, stats, frozenset(config.input_ids), strict, channel), csv)
+        except (LogFormatError, LogError) as exc:
+            error = (type(exc).__name__, str(exc), getattr(exc, "exit_code", None))
         out.append((csv.getvalue(), dataclasses.asdict(stats), dataclasses.asdict(pipeline.decoder.counters),
-                    dataclasses.asdict(pipeline.stats), pipeline.resets, error))
+                    pipeline.counters(), dataclasses.asdict(pipeline.stats), pipeline.resets, error))
     return out
 
 
@@ -63,24 +71,53 @@ def test_malformed_and_odd_lines_are_counted_identically(tmp_path):
     assert batch == streaming
     assert streaming[1]["malformed"] >= 6 and streaming[2]["wrong_length"] >= 1
     strict_streaming, strict_batch = replay_both(config, log, strict=True)
-    assert strict_streaming[5] and strict_batch == strict_streaming
+    assert strict_streaming[6] and strict_batch == strict_streaming
 
 
 def test_replay_command_takes_the_batch_path_for_candump(tmp_path, monkeypatch):
     """`motoekf replay` on a .log file goes through the batch path and writes the streaming path's CSV."""
-    import motoekf.offline.batch_replay as batch_replay
+    import motoekf.offline.replay as replay
 
     log = tmp_path / "c.log"
     write_candump(simulate("circuit", duration_s=6.0, seed=8), log)
     calls = []
-    real = batch_replay.run_log_batch
-    monkeypatch.setattr(batch_replay, "run_log_batch", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = replay.run_log_batch
+    monkeypatch.setattr(replay, "run_log_batch", lambda *a, **k: calls.append(1) or real(*a, **k))
     assert main(["replay", str(log), "--out", str(tmp_path / "batch.csv")]) == 0
     assert calls == [1]
     config = load_config(REPO_ROOT / "config" / "motoekf.yaml")
     csv = io.StringIO()
-    write_results(replay_results(AttitudePipeline(config), log, None, frozenset(config.input_ids), batch=False), csv)
+    csv.write(replay.CSV_HEADER + "\n")
+    for r in streaming_results(AttitudePipeline(config), log, None, frozenset(config.input_ids)):
+        csv.write(replay.format_row(r))
     assert (tmp_path / "batch.csv").read_text() == csv.getvalue()
+
+
+def test_interfaces_bad_timestamps_and_plain_candump(tmp_path):
+    """Several interfaces (refused without --channel, one kept with it), absurd timestamps (BadTimestamps),
+    plain candump output and direction fields: the batch path behaves as the streaming one."""
+    config = load_config(REPO_ROOT / "config" / "motoekf.yaml")
+    log = tmp_path / "multi.log"
+    write_candump(simulate("urban", duration_s=6.0, seed=3), log)
+    lines = log.read_text().splitlines()
+    extra = {50: lines[50].replace("can0", "can1"), 90: "(99999999999.000000) can0 100#0000000000000000",
+             120: lines[120] + " R", 130: " (1700000000.300000)  can0  101   [8]  00 01 02 03 04 05 06 07",
+             140: "(1700000000.400000) can0 101#R"}
+    for pos in sorted(extra, reverse=True):
+        lines.insert(pos, extra[pos])
+    log.write_text("\n".join(lines) + "\n")
+    for channel in (None, "can0", "can1", "can9"):
+        streaming, batch = replay_both(config, log, channel=channel)
+        assert batch == streaming, channel
+    assert replay_both(config, log)[0][6][0] == "LogError"  # several interfaces without a choice
+    single = tmp_path / "single.log"
+    single.write_text("\n".join(x for x in lines if " can1 " not in x) + "\n")
+    streaming, batch = replay_both(config, single)
+    assert batch == streaming and streaming[6] is None and streaming[4]["bad_timestamps"] == 1
+    none = tmp_path / "nots.log"
+    none.write_text("  can0  100   [8]  00 01 02 03 04 05 06 07\n" + "\n".join(lines[:50]) + "\n")
+    streaming, batch = replay_both(config, none)
+    assert batch == streaming and streaming[6][0] == "LogError"
 
 
 @pytest.mark.parametrize("with_truth", [True, False])
@@ -107,3 +144,18 @@ def test_tuning_samples_are_the_same_on_both_paths(tmp_path, monkeypatch, with_t
         else:
             assert value == other, name
     assert batch.n > 1000 and (batch.reference == "truth") == with_truth
+
+
+@pytest.mark.parametrize("config_name", ["motoekf.yaml", "mm710_abs.yaml"])
+def test_faults_ride_at_full_length(tmp_path, config_name):
+    """The faults scenario at its full length (every fault: frozen IMU, spikes, lost frames, receive-time
+    jitter, encoder resets, lost wheels): the same CSV and counters on both paths."""
+    config = load_config(REPO_ROOT / "config" / config_name)
+    ride = simulate("faults", seed=6)
+    log = tmp_path / "faults.log"
+    if config_name == "motoekf.yaml":
+        write_candump(ride, log)
+    else:
+        write_candump_for_config(ride, log, config)
+    streaming, batch = replay_both(config, log)
+    assert batch == streaming and streaming[0].count("\n") > 20000

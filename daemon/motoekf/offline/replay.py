@@ -27,6 +27,7 @@ from ..bus.attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
 from ..bus.can_log import STDIN, Frame, LogError, LogFormatError, LogStats, read_log
 from ..config import DEFAULT_CONFIG, Config, ConfigError, load_config
 from .accuracy import Accuracy, AccuracySums, TimeMatcher, iter_csv_rows
+from .batch_replay import batch_readable, run_log_batch
 from .progress_bar import ProgressBar
 
 CSV_HEADER = (
@@ -324,18 +325,22 @@ def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str 
         out.write(CSV_HEADER + "\n")
         # the live service's kernel filters pass only the input IDs; so does replay (the frames
         # written to --frames-out are all the log's frames on the interface, so filter here)
-        frames = read_log(log, stats, None if recorder else ids, strict, channel)
-        for t, arb, data, ext in frames:
-            if recorder is not None:
-                if recorder.channel is None:
-                    recorder.channel = stats.channel
-                recorder.frame(t, arb, data, ext)
-                if arb not in ids:
-                    stats.filtered += 1
-                    continue
-            r = process(t, arb, data, ext)
-            if r is None:
-                continue
+        def frame_results() -> Iterator[AttitudeResult]:
+            for t, arb, data, ext in read_log(log, stats, None if recorder else ids, strict, channel):
+                if recorder is not None:
+                    if recorder.channel is None:
+                        recorder.channel = stats.channel
+                    recorder.frame(t, arb, data, ext)
+                    if arb not in ids:
+                        stats.filtered += 1
+                        continue
+                r = process(t, arb, data, ext)
+                if r is not None:
+                    yield r
+
+        # candump text: the batch path (offline/batch_replay.py), the same results as frame by frame
+        batch = recorder is None and batch_readable(log)
+        for r in run_log_batch(pipeline, log, stats, ids, strict, channel) if batch else frame_results():
             steps += 1
             rows.append(format_row(r))
             if len(rows) >= 4096:

@@ -170,7 +170,7 @@ def extract_run(
     rows: list[tuple[float, ...]] = []
     tel: list[tuple[float, float]] = []
     stats = LogStats()
-    for t, arb, data, values in decoded_frames(pipeline.decoder, spec.log, stats,
+    for t, arb, data, values in decoded_frames(pipeline, spec.log, stats,
                                                frozenset(tel_msgs) if want_tel else frozenset()):
         if data is not None:
             try:
