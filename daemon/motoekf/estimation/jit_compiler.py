@@ -5,6 +5,19 @@ live service never asks. Kernels are compiled once per process with numba's on-d
 off (``cache=False``): the systemd unit's file system is read-only, and the first compile of
 the bank kernel takes about a second (bench/bench_tune.py prints it), small against any tuning.
 Without numba, ``compile_kernel`` returns None and callers run the same source as Python.
+
+Why numba (measured on the 2-core development machine under load, bank kernel at M = 400, one
+thread, per member-step, scalar AttitudeEKF loop in the same run = 1x):
+
+| compiler              | installed            | import  | compile            | speed        | same source |
+| numba 0.68 + llvmlite | 212 MB               | 0.15 s  | 2-4.5 s at run     | 75 ns, 38x   | yes         |
+| mypyc (mypy 2.4)      | 68 MB at build, .so  | 1 ms    | 37 s, C compiler   | 215 ns, 13x  | yes, typed  |
+| Cython 3.3, plain .py | 17 MB at build, .so  | 1 ms    | 66 s, C compiler   | 3.4 us, 0.8x | yes         |
+| numpy (the old bank)  | 0 (a dependency)     | -       | -                  | 310 ns, 9x   | no: rewrite |
+| plain Python          | 0                    | -       | -                  | 1-2x         | yes         |
+
+Cython is fast only with C types (a second dialect of the step); mypyc and Cython need a C
+compiler wherever the package is installed (or a wheel per platform); numba ships wheels.
 """
 
 from __future__ import annotations
