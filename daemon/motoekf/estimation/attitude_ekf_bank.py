@@ -26,6 +26,7 @@ import numpy as np
 from .attitude_ekf import STANDARD_GRAVITY, EkfParams
 from .attitude_ekf_step import predict_step, update_step
 from .jit_compiler import compile_kernel, numba_missing_reason
+from .wheel_speed import speed_at_lean
 
 ChunkCallback = Callable[[int, int, np.ndarray, np.ndarray], None]
 
@@ -35,16 +36,18 @@ _E1, _E2, _E3, _NIS, _RESETS, _REJECTED, _START = range(10, 17)
 _STATE_SIZE = 17
 
 
-def make_bank_kernel(predict: Callable[..., Any], update: Callable[..., Any], prange: Callable[..., Any]
-                     ) -> Callable[..., None]:
-    """The bank kernel over ``predict``/``update`` (the step functions, plain or compiled).
+def make_bank_kernel(predict: Callable[..., Any], update: Callable[..., Any], lean: Callable[..., Any],
+                     prange: Callable[..., Any]) -> Callable[..., None]:
+    """The bank kernel over ``predict``/``update`` (the step functions, attitude_ekf_step.py) and ``lean``
+    (the pipeline's V, dV/dt at lean, wheel_speed.speed_at_lean); plain or compiled.
 
     ``bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown, q11, q22, ir1, ir2,
     ir3, consts, state, out, accepted)`` advances every member j (``prange``) through samples
     i0..i1-1: per sample exactly ``AttitudeEKF.step`` (after the pipeline's V, dV/dt lean correction
     by ``crown``), updating ``state[j]`` (the row layout above) and writing roll and pitch to
     ``out[j][0][i - i0]``, ``out[j][1][i - i0]``; member 0 writes ``accepted[i]``. ``consts`` =
-    [gravity, max_roll, max_pitch, max_gap_s, initial roll, initial pitch, initial p11, initial p22].
+    [gravity, max_roll, max_pitch, max_gap_s, initial roll, initial pitch, initial p11, initial p22,
+    lean-rate term (1.0 on, 0.0 off)].
     Indexing is ``a[i][k]`` throughout so the same source runs on numpy arrays (compiled) and on
     nested Python lists (plain Python, much faster there than numpy element access).
     """
@@ -53,6 +56,7 @@ def make_bank_kernel(predict: Callable[..., Any], update: Callable[..., Any], pr
                    q11, q22, ir1, ir2, ir3, consts, state, out, accepted):
         grav, max_roll, max_pitch, max_gap = consts[0], consts[1], consts[2], consts[3]
         phi0, theta0, p0_11, p0_22 = consts[4], consts[5], consts[6], consts[7]
+        lean_rate = consts[8] != 0.0
         for j in prange(len(q11)):
             s = state[j]
             phi, theta, p11, p12, p22 = s[0], s[1], s[2], s[3], s[4]
@@ -71,9 +75,8 @@ def make_bank_kernel(predict: Callable[..., Any], update: Callable[..., Any], pr
                     meas = measure[i]
                     v, vd = speed[i], accel_long[i]
                     cr = crown[i]
-                    if meas and cr != 0.0:  # the pipeline's lean correction, with the roll before this step
-                        k = 1.0 - cr * (1.0 - math.cos(phi))
-                        v, vd = v * k, vd * k
+                    if meas and cr != 0.0:  # the pipeline's V, dV/dt at lean, with the state before this step
+                        v, vd = lean(phi, theta, (wx, wy, wz), v, vd, cr, lean_rate)
                     # --- AttitudeEKF.step ---
                     total = wx + wy + wz + ax + ay + az + ti + ((v + vd) if meas else 0.0)
                     ok = math.isfinite(total)
@@ -117,10 +120,10 @@ def make_bank_kernel(predict: Callable[..., Any], update: Callable[..., Any], pr
 
 def _compiled_kernel() -> Callable[..., None] | None:
     return compile_kernel("attitude_ekf_bank", lambda njit, prange: make_bank_kernel(
-        njit(predict_step), njit(update_step), prange), parallel=True)
+        njit(predict_step), njit(update_step), njit(speed_at_lean), prange), parallel=True)
 
 
-_python_kernel = make_bank_kernel(predict_step, update_step, range)
+_python_kernel = make_bank_kernel(predict_step, update_step, speed_at_lean, range)
 
 
 def _member_array(name: str, value: float | Sequence[float] | np.ndarray, m: int | None) -> np.ndarray:
@@ -153,7 +156,9 @@ class AttitudeEKFBank:
         params: EkfParams | None = None,
         gravity: float = STANDARD_GRAVITY,
         compiled: bool | None = None,
+        lean_rate_term: bool = True,
     ) -> None:
+        self.lean_rate_term = lean_rate_term  # the pipeline's dV/dt lean-rate term (config estimator.lean_rate_term)
         sizes = {np.size(v) for v in (q, r, kq, kr)} - {1}
         if len(sizes) > 1:
             raise ValueError(f"q, r, kq, kr must have one common length (or be scalars), got sizes {sorted(sizes)}")
@@ -173,7 +178,8 @@ class AttitudeEKFBank:
         self._ir3 = 1.0 / self.r
         p = self.params
         self._consts = np.array([self.gravity, p.max_abs_roll, p.max_abs_pitch, p.max_gap_s, p.initial_roll,
-                                 p.initial_pitch, p.initial_roll_std**2, p.initial_pitch_std**2])
+                                 p.initial_pitch, p.initial_roll_std**2, p.initial_pitch_std**2,
+                                 1.0 if lean_rate_term else 0.0])
         if compiled and numba_missing_reason():
             raise RuntimeError(numba_missing_reason())
         self._kernel = _compiled_kernel() if compiled is None or compiled else None
@@ -277,8 +283,8 @@ class AttitudeEKFBank:
         """One sample for every member, exactly as ``AttitudeEKF.step`` (t in s, SI inputs, body axes).
 
         ``crown_ratio`` (tyre crown radius / rolling radius, 0 = off) applies the live pipeline's
-        lean correction of the wheel speed per member before the step, with that member's roll:
-        V, dV/dt times k = 1 - crown_ratio (1 - cos(roll)) (only when measuring).
+        lean correction of the wheel speed per member before the step, with that member's state:
+        ``wheel_speed.speed_at_lean`` (only when measuring).
         Returns False (counted in ``rejected``) for a refused sample: non-finite input or a
         time that does not advance. A gap > ``params.max_gap_s`` re-initialises all members.
         """

@@ -113,3 +113,4 @@ def update_step(
     theta = max_pitch if theta > max_pitch else (-max_pitch if theta < -max_pitch else theta)
     nis = e1 * w1 + e2 * w2 + e3 * w3 - (b1 * d1 + b2 * d2)
     return phi, theta, n11, n12, n22, e1, e2, e3, nis, restarted
+

@@ -36,7 +36,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from ..bus.can_log import LogStats
+from ..bus.can_log import LogStats, read_log
 from ..config import DEFAULT_CONFIG, ConfigError, load_config
 from ..estimation.attitude_ekf import STANDARD_GRAVITY, EkfParams
 from ..estimation.attitude_ekf_bank import AttitudeEKFBank
