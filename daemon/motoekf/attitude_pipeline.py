@@ -288,12 +288,10 @@ class AttitudePipeline:
                 else:
                     status |= INPUT_REJECTED
                     self.stats.rejected_samples += 1
-                checks |= self._step_bias_ekf(sample, accel, v_wheel, vdot_wheel, ratio, measure)
+                bias_checks, bv, bvdot = self._step_bias_ekf(sample, accel, v_wheel, vdot_wheel, ratio, measure)
+                checks |= bias_checks
                 if self.config.model != "paper":
-                    x = bekf.x
-                    raw = sample.gyro
-                    v, vdot = self._speed_at_lean(x[0], x[1], (raw[0] - x[2], raw[1] - x[3], raw[2] - x[4]),
-                                                  v_wheel, vdot_wheel, ratio)
+                    v, vdot = bv, bvdot  # what the default filter was given
         elif speed.source != "none":
             v, vdot = speed.speed_mps, speed.accel_mps2
         if self.config.model == "paper":
@@ -323,8 +321,11 @@ class AttitudePipeline:
         return speed_at_lean(roll, pitch, gyro, v_wheel, vdot_wheel, ratio, self.config.lean_rate_term)
 
     def _step_bias_ekf(self, sample: Sample, accel: tuple[float, float, float], v_wheel: float,
-                       vdot_wheel: float, ratio: float, measure: bool) -> int:
-        """The default filter's step with the raw gyro, its standstill anchor and the monitor; CHECK_* bits."""
+                       vdot_wheel: float, ratio: float, measure: bool) -> tuple[int, float, float]:
+        """The default filter's step with the raw gyro, its standstill anchor and the monitor.
+
+        Returns (CHECK_* bits, the V and dV/dt it was given).
+        """
         bekf, gb = self.bias_ekf, self.gyro_bias
         if gb.updates > self._anchored and not sample.speed.standstill:
             bekf.anchor_bias(gb.bias)  # a standstill just ended with a bias estimate: anchor the bias states
@@ -336,7 +337,7 @@ class AttitudePipeline:
         # the wheel-speed derivative (a locked or spinning wheel, a coarse speed signal)
         vdot_var = (DVDT_SLIP * vdot) ** 2 + (DVDT_AT_CLIP_STD**2 if abs(vdot_wheel) >= DVDT_CLIP_MPS2 else 0.0)
         if not bekf.step(sample.t, raw, accel, v, vdot, measure, vdot_var):
-            return 0
+            return 0, v, vdot
         checks = 0
         if measure and bekf.start_time != sample.t:
             gated = bekf.gated_now
@@ -347,4 +348,4 @@ class AttitudePipeline:
             mon.update(sample.t, bekf.innovation, gated, v, bekf.euler_rates(raw)[0], self.config.gravity,
                        math.sqrt(vdot_var))
             bekf.open_bias(mon.open_roll, mon.open_pitch, sample.t + mon.params.hold_s)
-        return checks
+        return checks, v, vdot

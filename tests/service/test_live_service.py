@@ -777,3 +777,22 @@ def test_reload_of_a_5000_message_dbc_does_not_stop_attitude_frames(tmp_path):
     gap = max(b - a for a, b in zip(times, times[1:]))  # noqa: B905
     print(f"reload took {t_done - t_reload:.2f} s; longest gap between attitude frames {gap * 1000:.0f} ms")
     assert gap < 0.5
+
+
+def test_receive_buffer_is_enlarged_where_the_bus_is_a_socket():
+    import socket
+
+    from motoekf.service.live_service import enlarge_receive_buffer
+
+    class SocketBus:  # a socket stands in for SocketCAN's (the kernel here has no AF_CAN)
+        def __init__(self) -> None:
+            self.socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+
+    bus = SocketBus()
+    try:
+        before = bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        granted = enlarge_receive_buffer(bus, 4 * 1024 * 1024)
+        assert granted > before  # root here: SO_RCVBUFFORCE; else capped at net.core.rmem_max
+    finally:
+        bus.socket.close()
+    assert enlarge_receive_buffer(object()) == 0  # virtual and other interfaces: nothing to do

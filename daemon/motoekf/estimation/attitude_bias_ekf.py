@@ -278,32 +278,40 @@ class AttitudeBiasEKF:
         y, h = measurement_model(x[0], x[1], wc, v, vdot, self.gravity)
         e = [accel[i] - lever[i] - y[i] for i in range(3)]
         self._innovation = (e[0], e[1], e[2])
-        x_prior = x.copy()
-        nis = 0.0
+        # gate each axis against its own innovation variance; an axis gated for longer than gate_hold_s
+        # is taken again, with the attitude covariance opened: then the model, not the sample, is off
         gated = [False, False, False]
+        ph = self.P @ h.T  # 5x3
+        s_diag = (h * ph.T).sum(axis=1) + r_axes
+        limit2 = p.gate_sigma**2
+        opened = False
         for i in range(3):
-            hi = h[i]
-            ph = self.P @ hi
-            s = float(hi @ ph) + r_axes[i]
-            # sequential processing: the innovation of axis i after the updates of the axes before it
-            ei = e[i] - float(hi @ (x - x_prior))
-            if ei * ei > p.gate_sigma**2 * s:
+            if e[i] * e[i] > limit2 * s_diag[i]:
                 if self._gated_since[i] == math.inf:
                     self._gated_since[i] = t
                 if t - self._gated_since[i] < p.gate_hold_s:
                     gated[i] = True
                     self.gated[i] += 1
                     continue
-                # gated too long: the model, not the sample, is off; take it and open the attitude
-                self.P[0, 0] += p.initial_roll_std**2
-                self.P[1, 1] += p.initial_pitch_std**2
-                ph = self.P @ hi
-                s = float(hi @ ph) + r_axes[i]
+                opened = True
             self._gated_since[i] = math.inf
-            nis += ei * ei / s
-            k = ph / s
-            x += k * ei
-            self.P -= np.outer(k, ph)
+        if opened:
+            self.P[0, 0] += p.initial_roll_std**2
+            self.P[1, 1] += p.initial_pitch_std**2
+            ph = self.P @ h.T
+        used = [i for i in range(3) if not gated[i]]
+        nis = 0.0
+        if used:
+            # the axes together (the same as one after the other for a diagonal R): K = P H^T S^-1
+            if len(used) < 3:
+                h, ph, e, r_axes = h[used], ph[:, used], [e[i] for i in used], [r_axes[i] for i in used]
+            s_mat = h @ ph + np.diag(r_axes)
+            s_inv = _inverse_spd(s_mat)
+            ev = np.array(e)
+            k = ph @ s_inv
+            x += k @ ev
+            self.P -= k @ ph.T
+            nis = float(ev @ s_inv @ ev)
         self.P = 0.5 * (self.P + self.P.T)
         x[0] = min(p.max_abs_roll, max(-p.max_abs_roll, x[0]))
         x[1] = min(p.max_abs_pitch, max(-p.max_abs_pitch, x[1]))
@@ -367,6 +375,22 @@ class AttitudeBiasEKF:
         """Euler rates (rad/s) of the current estimate with the bias-corrected raw gyro."""
         x = self.x
         return euler_rates(x[0], x[1], gyro[0] - x[2], gyro[1] - x[3], gyro[2] - x[4])
+
+
+def _inverse_spd(a: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive definite 1x1, 2x2 or 3x3 matrix (cofactors; no LAPACK call)."""
+    n = a.shape[0]
+    if n == 1:
+        return np.array([[1.0 / a[0, 0]]])
+    if n == 2:
+        (p, q), (_, r) = a.tolist()
+        d = 1.0 / (p * r - q * q)
+        return np.array([[r * d, -q * d], [-q * d, p * d]])
+    (a11, a12, a13), (_, a22, a23), (_, _, a33) = a.tolist()
+    c11, c12, c13 = a22 * a33 - a23 * a23, a13 * a23 - a12 * a33, a12 * a23 - a13 * a22
+    d = 1.0 / (a11 * c11 + a12 * c12 + a13 * c13)
+    c22, c23, c33 = a11 * a33 - a13 * a13, a12 * a13 - a11 * a23, a11 * a22 - a12 * a12
+    return np.array([[c11 * d, c12 * d, c13 * d], [c12 * d, c22 * d, c23 * d], [c13 * d, c23 * d, c33 * d]])
 
 
 def solve_attitude(

@@ -62,15 +62,46 @@ def bus_filters(config: Config) -> list[dict[str, Any]]:
     return filters
 
 
+# SocketCAN's default receive buffer (net.core.rmem_default, ~200 kB) holds only about 200 frames:
+# a service held up for a second (a loaded logger PC, a reload, a slow VM) would lose input frames.
+RECEIVE_BUFFER_BYTES = 8 * 1024 * 1024
+
+
 def open_bus(config: Config) -> can.BusABC:
     """Open the configured bus, ignoring python-can's config files and environment."""
-    return can.Bus(
+    bus = can.Bus(
         interface=config.interface,
         channel=config.channel,
         ignore_config=True,
         can_filters=bus_filters(config),
         **config.bus_options,
     )
+    enlarge_receive_buffer(bus)
+    return bus
+
+
+def enlarge_receive_buffer(bus: can.BusABC, size: int = RECEIVE_BUFFER_BYTES) -> int:
+    """Ask the kernel for a larger receive buffer on a SocketCAN bus; the size granted (0: not a socket).
+
+    SO_RCVBUFFORCE needs CAP_NET_ADMIN (root); without it SO_RCVBUF is capped at net.core.rmem_max.
+    """
+    sock = getattr(bus, "socket", None)
+    if sock is None or not hasattr(sock, "setsockopt"):
+        return 0
+    import socket
+
+    for option in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if option is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, size)
+            break
+        except OSError:
+            continue
+    try:
+        return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    except OSError:
+        return 0
 
 
 def describe_bus_error(exc: BaseException) -> str:
