@@ -34,6 +34,7 @@ class MonitorParams:
     open_limits: tuple[float, float] = (0.5, 0.25)  # m/s^2, body x (pitch-rate bias), y (roll-rate bias)
     hold_s: float = 2.0
     degrade_limit: float = 0.2  # m/s^2: the 1 s lateral misfit beyond this plus the roll-in allowance degrades
+    baseline_tau_s: float = 30.0  # s: the lateral misfit's long-run level (an accelerometer bias) is no alarm
     slip_gain: float = 0.006  # rad of sideslip per m/s^2 of lateral acceleration: allowance on the y limit
 
 
@@ -49,6 +50,8 @@ class InnovationMonitor:
         self._fast = [0.0, 0.0, 0.0]
         self._slow = [0.0, 0.0, 0.0]
         self._slip = 0.0
+        self._slip_slow = 0.0
+        self._base = 0.0
         self._long = 0.0
         self._prev_t: float | None = None
         self.degraded_until = -math.inf
@@ -66,7 +69,9 @@ class InnovationMonitor:
         self._prev_t = t
         a_fast = min(1.0, max(0.0, dt) / p.tau_s)
         a_slow = min(1.0, max(0.0, dt) / p.open_tau_s)
-        self._slip += a_fast * (p.slip_gain * gravity * abs(speed * roll_rate) - self._slip)
+        slip = p.slip_gain * gravity * abs(speed * roll_rate)
+        self._slip += a_fast * (slip - self._slip)
+        self._slip_slow += a_slow * (slip - self._slip_slow)  # the same allowance, low-passed like _slow
         self._long += a_fast * (accel_long_std - self._long)
         limits = (p.limits[0] + self._long, p.limits[1] + self._slip, p.limits[2])
         alarm = False
@@ -80,7 +85,9 @@ class InnovationMonitor:
                 alarm = True
         self.open_pitch = abs(self._slow[0]) > p.open_limits[0]
         self.open_roll = abs(self._slow[1]) > p.open_limits[1]
-        if abs(self._slow[1]) > p.degrade_limit + self._slip:
+        if not gated[1] and not self.degraded(t):  # learn the long-run level only from trusted stretches
+            self._base += min(1.0, max(0.0, dt) / p.baseline_tau_s) * (innovation[1] - self._base)
+        if abs(self._slow[1] - self._base) > p.degrade_limit + self._slip_slow:
             alarm = True  # a roll-rate bias moving outside a roll-in: roll itself is moving
         if alarm:
             if not self.degraded(t):
