@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .attitude_ekf import STANDARD_GRAVITY, euler_rates
+from .attitude_ekf import REFUSED, STANDARD_GRAVITY, euler_rates, sample_interval
 
 N_STATES = 5
 ROLL, PITCH, BIAS_X, BIAS_Y, BIAS_Z = range(N_STATES)
@@ -339,19 +339,13 @@ class AttitudeBiasEKF:
         """
         w = (float(gyro[0]), float(gyro[1]), float(gyro[2]))
         total = w[0] + w[1] + w[2] + accel[0] + accel[1] + accel[2] + t + ((speed + accel_long) if measure else 0.0)
-        if not math.isfinite(total):
+        ts = sample_interval(self._prev_t, t, total, self.params.max_gap_s)
+        if ts == REFUSED:
             self.rejected += 1
             return False
-        prev_t = self._prev_t
-        if prev_t is not None:
-            ts = t - prev_t
-            if ts <= 0.0:
-                self.rejected += 1
-                return False
-            if ts > self.params.max_gap_s:
-                self.reinitialise()
-                prev_t = None
-        if prev_t is None:
+        if ts == 0.0 and self._prev_t is not None:  # a gap: start afresh from the measurements
+            self.reinitialise()
+        if ts == 0.0:
             if not measure:  # without V the centripetal term is unknown: wait for a sample with a speed
                 return True
             wc = (w[0] - self.x[2], w[1] - self.x[3], w[2] - self.x[4])

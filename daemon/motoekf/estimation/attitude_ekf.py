@@ -85,6 +85,28 @@ class EkfParams:
 # --- the model, eq. (3), (5), (6), (9) -------------------------------------------------
 
 
+# --- which samples a filter takes --------------------------------------------------------
+
+REFUSED = -1.0  # sample_interval: the sample is not taken (counted as rejected)
+
+
+def sample_interval(prev_t: float | None, t: float, inputs_sum: float, max_gap_s: float) -> float:
+    """The interval (s) a filter integrates over to the sample at t, for both EKFs.
+
+    REFUSED for a non-finite input (``inputs_sum``: the sum of every input used, NaN or inf if any
+    is) or a time that does not advance; 0.0 for the first sample or after a gap longer than
+    ``max_gap_s`` (start afresh rather than integrate blindly across it); else t - prev_t.
+    """
+    if not math.isfinite(inputs_sum):
+        return REFUSED
+    if prev_t is None:
+        return 0.0
+    ts = t - prev_t
+    if ts <= 0.0:
+        return REFUSED
+    return 0.0 if ts > max_gap_s else ts
+
+
 def euler_rates(phi: float, theta: float, wx: float, wy: float, wz: float) -> tuple[float, float, float]:
     """Euler ZXY rates (phi_dot, theta_dot, psi_dot) from body rates: eq. (5), corrected first row."""
     sp, cp = math.sin(phi), math.cos(phi)
@@ -290,16 +312,12 @@ class AttitudeEKF:
         wx, wy, wz = gyro[0], gyro[1], gyro[2]
         ax, ay, az = accel[0], accel[1], accel[2]
         total = wx + wy + wz + ax + ay + az + t + ((speed + accel_long) if measure else 0.0)
-        if not math.isfinite(total):
+        ts = sample_interval(self._prev_t, t, total, self.params.max_gap_s)
+        if ts == REFUSED:
             self.rejected += 1
             return False
-        prev_t = self._prev_t
-        if prev_t is not None:
-            ts = t - prev_t
-            if ts <= 0.0:
-                self.rejected += 1
-                return False
-            if ts > self.params.max_gap_s:
+        if self._prev_t is not None:
+            if ts == 0.0:  # a gap
                 self.reinitialise()
             else:
                 pwx, pwy, pwz = self._prev_u  # type: ignore[misc]
