@@ -330,7 +330,7 @@ class AttitudePipeline:
         if gb.updates > self._anchored and not sample.speed.standstill:
             bekf.anchor_bias(gb.bias)  # a standstill just ended with a bias estimate: anchor the bias states
             self._anchored = gb.updates
-        x, raw = bekf.x, sample.gyro
+        x, raw = bekf.s, sample.gyro
         v, vdot = self._speed_at_lean(x[0], x[1], (raw[0] - x[2], raw[1] - x[3], raw[2] - x[4]),
                                       v_wheel, vdot_wheel, ratio)
         # dV/dt from the wheels is as good as the tyre's slip allows (10 % of it), and unknown at the clip of

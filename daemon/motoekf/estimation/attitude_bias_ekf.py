@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import attitude_bias_ekf_step as step
 from .attitude_ekf import REFUSED, STANDARD_GRAVITY, euler_rates, sample_interval
 
 N_STATES = 5
@@ -89,65 +90,76 @@ def measurement_model(
 ) -> tuple[tuple[float, float, float], np.ndarray]:
     """Eq. (6) with bias-corrected rates w (rad/s): predicted specific force (m/s^2) and dh/dx (3x5).
 
-    The bias columns follow from w = w_measured - bias: d(psi_dot V cos phi)/d(bias_x) = sin(theta) V,
-    d/d(bias_z) = -cos(theta) V.
+    ``attitude_bias_ekf_step.measurement`` as a tuple and a numpy matrix (for readers and tests).
     """
-    sp, cp = math.sin(phi), math.cos(phi)
-    st, ct = math.sin(theta), math.cos(theta)
-    tp = sp / cp
-    sec2 = 1.0 / (cp * cp)
-    wx, wz = w[0], w[2]
-    hv = (-st * wx + ct * wz) * v  # cos(phi) psi_dot V
-    hv_t = (-ct * wx - st * wz) * v
-    cpg = cp * grav
-    y = (-cpg * st + ct * vdot + tp * st * hv, sp * grav + hv, cpg * ct + st * vdot - tp * ct * hv)
-    dhv_bx, dhv_bz = st * v, -ct * v
-    h = np.array([
-        [sp * st * grav + sec2 * st * hv, -cpg * ct - st * vdot + tp * (ct * hv + st * hv_t),
-         tp * st * dhv_bx, 0.0, tp * st * dhv_bz],
-        [cpg, hv_t, dhv_bx, 0.0, dhv_bz],
-        [-sp * ct * grav - sec2 * ct * hv, -cpg * st + ct * vdot - tp * (-st * hv + ct * hv_t),
-         -tp * ct * dhv_bx, 0.0, -tp * ct * dhv_bz],
-    ])
-    return y, h
+    m = step.measurement(phi, theta, w[0], w[2], v, vdot, grav)
+    h = np.array([[m[3], m[4], m[5], 0.0, m[6]], [m[7], m[8], m[9], 0.0, m[10]], [m[11], m[12], m[13], 0.0, m[14]]])
+    return (m[0], m[1], m[2]), h
 
 
 def lever_arm_accel(w: Sequence[float], wdot: Sequence[float], r: Sequence[float]) -> tuple[float, float, float]:
     """Specific force of a point at r (m, body) relative to the reference point: w_dot x r + w x (w x r)."""
-    wx, wy, wz = w
-    ax, ay, az = wdot
-    rx, ry, rz = r
-    cx, cy, cz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx  # w x r
-    return (
-        ay * rz - az * ry + wy * cz - wz * cy,
-        az * rx - ax * rz + wz * cx - wx * cz,
-        ax * ry - ay * rx + wx * cy - wy * cx,
-    )
+    return step.lever_arm_accel(w[0], w[1], w[2], wdot[0], wdot[1], wdot[2], r[0], r[1], r[2])
+
+
+def solve_attitude(
+    accel: Sequence[float], w: Sequence[float], v: float, vdot: float, grav: float,
+    max_abs_roll: float = math.radians(80.0), max_abs_pitch: float = math.radians(45.0), iterations: int = 8,
+) -> tuple[float, float]:
+    """Roll and pitch (rad) that best explain one sample's specific force with eq. (6) (Gauss-Newton).
+
+    Starts from the steady-turn roll atan(-wz V / g) and the longitudinal pitch
+    asin((dV/dt - ax) / g); w are bias-corrected body rates (rad/s).
+    """
+    return step.solve_attitude(accel[0], accel[1], accel[2], w[0], w[2], v, vdot, grav, max_abs_roll, max_abs_pitch,
+                               iterations)
 
 
 class AttitudeBiasEKF:
-    """Roll, pitch and three gyro biases; filterpy-like plain attributes ``x`` (5,) and ``P`` (5x5).
+    """Roll, pitch and three gyro biases; filterpy-like attributes ``x`` (5,) and ``P`` (5x5).
 
     ``step(t, gyro, accel, speed, accel_long)`` is what the pipeline calls once per sample,
     with the raw (not bias-corrected) gyro in body axes. ``anchor_bias(b)`` feeds a standstill
     bias estimate, ``open_bias(roll, pitch, until)`` lets the roll/pitch-rate bias move fast
     until host time ``until`` (the innovation monitor's answer to a bias step).
+
+    The step itself is ``attitude_bias_ekf_step`` (plain functions on the flat state ``s``, which
+    the offline kernels compile); ``x`` and ``P`` are numpy copies of it for readers.
     """
 
     def __init__(self, params: BiasEkfParams | None = None, gravity: float = STANDARD_GRAVITY) -> None:
         self.params = params or BiasEkfParams()
         self.gravity = float(gravity)
         p = self.params
-        self._r = tuple(s * s for s in p.accel_noise)
+        self._r = tuple(float(v * v) for v in p.accel_noise)
+        self._lever = tuple(float(v) for v in p.imu_position_m)
         self._floor2 = (p.accel_bias_std / self.gravity) ** 2
+        self._gate2 = p.gate_sigma**2
+        self._q_ang = p.gyro_noise**2
+        self._q_open = p.bias_open_walk**2
+        self._q_bx, self._q_b = p.roll_bias_walk**2, p.bias_walk**2
         self.resets = 0
         self.rejected = 0
         self.gated = [0, 0, 0]  # samples whose axis was gated, per body axis
-        self.x = np.zeros(N_STATES)
-        self.P = np.diag([p.initial_roll_std**2, p.initial_pitch_std**2] + [p.initial_bias_std**2] * 3)
+        self.s = [0.0] * step.STATE_SIZE
+        b0 = p.initial_bias_std**2
+        self.s[step.P00], self.s[step.P11] = p.initial_roll_std**2, p.initial_pitch_std**2
+        self.s[step.P22] = self.s[step.P33] = self.s[step.P44] = b0
         self.reset()
 
     # --- outputs ------------------------------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        """State [roll, pitch, bias_x, bias_y, bias_z] (rad, rad/s), a copy."""
+        return np.array(self.s[:N_STATES])
+
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802 (filterpy's name)
+        """State covariance (5x5), a copy."""
+        p = np.zeros((N_STATES, N_STATES))
+        p[np.triu_indices(N_STATES)] = self.s[N_STATES:]
+        return p + np.triu(p, 1).T
+
     @property
     def roll(self) -> float:
         """Roll at the current time (the IMU delay compensated), rad."""
@@ -161,17 +173,18 @@ class AttitudeBiasEKF:
     @property
     def roll_std(self) -> float:
         """Standard deviation of roll, rad: the covariance plus the unobservable accelerometer bias."""
-        return math.sqrt(self.P[0, 0] + self._floor2)
+        return math.sqrt(self.s[step.P00] + self._floor2)
 
     @property
     def pitch_std(self) -> float:
         """Standard deviation of pitch, rad."""
-        return math.sqrt(self.P[1, 1] + self._floor2)
+        return math.sqrt(self.s[step.P11] + self._floor2)
 
     @property
     def bias(self) -> tuple[float, float, float]:
         """Estimated gyro bias (rad/s), body axes."""
-        return float(self.x[2]), float(self.x[3]), float(self.x[4])
+        s = self.s
+        return s[BIAS_X], s[BIAS_Y], s[BIAS_Z]
 
     @property
     def innovation(self) -> tuple[float, float, float]:
@@ -184,7 +197,7 @@ class AttitudeBiasEKF:
         self._prev_t: float | None = None
         self._prev_w: tuple[float, float, float] | None = None
         self._innovation = (0.0, 0.0, 0.0)
-        self._out = (float(self.x[0]), float(self.x[1]))
+        self._out = (self.s[ROLL], self.s[PITCH])
         self._gated_since = [math.inf, math.inf, math.inf]
         self.gated_now = (False, False, False)
         self.nis = 0.0
@@ -198,14 +211,7 @@ class AttitudeBiasEKF:
 
     def anchor_bias(self, bias: Sequence[float]) -> None:
         """A standstill bias estimate (rad/s): a measurement of the three bias states."""
-        s2 = self.params.standstill_bias_std**2
-        for j in range(3):
-            i = BIAS_X + j
-            ph = self.P[:, i].copy()
-            k = ph / (ph[i] + s2)
-            self.x += k * (bias[j] - self.x[i])
-            self.P -= np.outer(k, ph)
-        self.P = 0.5 * (self.P + self.P.T)
+        step.anchor_step(self.s, float(bias[0]), float(bias[1]), float(bias[2]), self.params.standstill_bias_std**2)
 
     def open_bias(self, roll: bool, pitch: bool, until: float) -> None:
         """Let the roll- and/or pitch-rate bias follow a step until host time ``until`` (s)."""
@@ -220,47 +226,17 @@ class AttitudeBiasEKF:
         p = self.params
         phi, theta = solve_attitude(accel, w, v if measure else 0.0, vdot if measure else 0.0, self.gravity,
                                     p.max_abs_roll, p.max_abs_pitch)
-        self.x[0], self.x[1] = phi, theta
-        self.P[0, :] = self.P[:, 0] = 0.0
-        self.P[1, :] = self.P[:, 1] = 0.0
-        self.P[0, 0] = p.initial_roll_std**2
-        self.P[1, 1] = p.initial_pitch_std**2
+        step.initialise_step(self.s, phi, theta, p.initial_roll_std**2, p.initial_pitch_std**2)
         self.start_time = t
 
     # --- the step ----------------------------------------------------------------------
     def predict(self, w_prev: Sequence[float], w: Sequence[float], ts: float, t: float) -> None:
         """A priori step over ts seconds with the mean of the previous and this sample's raw rates."""
         p = self.params
-        x, bx, by, bz = self.x, self.x[2], self.x[3], self.x[4]
-        wx = 0.5 * (w_prev[0] + w[0]) - bx
-        wy = 0.5 * (w_prev[1] + w[1]) - by
-        wz = 0.5 * (w_prev[2] + w[2]) - bz
-        phi, theta = x[0], x[1]
-        sp, cp = math.sin(phi), math.cos(phi)
-        st, ct = math.sin(theta), math.cos(theta)
-        tp = sp / cp
-        f = np.eye(N_STATES)
-        f[0, 1] += (-st * wx + ct * wz) * ts
-        f[0, 2] -= ct * ts
-        f[0, 4] -= st * ts
-        f[1, 0] += (st * wx - ct * wz) / (cp * cp) * ts
-        f[1, 1] += tp * (ct * wx + st * wz) * ts
-        f[1, 2] -= tp * st * ts
-        f[1, 3] -= ts
-        f[1, 4] += tp * ct * ts
-        lim = p.max_abs_roll
-        x[0] = min(lim, max(-lim, phi + (ct * wx + st * wz) * ts))
-        lim = p.max_abs_pitch
-        x[1] = min(lim, max(-lim, theta + (tp * st * wx + wy - tp * ct * wz) * ts))
-        q_ang = p.gyro_noise**2 * ts
-        q_bx = (p.bias_open_walk if t < self._open_roll_until else p.roll_bias_walk) ** 2 * ts
-        q_by = (p.bias_open_walk if t < self._open_pitch_until else p.bias_walk) ** 2 * ts
-        self.P = f @ self.P @ f.T
-        self.P[0, 0] += q_ang
-        self.P[1, 1] += q_ang
-        self.P[2, 2] += q_bx
-        self.P[3, 3] += q_by
-        self.P[4, 4] += p.bias_walk**2 * ts
+        q_bx = (self._q_open if t < self._open_roll_until else self._q_bx) * ts
+        q_by = (self._q_open if t < self._open_pitch_until else self._q_b) * ts
+        step.predict_step(self.s, 0.5 * (w_prev[0] + w[0]), 0.5 * (w_prev[1] + w[1]), 0.5 * (w_prev[2] + w[2]), ts,
+                          self._q_ang * ts, q_bx, q_by, self._q_b * ts, p.max_abs_roll, p.max_abs_pitch)
 
     def update(self, t: float, w: Sequence[float], wdot: Sequence[float], accel: Sequence[float],
                v: float, vdot: float, vdot_var: float = 0.0) -> None:
@@ -270,52 +246,17 @@ class AttitudeBiasEKF:
         as sin(theta) dV/dt (eq. 6): added to those axes' R.
         """
         p = self.params
-        x = self.x
-        ct, st = math.cos(x[1]), math.sin(x[1])
-        r_axes = (self._r[0] + ct * ct * vdot_var, self._r[1], self._r[2] + st * st * vdot_var)
-        wc = (w[0] - x[2], w[1] - x[3], w[2] - x[4])
-        lever = lever_arm_accel(wc, wdot, p.imu_position_m)
-        y, h = measurement_model(x[0], x[1], wc, v, vdot, self.gravity)
-        e = [accel[i] - lever[i] - y[i] for i in range(3)]
-        self._innovation = (e[0], e[1], e[2])
-        # gate each axis against its own innovation variance; an axis gated for longer than gate_hold_s
-        # is taken again, with the attitude covariance opened: then the model, not the sample, is off
-        gated = [False, False, False]
-        ph = self.P @ h.T  # 5x3
-        s_diag = (h * ph.T).sum(axis=1) + r_axes
-        limit2 = p.gate_sigma**2
-        opened = False
-        for i in range(3):
-            if e[i] * e[i] > limit2 * s_diag[i]:
-                if self._gated_since[i] == math.inf:
-                    self._gated_since[i] = t
-                if t - self._gated_since[i] < p.gate_hold_s:
-                    gated[i] = True
+        r, lever = self._r, self._lever
+        e0, e1, e2, nis, gated = step.update_step(
+            self.s, self._gated_since, t, w[0], w[1], w[2], wdot[0], wdot[1], wdot[2], accel[0], accel[1], accel[2],
+            v, vdot, vdot_var, self.gravity, r[0], r[1], r[2], lever[0], lever[1], lever[2], self._gate2,
+            p.gate_hold_s, p.initial_roll_std**2, p.initial_pitch_std**2, p.max_abs_roll, p.max_abs_pitch)
+        self._innovation = (e0, e1, e2)
+        self.gated_now = (bool(gated & 1), bool(gated & 2), bool(gated & 4))
+        if gated:
+            for i in range(3):
+                if gated >> i & 1:
                     self.gated[i] += 1
-                    continue
-                opened = True
-            self._gated_since[i] = math.inf
-        if opened:
-            self.P[0, 0] += p.initial_roll_std**2
-            self.P[1, 1] += p.initial_pitch_std**2
-            ph = self.P @ h.T
-        used = [i for i in range(3) if not gated[i]]
-        nis = 0.0
-        if used:
-            # the axes together (the same as one after the other for a diagonal R): K = P H^T S^-1
-            if len(used) < 3:
-                h, ph, e, r_axes = h[used], ph[:, used], [e[i] for i in used], [r_axes[i] for i in used]
-            s_mat = h @ ph + np.diag(r_axes)
-            s_inv = _inverse_spd(s_mat)
-            ev = np.array(e)
-            k = ph @ s_inv
-            x += k @ ev
-            self.P -= k @ ph.T
-            nis = float(ev @ s_inv @ ev)
-        self.P = 0.5 * (self.P + self.P.T)
-        x[0] = min(p.max_abs_roll, max(-p.max_abs_roll, x[0]))
-        x[1] = min(p.max_abs_pitch, max(-p.max_abs_pitch, x[1]))
-        self.gated_now = (gated[0], gated[1], gated[2])
         self.nis = nis
 
     def step(
@@ -343,71 +284,27 @@ class AttitudeBiasEKF:
         if ts == REFUSED:
             self.rejected += 1
             return False
+        s = self.s
         if ts == 0.0 and self._prev_t is not None:  # a gap: start afresh from the measurements
             self.reinitialise()
         if ts == 0.0:
             if not measure:  # without V the centripetal term is unknown: wait for a sample with a speed
                 return True
-            wc = (w[0] - self.x[2], w[1] - self.x[3], w[2] - self.x[4])
+            wc = (w[0] - s[BIAS_X], w[1] - s[BIAS_Y], w[2] - s[BIAS_Z])
             self._initialise(t, wc, accel, speed, accel_long, measure)
         else:
-            self.predict(self._prev_w, w, ts, t)  # type: ignore[arg-type]
+            pw = self._prev_w
+            self.predict(pw, w, ts, t)  # type: ignore[arg-type]
             if measure:
-                wdot = ((w[0] - self._prev_w[0]) / ts, (w[1] - self._prev_w[1]) / ts,  # type: ignore[index]
-                        (w[2] - self._prev_w[2]) / ts)  # type: ignore[index]
+                wdot = ((w[0] - pw[0]) / ts, (w[1] - pw[1]) / ts, (w[2] - pw[2]) / ts)  # type: ignore[index]
                 self.update(t, w, wdot, accel, speed, accel_long, accel_long_var)
         self._prev_t = t
         self._prev_w = w
         # the output: roll and pitch predicted over the IMU's delay with this sample's rates
-        x = self.x
-        rates = euler_rates(x[0], x[1], w[0] - x[2], w[1] - x[3], w[2] - x[4])
-        lead = self.params.output_lead_s
-        self._out = (float(x[0] + lead * rates[0]), float(x[1] + lead * rates[1]))
+        self._out = step.output_step(s, w[0], w[1], w[2], self.params.output_lead_s)
         return True
 
     def euler_rates(self, gyro: Sequence[float]) -> tuple[float, float, float]:
         """Euler rates (rad/s) of the current estimate with the bias-corrected raw gyro."""
-        x = self.x
-        return euler_rates(x[0], x[1], gyro[0] - x[2], gyro[1] - x[3], gyro[2] - x[4])
-
-
-def _inverse_spd(a: np.ndarray) -> np.ndarray:
-    """Inverse of a symmetric positive definite 1x1, 2x2 or 3x3 matrix (cofactors; no LAPACK call)."""
-    n = a.shape[0]
-    if n == 1:
-        return np.array([[1.0 / a[0, 0]]])
-    if n == 2:
-        (p, q), (_, r) = a.tolist()
-        d = 1.0 / (p * r - q * q)
-        return np.array([[r * d, -q * d], [-q * d, p * d]])
-    (a11, a12, a13), (_, a22, a23), (_, _, a33) = a.tolist()
-    c11, c12, c13 = a22 * a33 - a23 * a23, a13 * a23 - a12 * a33, a12 * a23 - a13 * a22
-    d = 1.0 / (a11 * c11 + a12 * c12 + a13 * c13)
-    c22, c23, c33 = a11 * a33 - a13 * a13, a12 * a13 - a11 * a23, a11 * a22 - a12 * a12
-    return np.array([[c11 * d, c12 * d, c13 * d], [c12 * d, c22 * d, c23 * d], [c13 * d, c23 * d, c33 * d]])
-
-
-def solve_attitude(
-    accel: Sequence[float], w: Sequence[float], v: float, vdot: float, grav: float,
-    max_abs_roll: float = math.radians(80.0), max_abs_pitch: float = math.radians(45.0), iterations: int = 8,
-) -> tuple[float, float]:
-    """Roll and pitch (rad) that best explain one sample's specific force with eq. (6) (Gauss-Newton).
-
-    Starts from the steady-turn roll atan(-wz V / g) and the longitudinal pitch
-    asin((dV/dt - ax) / g); w are bias-corrected body rates (rad/s).
-    """
-    phi = math.atan2(-w[2] * v, grav)
-    theta = math.asin(max(-0.7, min(0.7, (vdot - accel[0]) / grav)))
-    for _ in range(iterations):
-        y, h = measurement_model(phi, theta, w, v, vdot, grav)
-        j = h[:, :2]
-        r = np.array([accel[0] - y[0], accel[1] - y[1], accel[2] - y[2]])
-        jtj = j.T @ j
-        if not abs(np.linalg.det(jtj)) > 1e-9:
-            break
-        d = np.linalg.solve(jtj, j.T @ r)
-        phi = min(max_abs_roll, max(-max_abs_roll, phi + float(d[0])))
-        theta = min(max_abs_pitch, max(-max_abs_pitch, theta + float(d[1])))
-        if abs(d[0]) + abs(d[1]) < 1e-7:
-            break
-    return phi, theta
+        s = self.s
+        return euler_rates(s[ROLL], s[PITCH], gyro[0] - s[BIAS_X], gyro[1] - s[BIAS_Y], gyro[2] - s[BIAS_Z])

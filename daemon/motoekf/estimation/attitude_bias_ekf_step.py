@@ -1,0 +1,280 @@
+"""The one definition of the default filter's step (attitude_bias_ekf.py), as plain functions.
+
+The state and covariance live in one flat sequence ``s`` of 20 floats (a Python list in the
+live filter, a float64 array in the compiled kernels):
+
+    s[0:5]   x = [roll phi, pitch theta, bias_x, bias_y, bias_z]   (rad, rad/s)
+    s[5:20]  the upper triangle of P, row by row: P00 P01 P02 P03 P04 P11 P12 P13 P14 P22 P23 P24
+             P33 P34 P44
+
+The functions change ``s`` in place and use nothing but ``math``, arithmetic and indexing, so
+that the live service runs them as ordinary Python, fast on floats (no 5x5 numpy calls), and
+numba's ``njit`` compiles the very same source for the offline kernels (jit_compiler.py).
+Do not call numpy here, do not raise, do not allocate.
+
+The covariance propagation uses the block structure of the transition F = I + Fc ts =
+[[A, B], [0, I]] (attitude rows only; the biases are random walks): the bias block of P is
+unchanged, P_ab becomes A P_ab + B P_bb and P_aa becomes (A P_aa + B P_ba) A^T + P_ab' B^T.
+The update takes the three accelerometer axes one after the other with the linearisation of
+the prior (each axis' innovation less what the axes before it already moved), which for a
+diagonal R is exactly the joint update.
+
+Units: rad, rad/s, m/s, m/s^2, s. Body x forward, y left, z up.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .attitude_ekf import euler_rates
+
+STATE_SIZE = 20
+ROLL, PITCH, BIAS_X, BIAS_Y, BIAS_Z = range(5)
+P00, P01, P02, P03, P04, P11, P12, P13, P14, P22, P23, P24, P33, P34, P44 = range(5, 20)
+INF = math.inf
+
+
+def clamp(value: float, limit: float) -> float:
+    """value limited to [-limit, limit]."""
+    return limit if value > limit else (-limit if value < -limit else value)
+
+
+def measurement(
+    phi: float, theta: float, wx: float, wz: float, v: float, vdot: float, grav: float
+) -> tuple[float, float, float, float, float, float, float, float, float, float, float, float, float, float, float]:
+    """Eq. (6) with bias-corrected rates (rad/s): the specific force it predicts (m/s^2) and dh/dx.
+
+    Returns (y0, y1, y2, h00, h01, h02, h04, h10, h11, h12, h14, h20, h21, h22, h24): the rows of
+    dh/dx over [phi, theta, bias_x, bias_y, bias_z] (the bias_y column is 0). The bias columns
+    follow from w = w_measured - bias: d(psi_dot V cos phi)/d(bias_x) = sin(theta) V,
+    d/d(bias_z) = -cos(theta) V.
+    """
+    sp, cp = math.sin(phi), math.cos(phi)
+    st, ct = math.sin(theta), math.cos(theta)
+    tp = sp / cp
+    sec2 = 1.0 / (cp * cp)
+    hv = (-st * wx + ct * wz) * v  # cos(phi) psi_dot V
+    hv_t = (-ct * wx - st * wz) * v
+    cpg = cp * grav
+    bx, bz = st * v, -ct * v  # d(hv)/d(bias_x), d(hv)/d(bias_z)
+    return (
+        -cpg * st + ct * vdot + tp * st * hv, sp * grav + hv, cpg * ct + st * vdot - tp * ct * hv,
+        sp * st * grav + sec2 * st * hv, -cpg * ct - st * vdot + tp * (ct * hv + st * hv_t), tp * st * bx, tp * st * bz,
+        cpg, hv_t, bx, bz,
+        -sp * ct * grav - sec2 * ct * hv, -cpg * st + ct * vdot - tp * (-st * hv + ct * hv_t), -tp * ct * bx,
+        -tp * ct * bz,
+    )
+
+
+def lever_arm_accel(wx: float, wy: float, wz: float, ax: float, ay: float, az: float,
+                    rx: float, ry: float, rz: float) -> tuple[float, float, float]:
+    """Specific force of a point at r (m, body) relative to the reference point: w_dot x r + w x (w x r).
+
+    w (rad/s) and w_dot = (ax, ay, az) (rad/s^2) are body rates and their derivative.
+    """
+    cx, cy, cz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx  # w x r
+    return (
+        ay * rz - az * ry + wy * cz - wz * cy,
+        az * rx - ax * rz + wz * cx - wx * cz,
+        ax * ry - ay * rx + wx * cy - wy * cx,
+    )
+
+
+def predict_step(s, wx: float, wy: float, wz: float, ts: float, q_ang: float, q_bx: float, q_by: float,
+                 q_bz: float, max_roll: float, max_pitch: float) -> None:
+    """A priori step of ``s`` over ts (s) with the raw body rates w (rad/s) over the interval.
+
+    Euler forward of eq. (9) (corrected eq. 5) on w - bias, roll and pitch clamped to
+    +-max_roll, +-max_pitch; P = F P F^T + diag(q_ang, q_ang, q_bx, q_by, q_bz) with the
+    first-order transition F = I + Fc ts.
+    """
+    phi, theta = s[0], s[1]
+    wx, wy, wz = wx - s[2], wy - s[3], wz - s[4]
+    sp, cp = math.sin(phi), math.cos(phi)
+    st, ct = math.sin(theta), math.cos(theta)
+    tp = sp / cp
+    # F's attitude rows: A = [[1, a01], [a10, a11]], B = [[b02, 0, b04], [b12, b13, b14]]
+    a01 = (-st * wx + ct * wz) * ts
+    a10 = (st * wx - ct * wz) / (cp * cp) * ts
+    a11 = 1.0 + tp * (ct * wx + st * wz) * ts
+    b02, b04 = -ct * ts, -st * ts
+    b12, b13, b14 = -tp * st * ts, -ts, tp * ct * ts
+    roll_rate, pitch_rate, _ = euler_rates(phi, theta, wx, wy, wz)
+    s[0] = clamp(phi + roll_rate * ts, max_roll)
+    s[1] = clamp(theta + pitch_rate * ts, max_pitch)
+    p00, p01, p02, p03, p04 = s[5], s[6], s[7], s[8], s[9]
+    p11, p12, p13, p14 = s[10], s[11], s[12], s[13]
+    p22, p23, p24, p33, p34, p44 = s[14], s[15], s[16], s[17], s[18], s[19]
+    # N = A P_ab + B P_bb (the new P_ab)
+    n00 = p02 + a01 * p12 + b02 * p22 + b04 * p24
+    n01 = p03 + a01 * p13 + b02 * p23 + b04 * p34
+    n02 = p04 + a01 * p14 + b02 * p24 + b04 * p44
+    n10 = a10 * p02 + a11 * p12 + b12 * p22 + b13 * p23 + b14 * p24
+    n11 = a10 * p03 + a11 * p13 + b12 * p23 + b13 * p33 + b14 * p34
+    n12 = a10 * p04 + a11 * p14 + b12 * p24 + b13 * p34 + b14 * p44
+    # M = A P_aa + B P_ba
+    m00 = p00 + a01 * p01 + b02 * p02 + b04 * p04
+    m01 = p01 + a01 * p11 + b02 * p12 + b04 * p14
+    m10 = a10 * p00 + a11 * p01 + b12 * p02 + b13 * p03 + b14 * p04
+    m11 = a10 * p01 + a11 * p11 + b12 * p12 + b13 * p13 + b14 * p14
+    # P_aa' = M A^T + N B^T
+    s[5] = m00 + m01 * a01 + n00 * b02 + n02 * b04 + q_ang
+    s[6] = m00 * a10 + m01 * a11 + n00 * b12 + n01 * b13 + n02 * b14
+    s[10] = m10 * a10 + m11 * a11 + n10 * b12 + n11 * b13 + n12 * b14 + q_ang
+    s[7], s[8], s[9] = n00, n01, n02
+    s[11], s[12], s[13] = n10, n11, n12
+    s[14] = p22 + q_bx
+    s[17] = p33 + q_by
+    s[19] = p44 + q_bz
+
+
+def innovation_variance(s, h0: float, h1: float, h2: float, h3: float, h4: float, r: float) -> float:
+    """h P h^T + r for one measurement row h over the five states."""
+    return (h0 * (s[5] * h0 + s[6] * h1 + s[7] * h2 + s[8] * h3 + s[9] * h4)
+            + h1 * (s[6] * h0 + s[10] * h1 + s[11] * h2 + s[12] * h3 + s[13] * h4)
+            + h2 * (s[7] * h0 + s[11] * h1 + s[14] * h2 + s[15] * h3 + s[16] * h4)
+            + h3 * (s[8] * h0 + s[12] * h1 + s[15] * h2 + s[17] * h3 + s[18] * h4)
+            + h4 * (s[9] * h0 + s[13] * h1 + s[16] * h2 + s[18] * h3 + s[19] * h4) + r)
+
+
+def scalar_update(s, h0: float, h1: float, h2: float, h3: float, h4: float, innov: float, r: float) -> float:
+    """Kalman update of ``s`` with one scalar measurement: row h, innovation (measured - predicted), variance r.
+
+    Returns the innovation variance h P h^T + r used.
+    """
+    p00, p01, p02, p03, p04 = s[5], s[6], s[7], s[8], s[9]
+    p11, p12, p13, p14 = s[10], s[11], s[12], s[13]
+    p22, p23, p24, p33, p34, p44 = s[14], s[15], s[16], s[17], s[18], s[19]
+    f0 = p00 * h0 + p01 * h1 + p02 * h2 + p03 * h3 + p04 * h4  # P h^T
+    f1 = p01 * h0 + p11 * h1 + p12 * h2 + p13 * h3 + p14 * h4
+    f2 = p02 * h0 + p12 * h1 + p22 * h2 + p23 * h3 + p24 * h4
+    f3 = p03 * h0 + p13 * h1 + p23 * h2 + p33 * h3 + p34 * h4
+    f4 = p04 * h0 + p14 * h1 + p24 * h2 + p34 * h3 + p44 * h4
+    var = h0 * f0 + h1 * f1 + h2 * f2 + h3 * f3 + h4 * f4 + r
+    g = 1.0 / var
+    k0, k1, k2, k3, k4 = f0 * g, f1 * g, f2 * g, f3 * g, f4 * g
+    s[0] += k0 * innov
+    s[1] += k1 * innov
+    s[2] += k2 * innov
+    s[3] += k3 * innov
+    s[4] += k4 * innov
+    s[5], s[6], s[7], s[8], s[9] = p00 - k0 * f0, p01 - k0 * f1, p02 - k0 * f2, p03 - k0 * f3, p04 - k0 * f4
+    s[10], s[11], s[12], s[13] = p11 - k1 * f1, p12 - k1 * f2, p13 - k1 * f3, p14 - k1 * f4
+    s[14], s[15], s[16] = p22 - k2 * f2, p23 - k2 * f3, p24 - k2 * f4
+    s[17], s[18], s[19] = p33 - k3 * f3, p34 - k3 * f4, p44 - k4 * f4
+    return var
+
+
+def update_step(
+    s, gated_since, t: float, wx: float, wy: float, wz: float, dwx: float, dwy: float, dwz: float,
+    ax: float, ay: float, az: float, v: float, vdot: float, vdot_var: float, grav: float,
+    r0: float, r1: float, r2: float, rx: float, ry: float, rz: float,
+    gate2: float, gate_hold: float, open_roll_var: float, open_pitch_var: float, max_roll: float, max_pitch: float,
+) -> tuple[float, float, float, float, int]:
+    """A posteriori step of ``s``: this sample's specific force a (m/s^2), raw rates w (rad/s), their
+    derivative dw (rad/s^2), V (m/s), dV/dt (m/s^2) and the variance of dV/dt ((m/s^2)^2).
+
+    The accelerometer is moved to the model's reference point by the lever arm r = (rx, ry, rz) (m,
+    body). R = diag(r0, r1, r2) + the dV/dt variance where dV/dt enters (cos^2 theta on x,
+    sin^2 theta on z). Each axis is gated at gate2 (squared sigmas) of its prior innovation
+    variance; ``gated_since`` (3 floats, inf when not gated, changed in place) holds when each axis
+    started being gated: one gated for gate_hold (s) or longer is taken again and the attitude
+    covariance opened by (open_roll_var, open_pitch_var). Returns (e0, e1, e2, nis, gated): the
+    innovation before gating (m/s^2), the normalised innovation squared of the axes used and the
+    gated axes as bits (1 x, 2 y, 4 z).
+    """
+    phi, theta = s[0], s[1]
+    x0, x1, x2, x3, x4 = s[0], s[1], s[2], s[3], s[4]
+    ct, st = math.cos(theta), math.sin(theta)
+    wcx, wcy, wcz = wx - x2, wy - x3, wz - x4
+    lx, ly, lz = lever_arm_accel(wcx, wcy, wcz, dwx, dwy, dwz, rx, ry, rz)
+    (y0, y1, y2, h00, h01, h02, h04, h10, h11, h12, h14, h20, h21, h22, h24) = measurement(
+        phi, theta, wcx, wcz, v, vdot, grav)
+    e0, e1, e2 = ax - lx - y0, ay - ly - y1, az - lz - y2
+    r0 = r0 + ct * ct * vdot_var
+    r2 = r2 + st * st * vdot_var
+    # gate each axis against its own prior innovation variance
+    gated = 0
+    opened = False
+    for i in range(3):
+        if i == 0:
+            e, var = e0, innovation_variance(s, h00, h01, h02, 0.0, h04, r0)
+        elif i == 1:
+            e, var = e1, innovation_variance(s, h10, h11, h12, 0.0, h14, r1)
+        else:
+            e, var = e2, innovation_variance(s, h20, h21, h22, 0.0, h24, r2)
+        if e * e > gate2 * var:
+            if gated_since[i] == INF:
+                gated_since[i] = t
+            if t - gated_since[i] < gate_hold:
+                gated |= 1 << i
+                continue
+            opened = True
+        gated_since[i] = INF
+    if opened:  # an axis off for longer than gate_hold: the model, not the sample, is wrong
+        s[5] += open_roll_var
+        s[10] += open_pitch_var
+    # the axes not gated, one after the other, each with its innovation less what the ones before moved
+    nis = 0.0
+    if not gated & 1:
+        var = scalar_update(s, h00, h01, h02, 0.0, h04, e0, r0)
+        nis += e0 * e0 / var
+    if not gated & 2:
+        d = e1 - (h10 * (s[0] - x0) + h11 * (s[1] - x1) + h12 * (s[2] - x2) + h14 * (s[4] - x4))
+        var = scalar_update(s, h10, h11, h12, 0.0, h14, d, r1)
+        nis += d * d / var
+    if not gated & 4:
+        d = e2 - (h20 * (s[0] - x0) + h21 * (s[1] - x1) + h22 * (s[2] - x2) + h24 * (s[4] - x4))
+        var = scalar_update(s, h20, h21, h22, 0.0, h24, d, r2)
+        nis += d * d / var
+    s[0] = clamp(s[0], max_roll)
+    s[1] = clamp(s[1], max_pitch)
+    return e0, e1, e2, nis, gated
+
+
+def anchor_step(s, bx: float, by: float, bz: float, var: float) -> None:
+    """A measurement of the three bias states (rad/s) with variance var each (a standstill estimate)."""
+    scalar_update(s, 0.0, 0.0, 1.0, 0.0, 0.0, bx - s[2], var)
+    scalar_update(s, 0.0, 0.0, 0.0, 1.0, 0.0, by - s[3], var)
+    scalar_update(s, 0.0, 0.0, 0.0, 0.0, 1.0, bz - s[4], var)
+
+
+def initialise_step(s, phi: float, theta: float, roll_var: float, pitch_var: float) -> None:
+    """Roll and pitch set to (phi, theta) (rad) with variances roll_var, pitch_var, uncorrelated; biases kept."""
+    s[0], s[1] = phi, theta
+    s[5], s[6], s[7], s[8], s[9] = roll_var, 0.0, 0.0, 0.0, 0.0
+    s[10], s[11], s[12], s[13] = pitch_var, 0.0, 0.0, 0.0
+
+
+def solve_attitude(ax: float, ay: float, az: float, wx: float, wz: float, v: float, vdot: float, grav: float,
+                   max_roll: float, max_pitch: float, iterations: int) -> tuple[float, float]:
+    """Roll and pitch (rad) that best explain one sample's specific force with eq. (6) (Gauss-Newton).
+
+    Starts from the steady-turn roll atan(-wz V / g) and the longitudinal pitch
+    asin((dV/dt - ax) / g); w are bias-corrected body rates (rad/s).
+    """
+    phi = math.atan2(-wz * v, grav)
+    theta = math.asin(max(-0.7, min(0.7, (vdot - ax) / grav)))
+    for _ in range(iterations):
+        (y0, y1, y2, j00, j01, _, _, j10, j11, _, _, j20, j21, _, _) = measurement(phi, theta, wx, wz, v, vdot, grav)
+        r0, r1, r2 = ax - y0, ay - y1, az - y2
+        a = j00 * j00 + j10 * j10 + j20 * j20  # J^T J = [[a, b], [b, c]]
+        b = j00 * j01 + j10 * j11 + j20 * j21
+        c = j01 * j01 + j11 * j11 + j21 * j21
+        det = a * c - b * b
+        if not abs(det) > 1e-9:
+            break
+        g0, g1 = j00 * r0 + j10 * r1 + j20 * r2, j01 * r0 + j11 * r1 + j21 * r2
+        d0, d1 = (c * g0 - b * g1) / det, (a * g1 - b * g0) / det
+        phi = clamp(phi + d0, max_roll)
+        theta = clamp(theta + d1, max_pitch)
+        if abs(d0) + abs(d1) < 1e-7:
+            break
+    return phi, theta
+
+
+def output_step(s, wx: float, wy: float, wz: float, lead: float) -> tuple[float, float]:
+    """Roll and pitch (rad) predicted over ``lead`` (s) with the raw rates w (rad/s): x + lead * Euler rates."""
+    phi, theta = s[0], s[1]
+    roll_rate, pitch_rate, _ = euler_rates(phi, theta, wx - s[2], wy - s[3], wz - s[4])
+    return phi + lead * roll_rate, theta + lead * pitch_rate

@@ -1,0 +1,123 @@
+"""The default filter's plain-float step against its numpy reference, and the step's own pieces.
+
+``attitude_bias_ekf_step`` is the one definition the live filter runs as Python and the offline
+kernels compile; ``bias_ekf_reference.py`` is the same filter written with numpy 5x5 matrices
+(how it was before). Whole rides with every fault go through the pipeline with either.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bias_ekf_reference import ReferenceBiasEKF
+from bias_ekf_reference import measurement_model as reference_measurement
+from motoekf.attitude_pipeline import AttitudePipeline
+from motoekf.bus.can_log import read_log
+from motoekf.config import DEFAULT_CONFIG, load_config
+from motoekf.estimation import attitude_bias_ekf_step as step
+from motoekf.estimation.attitude_bias_ekf import AttitudeBiasEKF, measurement_model
+from motoekf.sim.ride_simulator import simulate, write_candump
+
+
+def _frames(tmp_path, scenario, duration, seed):
+    log = tmp_path / f"{scenario}.log"
+    config = load_config(DEFAULT_CONFIG)
+    write_candump(simulate(scenario, duration_s=duration, seed=seed), log, config.dbc_path)
+    return config, [f for f in read_log(log)]
+
+
+@pytest.mark.parametrize(("scenario", "duration", "seed"), [("faults", 150.0, 11), ("mountain", 90.0, 4),
+                                                            ("slalom", 40.0, 2)])
+def test_plain_step_follows_the_numpy_reference(tmp_path, scenario, duration, seed):
+    config, frames = _frames(tmp_path, scenario, duration, seed)
+    new, ref = AttitudePipeline(config), AttitudePipeline(config)
+    ref.bias_ekf = ReferenceBiasEKF(config.bias_ekf, gravity=config.gravity)
+    n = worst = 0
+    for f in frames:
+        a, b = new.process(*f), ref.process(*f)
+        assert (a is None) == (b is None)
+        if a is None:
+            continue
+        n += 1
+        assert a.status == b.status, f"t={a.t}: status {a.status} != {b.status}"
+        assert a.checks == b.checks
+        got = (a.roll, a.pitch, a.roll_std, a.pitch_std, *a.gyro_bias, *a.innovation, a.nis)
+        want = (b.roll, b.pitch, b.roll_std, b.pitch_std, *b.gyro_bias, *b.innovation, b.nis)
+        worst = max(worst, max(abs(x - y) / (1.0 + abs(y)) for x, y in zip(got, want, strict=True)))
+    assert n > 3000
+    print(scenario, "worst relative difference", worst)
+    assert worst < 1e-11, worst
+    e, r = new.bias_ekf, ref.bias_ekf
+    assert (e.resets, e.rejected, e.gated) == (r.resets, r.rejected, r.gated)
+    assert sum(e.gated) > 0 or scenario != "faults"  # the kerb strikes were gated
+    np.testing.assert_allclose(e.P, r.P, rtol=1e-7, atol=1e-14)
+    np.testing.assert_allclose(e.x, r.x, rtol=1e-9, atol=1e-12)
+
+
+def test_sequential_axes_equal_the_joint_update():
+    """The three axes one after the other (each innovation less what the others moved) = K = P H^T S^-1."""
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        a = rng.normal(size=(5, 5))
+        p = a @ a.T * 1e-3 + np.eye(5) * 1e-4
+        h = rng.normal(size=(3, 5))
+        h[:, 3] = 0.0
+        r = rng.uniform(0.5, 4.0, 3)
+        e = rng.normal(size=3)
+        s = list(rng.normal(size=5)) + list(p[np.triu_indices(5)])
+        x0 = np.array(s[:5])
+        for i in range(3):
+            d = e[i] - h[i] @ (np.array(s[:5]) - x0)
+            step.scalar_update(s, *h[i], d, r[i])
+        k = p @ h.T @ np.linalg.inv(h @ p @ h.T + np.diag(r))
+        np.testing.assert_allclose(s[:5], x0 + k @ e, rtol=1e-10, atol=1e-13)
+        want = p - k @ h @ p
+        np.testing.assert_allclose(s[5:], want[np.triu_indices(5)], rtol=1e-9, atol=1e-14)
+
+
+def test_block_prediction_equals_f_p_ft():
+    rng = np.random.default_rng(6)
+    for _ in range(50):
+        a = rng.normal(size=(5, 5))
+        p = a @ a.T * 1e-3
+        x = [rng.uniform(-1, 1), rng.uniform(-0.5, 0.5), *rng.normal(scale=0.01, size=3)]
+        w, ts = rng.normal(size=3), 0.01
+        ekf = ReferenceBiasEKF()
+        ekf.x, ekf.P = np.array(x, float), p.copy()
+        ekf.predict(w, w, ts, 0.0)
+        s = x + list(p[np.triu_indices(5)])
+        q = ekf.params
+        step.predict_step(s, *w, ts, q.gyro_noise**2 * ts, q.roll_bias_walk**2 * ts, q.bias_walk**2 * ts,
+                          q.bias_walk**2 * ts, q.max_abs_roll, q.max_abs_pitch)
+        np.testing.assert_allclose(s[:5], ekf.x, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(s[5:], ekf.P[np.triu_indices(5)], rtol=1e-11, atol=1e-16)
+
+
+def test_measurement_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        phi, theta = rng.uniform(-1.2, 1.2), rng.uniform(-0.6, 0.6)
+        wm, b = rng.normal(size=3), rng.normal(scale=0.05, size=3)
+        v, vdot, g = rng.uniform(0, 60), rng.normal(scale=4), 9.81
+
+        def y(x, wm=wm, v=v, vdot=vdot, g=g):
+            return np.array(measurement_model(x[0], x[1], wm - x[2:], v, vdot, g)[0])
+
+        x = np.array([phi, theta, *b])
+        _, h = measurement_model(phi, theta, wm - b, v, vdot, g)
+        num = np.column_stack([(y(x + d) - y(x - d)) / 2e-6 for d in np.eye(5) * 1e-6])
+        np.testing.assert_allclose(h, num, rtol=1e-5, atol=1e-6)
+        y_ref, h_ref = reference_measurement(phi, theta, wm - b, v, vdot, g)
+        np.testing.assert_allclose(h, h_ref, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(y(x), y_ref, rtol=1e-14, atol=1e-14)
+
+
+def test_x_and_p_are_copies_of_the_flat_state():
+    ekf = AttitudeBiasEKF()
+    assert ekf.P.shape == (5, 5) and np.allclose(ekf.P, ekf.P.T)
+    assert math.isclose(ekf.P[0, 0], ekf.s[step.P00]) and math.isclose(ekf.P[4, 4], ekf.s[step.P44])
+    ekf.x[0] = 1.0  # a copy: the filter is untouched
+    assert ekf.s[0] == 0.0
