@@ -121,3 +121,48 @@ def test_x_and_p_are_copies_of_the_flat_state():
     assert math.isclose(ekf.P[0, 0], ekf.s[step.P00]) and math.isclose(ekf.P[4, 4], ekf.s[step.P44])
     ekf.x[0] = 1.0  # a copy: the filter is untouched
     assert ekf.s[0] == 0.0
+
+
+def _bias_step_functions():
+    from motoekf.estimation.attitude_bias_ekf_step import KERNEL_FUNCTIONS
+
+    return KERNEL_FUNCTIONS
+
+
+@pytest.mark.numba
+def test_numba_compiles_the_same_step(tmp_path):
+    """filter_step compiled by numba (the offline kernels) = the Python the live filter runs, to 1e-12."""
+    from motoekf.estimation.jit_compiler import jit_functions, numba_missing_reason
+
+    if numba_missing_reason():
+        pytest.skip(numba_missing_reason())
+    import numba
+
+    fs = jit_functions(numba.njit, _bias_step_functions())
+    config, frames = _frames(tmp_path, "faults", 60.0, 3)
+    pipeline = AttitudePipeline(config)
+    calls = []
+    live = pipeline.bias_ekf
+    orig = live.step
+
+    def recording_step(*args):
+        calls.append((np.array(live.s), np.array(live.aux), args))
+        return orig(*args)
+
+    live.step = recording_step
+    for f in frames:
+        pipeline.process(*f)
+    assert len(calls) > 5000
+    prm = np.array(live.prm)
+    worst = 0.0
+    for s0, aux0, (t, gyro, accel, v, vdot, measure, vdot_var) in calls[::7]:
+        s_py, aux_py = list(s0), list(aux0)
+        s_nb, aux_nb = s0.copy(), aux0.copy()
+        a = step.filter_step(s_py, aux_py, list(prm), t, *gyro, *accel, v, vdot, measure, vdot_var)
+        b = fs["filter_step"](s_nb, aux_nb, prm, t, *gyro, *accel, v, vdot, measure, vdot_var)
+        assert a == b
+        np.testing.assert_array_equal(np.isfinite(aux_py), np.isfinite(aux_nb))
+        fin = np.isfinite(aux_nb)
+        worst = max(worst, float(np.max(np.abs(np.array(s_py) - s_nb) / (1.0 + np.abs(s_nb)))),
+                    float(np.max(np.abs(np.array(aux_py)[fin] - aux_nb[fin]) / (1.0 + np.abs(aux_nb[fin])))))
+    assert worst < 1e-12, worst

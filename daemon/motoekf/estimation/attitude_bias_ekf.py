@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import attitude_bias_ekf_step as step
-from .attitude_ekf import REFUSED, STANDARD_GRAVITY, euler_rates, sample_interval
+from .attitude_ekf import STANDARD_GRAVITY, euler_rates
 
 N_STATES = 5
 ROLL, PITCH, BIAS_X, BIAS_Y, BIAS_Z = range(N_STATES)
@@ -115,6 +115,30 @@ def solve_attitude(
                                iterations)
 
 
+def parameter_vector(params: BiasEkfParams, gravity: float = STANDARD_GRAVITY) -> list[float]:
+    """The constants ``prm`` of ``attitude_bias_ekf_step.filter_step`` (the K_* indices) for these parameters."""
+    p = params
+    prm = [0.0] * step.PRM_SIZE
+    prm[step.K_GRAV] = float(gravity)
+    prm[step.K_R0], prm[step.K_R1], prm[step.K_R2] = (float(v * v) for v in p.accel_noise)
+    prm[step.K_RX], prm[step.K_RY], prm[step.K_RZ] = (float(v) for v in p.imu_position_m)
+    prm[step.K_GATE2], prm[step.K_GATE_HOLD] = p.gate_sigma**2, p.gate_hold_s
+    prm[step.K_ROLL_VAR0], prm[step.K_PITCH_VAR0] = p.initial_roll_std**2, p.initial_pitch_std**2
+    prm[step.K_MAX_ROLL], prm[step.K_MAX_PITCH], prm[step.K_MAX_GAP] = p.max_abs_roll, p.max_abs_pitch, p.max_gap_s
+    prm[step.K_Q_ANG], prm[step.K_Q_BX], prm[step.K_Q_B] = p.gyro_noise**2, p.roll_bias_walk**2, p.bias_walk**2
+    prm[step.K_Q_OPEN], prm[step.K_LEAD] = p.bias_open_walk**2, p.output_lead_s
+    prm[step.K_ANCHOR_VAR], prm[step.K_FLOOR2] = p.standstill_bias_std**2, (p.accel_bias_std / gravity) ** 2
+    return [float(v) for v in prm]
+
+
+def initial_state(params: BiasEkfParams) -> list[float]:
+    """The flat state ``s`` before the first sample: zero attitude and biases, the initial covariance."""
+    s = [0.0] * step.STATE_SIZE
+    s[step.P00], s[step.P11] = params.initial_roll_std**2, params.initial_pitch_std**2
+    s[step.P22] = s[step.P33] = s[step.P44] = params.initial_bias_std**2
+    return s
+
+
 class AttitudeBiasEKF:
     """Roll, pitch and three gyro biases; filterpy-like attributes ``x`` (5,) and ``P`` (5x5).
 
@@ -123,28 +147,17 @@ class AttitudeBiasEKF:
     bias estimate, ``open_bias(roll, pitch, until)`` lets the roll/pitch-rate bias move fast
     until host time ``until`` (the innovation monitor's answer to a bias step).
 
-    The step itself is ``attitude_bias_ekf_step`` (plain functions on the flat state ``s``, which
-    the offline kernels compile); ``x`` and ``P`` are numpy copies of it for readers.
+    The step itself is ``attitude_bias_ekf_step.filter_step`` on the flat lists ``s`` (state and
+    covariance), ``aux`` (time state, counters, last outputs) and ``prm`` (constants), which the
+    offline kernels compile; ``x`` and ``P`` are numpy copies for readers.
     """
 
     def __init__(self, params: BiasEkfParams | None = None, gravity: float = STANDARD_GRAVITY) -> None:
         self.params = params or BiasEkfParams()
         self.gravity = float(gravity)
-        p = self.params
-        self._r = tuple(float(v * v) for v in p.accel_noise)
-        self._lever = tuple(float(v) for v in p.imu_position_m)
-        self._floor2 = (p.accel_bias_std / self.gravity) ** 2
-        self._gate2 = p.gate_sigma**2
-        self._q_ang = p.gyro_noise**2
-        self._q_open = p.bias_open_walk**2
-        self._q_bx, self._q_b = p.roll_bias_walk**2, p.bias_walk**2
-        self.resets = 0
-        self.rejected = 0
-        self.gated = [0, 0, 0]  # samples whose axis was gated, per body axis
-        self.s = [0.0] * step.STATE_SIZE
-        b0 = p.initial_bias_std**2
-        self.s[step.P00], self.s[step.P11] = p.initial_roll_std**2, p.initial_pitch_std**2
-        self.s[step.P22] = self.s[step.P33] = self.s[step.P44] = b0
+        self.prm = parameter_vector(self.params, self.gravity)
+        self.s = initial_state(self.params)
+        self.aux = [0.0] * step.AUX_SIZE
         self.reset()
 
     # --- outputs ------------------------------------------------------------------------
@@ -163,22 +176,22 @@ class AttitudeBiasEKF:
     @property
     def roll(self) -> float:
         """Roll at the current time (the IMU delay compensated), rad."""
-        return self._out[0]
+        return self.aux[step.A_OUT_ROLL]
 
     @property
     def pitch(self) -> float:
         """Pitch at the current time (the IMU delay compensated), rad."""
-        return self._out[1]
+        return self.aux[step.A_OUT_PITCH]
 
     @property
     def roll_std(self) -> float:
         """Standard deviation of roll, rad: the covariance plus the unobservable accelerometer bias."""
-        return math.sqrt(self.s[step.P00] + self._floor2)
+        return math.sqrt(self.s[step.P00] + self.prm[step.K_FLOOR2])
 
     @property
     def pitch_std(self) -> float:
         """Standard deviation of pitch, rad."""
-        return math.sqrt(self.s[step.P11] + self._floor2)
+        return math.sqrt(self.s[step.P11] + self.prm[step.K_FLOOR2])
 
     @property
     def bias(self) -> tuple[float, float, float]:
@@ -189,76 +202,65 @@ class AttitudeBiasEKF:
     @property
     def innovation(self) -> tuple[float, float, float]:
         """Last innovation (measured - predicted specific force, m/s^2), before any gating."""
-        return self._innovation
+        a = self.aux
+        return a[step.A_E0], a[step.A_E1], a[step.A_E2]
+
+    @property
+    def nis(self) -> float:
+        """Normalised innovation squared of the axes used in the last update."""
+        return self.aux[step.A_NIS]
+
+    @property
+    def gated_now(self) -> tuple[bool, bool, bool]:
+        """Axes (x, y, z) gated in the last update."""
+        g = int(self.aux[step.A_GATED_NOW])
+        return bool(g & 1), bool(g & 2), bool(g & 4)
+
+    @property
+    def gated(self) -> list[int]:
+        """Samples whose axis was gated, per body axis."""
+        a = self.aux
+        return [int(a[step.A_GATED_X]), int(a[step.A_GATED_Y]), int(a[step.A_GATED_Z])]
+
+    @property
+    def resets(self) -> int:
+        """Re-initialisations (gaps and requests)."""
+        return int(self.aux[step.A_RESETS])
+
+    @property
+    def rejected(self) -> int:
+        """Refused samples (non-finite input, time not advancing)."""
+        return int(self.aux[step.A_REJECTED])
+
+    @property
+    def start_time(self) -> float | None:
+        """Time of the last initialisation from the measurements (s), None before one."""
+        t = self.aux[step.A_START]
+        return None if math.isnan(t) else t
 
     # --- state handling ----------------------------------------------------------------
     def reset(self) -> None:
         """Forget the attitude and the time (keep the biases and their covariance)."""
-        self._prev_t: float | None = None
-        self._prev_w: tuple[float, float, float] | None = None
-        self._innovation = (0.0, 0.0, 0.0)
-        self._out = (self.s[ROLL], self.s[PITCH])
-        self._gated_since = [math.inf, math.inf, math.inf]
-        self.gated_now = (False, False, False)
-        self.nis = 0.0
-        self.start_time: float | None = None  # time of the last initialisation from the measurements
-        self._open_roll_until = self._open_pitch_until = -math.inf
+        step.reset_aux(self.s, self.aux)
 
     def reinitialise(self) -> None:
         """Re-initialise at the next sample (from its measurements); counted in ``resets``."""
-        self.resets += 1
+        self.aux[step.A_RESETS] += 1.0
         self.reset()
 
     def anchor_bias(self, bias: Sequence[float]) -> None:
         """A standstill bias estimate (rad/s): a measurement of the three bias states."""
-        step.anchor_step(self.s, float(bias[0]), float(bias[1]), float(bias[2]), self.params.standstill_bias_std**2)
+        step.anchor_step(self.s, float(bias[0]), float(bias[1]), float(bias[2]), self.prm[step.K_ANCHOR_VAR])
 
     def open_bias(self, roll: bool, pitch: bool, until: float) -> None:
         """Let the roll- and/or pitch-rate bias follow a step until host time ``until`` (s)."""
+        a = self.aux
         if roll:
-            self._open_roll_until = max(self._open_roll_until, until)
+            a[step.A_OPEN_ROLL] = max(a[step.A_OPEN_ROLL], until)
         if pitch:
-            self._open_pitch_until = max(self._open_pitch_until, until)
-
-    def _initialise(self, t: float, w: Sequence[float], accel: Sequence[float], v: float, vdot: float,
-                    measure: bool) -> None:
-        """Roll and pitch from this sample's measurements (Gauss-Newton on eq. 6), biases kept."""
-        p = self.params
-        phi, theta = solve_attitude(accel, w, v if measure else 0.0, vdot if measure else 0.0, self.gravity,
-                                    p.max_abs_roll, p.max_abs_pitch)
-        step.initialise_step(self.s, phi, theta, p.initial_roll_std**2, p.initial_pitch_std**2)
-        self.start_time = t
+            a[step.A_OPEN_PITCH] = max(a[step.A_OPEN_PITCH], until)
 
     # --- the step ----------------------------------------------------------------------
-    def predict(self, w_prev: Sequence[float], w: Sequence[float], ts: float, t: float) -> None:
-        """A priori step over ts seconds with the mean of the previous and this sample's raw rates."""
-        p = self.params
-        q_bx = (self._q_open if t < self._open_roll_until else self._q_bx) * ts
-        q_by = (self._q_open if t < self._open_pitch_until else self._q_b) * ts
-        step.predict_step(self.s, 0.5 * (w_prev[0] + w[0]), 0.5 * (w_prev[1] + w[1]), 0.5 * (w_prev[2] + w[2]), ts,
-                          self._q_ang * ts, q_bx, q_by, self._q_b * ts, p.max_abs_roll, p.max_abs_pitch)
-
-    def update(self, t: float, w: Sequence[float], wdot: Sequence[float], accel: Sequence[float],
-               v: float, vdot: float, vdot_var: float = 0.0) -> None:
-        """A posteriori step: this sample's specific force (m/s^2), raw rates, V (m/s), dV/dt (m/s^2).
-
-        ``vdot_var`` ((m/s^2)^2): the uncertainty of dV/dt, which enters a_x as cos(theta) dV/dt and a_z
-        as sin(theta) dV/dt (eq. 6): added to those axes' R.
-        """
-        p = self.params
-        r, lever = self._r, self._lever
-        e0, e1, e2, nis, gated = step.update_step(
-            self.s, self._gated_since, t, w[0], w[1], w[2], wdot[0], wdot[1], wdot[2], accel[0], accel[1], accel[2],
-            v, vdot, vdot_var, self.gravity, r[0], r[1], r[2], lever[0], lever[1], lever[2], self._gate2,
-            p.gate_hold_s, p.initial_roll_std**2, p.initial_pitch_std**2, p.max_abs_roll, p.max_abs_pitch)
-        self._innovation = (e0, e1, e2)
-        self.gated_now = (bool(gated & 1), bool(gated & 2), bool(gated & 4))
-        if gated:
-            for i in range(3):
-                if gated >> i & 1:
-                    self.gated[i] += 1
-        self.nis = nis
-
     def step(
         self,
         t: float,
@@ -271,38 +273,17 @@ class AttitudeBiasEKF:
     ) -> bool:
         """One sample at time t (s): raw gyro (rad/s), accel (m/s^2), V (m/s), dV/dt (m/s^2), body axes.
 
-        ``accel_long_var``: the variance of dV/dt ((m/s^2)^2; see ``update``).
+        ``accel_long_var``: the variance of dV/dt ((m/s^2)^2), which enters a_x as cos(theta) dV/dt and
+        a_z as sin(theta) dV/dt (eq. 6): added to those axes' R.
 
         Returns False (counted in ``rejected``) for a non-finite input or a time that does not
         advance. The first sample after a (re)start or a gap longer than ``max_gap_s``
         with a speed initialises roll and pitch from its measurements (until then there is no
         estimate: ``start_time`` is None). ``measure=False`` (no valid speed): predict only.
+        (``attitude_bias_ekf_step.filter_step``.)
         """
-        w = (float(gyro[0]), float(gyro[1]), float(gyro[2]))
-        total = w[0] + w[1] + w[2] + accel[0] + accel[1] + accel[2] + t + ((speed + accel_long) if measure else 0.0)
-        ts = sample_interval(self._prev_t, t, total, self.params.max_gap_s)
-        if ts == REFUSED:
-            self.rejected += 1
-            return False
-        s = self.s
-        if ts == 0.0 and self._prev_t is not None:  # a gap: start afresh from the measurements
-            self.reinitialise()
-        if ts == 0.0:
-            if not measure:  # without V the centripetal term is unknown: wait for a sample with a speed
-                return True
-            wc = (w[0] - s[BIAS_X], w[1] - s[BIAS_Y], w[2] - s[BIAS_Z])
-            self._initialise(t, wc, accel, speed, accel_long, measure)
-        else:
-            pw = self._prev_w
-            self.predict(pw, w, ts, t)  # type: ignore[arg-type]
-            if measure:
-                wdot = ((w[0] - pw[0]) / ts, (w[1] - pw[1]) / ts, (w[2] - pw[2]) / ts)  # type: ignore[index]
-                self.update(t, w, wdot, accel, speed, accel_long, accel_long_var)
-        self._prev_t = t
-        self._prev_w = w
-        # the output: roll and pitch predicted over the IMU's delay with this sample's rates
-        self._out = step.output_step(s, w[0], w[1], w[2], self.params.output_lead_s)
-        return True
+        return step.filter_step(self.s, self.aux, self.prm, t, float(gyro[0]), float(gyro[1]), float(gyro[2]),
+                                accel[0], accel[1], accel[2], speed, accel_long, measure, accel_long_var)
 
     def euler_rates(self, gyro: Sequence[float]) -> tuple[float, float, float]:
         """Euler rates (rad/s) of the current estimate with the bias-corrected raw gyro."""

@@ -7,7 +7,12 @@ live filter, a float64 array in the compiled kernels):
     s[5:20]  the upper triangle of P, row by row: P00 P01 P02 P03 P04 P11 P12 P13 P14 P22 P23 P24
              P33 P34 P44
 
-The functions change ``s`` in place and use nothing but ``math``, arithmetic and indexing, so
+The filter's other state over time lives in ``aux`` (AUX_SIZE floats, the A_* indices below) and
+its constants in ``prm`` (PRM_SIZE floats, the K_* indices; ``attitude_bias_ekf.parameter_vector``
+builds it from BiasEkfParams). ``filter_step`` is the whole per-sample step (the sample rule,
+initialisation, prediction, update, output) that ``AttitudeBiasEKF.step`` and the bank kernel run.
+
+The functions change ``s`` and ``aux`` in place and use nothing but ``math``, arithmetic and indexing, so
 that the live service runs them as ordinary Python, fast on floats (no 5x5 numpy calls), and
 numba's ``njit`` compiles the very same source for the offline kernels (jit_compiler.py).
 Do not call numpy here, do not raise, do not allocate.
@@ -26,12 +31,22 @@ from __future__ import annotations
 
 import math
 
-from .attitude_ekf import euler_rates
+from .attitude_ekf import REFUSED, euler_rates, sample_interval
 
 STATE_SIZE = 20
 ROLL, PITCH, BIAS_X, BIAS_Y, BIAS_Z = range(5)
 P00, P01, P02, P03, P04, P11, P12, P13, P14, P22, P23, P24, P33, P34, P44 = range(5, 20)
 INF = math.inf
+NAN = math.nan
+# aux: time state, counters and the last outputs
+(A_HAS_PREV, A_PREV_T, A_PWX, A_PWY, A_PWZ, A_START, A_OPEN_ROLL, A_OPEN_PITCH, A_GATE_X, A_GATE_Y, A_GATE_Z,
+ A_RESETS, A_REJECTED, A_GATED_X, A_GATED_Y, A_GATED_Z, A_E0, A_E1, A_E2, A_NIS, A_GATED_NOW, A_OUT_ROLL,
+ A_OUT_PITCH) = range(23)
+AUX_SIZE = 23
+# prm: the constants of one filter
+(K_GRAV, K_R0, K_R1, K_R2, K_RX, K_RY, K_RZ, K_GATE2, K_GATE_HOLD, K_ROLL_VAR0, K_PITCH_VAR0, K_MAX_ROLL,
+ K_MAX_PITCH, K_MAX_GAP, K_Q_ANG, K_Q_BX, K_Q_B, K_Q_OPEN, K_LEAD, K_ANCHOR_VAR, K_FLOOR2) = range(21)
+PRM_SIZE = 21
 
 
 def clamp(value: float, limit: float) -> float:
@@ -166,7 +181,7 @@ def scalar_update(s, h0: float, h1: float, h2: float, h3: float, h4: float, inno
 
 
 def update_step(
-    s, gated_since, t: float, wx: float, wy: float, wz: float, dwx: float, dwy: float, dwz: float,
+    s, aux, t: float, wx: float, wy: float, wz: float, dwx: float, dwy: float, dwz: float,
     ax: float, ay: float, az: float, v: float, vdot: float, vdot_var: float, grav: float,
     r0: float, r1: float, r2: float, rx: float, ry: float, rz: float,
     gate2: float, gate_hold: float, open_roll_var: float, open_pitch_var: float, max_roll: float, max_pitch: float,
@@ -177,7 +192,7 @@ def update_step(
     The accelerometer is moved to the model's reference point by the lever arm r = (rx, ry, rz) (m,
     body). R = diag(r0, r1, r2) + the dV/dt variance where dV/dt enters (cos^2 theta on x,
     sin^2 theta on z). Each axis is gated at gate2 (squared sigmas) of its prior innovation
-    variance; ``gated_since`` (3 floats, inf when not gated, changed in place) holds when each axis
+    variance; ``aux[A_GATE_X + i]`` (inf when not gated, changed in place) holds when axis i
     started being gated: one gated for gate_hold (s) or longer is taken again and the attitude
     covariance opened by (open_roll_var, open_pitch_var). Returns (e0, e1, e2, nis, gated): the
     innovation before gating (m/s^2), the normalised innovation squared of the axes used and the
@@ -204,13 +219,13 @@ def update_step(
         else:
             e, var = e2, innovation_variance(s, h20, h21, h22, 0.0, h24, r2)
         if e * e > gate2 * var:
-            if gated_since[i] == INF:
-                gated_since[i] = t
-            if t - gated_since[i] < gate_hold:
+            if aux[A_GATE_X + i] == INF:
+                aux[A_GATE_X + i] = t
+            if t - aux[A_GATE_X + i] < gate_hold:
                 gated |= 1 << i
                 continue
             opened = True
-        gated_since[i] = INF
+        aux[A_GATE_X + i] = INF
     if opened:  # an axis off for longer than gate_hold: the model, not the sample, is wrong
         s[5] += open_roll_var
         s[10] += open_pitch_var
@@ -278,3 +293,67 @@ def output_step(s, wx: float, wy: float, wz: float, lead: float) -> tuple[float,
     phi, theta = s[0], s[1]
     roll_rate, pitch_rate, _ = euler_rates(phi, theta, wx - s[2], wy - s[3], wz - s[4])
     return phi + lead * roll_rate, theta + lead * pitch_rate
+
+
+def reset_aux(s, aux) -> None:
+    """Forget the time, the gating and the outputs (a restart; the counters, the state and P stay)."""
+    aux[A_HAS_PREV], aux[A_PREV_T], aux[A_START] = 0.0, NAN, NAN
+    aux[A_OPEN_ROLL] = aux[A_OPEN_PITCH] = -INF
+    aux[A_GATE_X] = aux[A_GATE_Y] = aux[A_GATE_Z] = INF
+    aux[A_E0] = aux[A_E1] = aux[A_E2] = aux[A_NIS] = aux[A_GATED_NOW] = 0.0
+    aux[A_OUT_ROLL], aux[A_OUT_PITCH] = s[0], s[1]
+
+
+def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: float, ay: float, az: float,
+                v: float, vdot: float, measure: bool, vdot_var: float) -> bool:
+    """One sample at time t (s): raw gyro g (rad/s), specific force a (m/s^2), V (m/s), dV/dt (m/s^2).
+
+    False (counted in aux[A_REJECTED]) for a non-finite input or a time that does not advance
+    (``sample_interval``). The first sample after a (re)start, or after a gap longer than
+    prm[K_MAX_GAP] (counted in aux[A_RESETS]), initialises roll and pitch from its measurements
+    (``solve_attitude``; biases kept), once it has a speed. ``measure`` False: predict only.
+    Afterwards aux holds the time, the last innovation, NIS, gated axes and the output: roll and
+    pitch predicted over prm[K_LEAD] (the IMU's delay) with this sample's rates.
+    """
+    total = gx + gy + gz + ax + ay + az + t + ((v + vdot) if measure else 0.0)
+    has_prev = aux[A_HAS_PREV] != 0.0
+    ts = sample_interval(aux[A_PREV_T] if has_prev else None, t, total, prm[K_MAX_GAP])
+    if ts == REFUSED:
+        aux[A_REJECTED] += 1.0
+        return False
+    max_roll, max_pitch = prm[K_MAX_ROLL], prm[K_MAX_PITCH]
+    if ts == 0.0:
+        if has_prev:  # a gap: start afresh from the measurements
+            aux[A_RESETS] += 1.0
+            reset_aux(s, aux)
+        if not measure:  # without V the centripetal term is unknown: wait for a sample with a speed
+            return True
+        phi, theta = solve_attitude(ax, ay, az, gx - s[2], gz - s[4], v, vdot, prm[K_GRAV], max_roll, max_pitch, 8)
+        initialise_step(s, phi, theta, prm[K_ROLL_VAR0], prm[K_PITCH_VAR0])
+        aux[A_START] = t
+    else:
+        pwx, pwy, pwz = aux[A_PWX], aux[A_PWY], aux[A_PWZ]
+        q_open = prm[K_Q_OPEN] * ts
+        q_bx = q_open if t < aux[A_OPEN_ROLL] else prm[K_Q_BX] * ts
+        q_by = q_open if t < aux[A_OPEN_PITCH] else prm[K_Q_B] * ts
+        predict_step(s, 0.5 * (pwx + gx), 0.5 * (pwy + gy), 0.5 * (pwz + gz), ts, prm[K_Q_ANG] * ts, q_bx, q_by,
+                     prm[K_Q_B] * ts, max_roll, max_pitch)
+        if measure:
+            e0, e1, e2, nis, gated = update_step(
+                s, aux, t, gx, gy, gz, (gx - pwx) / ts, (gy - pwy) / ts, (gz - pwz) / ts, ax, ay, az, v, vdot,
+                vdot_var, prm[K_GRAV], prm[K_R0], prm[K_R1], prm[K_R2], prm[K_RX], prm[K_RY], prm[K_RZ],
+                prm[K_GATE2], prm[K_GATE_HOLD], prm[K_ROLL_VAR0], prm[K_PITCH_VAR0], max_roll, max_pitch)
+            aux[A_E0], aux[A_E1], aux[A_E2], aux[A_NIS], aux[A_GATED_NOW] = e0, e1, e2, nis, float(gated)
+            if gated:
+                for i in range(3):
+                    if gated >> i & 1:
+                        aux[A_GATED_X + i] += 1.0
+    aux[A_HAS_PREV], aux[A_PREV_T], aux[A_PWX], aux[A_PWY], aux[A_PWZ] = 1.0, t, gx, gy, gz
+    aux[A_OUT_ROLL], aux[A_OUT_PITCH] = output_step(s, gx, gy, gz, prm[K_LEAD])
+    return True
+
+
+# every function of the step, for ``jit_compiler.jit_functions`` (the compiled copies call one another)
+KERNEL_FUNCTIONS = (euler_rates, sample_interval, clamp, measurement, lever_arm_accel, predict_step,
+                    innovation_variance, scalar_update, update_step, anchor_step, initialise_step, solve_attitude,
+                    output_step, reset_aux, filter_step)

@@ -22,7 +22,7 @@ compiler wherever the package is installed (or a wheel per platform); numba ship
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 _compiled: dict[str, Callable[..., Any]] = {}
@@ -68,6 +68,28 @@ def compile_kernel(name: str, factory: Callable[..., Callable[..., Any]], parall
     kernel = numba.njit(cache=False, parallel=parallel)(factory(njit, numba.prange if parallel else range))
     _compiled[name] = kernel
     return kernel
+
+
+def jit_functions(njit: Callable[[Callable[..., Any]], Callable[..., Any]], funcs: Sequence[Callable[..., Any]]
+                  ) -> dict[str, Callable[..., Any]]:
+    """``njit``-compiled copies of plain functions that call one another by their global names.
+
+    Each copy runs the function's own code object with its module's globals, in which the names of
+    all ``funcs`` are bound to their compiled copies (numba cannot call a plain Python function from
+    compiled code); the source and the module are not touched. Names must be unique within ``funcs``.
+    """
+    import types
+
+    compiled: dict[str, Callable[..., Any]] = {}
+    namespaces = []
+    for f in funcs:
+        namespace = dict(f.__globals__)
+        copy = types.FunctionType(f.__code__, namespace, f.__name__, f.__defaults__, f.__closure__)
+        compiled[f.__name__] = njit(copy)
+        namespaces.append(namespace)
+    for namespace in namespaces:  # before the first call, when numba resolves the globals
+        namespace.update(compiled)
+    return compiled
 
 
 def set_kernel_threads(n: int) -> int:
