@@ -7,7 +7,7 @@ replay`` from a log file; the same frames give the same results.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from .bus.e2e import E2eGuard
@@ -38,11 +38,8 @@ from .estimation.attitude_result import (  # noqa: F401  (re-exported: the pipel
 from .estimation.frequency_separation import FrequencySeparationRoll
 from .estimation.gyro_bias import StandstillGyroBias
 from .estimation.innovation_monitor import InnovationMonitor
-from .estimation.wheel_speed import speed_at_lean
+from .estimation.wheel_speed import accel_long_variance, speed_at_lean
 
-DVDT_SLIP = 0.1  # relative uncertainty of dV/dt from the wheels (tyre slip)
-DVDT_CLIP_MPS2 = 14.9  # the wheel-speed derivative is clipped at 15 m/s^2 (wheel_speed.py): at the clip it is unknown
-DVDT_AT_CLIP_STD = 10.0  # m/s^2
 CLOCK_STEP_S = 1.0  # a frame this much older than the newest one means the host clock stepped back
 # a receive time beyond this (s, either sign; 1e10 s is the year 2286 as a Unix time) is no time at all
 MAX_ABS_TIMESTAMP_S = 1e10
@@ -80,6 +77,9 @@ class AttitudePipeline:
         self.assembler = SampleAssembler(config, {i: self.decoder.keys(i) for i in self.decoder.frame_ids})
         self.ekf = AttitudeEKF(config.ekf, gravity=config.gravity)  # the paper's, as published
         self.bias_ekf = AttitudeBiasEKF(config.bias_ekf, gravity=config.gravity)  # the default
+        # offline: called after each of the default filter's steps with its inputs (t, raw gyro, accel, wheel
+        # V and dV/dt, crown ratio, measure, the standstill bias anchored before it or None), for the bank
+        self.bias_ekf_inputs: Callable[..., None] | None = None
         self.monitor = InnovationMonitor()
         self.integrity = input_integrity.InputIntegrity()
         self._anchored = 0  # standstill bias estimates given to the bias EKF so far
@@ -327,16 +327,18 @@ class AttitudePipeline:
         Returns (CHECK_* bits, the V and dV/dt it was given).
         """
         bekf, gb = self.bias_ekf, self.gyro_bias
+        anchor = None
         if gb.updates > self._anchored and not sample.speed.standstill:
-            bekf.anchor_bias(gb.bias)  # a standstill just ended with a bias estimate: anchor the bias states
+            anchor = gb.bias
+            bekf.anchor_bias(anchor)  # a standstill just ended with a bias estimate: anchor the bias states
             self._anchored = gb.updates
         x, raw = bekf.s, sample.gyro
         v, vdot = self._speed_at_lean(x[0], x[1], (raw[0] - x[2], raw[1] - x[3], raw[2] - x[4]),
                                       v_wheel, vdot_wheel, ratio)
-        # dV/dt from the wheels is as good as the tyre's slip allows (10 % of it), and unknown at the clip of
-        # the wheel-speed derivative (a locked or spinning wheel, a coarse speed signal)
-        vdot_var = (DVDT_SLIP * vdot) ** 2 + (DVDT_AT_CLIP_STD**2 if abs(vdot_wheel) >= DVDT_CLIP_MPS2 else 0.0)
+        vdot_var = accel_long_variance(vdot, vdot_wheel)
         if not bekf.step(sample.t, raw, accel, v, vdot, measure, vdot_var):
+            if self.bias_ekf_inputs is not None:
+                self.bias_ekf_inputs(sample.t, raw, accel, v_wheel, vdot_wheel, ratio, measure, anchor)
             return 0, v, vdot
         checks = 0
         if measure and bekf.start_time != sample.t:
@@ -348,4 +350,6 @@ class AttitudePipeline:
             mon.update(sample.t, bekf.innovation, gated, v, bekf.euler_rates(raw)[0], self.config.gravity,
                        math.sqrt(vdot_var))
             bekf.open_bias(mon.open_roll, mon.open_pitch, sample.t + mon.params.hold_s)
+        if self.bias_ekf_inputs is not None:
+            self.bias_ekf_inputs(sample.t, raw, accel, v_wheel, vdot_wheel, ratio, measure, anchor)
         return checks, v, vdot

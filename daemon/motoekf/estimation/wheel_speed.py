@@ -622,3 +622,17 @@ def speed_at_lean(roll: float, pitch: float, gyro: tuple[float, float, float], v
         roll_rate = math.cos(pitch) * gyro[0] + math.sin(pitch) * gyro[2]
         vdot -= v_wheel * ratio * math.sin(roll) * roll_rate
     return v_wheel * k, vdot
+
+
+DVDT_SLIP = 0.1  # relative uncertainty of dV/dt from the wheels (tyre slip)
+DVDT_CLIP_MPS2 = 14.9  # the wheel-speed derivative is clipped at 15 m/s^2 (above): at the clip it is unknown
+DVDT_AT_CLIP_STD = 10.0  # m/s^2
+
+
+def accel_long_variance(vdot: float, vdot_wheel: float) -> float:
+    """Variance ((m/s^2)^2) of the dV/dt the filters are given (vdot, m/s^2) from the wheel's (vdot_wheel).
+
+    As good as the tyre's slip allows (DVDT_SLIP of it), and unknown (DVDT_AT_CLIP_STD) at the clip
+    of the wheel-speed derivative (a locked or spinning wheel, a coarse speed signal).
+    """
+    return (DVDT_SLIP * vdot) ** 2 + (DVDT_AT_CLIP_STD**2 if abs(vdot_wheel) >= DVDT_CLIP_MPS2 else 0.0)

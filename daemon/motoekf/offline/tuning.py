@@ -592,6 +592,16 @@ def write_results_csv(result: TuneResult, path: Path) -> None:
 
 def write_heatmaps(result: TuneResult, out_dir: Path) -> tuple[list[Path], str]:
     """Fig. 6-like heat maps of the objective over (q, r) and (Kq, Kr); ([], reason) without matplotlib."""
+    return write_stage_heatmaps([
+        (result.stage1, "tune_q_r.png", "stage 1: Kq = Kr = 1", (result.q, result.r), (" [(rad/s)^2]", " [(m/s^2)^2]")),
+        (result.stage2, "tune_kq_kr.png", f"stage 2: q = {result.q:.3g}, r = {result.r:.3g}", (result.kq, result.kr),
+         ("", "")),
+    ], out_dir)
+
+
+def write_stage_heatmaps(stages: Sequence[tuple[StageResult, str, str, tuple[float, float], tuple[str, str]]],
+                         out_dir: Path) -> tuple[list[Path], str]:
+    """One heat map per (stage, file name, title, best point, axis units); ([], reason) without matplotlib."""
     try:
         import matplotlib
 
@@ -600,21 +610,17 @@ def write_heatmaps(result: TuneResult, out_dir: Path) -> tuple[list[Path], str]:
     except ImportError as exc:
         return [], f"matplotlib is not installed ({exc}); install the 'plot' extra: pip install motoekf[plot]"
     paths = []
-    for stage, fname, title, best in (
-        (result.stage1, "tune_q_r.png", "stage 1: Kq = Kr = 1", (result.q, result.r)),
-        (result.stage2, "tune_kq_kr.png", f"stage 2: q = {result.q:.3g}, r = {result.r:.3g}", (result.kq, result.kr)),
-    ):
+    for stage, fname, title, best, units in stages:
         fig, ax = plt.subplots(figsize=(6.4, 5.0))
         z = np.log10(np.maximum(stage.values, 1e-300))
         mesh = ax.pcolormesh(stage.a, stage.b, z.T, shading="nearest", cmap="viridis")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.contour(stage.a, stage.b, z.T, levels=10, colors="white", linewidths=0.5, alpha=0.6)
+        if min(z.shape) > 1:
+            ax.contour(stage.a, stage.b, z.T, levels=10, colors="white", linewidths=0.5, alpha=0.6)
         ax.plot([best[0]], [best[1]], marker="x", color="red", markersize=10, mew=2, label="best")
-        unit_a = " [(rad/s)^2]" if stage.names[0] == "q" else ""
-        unit_b = " [(m/s^2)^2]" if stage.names[1] == "r" else ""
-        ax.set_xlabel(stage.names[0] + unit_a)
-        ax.set_ylabel(stage.names[1] + unit_b)
+        ax.set_xlabel(stage.names[0] + units[0])
+        ax.set_ylabel(stage.names[1] + units[1])
         ax.set_title(f"mean MSE of the estimation error, {title}")
         fig.colorbar(mesh, ax=ax, label="log10 objective [deg^2]")
         ax.legend(loc="upper right")
@@ -659,6 +665,21 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stage 2 log grid of Kq (default 0.1:10:9)")
     parser.add_argument("--kr-grid", type=_grid_arg("--kr-grid"), default=(0.1, 10.0, 9), metavar="MIN:MAX:N",
                         help="stage 2 log grid of Kr (default 0.1:10:9)")
+    parser.add_argument("--model", choices=("paper", "extended"), default="paper",
+                        help="paper: the paper's q, r, Kq, Kr (estimator.q ...); extended: the noise levels of "
+                             "motoekf's default filter (estimator.extended.*) (default %(default)s)")
+    parser.add_argument("--gyro-noise-grid", type=_grid_arg("--gyro-noise-grid"), default=(0.005, 0.5, 11),
+                        metavar="MIN:MAX:N", help="extended, stage 1: roll/pitch random walk, deg/sqrt(s) "
+                                                  "(default 0.005:0.5:11)")
+    parser.add_argument("--accel-scale-grid", type=_grid_arg("--accel-scale-grid"), default=(0.25, 4.0, 9),
+                        metavar="MIN:MAX:N", help="extended, stage 1: scale of estimator.extended.accel_noise_mps2 "
+                                                  "(default 0.25:4:9)")
+    parser.add_argument("--roll-bias-walk-grid", type=_grid_arg("--roll-bias-walk-grid"), default=(0.002, 0.2, 9),
+                        metavar="MIN:MAX:N", help="extended, stage 2: roll-rate bias walk, deg/s/sqrt(s) "
+                                                  "(default 0.002:0.2:9)")
+    parser.add_argument("--bias-walk-grid", type=_grid_arg("--bias-walk-grid"), default=(0.0003, 0.03, 9),
+                        metavar="MIN:MAX:N", help="extended, stage 2: pitch/yaw-rate bias walk, deg/s/sqrt(s) "
+                                                  "(default 0.0003:0.03:9)")
     parser.add_argument("--skip", type=float, default=5.0, metavar="SECONDS",
                         help="leave the first SECONDS of each run out of the objective (default 5)")
     parser.add_argument("--pitch", action="store_true",
@@ -718,6 +739,8 @@ def tune_command(args: argparse.Namespace) -> int:
     if numba_missing_reason():
         print(f"note: the filter bank runs as plain Python, one member after the other (much slower): "
               f"{numba_missing_reason()}", file=err)
+    if args.model == "extended":
+        return _tune_extended(args, specs, runs, config, jobs, t_start)
     grids = [log_grid(*g) for g in (args.q_grid, args.r_grid, args.kq_grid, args.kr_grid)]
     try:
         result = tune(runs, *grids, params=config.ekf, gravity=config.gravity, skip_s=args.skip,
@@ -758,6 +781,75 @@ def tune_command(args: argparse.Namespace) -> int:
         print("heat maps: skipped (--no-plots)")
     else:
         pngs, why = write_heatmaps(result, out_dir)
+        if pngs:
+            written += pngs
+        else:
+            print(f"heat maps: skipped, {why}")
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def _tune_extended(args: argparse.Namespace, specs: Sequence[RunSpec], runs: list[RunData], config: Any, jobs: int,
+                   t_start: float) -> int:
+    """``motoekf tune --model extended`` after the runs are read (offline/bias_tuning.py)."""
+    from .bias_tuning import extract_bias_run, format_bias_snippet, tune_bias_ekf, write_bias_results_csv
+
+    err = sys.stderr
+    try:
+        if jobs <= 1 or len(specs) <= 1:
+            bias_runs = [extract_bias_run(run, s.log, args.config) for run, s in zip(runs, specs, strict=True)]
+        else:
+            with cf.ProcessPoolExecutor(min(jobs, len(specs))) as pool:
+                futures = [pool.submit(extract_bias_run, run, str(s.log), str(args.config))
+                           for run, s in zip(runs, specs, strict=True)]
+                bias_runs = [f.result() for f in futures]
+        grids = [log_grid(*g) for g in (args.gyro_noise_grid, args.accel_scale_grid, args.roll_bias_walk_grid,
+                                        args.bias_walk_grid)]
+        result = tune_bias_ekf(bias_runs, config.bias_ekf, *grids, gravity=config.gravity, skip_s=args.skip,
+                               use_pitch=args.pitch, lean_rate_term=config.lean_rate_term, jobs=jobs,
+                               quiet=args.quiet)
+    except (OSError, ValueError) as exc:
+        print(f"motoekf tune: {exc}", file=err)
+        return EX_DATAERR
+    try:
+        delay: LagFit | None = estimate_imu_delay(runs, [s.log for s in specs], args.config, args.skip, jobs)
+    except ValueError as exc:
+        delay = None
+        print(f"motoekf tune: IMU delay not estimated ({exc}); the snippet leaves imu_delay_s out", file=err)
+    out_dir = Path(args.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    snippet = format_bias_snippet(result, args.skip, delay.lag_s if delay is not None else None)
+    (out_dir / "tune.yaml").write_text(snippet)
+    write_bias_results_csv(result, out_dir / "tune_results.csv")
+    print(f"best: gyro_noise {result.gyro_noise_dps:.4g} deg/sqrt(s), accel_noise x {result.accel_scale:.4g}, "
+          f"roll-rate bias walk {result.roll_bias_walk_dps:.4g}, bias walk {result.bias_walk_dps:.4g} deg/s/sqrt(s); "
+          f"objective {result.objective:.6g} deg^2 (RMSE {math.sqrt(result.objective):.4f} deg; configured "
+          f"{math.sqrt(result.configured_objective):.4f} deg) in {time.perf_counter() - t_start:.1f} s")
+    if delay is not None:
+        print(format_imu_delay(delay, len(runs)))
+    print("\nstage 1 (gyro_noise deg/sqrt(s), accel_scale):")
+    print(format_top_table(result.stage1, args.top))
+    print(f"\nstage 2 (bias walks, deg/s/sqrt(s)) at gyro_noise {result.gyro_noise_dps:.4g}, "
+          f"accel_scale {result.accel_scale:.4g}:")
+    print(format_top_table(result.stage2, args.top))
+    print(f"\n{snippet}", end="")
+    names = ("gyro_noise", "accel_scale", "roll_bias_walk", "bias_walk")
+    values = (result.gyro_noise_dps, result.accel_scale, result.roll_bias_walk_dps, result.bias_walk_dps)
+    for name, value, grid in zip(names, values, grids, strict=True):
+        if len(grid) > 1 and value in (grid[0], grid[-1]):
+            print(f"note: the best {name} = {value:.4g} lies on the edge of its grid "
+                  f"[{grid[0]:.4g}, {grid[-1]:.4g}]; widen the grid to be sure it is the optimum", file=err)
+    written = [out_dir / "tune.yaml", out_dir / "tune_results.csv"]
+    if args.no_plots:
+        print("heat maps: skipped (--no-plots)")
+    else:
+        unit = " [deg/s/sqrt(s)]"
+        pngs, why = write_stage_heatmaps([
+            (result.stage1, "tune_noise.png", "stage 1 (default filter)", (result.gyro_noise_dps, result.accel_scale),
+             (" [deg/sqrt(s)]", "")),
+            (result.stage2, "tune_bias_walk.png", "stage 2 (default filter)",
+             (result.roll_bias_walk_dps, result.bias_walk_dps), (unit, unit)),
+        ], out_dir)
         if pngs:
             written += pngs
         else:

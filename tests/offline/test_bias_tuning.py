@@ -1,0 +1,150 @@
+"""The default filter's bank (estimation/attitude_bias_ekf_bank.py) and ``motoekf tune --model extended``."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from motoekf.attitude_pipeline import AttitudePipeline
+from motoekf.bus.can_log import read_log
+from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
+from motoekf.estimation.attitude_bias_ekf import AttitudeBiasEKF
+from motoekf.estimation.attitude_bias_ekf_bank import AttitudeBiasEKFBank
+from motoekf.estimation.jit_compiler import numba_missing_reason
+from motoekf.estimation.wheel_speed import accel_long_variance, speed_at_lean
+from motoekf.offline.bias_tuning import INPUT_KEYS, record_bias_ekf_inputs
+from motoekf.offline.tuning import add_tune_arguments, tune_command
+from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
+
+pytestmark = pytest.mark.numba  # the bank runs compiled where numba is installed
+
+KERNELS = [
+    pytest.param(False, id="python"),
+    pytest.param(True, id="numba", marks=pytest.mark.skipif(bool(numba_missing_reason()),
+                                                            reason=numba_missing_reason() or "numba")),
+]
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A faults ride through the pipeline, with the default filter's inputs and outputs recorded."""
+    d = tmp_path_factory.mktemp("bias_bank")
+    log = d / "faults.log"
+    config = load_config(DEFAULT_CONFIG)
+    write_candump(simulate("faults", duration_s=70.0, seed=11), log, config.dbc_path)
+    pipeline = AttitudePipeline(config)
+    rows = record_bias_ekf_inputs(pipeline)
+    for f in read_log(log):
+        pipeline.process(*f)
+    arrays = {k: np.array(v, dtype=bool if k == "measure" else float) for k, v in rows.items()}
+    return config, arrays, pipeline
+
+
+def _run(bank, arrays):
+    outs = []
+    accepted = bank.run(**{k: arrays[k] for k in INPUT_KEYS}, on_chunk=lambda a, b, o, acc: outs.append(o.copy()),
+                        chunk=700)
+    return np.concatenate(outs), accepted
+
+
+@pytest.mark.parametrize("compiled", KERNELS)
+def test_configured_member_reproduces_the_pipeline(recorded, compiled):
+    """The member with the configured parameters gives exactly the pipeline's default-filter output, every step."""
+    config, arrays, pipeline = recorded
+    assert arrays["measure"].sum() > 5000 and np.isfinite(arrays["anchor_bias"]).all(axis=1).sum() >= 1
+    assert np.isfinite(arrays["open_until"]).any()  # the bias steps opened the bias walk
+    other = dataclasses.replace(config.bias_ekf, gyro_noise=config.bias_ekf.gyro_noise * 3)
+    bank = AttitudeBiasEKFBank([config.bias_ekf, other], config.gravity, compiled=compiled)
+    assert bank.compiled == compiled
+    out, accepted = _run(bank, arrays)
+    np.testing.assert_allclose(out[:, 0, 0], arrays["roll"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out[:, 1, 0], arrays["pitch"], rtol=0, atol=1e-12)
+    assert np.abs(out[:, 0, 1] - arrays["roll"]).max() > 1e-4  # another member is another filter
+    assert accepted.all()  # the pipeline only reports the samples the filter took
+    np.testing.assert_allclose(bank.bias[0], pipeline.bias_ekf.bias, atol=1e-12)
+
+
+@pytest.mark.parametrize("compiled", KERNELS)
+def test_each_member_equals_a_scalar_filter_with_its_parameters(recorded, compiled):
+    """Members with other noise levels = a scalar AttitudeBiasEKF fed as the pipeline feeds it (same windows)."""
+    config, arrays, _ = recorded
+    base = config.bias_ekf
+    params = [dataclasses.replace(base, gyro_noise=base.gyro_noise * k, roll_bias_walk=base.roll_bias_walk * b,
+                                  accel_noise=tuple(v * a for v in base.accel_noise))
+              for k, a, b in ((0.3, 1.0, 1.0), (2.0, 0.5, 3.0), (1.0, 2.0, 0.2))]
+    out, _ = _run(AttitudeBiasEKFBank(params, config.gravity, compiled=compiled), arrays)
+    n = len(arrays["t"])
+    for j, p in enumerate(params):
+        f = AttitudeBiasEKF(p, config.gravity)
+        roll = np.empty(n)
+        for i in range(n):
+            b = arrays["anchor_bias"][i]
+            if np.isfinite(b).all():
+                f.anchor_bias(b)
+            g, s = arrays["gyro"][i], f.s
+            v, vd = speed_at_lean(s[0], s[1], (g[0] - s[2], g[1] - s[3], g[2] - s[4]), arrays["v_wheel"][i],
+                                  arrays["vdot_wheel"][i], arrays["crown"][i])
+            if f.step(arrays["t"][i], g, arrays["accel"][i], v, vd, bool(arrays["measure"][i]),
+                      accel_long_variance(vd, arrays["vdot_wheel"][i])):
+                f.open_bias(True, False, arrays["open_until"][i][0])
+                f.open_bias(False, True, arrays["open_until"][i][1])
+            roll[i] = f.roll
+        np.testing.assert_allclose(out[:, 0, j], roll, rtol=0, atol=1e-12)
+
+
+def test_bank_refuses_no_parameters():
+    with pytest.raises(ValueError, match="at least one"):
+        AttitudeBiasEKFBank([])
+
+
+def _cli(argv):
+    parser = argparse.ArgumentParser(prog="motoekf tune")
+    add_tune_arguments(parser)
+    return tune_command(parser.parse_args(argv))
+
+
+def test_cli_extended_end_to_end(tmp_path, capsys):
+    runs = []
+    for scenario, seed in (("circuit", 21), ("slalom", 22)):
+        r = simulate(scenario, 25.0, seed=seed)
+        log, truth = tmp_path / f"{scenario}.log", tmp_path / f"{scenario}.truth.csv"
+        write_candump(r, log)
+        write_truth_csv(r, truth)
+        runs.append(f"{log}:{truth}")
+    out = tmp_path / "out"
+    rc = _cli([*runs, "--model", "extended", "--gyro-noise-grid", "0.01:0.25:3", "--accel-scale-grid", "0.5:2:3",
+               "--roll-bias-walk-grid", "0.005:0.08:3", "--bias-walk-grid", "0.001:0.01:2", "--skip", "3",
+               "-o", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    snippet = (out / "tune.yaml").read_text()
+    assert snippet in captured.out
+    ext = yaml.safe_load(snippet)["estimator"]["extended"]
+    assert set(ext) == {"gyro_noise_dps_per_rt_s", "accel_noise_mps2", "roll_bias_walk_dps_per_rt_s",
+                        "bias_walk_dps_per_rt_s", "imu_delay_s"}
+    assert any(math.isclose(ext["gyro_noise_dps_per_rt_s"], g, rel_tol=1e-5) for g in (0.01, 0.05, 0.25))
+    # the best is no worse than the configured filter (the configured point lies on the stage-1 grid)
+    best = float(captured.out.split("objective ")[1].split(" deg^2")[0])
+    configured = float(captured.out.split("configured ")[1].split(" deg")[0])
+    assert math.sqrt(best) <= configured + 1e-3
+    lines = (out / "tune_results.csv").read_text().splitlines()
+    assert len(lines) == 1 + 9 + 6
+    # the snippet pastes into the config format, and the filter takes those values
+    data = yaml.safe_load(Path(DEFAULT_CONFIG).read_text())
+    data["estimator"].setdefault("extended", {}).update(ext)
+    data["dbc"] = str(REPO_ROOT / "dbc" / "motoekf.dbc")
+    cfg_path = tmp_path / "tuned.yaml"
+    cfg_path.write_text(yaml.safe_dump(data))
+    tuned = load_config(cfg_path).bias_ekf
+    assert math.isclose(math.degrees(tuned.gyro_noise), ext["gyro_noise_dps_per_rt_s"], rel_tol=1e-12)
+    assert tuned.accel_noise == tuple(ext["accel_noise_mps2"])
+    if importlib.util.find_spec("matplotlib") is not None:
+        for name in ("tune_noise.png", "tune_bias_walk.png"):
+            assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
