@@ -7,6 +7,10 @@
    is timed separately) and for the same kernel run as Python.
 2. Wall time of a 20x20 (q, r) grid over four 5-minute simulated runs (sample extraction
    through the live pipeline's decoder/assembler timed separately), ``--jobs`` processes.
+3. The same for the default filter (``tune --model extended``): ``AttitudeBiasEKFBank`` vs the
+   scalar ``AttitudeBiasEKF.step`` loop on the inputs the pipeline gave it, and a 20x20
+   (gyro_noise, accel_scale) grid over the four runs (their pass through the pipeline timed
+   separately).
 
     python bench/bench_tune.py [--duration 300] [--members 225 400 1600] [--jobs 2]
 """
@@ -24,9 +28,12 @@ from pathlib import Path
 import numpy as np
 
 from motoekf.config import DEFAULT_CONFIG, load_config
+from motoekf.estimation.attitude_bias_ekf import AttitudeBiasEKF
+from motoekf.estimation.attitude_bias_ekf_bank import AttitudeBiasEKFBank
 from motoekf.estimation.attitude_ekf import AttitudeEKF
 from motoekf.estimation.attitude_ekf_bank import AttitudeEKFBank
 from motoekf.estimation.jit_compiler import numba_missing_reason, set_kernel_threads
+from motoekf.offline.bias_tuning import INPUT_KEYS, extract_bias_run, tune_bias_ekf
 from motoekf.offline.tuning import Evaluator, RunSpec, load_runs, log_grid
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
@@ -49,6 +56,27 @@ def bank_steps_per_s(run, n: int, params, m: int, compiled: bool) -> float:
     t0 = time.perf_counter()
     bank.run(run.t[:n], run.gyro[:n], run.accel[:n], run.speed[:n], run.accel_long[:n], ~run.speed_stale[:n])
     return bank.size * n / (time.perf_counter() - t0)
+
+
+def bias_scalar_steps_per_s(run, n: int, params) -> float:
+    """AttitudeBiasEKF.step over the first n steps, with the V, dV/dt of the wheels (no lean correction)."""
+    x = run.inputs
+    t, g, a = x["t"][:n].tolist(), x["gyro"][:n].tolist(), x["accel"][:n].tolist()
+    v, vd, meas = x["v_wheel"][:n].tolist(), x["vdot_wheel"][:n].tolist(), x["measure"][:n].tolist()
+    f = AttitudeBiasEKF(params)
+    t0 = time.perf_counter()
+    for i in range(n):
+        f.step(t[i], g[i], a[i], v[i], vd[i], meas[i], 0.01)
+    return n / (time.perf_counter() - t0)
+
+
+def bias_bank_steps_per_s(run, n: int, params, m: int, compiled: bool) -> float:
+    members = [params] * m
+    bank = AttitudeBiasEKFBank(members, compiled=compiled)
+    inputs = {k: run.inputs[k][:n] for k in INPUT_KEYS}
+    t0 = time.perf_counter()
+    bank.run(**inputs)
+    return m * n / (time.perf_counter() - t0)
 
 
 def main() -> int:
@@ -113,6 +141,42 @@ def main() -> int:
         print(f"\n{args.grid}x{args.grid} (q, r) grid over 4 x {args.duration:g} s runs, {args.jobs} processes: "
               f"{t_grid:.2f} s (+ {t_extract:.2f} s sample extraction = {t_grid + t_extract:.2f} s); "
               f"best q={qq.ravel()[i]:.3g} r={rr.ravel()[i]:.3g} objective {obj[i]:.4g} deg^2")
+
+        # --- the default filter (tune --model extended) ---
+        t0 = time.perf_counter()
+        bias_runs = [extract_bias_run(r, spec.log, DEFAULT_CONFIG) for r, spec in zip(runs, specs, strict=True)]
+        t_extract_b = time.perf_counter() - t0
+        print(f"\ndefault filter: the four runs through the pipeline (inputs recorded): {t_extract_b:.2f} s, "
+              f"{sum(r.n for r in bias_runs)} steps")
+        brun = bias_runs[0]
+        nb = min(args.steps, brun.n)
+        kernels = [("python kernel", False, 1)]
+        if not numba_missing_reason():
+            t0 = time.perf_counter()
+            bias_bank_steps_per_s(brun, 2, config.bias_ekf, 1, True)
+            print(f"  numba: first compile of the default filter's bank kernel {time.perf_counter() - t0:.2f} s")
+            kernels = [("numba, 1 thread", True, 1), (f"numba, {args.jobs} threads", True, args.jobs)] + kernels
+        scalar_b = statistics.median(bias_scalar_steps_per_s(brun, nb, config.bias_ekf) for _ in range(args.repeats))
+        print(f"  scalar AttitudeBiasEKF loop: {scalar_b / 1e6:8.3f} M/s ({1e6 / scalar_b:.2f} us/step)")
+        for label, compiled, threads in kernels:
+            set_kernel_threads(threads)
+            for m in args.members if compiled else args.members[:1]:
+                mb = m if compiled else 4
+                pairs = [(bias_scalar_steps_per_s(brun, nb, config.bias_ekf),
+                          bias_bank_steps_per_s(brun, nb, config.bias_ekf, mb, compiled))
+                         for _ in range(args.repeats if compiled else 1)]
+                bank = statistics.median(b for _, b in pairs)
+                ratio = statistics.median(b / s for s, b in pairs)
+                print(f"  bank M={mb:5d} {label:18s}: {bank / 1e6:8.3f} M/s ({1e6 * mb / bank:.1f} us/time step)  "
+                      f"ratio {ratio:6.1f}x")
+        t0 = time.perf_counter()
+        res = tune_bias_ekf(bias_runs, config.bias_ekf, log_grid(0.005, 0.5, args.grid), log_grid(0.25, 4.0, args.grid),
+                            np.array([0.02]), np.array([0.003]), config.gravity, jobs=args.jobs, quiet=True)
+        t_grid_b = time.perf_counter() - t0
+        print(f"{args.grid}x{args.grid} (gyro_noise, accel_scale) grid over 4 x {args.duration:g} s runs, "
+              f"{args.jobs} threads: {t_grid_b:.2f} s (+ {t_extract_b:.2f} s through the pipeline); best "
+              f"gyro_noise {res.gyro_noise_dps:.3g} deg/sqrt(s), accel_scale {res.accel_scale:.3g}, RMSE "
+              f"{res.objective ** 0.5:.3f} deg (configured {res.configured_objective ** 0.5:.3f})")
     return 0
 
 
