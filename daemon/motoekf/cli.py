@@ -34,8 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
          add_config_example_arguments, config_example_command),
         ("demo", "no hardware: simulated ride -> virtual bus -> live service -> accuracy", add_demo_arguments,
          demo_command),
-        ("tune", "tune q, r, Kq, Kr on recorded runs (paper section 4, Fig. 6)", add_tune_arguments,
-         tune_command),
+        ("tune", "noise levels from recorded runs: the paper's q, r, Kq, Kr (section 4), or the default filter's",
+         add_tune_arguments, tune_command),
         ("calibrate", "IMU misalignment (roll, pitch, yaw) from a ride: a config snippet", add_calibrate_arguments,
          calibrate_command),
     )

@@ -17,6 +17,8 @@ The estimator inputs come from the live pipeline's decoder and sample assembler,
 run; every grid point of a stage is then one member of an ``AttitudeEKFBank`` and all of them
 advance together through the samples: compiled with numba (``motoekf[fast]``) on ``--jobs``
 threads, else as Python with runs (and slices of the grid) in ``--jobs`` processes.
+
+``--model extended`` tunes motoekf's default filter instead (offline/bias_tuning.py).
 """
 
 from __future__ import annotations
