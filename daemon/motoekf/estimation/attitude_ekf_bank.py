@@ -2,9 +2,10 @@
 
 Every member sees the same inputs; only the tuning differs. Each member is exactly the scalar
 ``AttitudeEKF``: the kernel below runs, per member, the same ``predict_step`` and ``update_step``
-(attitude_ekf_step.py, the one definition of the filter step) with the same sample rules as
-``AttitudeEKF.step``: Euler-forward prediction with the previous sample's gyro, information-form
-update, re-initialisation after a gap > ``max_gap_s``, predict-only samples (``measure=False``),
+(attitude_ekf_step.py, the one definition of the filter step) and ``sample_interval`` (which
+samples a filter takes, attitude_ekf.py) in the same sequence as ``AttitudeEKF.step``:
+Euler-forward prediction with the previous sample's gyro, information-form update,
+re-initialisation after a gap > ``max_gap_s``, predict-only samples (``measure=False``),
 rejection of non-finite samples and non-advancing times, plus the pipeline's lean correction of V.
 
 With numba (the ``motoekf[fast]`` extra) the kernel is compiled, members in parallel (prange);
@@ -23,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .attitude_ekf import STANDARD_GRAVITY, EkfParams
+from .attitude_ekf import REFUSED, STANDARD_GRAVITY, EkfParams, sample_interval
 from .attitude_ekf_step import predict_step, update_step
 from .jit_compiler import compile_kernel, numba_missing_reason
 from .wheel_speed import speed_at_lean
@@ -37,9 +38,10 @@ _STATE_SIZE = 17
 
 
 def make_bank_kernel(predict: Callable[..., Any], update: Callable[..., Any], lean: Callable[..., Any],
-                     prange: Callable[..., Any]) -> Callable[..., None]:
-    """The bank kernel over ``predict``/``update`` (the step functions, attitude_ekf_step.py) and ``lean``
-    (the pipeline's V, dV/dt at lean, wheel_speed.speed_at_lean); plain or compiled.
+                     interval: Callable[..., Any], prange: Callable[..., Any]) -> Callable[..., None]:
+    """The bank kernel over ``predict``/``update`` (the step functions, attitude_ekf_step.py), ``lean``
+    (the pipeline's V, dV/dt at lean, wheel_speed.speed_at_lean) and ``interval`` (which samples a
+    filter takes, attitude_ekf.sample_interval); plain or compiled.
 
     ``bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown, q11, q22, ir1, ir2,
     ir3, consts, state, out, accepted)`` advances every member j (``prange``) through samples
@@ -79,15 +81,12 @@ def make_bank_kernel(predict: Callable[..., Any], update: Callable[..., Any], le
                         v, vd = lean(phi, theta, (wx, wy, wz), v, vd, cr, lean_rate)
                     # --- AttitudeEKF.step ---
                     total = wx + wy + wz + ax + ay + az + ti + ((v + vd) if meas else 0.0)
-                    ok = math.isfinite(total)
+                    ts = interval(prev_t if has_prev else None, ti, total, max_gap)
+                    ok = ts != REFUSED
                     if not ok:
                         rejected += 1.0
                     elif has_prev:
-                        ts = ti - prev_t
-                        if ts <= 0.0:
-                            rejected += 1.0
-                            ok = False
-                        elif ts > max_gap:
+                        if ts == 0.0:  # a gap
                             resets += 1.0
                             phi, theta, p11, p12, p22 = phi0, theta0, p0_11, 0.0, p0_22
                             e1, e2, e3, nis = 0.0, 0.0, 0.0, 0.0
@@ -120,10 +119,10 @@ def make_bank_kernel(predict: Callable[..., Any], update: Callable[..., Any], le
 
 def _compiled_kernel() -> Callable[..., None] | None:
     return compile_kernel("attitude_ekf_bank", lambda njit, prange: make_bank_kernel(
-        njit(predict_step), njit(update_step), njit(speed_at_lean), prange), parallel=True)
+        njit(predict_step), njit(update_step), njit(speed_at_lean), njit(sample_interval), prange), parallel=True)
 
 
-_python_kernel = make_bank_kernel(predict_step, update_step, speed_at_lean, range)
+_python_kernel = make_bank_kernel(predict_step, update_step, speed_at_lean, sample_interval, range)
 
 
 def _member_array(name: str, value: float | Sequence[float] | np.ndarray, m: int | None) -> np.ndarray:
