@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from motoekf.estimation import attitude_bias_ekf_step as step
 from motoekf.estimation.attitude_bias_ekf import BiasEkfParams
 from motoekf.estimation.attitude_ekf import REFUSED, STANDARD_GRAVITY, euler_rates, sample_interval
 
@@ -77,6 +78,8 @@ class ReferenceBiasEKF:
         self._floor2 = (p.accel_bias_std / self.gravity) ** 2
         self.resets = 0
         self.rejected = 0
+        # what the measurement update moved roll and pitch by, where the plain step keeps it (aux)
+        self.aux = [0.0] * step.AUX_SIZE
         self.gated = [0, 0, 0]  # samples whose axis was gated, per body axis
         self.x = np.zeros(N_STATES)
         self.P = np.diag([p.initial_roll_std**2, p.initial_pitch_std**2] + [p.initial_bias_std**2] * 3)
@@ -211,6 +214,7 @@ class ReferenceBiasEKF:
         """
         p = self.params
         x = self.x
+        phi_prior, theta_prior = float(x[0]), float(x[1])
         ct, st = math.cos(x[1]), math.sin(x[1])
         r_axes = (self._r[0] + ct * ct * vdot_var, self._r[1], self._r[2] + st * st * vdot_var)
         wc = (w[0] - x[2], w[1] - x[3], w[2] - x[4])
@@ -257,6 +261,7 @@ class ReferenceBiasEKF:
         x[1] = min(p.max_abs_pitch, max(-p.max_abs_pitch, x[1]))
         self.gated_now = (gated[0], gated[1], gated[2])
         self.nis = nis
+        self.aux[step.A_CORR_ROLL], self.aux[step.A_CORR_PITCH] = x[0] - phi_prior, x[1] - theta_prior
 
     def step(
         self,
@@ -283,6 +288,7 @@ class ReferenceBiasEKF:
         if ts == REFUSED:
             self.rejected += 1
             return False
+        self.aux[step.A_CORR_ROLL] = self.aux[step.A_CORR_PITCH] = 0.0
         if ts == 0.0 and self._prev_t is not None:  # a gap: start afresh from the measurements
             self.reinitialise()
         if ts == 0.0:

@@ -16,6 +16,7 @@ from .bus.sample_assembler import Sample, SampleAssembler
 from .config import Config
 from .estimation import input_integrity
 from .estimation.attitude_bias_ekf import AttitudeBiasEKF
+from .estimation.attitude_bias_ekf_step import A_CORR_PITCH, A_CORR_ROLL
 from .estimation.attitude_ekf import AttitudeEKF
 from .estimation.attitude_result import (  # noqa: F401  (re-exported: the pipeline's result and status bits)
     CHECK_FROZEN,
@@ -35,6 +36,7 @@ from .estimation.attitude_result import (  # noqa: F401  (re-exported: the pipel
     WHEEL_DISAGREE,
     AttitudeResult,
 )
+from .estimation.correction_monitor import CorrectionMonitor
 from .estimation.frequency_separation import FrequencySeparationRoll
 from .estimation.gyro_bias import StandstillGyroBias
 from .estimation.innovation_monitor import InnovationMonitor
@@ -59,7 +61,7 @@ class PipelineStats:
 # line here. The assembler's group holds the pipeline's own time state that belongs with it.
 STATE_OBJECTS: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
     (("ekf",), ("ekf", "gravity")),
-    (("bias_ekf", "monitor", "integrity", "_anchored"), ("bias_ekf", "gravity")),
+    (("bias_ekf", "monitor", "corrections", "integrity", "_anchored"), ("bias_ekf", "gravity")),
     (("baseline",), ("baseline_crossover_hz", "gravity", "ekf")),
     (("gyro_bias",), ("initial_gyro_bias", "gyro_bias_min_s", "gyro_bias_at_standstill")),
     (("assembler", "_last_t", "_was_stale"),
@@ -81,6 +83,7 @@ class AttitudePipeline:
         # V and dV/dt, crown ratio, measure, the standstill bias anchored before it or None), for the bank
         self.bias_ekf_inputs: Callable[..., None] | None = None
         self.monitor = InnovationMonitor()
+        self.corrections = CorrectionMonitor()
         self.integrity = input_integrity.InputIntegrity()
         self._anchored = 0  # standstill bias estimates given to the bias EKF so far
         self.baseline = FrequencySeparationRoll(
@@ -127,6 +130,7 @@ class AttitudePipeline:
         self.ekf.reinitialise()
         self.bias_ekf.reinitialise()
         self.monitor.reset()
+        self.corrections.reset()
         self.integrity.reset()
         self.baseline.reset()
         self.gyro_bias.reset()
@@ -303,7 +307,7 @@ class AttitudePipeline:
             settle = self._settle_s if bekf.resets == 0 else min(self._settle_s, self.config.resettle_s)
             if bekf.start_time is None or sample.t - bekf.start_time < settle:
                 status |= CONVERGING
-            if self.monitor.degraded(sample.t):
+            if self.monitor.degraded(sample.t) or self.corrections.degraded(sample.t):
                 status |= DEGRADED
             if max(bekf.roll_std, bekf.pitch_std) > self.config.max_valid_std:
                 status |= DEGRADED
@@ -350,6 +354,8 @@ class AttitudePipeline:
             mon.update(sample.t, bekf.innovation, gated, v, bekf.euler_rates(raw)[0], self.config.gravity,
                        math.sqrt(vdot_var))
             bekf.open_bias(mon.open_roll, mon.open_pitch, sample.t + mon.params.hold_s)
+            aux = bekf.aux
+            self.corrections.update(sample.t, aux[A_CORR_ROLL], aux[A_CORR_PITCH], sample.t - bekf.start_time)
         if self.bias_ekf_inputs is not None:
             self.bias_ekf_inputs(sample.t, raw, accel, v_wheel, vdot_wheel, ratio, measure, anchor)
         return checks, v, vdot

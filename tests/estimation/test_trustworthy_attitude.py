@@ -251,3 +251,22 @@ def test_paper_mode_reproduces_the_replay_before_the_default_filter(tmp_path):
     assert len(new_rows) == len(old_rows) == 1202
     n_old = old_rows[0].count(",") + 1  # the columns of then; the ones added since follow them
     assert [",".join(r.split(",")[:n_old]) for r in new_rows] == old_rows
+
+
+def test_yaw_rate_bias_step_is_not_valid_while_wrong(config, circuit):
+    """A yaw-rate bias looks like a steady turn (on a straight: a lean of atan(b V / g)); the filter settles
+    in a wrong but consistent state that the innovation monitor does not see. The sustained corrections
+    on the way there degrade the output (estimation/correction_monitor.py)."""
+    log, truth = circuit
+    frames = _with_gyro_step(list(read_log(log)), config.db, 40.0, "GyroZ", 3.0)
+    _, res = _replay(config, frames)
+    t, roll, _, status, _ = _errors(res, truth)
+    valid = status & VALID > 0
+    assert np.abs(roll[t > 45]).max() > 10.0  # the phantom lean is there (measured 14 deg)
+    assert not (valid & (np.abs(roll) > 5.0)).any()  # measured: max 2.7 deg while valid
+    # without the correction monitor the same ride is valid while 10-14 deg off (measured 6.0 s)
+    p = AttitudePipeline(config)
+    p.corrections.params = dataclasses.replace(p.corrections.params, limits=(math.inf, math.inf))
+    res = [r for f in frames if (r := p.process(*f)) is not None]
+    t, roll, _, status, _ = _errors(res, truth)
+    assert ((status & VALID > 0) & (np.abs(roll) > 5.0)).sum() > 100

@@ -41,8 +41,8 @@ NAN = math.nan
 # aux: time state, counters and the last outputs
 (A_HAS_PREV, A_PREV_T, A_PWX, A_PWY, A_PWZ, A_START, A_OPEN_ROLL, A_OPEN_PITCH, A_GATE_X, A_GATE_Y, A_GATE_Z,
  A_RESETS, A_REJECTED, A_GATED_X, A_GATED_Y, A_GATED_Z, A_E0, A_E1, A_E2, A_NIS, A_GATED_NOW, A_OUT_ROLL,
- A_OUT_PITCH) = range(23)
-AUX_SIZE = 23
+ A_OUT_PITCH, A_CORR_ROLL, A_CORR_PITCH) = range(25)
+AUX_SIZE = 25
 # prm: the constants of one filter
 (K_GRAV, K_R0, K_R1, K_R2, K_RX, K_RY, K_RZ, K_GATE2, K_GATE_HOLD, K_ROLL_VAR0, K_PITCH_VAR0, K_MAX_ROLL,
  K_MAX_PITCH, K_MAX_GAP, K_Q_ANG, K_Q_BX, K_Q_B, K_Q_OPEN, K_LEAD, K_ANCHOR_VAR, K_FLOOR2) = range(21)
@@ -301,6 +301,7 @@ def reset_aux(s, aux) -> None:
     aux[A_OPEN_ROLL] = aux[A_OPEN_PITCH] = -INF
     aux[A_GATE_X] = aux[A_GATE_Y] = aux[A_GATE_Z] = INF
     aux[A_E0] = aux[A_E1] = aux[A_E2] = aux[A_NIS] = aux[A_GATED_NOW] = 0.0
+    aux[A_CORR_ROLL] = aux[A_CORR_PITCH] = 0.0
     aux[A_OUT_ROLL], aux[A_OUT_PITCH] = s[0], s[1]
 
 
@@ -312,8 +313,9 @@ def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: floa
     (``sample_interval``). The first sample after a (re)start, or after a gap longer than
     prm[K_MAX_GAP] (counted in aux[A_RESETS]), initialises roll and pitch from its measurements
     (``solve_attitude``; biases kept), once it has a speed. ``measure`` False: predict only.
-    Afterwards aux holds the time, the last innovation, NIS, gated axes and the output: roll and
-    pitch predicted over prm[K_LEAD] (the IMU's delay) with this sample's rates.
+    Afterwards aux holds the time, the last innovation, NIS, gated axes, how far this sample's
+    measurement update moved roll and pitch (rad; 0 without one) and the output: roll and pitch
+    predicted over prm[K_LEAD] (the IMU's delay) with this sample's rates.
     """
     total = gx + gy + gz + ax + ay + az + t + ((v + vdot) if measure else 0.0)
     has_prev = aux[A_HAS_PREV] != 0.0
@@ -322,6 +324,7 @@ def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: floa
         aux[A_REJECTED] += 1.0
         return False
     max_roll, max_pitch = prm[K_MAX_ROLL], prm[K_MAX_PITCH]
+    aux[A_CORR_ROLL] = aux[A_CORR_PITCH] = 0.0
     if ts == 0.0:
         if has_prev:  # a gap: start afresh from the measurements
             aux[A_RESETS] += 1.0
@@ -339,11 +342,13 @@ def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: floa
         predict_step(s, 0.5 * (pwx + gx), 0.5 * (pwy + gy), 0.5 * (pwz + gz), ts, prm[K_Q_ANG] * ts, q_bx, q_by,
                      prm[K_Q_B] * ts, max_roll, max_pitch)
         if measure:
+            phi_prior, theta_prior = s[0], s[1]
             e0, e1, e2, nis, gated = update_step(
                 s, aux, t, gx, gy, gz, (gx - pwx) / ts, (gy - pwy) / ts, (gz - pwz) / ts, ax, ay, az, v, vdot,
                 vdot_var, prm[K_GRAV], prm[K_R0], prm[K_R1], prm[K_R2], prm[K_RX], prm[K_RY], prm[K_RZ],
                 prm[K_GATE2], prm[K_GATE_HOLD], prm[K_ROLL_VAR0], prm[K_PITCH_VAR0], max_roll, max_pitch)
             aux[A_E0], aux[A_E1], aux[A_E2], aux[A_NIS], aux[A_GATED_NOW] = e0, e1, e2, nis, float(gated)
+            aux[A_CORR_ROLL], aux[A_CORR_PITCH] = s[0] - phi_prior, s[1] - theta_prior
             if gated:
                 for i in range(3):
                     if gated >> i & 1:
