@@ -91,8 +91,11 @@ class TruthComparison:
     frequency-separation baseline (roll only); and for the output how far its Valid bit and its
     standard deviation can be trusted: the share of valid samples, the seconds flagged valid
     while |roll error| > 5 deg, the largest |roll error| while valid, the share of valid samples
-    within 3 sigma. The first ``skip_s`` seconds after the first estimate are left out.
+    within 3 sigma; the same seconds and largest error for pitch (``valid_wrong_pitch_s``,
+    ``max_valid_pitch_error_deg``). The first ``skip_s`` seconds after the first estimate are left out.
     """
+
+    WRONG_DEG = 5.0  # an output flagged valid but further than this from the truth is valid while wrong
 
     def __init__(self, truth_path: str | Path, skip_s: float = 0.0, sample_s: float = 0.01,
                  model: str = "extended") -> None:
@@ -106,8 +109,8 @@ class TruthComparison:
         self._start: float | None = None
         self.sums = {k: AccuracySums() for k in ("output_roll", "output_pitch", "paper_roll", "paper_pitch",
                                                   "baseline_roll")}
-        self.n = self.valid = self.valid_wrong = self.within_3sigma = 0
-        self.max_valid_error = 0.0
+        self.n = self.valid = self.valid_wrong = self.valid_wrong_pitch = self.within_3sigma = 0
+        self.max_valid_error = self.max_valid_pitch_error = 0.0
 
     def add(self, t: float, roll_deg: float, pitch_deg: float, baseline_roll_deg: float,
             paper_roll_deg: float = math.nan, paper_pitch_deg: float = math.nan, status: int = 0,
@@ -130,10 +133,14 @@ class TruthComparison:
         if status & VALID:
             err = abs(roll_deg - roll_ref)
             self.valid += 1
-            self.valid_wrong += err > 5.0
+            self.valid_wrong += err > self.WRONG_DEG
             self.within_3sigma += err <= 3.0 * roll_std_deg
             if err > self.max_valid_error:
                 self.max_valid_error = err
+            err = abs(pitch_deg - pitch_ref)
+            self.valid_wrong_pitch += err > self.WRONG_DEG
+            if err > self.max_valid_pitch_error:
+                self.max_valid_pitch_error = err
 
     def add_result(self, r: AttitudeResult) -> None:
         self.add(r.t, r.roll * _DEG, r.pitch * _DEG, r.baseline_roll * _DEG, r.paper_roll * _DEG,
@@ -148,6 +155,8 @@ class TruthComparison:
         out["valid_pct"] = 100.0 * self.valid / max(self.n, 1)
         out["valid_wrong_s"] = self.valid_wrong * self.sample_s
         out["max_valid_error_deg"] = self.max_valid_error
+        out["valid_wrong_pitch_s"] = self.valid_wrong_pitch * self.sample_s
+        out["max_valid_pitch_error_deg"] = self.max_valid_pitch_error
         out["within_3sigma_pct"] = 100.0 * self.within_3sigma / max(self.valid, 1)
         return out
 

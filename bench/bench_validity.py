@@ -1,0 +1,286 @@
+"""Can the Valid bit be trusted on bikes that are not our simulator's default? (a report, not a test)
+
+    python bench/bench_validity.py [--seeds 1,2,3] [--cases LIST] [--scenarios LIST] [--duration 90]
+                                   [--jobs 2] [--markdown] [--keep DIR]
+
+Every case (CASES) changes the simulated bike or sensors (``SimOptions`` fields), the estimator's
+config against the bike (the IMU position, the wheel radii), or the IMU's mounting on the bike (a
+sensor turned by a few degrees that the config does not know: the log is written by
+``write_candump_for_config`` for a config with that ``imu_misalignment_deg``, and replayed with the
+default config). Each case runs every scenario for every seed: simulated (rides of ``--duration``
+seconds, the faults ride 4/3 as long so its faults keep their room), replayed through the real
+pipeline (``offline.replay.replay_log``, the default config plus the case's changes) and compared
+with the truth by ``offline.replay.TruthComparison`` (the first 5 s left out).
+
+Per case and scenario, over the seeds: the default filter's roll and pitch RMSE (mean), % of samples
+valid (mean), seconds flagged valid while |roll error| > 5 deg and while |pitch error| > 5 deg (sum
+over the seeds: must be 0), the largest |roll| and |pitch| error while valid (max), and the paper's EKF's
+roll and pitch RMSE and largest |roll error| (the paper's EKF has no Valid bit of its own when the
+default filter drives the outputs). A line per failing ride (case, scenario, seed) follows the table.
+Takes about a second and a half of CPU per ride and scenario.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import io
+import math
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from motoekf.config import DEFAULT_CONFIG, load_config
+from motoekf.offline.replay import replay_log
+from motoekf.sim.ride_simulator import SCENARIOS, simulate, write_candump, write_candump_for_config, write_truth_csv
+
+SKIP_S = 5.0
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    what: str
+    sim: dict[str, Any] = field(default_factory=dict)  # SimOptions fields
+    config: dict[str, Any] = field(default_factory=dict)  # YAML overrides of the default config (merged)
+    mount_deg: tuple[float, float, float] | None = None  # the sensor turned on the bike (roll, pitch, yaw)
+
+
+_CFG_RADIUS = {"front": 0.30, "rear": 0.31}  # the default config's (and the simulator's) radii
+
+
+def _radii(scale: float) -> dict[str, Any]:
+    return {"vehicle": {w: {"radius_m": round(r * scale, 5)} for w, r in _CFG_RADIUS.items()}}
+
+
+CASES: tuple[Case, ...] = (
+    Case("nominal", "the simulator's defaults"),
+    # sensors
+    Case("gyro_bad", "gyro noise 1 deg/s, bias 1-2 deg/s", {"gyro_noise_dps": 1.0, "gyro_bias_dps": (1.0, 2.0)}),
+    Case("accel_noisy", "accel noise 0.5 m/s^2, vibration 6 m/s^2",
+         {"accel_noise": 0.5, "vibration_accel": 6.0}),
+    Case("accel_bias", "accel bias 0.2-0.3 m/s^2 (about 1.5 deg of roll)", {"accel_bias": (0.2, 0.3)}),
+    Case("lowpass_4hz", "the ECU's low-pass at 4 Hz (config delay for 7 Hz)", {"lowpass_hz": 4.0}),
+    Case("no_lowpass", "no low-pass in the ECU (config delay for 7 Hz)", {"lowpass": False}),
+    # the bike
+    Case("imu_high", "IMU 1.05 m up (config: 0.7)", {"imu_pos": (0.20, 0.0, 1.05)}),
+    Case("imu_low_fwd", "IMU 0.5 m ahead, 0.55 m up", {"imu_pos": (0.50, 0.0, 0.55)}),
+    Case("sideslip_x3", "sideslip 0.009 rad per m/s^2 (default 0.003)", {"sideslip_per_alat": 0.009}),
+    Case("pitchy", "suspension pitch 1.2 deg per m/s^2, heave 2 cm",
+         {"pitch_per_accel": math.radians(1.2), "heave_m": 0.02}),
+    Case("low_wide", "CoG 0.45 m, tyre section 0.10 m", {"cog_h": 0.45, "tyre_t": 0.10}),
+    Case("lean_slow", "roll lag 1 Hz", {"lean_hz": 1.0}),
+    Case("lean_fast", "roll lag 3.5 Hz, damping 0.5", {"lean_hz": 3.5, "lean_zeta": 0.5}),
+    Case("slip", "tyre slip x2.5, front lock 10 %",
+         {"rear_slip_accel": 0.015, "rear_slip_brake": 0.003, "front_slip_brake": 0.003, "front_lock_slip": 0.10}),
+    Case("tyres_big", "rolling radii +3 % (config not told)", {"front_radius": 0.309, "rear_radius": 0.3193}),
+    # the config against the bike
+    Case("cfg_imu_z+0.25", "config IMU height 0.95 m (bike 0.8)", config={"vehicle": {"imu_position_m": [0, 0, 0.95]}}),
+    Case("cfg_imu_z-0.25", "config IMU height 0.45 m", config={"vehicle": {"imu_position_m": [0, 0, 0.45]}}),
+    Case("cfg_imu_x+0.3", "config IMU 0.3 m forward", config={"vehicle": {"imu_position_m": [0.3, 0, 0.7]}}),
+    Case("cfg_radius+3%", "config wheel radii 3 % too large", config=_radii(1.03)),
+    Case("cfg_radius-3%", "config wheel radii 3 % too small", config=_radii(0.97)),
+    # the sensor's mounting against the config
+    Case("mount_roll2", "IMU turned 2 deg in roll", mount_deg=(2.0, 0.0, 0.0)),
+    Case("mount_pitch3", "IMU turned 3 deg in pitch", mount_deg=(0.0, 3.0, 0.0)),
+    Case("mount_yaw3", "IMU turned 3 deg in yaw", mount_deg=(0.0, 0.0, 3.0)),
+    Case("mount_rpy", "IMU turned 1.5/-2/2 deg roll/pitch/yaw", mount_deg=(1.5, -2.0, 2.0)),
+    Case("combo", "gyro bias 1-2, accel bias 0.15-0.25, IMU 1 m up, sideslip x2, radii -2.5 %, yaw 2 deg",
+         {"gyro_bias_dps": (1.0, 2.0), "accel_bias": (0.15, 0.25), "imu_pos": (0.2, 0.0, 1.0),
+          "sideslip_per_alat": 0.006}, _radii(0.975), (0.0, 0.0, 2.0)),
+)
+CASE_NAMES = tuple(c.name for c in CASES)
+COLUMNS = (  # (header, unit, key, format)
+    ("case", "", "case", "{}"),
+    ("scenario", "", "scenario", "{}"),
+    ("roll RMSE", "deg", "roll_rmse", "{:.2f}"),
+    ("pitch RMSE", "deg", "pitch_rmse", "{:.2f}"),
+    ("valid", "%", "valid_pct", "{:.1f}"),
+    ("valid, roll>5", "s", "valid_wrong_s", "{:.2f}"),
+    ("valid, pitch>5", "s", "valid_wrong_pitch_s", "{:.2f}"),
+    ("max roll valid", "deg", "max_valid_error_deg", "{:.2f}"),
+    ("max pitch valid", "deg", "max_valid_pitch_error_deg", "{:.2f}"),
+    ("paper roll RMSE", "deg", "paper_roll_rmse", "{:.2f}"),
+    ("paper pitch RMSE", "deg", "paper_pitch_rmse", "{:.2f}"),
+    ("paper roll max", "deg", "paper_roll_max", "{:.2f}"),
+)
+_MEAN = ("roll_rmse", "pitch_rmse", "valid_pct", "paper_roll_rmse", "paper_pitch_rmse")
+_SUM = ("valid_wrong_s", "valid_wrong_pitch_s")
+_MAX = ("max_valid_error_deg", "max_valid_pitch_error_deg", "paper_roll_max")
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def write_config(path: Path, overrides: dict[str, Any]) -> Path:
+    """The default config with overrides merged in, as a YAML file at path (its DBC is the packaged one)."""
+    base = yaml.safe_load(Path(DEFAULT_CONFIG).read_text())
+    path.write_text(yaml.safe_dump(_merge(base, overrides), sort_keys=False))
+    return path
+
+
+def ride_duration(scenario: str, duration: float) -> float:
+    return duration * 4.0 / 3.0 if scenario == "faults" else duration
+
+
+def run_ride(case: Case, scenario: str, seed: int, duration: float, tmp: str, keep: str | None) -> dict[str, Any]:
+    """Simulate, replay and compare one ride; the TruthComparison values plus case, scenario, seed."""
+    start = time.process_time()
+    stem = f"{case.name}.{scenario}.{seed}"
+    work = Path(keep) if keep else Path(tmp)
+    log, truth = work / f"{stem}.log", work / f"{stem}.truth.csv"
+    ride = simulate(scenario, ride_duration(scenario, duration), seed, **case.sim)
+    if case.mount_deg is not None:
+        roll, pitch, yaw = case.mount_deg
+        mounted = write_config(Path(tmp) / f"{stem}.mount.yaml",
+                               {"imu_misalignment_deg": {"roll": roll, "pitch": pitch, "yaw": yaw}})
+        write_candump_for_config(ride, log, load_config(mounted))
+    else:
+        write_candump(ride, log)
+    write_truth_csv(ride, truth)
+    config = load_config(write_config(Path(tmp) / f"{stem}.yaml", case.config))
+    if keep:
+        with open(work / f"{stem}.estimate.csv", "w") as out:
+            summary = replay_log(str(log), config, out, out.name, str(truth), SKIP_S)
+    else:
+        summary = replay_log(str(log), config, io.StringIO(), "-", str(truth), SKIP_S)
+        log.unlink()
+        truth.unlink()
+    acc = summary.accuracy
+    assert acc is not None
+    return {
+        "case": case.name, "scenario": scenario, "seed": seed,
+        "roll_rmse": acc["output_roll"].rmse_deg, "pitch_rmse": acc["output_pitch"].rmse_deg,
+        "valid_pct": acc["valid_pct"], "valid_wrong_s": acc["valid_wrong_s"],
+        "valid_wrong_pitch_s": acc["valid_wrong_pitch_s"], "max_valid_error_deg": acc["max_valid_error_deg"],
+        "max_valid_pitch_error_deg": acc["max_valid_pitch_error_deg"],
+        "paper_roll_rmse": acc["paper_roll"].rmse_deg, "paper_pitch_rmse": acc["paper_pitch"].rmse_deg,
+        "paper_roll_max": acc["paper_roll"].max_abs_deg, "cpu_s": time.process_time() - start,
+    }
+
+
+def aggregate(rides: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (case, scenario), in the order first seen: means, sums and maxima over the seeds."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in rides:
+        groups.setdefault((r["case"], r["scenario"]), []).append(r)
+    rows = []
+    for (case, scenario), rs in groups.items():
+        row: dict[str, Any] = {"case": case, "scenario": scenario}
+        row.update({k: sum(r[k] for r in rs) / len(rs) for k in _MEAN})
+        row.update({k: sum(r[k] for r in rs) for k in _SUM})
+        row.update({k: max(r[k] for r in rs) for k in _MAX})
+        rows.append(row)
+    return rows
+
+
+def _cells(row: dict[str, Any]) -> list[str]:
+    out = []
+    for _, _, key, fmt in COLUMNS:
+        v = row.get(key)
+        out.append("-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v))
+    return out
+
+
+def format_table(rows: list[dict[str, Any]], markdown: bool) -> str:
+    heads = [f"{h} [{u}]" if u else h for h, u, _, _ in COLUMNS]
+    cells = [_cells(r) for r in rows]
+    if markdown:
+        lines = ["| " + " | ".join(heads) + " |",
+                 "|" + "|".join(":---" if k in ("case", "scenario") else "---:" for _, _, k, _ in COLUMNS) + "|"]
+        return "\n".join(lines + ["| " + " | ".join(c) + " |" for c in cells])
+    widths = [max(len(h), *(len(c[n]) for c in cells)) for n, h in enumerate(heads)]
+
+    def line(values: list[str]) -> str:
+        return "  ".join(v.ljust(w) if n < 2 else v.rjust(w) for n, (v, w) in enumerate(zip(values, widths,
+                                                                                          strict=True)))
+
+    out = [line(heads)]
+    for n, c in enumerate(cells):
+        if n and rows[n]["case"] != rows[n - 1]["case"]:
+            out.append("")
+        out.append(line(c))
+    return "\n".join(out)
+
+
+def _names(known: tuple[str, ...], what: str):
+    def parse(text: str) -> list[str]:
+        names = [s.strip() for s in text.split(",") if s.strip()]
+        unknown = [s for s in names if s not in known]
+        if unknown or not names:
+            raise argparse.ArgumentTypeError(f"unknown {what}(s) {', '.join(unknown) or '(none)'}; "
+                                             f"known: {', '.join(known)}")
+        return names
+    return parse
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds must be a comma list of integers, not {text!r}") from None
+    if not seeds:
+        raise argparse.ArgumentTypeError("no seed")
+    return seeds
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=_seeds, default=[1, 2, 3], metavar="LIST", help="simulator seeds (1,2,3)")
+    parser.add_argument("--cases", type=_names(CASE_NAMES, "case"), default=list(CASE_NAMES), metavar="LIST",
+                        help=f"comma list of cases (default all: {','.join(CASE_NAMES)})")
+    parser.add_argument("--scenarios", type=_names(SCENARIOS, "scenario"), default=list(SCENARIOS), metavar="LIST",
+                        help=f"comma list of scenarios (default all: {','.join(SCENARIOS)})")
+    parser.add_argument("--duration", type=float, default=90.0, metavar="S",
+                        help="ride length in s (faults: 4/3 of it; default %(default)s)")
+    parser.add_argument("--jobs", "-j", type=int, default=2, metavar="N", help="rides at once (processes)")
+    parser.add_argument("--markdown", action="store_true", help="print the table as Markdown")
+    parser.add_argument("--keep", metavar="DIR", help="keep each ride's log, truth and estimate CSV in DIR")
+    args = parser.parse_args()
+    if args.jobs < 1:
+        parser.error("--jobs must be at least 1")
+    if not (math.isfinite(args.duration) and args.duration > SKIP_S + 5.0):
+        parser.error(f"--duration must be more than {SKIP_S + 5.0:g} s")
+    if args.keep:
+        os.makedirs(args.keep, exist_ok=True)
+    cases = [c for c in CASES if c.name in args.cases]
+    jobs = [(c, s, seed) for c in cases for s in args.scenarios for seed in args.seeds]
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="bench_validity_") as tmp, cf.ProcessPoolExecutor(args.jobs) as pool:
+        futures = [pool.submit(run_ride, c, s, seed, args.duration, tmp, args.keep) for c, s, seed in jobs]
+        try:
+            rides = [f.result() for f in futures]
+        except Exception as exc:  # noqa: BLE001 - one line naming what failed
+            print(f"bench_validity: {type(exc).__name__}: {exc}", file=sys.stderr)
+            return 1
+    cpu = sum(r["cpu_s"] for r in rides)
+    print(f"{len(rides)} rides ({len(cases)} cases x {len(args.scenarios)} scenarios x seeds "
+          f"{','.join(map(str, args.seeds))}), {args.duration:g} s each "
+          f"(faults {ride_duration('faults', args.duration):g} s), "
+          f"first {SKIP_S:g} s skipped; {time.perf_counter() - start:.0f} s wall, {cpu:.0f} s CPU in the workers")
+    for c in cases:
+        print(f"  {c.name}: {c.what}")
+    print()
+    print(format_table(aggregate(rides), args.markdown))
+    bad = [r for r in rides if r["valid_wrong_s"] > 0 or r["valid_wrong_pitch_s"] > 0]
+    print()
+    print(f"rides valid while > 5 deg wrong: {len(bad)} of {len(rides)}")
+    for r in bad:
+        print(f"  {r['case']} {r['scenario']} seed {r['seed']}: roll {r['valid_wrong_s']:.2f} s "
+              f"(max {r['max_valid_error_deg']:.2f} deg), pitch {r['valid_wrong_pitch_s']:.2f} s "
+              f"(max {r['max_valid_pitch_error_deg']:.2f} deg)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
