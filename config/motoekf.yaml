@@ -68,6 +68,7 @@ estimator:
   gravity_mps2: 9.80665
   gyro_bias_at_standstill: true # re-estimate the gyro bias whenever the bike stands still
   gyro_bias_min_s: 0.5          # ... from at least this long of the middle of a standstill
+  gyro_bias_motion_s: 0.1       # ... at rest while the rates low-passed this long stay < 3 deg/s (0: each sample)
   initial_gyro_bias_dps: [0.0, 0.0, 0.0]  # body axes, until the first standstill
 
 baseline:

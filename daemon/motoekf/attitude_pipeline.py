@@ -61,7 +61,7 @@ STATE_OBJECTS: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
     (("ekf",), ("ekf", "gravity")),
     (("bias_ekf", "monitor", "integrity", "_anchored"), ("bias_ekf", "gravity")),
     (("baseline",), ("baseline_crossover_hz", "gravity", "ekf")),
-    (("gyro_bias",), ("initial_gyro_bias", "gyro_bias_min_s", "gyro_bias_at_standstill")),
+    (("gyro_bias",), ("initial_gyro_bias", "gyro_bias_min_s", "gyro_bias_at_standstill", "gyro_bias_motion_s")),
     (("assembler", "_last_t", "_was_stale"),
      ("imu", "imu_matrix", "wheels", "trigger_id", "stale_imu_s", "stale_wheel_s", "speed_source", "standstill_s",
       "disagree_rel", "disagree_abs_mps")),
@@ -92,7 +92,8 @@ class AttitudePipeline:
         self._settle_s = config.settle_s
         self._last_t = -math.inf
         self.gyro_bias = StandstillGyroBias(config.initial_gyro_bias, config.gyro_bias_min_s,
-                                            enabled=config.gyro_bias_at_standstill)
+                                            enabled=config.gyro_bias_at_standstill,
+                                            motion_tau_s=config.gyro_bias_motion_s)
         # rolling radius shrinks with lean: V_true = V_wheel * (1 - crown/radius * (1 - cos(roll)))
         self._crown_ratio = {name: (w.crown_radius_m / w.radius_m if w else 0.0) for name, w in config.wheels.items()}
 

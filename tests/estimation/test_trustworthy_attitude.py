@@ -228,7 +228,8 @@ def test_cantools_loads_degraded_bit(config):
 
 
 def test_paper_mode_reproduces_the_replay_before_the_default_filter(tmp_path):
-    """estimator.model: paper with estimator.lean_rate_term: false gives, byte for byte, the replay CSV
+    """estimator.model: paper with estimator.lean_rate_term: false (and estimator.gyro_bias_motion_s: 0, the
+    standstill test of then) gives, byte for byte, the replay CSV
     that motoekf wrote before the default filter and the input checks existed (reference made with the
     previous release on `motoekf simulate --scenario circuit --duration 12 --seed 3`)."""
     import gzip
@@ -241,6 +242,8 @@ def test_paper_mode_reproduces_the_replay_before_the_default_filter(tmp_path):
     text = (REPO_ROOT / "config" / "motoekf.yaml").read_text()
     assert "  preset: experimental" in text
     cfg = tmp_path / "paper.yaml"
+    assert "  gyro_bias_motion_s: 0.1" in text  # the previous release told rest from motion by each sample
+    text = text.replace("  gyro_bias_motion_s: 0.1", "  gyro_bias_motion_s: 0.0", 1)
     cfg.write_text(text.replace("  preset: experimental", "  preset: experimental\n  model: paper\n"
                                 "  lean_rate_term: false", 1).replace("dbc: ", f"dbc: {REPO_ROOT / 'dbc'}/", 1))
     out = tmp_path / "est.csv"

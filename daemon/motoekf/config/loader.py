@@ -180,6 +180,7 @@ class Config:
     gravity: float
     gyro_bias_at_standstill: bool
     gyro_bias_min_s: float
+    gyro_bias_motion_s: float  # s: rest told from motion by the rates low-passed this long (0: each sample)
     initial_gyro_bias: tuple[float, float, float]  # rad/s, body axes
     settle_s: float  # 'converging' (not valid) this long after each (re)initialisation
     resettle_s: float  # the default filter after a re-initialisation from the measurements (not the start)
@@ -275,6 +276,7 @@ PHYSICAL_RANGES: dict[str, tuple[float, float, str]] = {
     "outputs.diagnostics_period_s": (0.01, 10.0, "s"),
     "estimator.gravity_mps2": (9.7, 9.9, "m/s^2"),  # 9.76 (equator, high) .. 9.83 (poles)
     "estimator.gyro_bias_min_s": (0.01, 60.0, "s"),
+    "estimator.gyro_bias_motion_s": (0.0, 1.0, "s"),
     "estimator.settle_s": (0.0, 60.0, "s"),
     "estimator.max_gap_s": (0.001, 10.0, "s"),
     "baseline.crossover_hz": (0.001, 5.0, "Hz"),
@@ -797,6 +799,7 @@ def _plain_settings(rd: _Reader, f: dict[str, Any]) -> None:
         gravity=rd.number("estimator.gravity_mps2", STANDARD_GRAVITY),
         gyro_bias_at_standstill=rd.get("estimator.gyro_bias_at_standstill", True, bool),
         gyro_bias_min_s=rd.number("estimator.gyro_bias_min_s", 0.5),
+        gyro_bias_motion_s=rd.number("estimator.gyro_bias_motion_s", 0.1, allow_zero=True),
         settle_s=rd.number("estimator.settle_s", 3.0, allow_zero=True),
         baseline_crossover_hz=rd.number("baseline.crossover_hz", DEFAULT_CROSSOVER_HZ),
         standstill_s=rd.number("vehicle.standstill_s", 0.5),

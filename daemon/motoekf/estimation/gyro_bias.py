@@ -9,7 +9,11 @@ flag) with small rates, and subtracts it before the estimators.
 The edges of a standstill are left out: the suspension still pitches for a while
 after the stop (``lead_s``), and the wheel standstill flag only clears at the
 first tooth edge after the launch, when the bike has already begun to squat
-(``tail_s``). Units: rad/s, s.
+(``tail_s``). Rest is told from motion by the rates low-passed over ``motion_tau_s``
+staying below ``max_rate``, not by each sample: a single sample of a noisy gyro with a bias
+of 2 deg/s and a noise of 1 deg/s exceeds 3 deg/s one time in five, so such a sensor never
+had a standstill of its own and its bias, the very one that needs measuring, was never measured
+(bench/bench_validity.py, case gyro_bad). Units: rad/s, s.
 """
 
 from __future__ import annotations
@@ -30,9 +34,13 @@ class StandstillGyroBias:
         tail_s: float = 0.4,
         max_rate: float = math.radians(3.0),
         enabled: bool = True,
+        motion_tau_s: float = 0.1,
     ) -> None:
         self.bias = (float(initial[0]), float(initial[1]), float(initial[2]))
         self.min_s, self.lead_s, self.tail_s, self.max_rate = min_s, lead_s, tail_s, max_rate
+        self.motion_tau_s = motion_tau_s
+        self._rate: list[float] | None = None  # the rates low-passed over motion_tau_s
+        self._rate_t = -math.inf
         self.enabled = enabled
         self.updates = 0  # standstills that produced a bias estimate
         self._start: float | None = None
@@ -46,8 +54,16 @@ class StandstillGyroBias:
         """Feed one sample (t in s, gyro in rad/s); returns the bias to subtract (rad/s)."""
         if not self.enabled:
             return self.bias
+        rate = self._rate
+        if rate is None or not t > self._rate_t or self.motion_tau_s <= 0.0:  # first sample, time not advancing,
+            rate = self._rate = [gyro[0], gyro[1], gyro[2]]  # or no low-pass (each sample): start afresh
+        else:
+            a = min(1.0, (t - self._rate_t) / self.motion_tau_s)
+            for i in range(3):
+                rate[i] += a * (gyro[i] - rate[i])
+        self._rate_t = t
         m = self.max_rate
-        if not (standstill and abs(gyro[0]) < m and abs(gyro[1]) < m and abs(gyro[2]) < m):
+        if not (standstill and abs(rate[0]) < m and abs(rate[1]) < m and abs(rate[2]) < m):
             self._start = None
             return self.bias
         if self._start is None:
@@ -78,3 +94,5 @@ class StandstillGyroBias:
 
     def reset(self) -> None:
         self._start = None
+        self._rate = None
+        self._rate_t = -math.inf
