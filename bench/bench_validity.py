@@ -238,7 +238,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=_seeds, default=[1, 2, 3], metavar="LIST", help="simulator seeds (1,2,3)")
     parser.add_argument("--cases", type=_names(CASE_NAMES, "case"), default=list(CASE_NAMES), metavar="LIST",
-                        help=f"comma list of cases (default all: {','.join(CASE_NAMES)})")
+                        help="comma list of cases (default all: " + ",".join(CASE_NAMES).replace("%", "%%") + ")")
     parser.add_argument("--scenarios", type=_names(SCENARIOS, "scenario"), default=list(SCENARIOS), metavar="LIST",
                         help=f"comma list of scenarios (default all: {','.join(SCENARIOS)})")
     parser.add_argument("--duration", type=float, default=90.0, metavar="S",
