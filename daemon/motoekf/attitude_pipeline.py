@@ -61,7 +61,7 @@ class PipelineStats:
 # line here. The assembler's group holds the pipeline's own time state that belongs with it.
 STATE_OBJECTS: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
     (("ekf",), ("ekf", "gravity")),
-    (("bias_ekf", "monitor", "corrections", "integrity", "_anchored"), ("bias_ekf", "gravity")),
+    (("bias_ekf", "monitor", "corrections", "integrity", "_anchored", "_settled_start"), ("bias_ekf", "gravity")),
     (("baseline",), ("baseline_crossover_hz", "gravity", "ekf")),
     (("gyro_bias",), ("initial_gyro_bias", "gyro_bias_min_s", "gyro_bias_at_standstill", "gyro_bias_motion_s")),
     (("assembler", "_last_t", "_was_stale"),
@@ -84,6 +84,7 @@ class AttitudePipeline:
         self.bias_ekf_inputs: Callable[..., None] | None = None
         self.monitor = InnovationMonitor()
         self.corrections = CorrectionMonitor()
+        self._settled_start: float | None = None  # the default filter's start_time it was found converged for
         self.integrity = input_integrity.InputIntegrity()
         self._anchored = 0  # standstill bias estimates given to the bias EKF so far
         self.baseline = FrequencySeparationRoll(
@@ -132,6 +133,7 @@ class AttitudePipeline:
         self.bias_ekf.reinitialise()
         self.monitor.reset()
         self.corrections.reset()
+        self._settled_start = None
         self.integrity.reset()
         self.baseline.reset()
         self.gyro_bias.reset()
@@ -306,8 +308,14 @@ class AttitudePipeline:
         else:
             out = bekf
             settle = self._settle_s if bekf.resets == 0 else min(self._settle_s, self.config.resettle_s)
-            if bekf.start_time is None or sample.t - bekf.start_time < settle:
+            start = bekf.start_time
+            if start is None or sample.t - start < settle:
                 status |= CONVERGING
+            elif self._settled_start != start:  # converged once the accelerometers stopped correcting it
+                if self.corrections.quiet:
+                    self._settled_start = start
+                else:
+                    status |= CONVERGING
             if self.monitor.degraded(sample.t) or self.corrections.degraded(sample.t):
                 status |= DEGRADED
             if max(bekf.roll_std, bekf.pitch_std) > self.config.max_valid_std:

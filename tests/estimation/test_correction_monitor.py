@@ -55,3 +55,12 @@ def test_convergence_after_an_initialisation_is_no_alarm():
     assert mon.alarms == 0
     mon.reset()
     assert mon.sums == [0.0, 0.0] and not mon.degraded(0.0)
+
+
+def test_quiet_once_the_sums_are_back_within_a_fraction_of_the_limits():
+    mon = CorrectionMonitor()
+    limit, tau = mon.params.limits[0], mon.params.tau_s
+    t = _feed(mon, 0.8 * limit / tau, 0.0, 0.0, 10.0, start=0.0)  # 80 % of the limit: no alarm, not quiet
+    assert not mon.quiet and mon.alarms == 0
+    _feed(mon, 0.0, 0.0, t, t + 3.0 * tau, start=0.0)
+    assert mon.quiet

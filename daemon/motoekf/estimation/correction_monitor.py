@@ -12,7 +12,10 @@ This monitor sums each axis' corrections with a leak of ``tau_s`` (a sustained c
 c rad/s reads c tau_s); beyond ``limits`` the output is degraded for ``hold_s``, long enough for
 the bias states to be re-learned in corners, or for a wrong steady state to show again in the
 next one. The first ``settle_s`` after an initialisation, when large corrections are the
-filter converging, do not count. Units: s, rad.
+filter converging, do not count; ``quiet`` says whether the sums are back within
+``quiet_fraction`` of the limits (the pipeline calls a re-initialised filter converged only once
+they are: a filter started mid-corner can settle on the gyro first and be corrected after).
+Units: s, rad.
 """
 
 from __future__ import annotations
@@ -25,10 +28,14 @@ from dataclasses import dataclass
 class CorrectionParams:
     tau_s: float = 2.0
     # rad; the most seen on the simulated nominal rides (circuit, banked, slalom, urban, mountain,
-    # seeds 3, 5, 11) is 1.9 deg (roll) and 1.7 deg (pitch)
-    limits: tuple[float, float] = (math.radians(2.5), math.radians(2.5))
-    hold_s: float = 20.0
+    # seeds 3, 5, 11) is 1.9 deg (roll) and 1.7 deg (pitch). 2.5 deg with a 20 s hold caught more
+    # yaw-rate bias steps (bench_bias_steps 28 s valid while wrong against 37 s) but cost 7-12 points
+    # of valid share on the circuit on plausible bikes (IMU 0.35 m higher than configured, radii 3 %
+    # off, bench_validity); 3 deg with 15 s costs them nothing
+    limits: tuple[float, float] = (math.radians(3.0), math.radians(3.0))
+    hold_s: float = 15.0
     settle_s: float = 5.0
+    quiet_fraction: float = 0.5  # sums within this share of the limits: the filter has stopped correcting
 
 
 class CorrectionMonitor:
@@ -41,6 +48,7 @@ class CorrectionMonitor:
 
     def reset(self) -> None:
         self.sums = [0.0, 0.0]  # leaky sums of the roll and pitch corrections, rad
+        self.quiet = True
         self._prev_t: float | None = None
         self.degraded_until = -math.inf
 
@@ -57,6 +65,8 @@ class CorrectionMonitor:
         sums = self.sums
         sums[0] += d_roll - leak * sums[0]
         sums[1] += d_pitch - leak * sums[1]
+        q = p.quiet_fraction
+        self.quiet = abs(sums[0]) <= q * p.limits[0] and abs(sums[1]) <= q * p.limits[1]
         if since_start < p.settle_s:
             return
         if abs(sums[0]) > p.limits[0] or abs(sums[1]) > p.limits[1]:
