@@ -2,6 +2,14 @@
 
 Degrees and raw integers exist only here, at the bus edge. Values are clipped to
 the DBC signal ranges (standard deviations saturate at the top of their range).
+
+Speed: cantools' ``Message.encode`` costs about 7 us a frame, most of the attitude
+encoder's time in the live loop. When every signal of the attitude message is a
+little-endian integer (not multiplexed, no overlap), the frame is packed here
+instead: each raw value from cantools' own scaled-to-raw conversion of the signal,
+shifted to the signal's bits; constant signals are packed once. A raw value outside
+its signal's bits (a DBC whose range exceeds its length) goes to cantools, which
+raises as before. Both give the same bytes (tests/bus/test_attitude_frames.py).
 """
 
 from __future__ import annotations
@@ -12,6 +20,33 @@ from typing import Any
 
 from ..config import ATTITUDE_QUANTITIES, ATTITUDE_VALUES, STATUS_SIGNALS, angle_factor, default_attitude_signals
 from ..estimation.attitude_result import STATUS_BITS, AttitudeResult
+
+
+class _LittleEndianPacker:
+    """Raw integers of a message's little-endian integer signals, packed as cantools packs them."""
+
+    def __init__(self, message: Any) -> None:
+        self.length = message.length
+        self.fields: dict[str, tuple[int, int, int, int]] = {}  # signal -> (start bit, mask, lowest, highest raw)
+        used = 0
+        for sig in message.signals:
+            if (message.is_container or sig.byte_order != "little_endian" or sig.is_float or sig.is_multiplexer
+                    or sig.multiplexer_ids):
+                raise ValueError(f"{message.name}.{sig.name}: not a plain little-endian integer signal")
+            mask = (1 << sig.length) - 1
+            if used & (mask << sig.start) or sig.start + sig.length > 8 * message.length:
+                raise ValueError(f"{message.name}.{sig.name}: overlaps another signal or the frame's end")
+            used |= mask << sig.start
+            lo, hi = (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed else (0, mask)
+            self.fields[sig.name] = (sig.start, mask, lo, hi)
+
+    def bits(self, name: str, raw: int) -> int:
+        """The raw value of signal ``name`` at its place in the frame (as a little-endian integer);
+        ValueError if it does not fit the signal."""
+        start, mask, lo, hi = self.fields[name]
+        if not lo <= raw <= hi:
+            raise ValueError(f"{name}: raw value {raw} does not fit [{lo}, {hi}]")
+        return (raw & mask) << start
 
 
 def _clip(signal: Any, value: float) -> float:
@@ -51,11 +86,55 @@ class AttitudeFrameEncoder:
         self._rest = {s.name: _clip(s, s.initial if isinstance(s.initial, int | float) else 0.0)
                       for s in self.message.signals if s.name not in self.signals.values()}
         self.counter = 0
+        self._packed = self._packing()
+
+    def _packing(self) -> tuple | None:
+        """What ``encode`` needs to pack a finite result without cantools, or None if the message does not allow it.
+
+        (packer, bits of the constant signals, ((result index, signal, conversion, factor), ...) of the
+        angles, ((status bit, bits when set, bits when clear), ...), counter conversion or None).
+        """
+        try:
+            packer = _LittleEndianPacker(self.message)
+
+            def constant(name: str, value: float) -> int:  # a fixed value's bits, converted as cantools does
+                return packer.bits(name, self.message.get_signal_by_name(name).conversion.numeric_scaled_to_raw(value))
+
+            rest = 0
+            for name, value in self._rest.items():
+                rest |= constant(name, value)
+            status = tuple((bit, constant(name, 1), constant(name, 0)) for name, bit in self._status)
+        except ValueError:
+            return None
+        angles = tuple((AttitudeResult._fields.index(q), signal, signal.conversion.numeric_scaled_to_raw, factor)
+                       for q, signal, factor in self._angles)
+        counter = self._counter.conversion.numeric_scaled_to_raw if self._counter is not None else None
+        return packer, rest, angles, status, counter
 
     def encode(self, result: AttitudeResult) -> bytes:
         """Frame payload for one result; advances the rolling counter. Never sends a non-finite value."""
-        values = dict(self._rest)
         finite = all(map(math.isfinite, (result.roll, result.pitch, result.roll_std, result.pitch_std)))
+        packed = self._packed
+        if packed is None or not finite:
+            return self._encode(self._values(result, finite))
+        packer, bits, angles, status_bits, counter_raw = packed
+        try:
+            for index, signal, to_raw, factor in angles:
+                bits |= packer.bits(signal.name, to_raw(_clip(signal, math.degrees(result[index]) * factor)))
+            if counter_raw is not None:
+                bits |= packer.bits(self._counter.name, counter_raw(self.counter))
+        except ValueError:  # a raw value beyond its signal's bits: cantools says what is wrong
+            return self._encode(self._values(result, finite))
+        status = result.status
+        for bit, when_set, when_clear in status_bits:
+            bits |= when_set if status & bit else when_clear
+        if self._counter is not None:
+            self.counter = (self.counter + 1) % (1 << self._counter.length)
+        return bits.to_bytes(packer.length, "little")
+
+    def _values(self, result: AttitudeResult, finite: bool) -> dict[str, float]:
+        """Every signal's value for one result, for cantools' encode."""
+        values = dict(self._rest)
         status = result.status
         for quantity, signal, factor in self._angles:
             if finite:
@@ -66,7 +145,7 @@ class AttitudeFrameEncoder:
             status &= ~STATUS_BITS["Valid"]
         for name, bit in self._status:
             values[name] = 1 if status & bit else 0
-        return self._encode(values)
+        return values
 
     def _encode(self, values: dict[str, float]) -> bytes:
         if self._counter is not None:
