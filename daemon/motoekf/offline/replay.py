@@ -57,15 +57,17 @@ def run_frames(pipeline: AttitudePipeline, frames: Iterable[Frame]) -> Iterator[
             yield result
 
 
+# one CSV row's formats, column for column as CSV_HEADER (fixed precision so replays compare byte for byte)
+_ROW_FORMAT = "%.6f,%.6f,%.6f,%.6f,%.6f,%.4f,%.4f,%d,%.6f,%.4f,%.4f,%.4f,%.4f,%.6f,%.6f,%.5f,%.5f,%.5f,%d\n"
+
+
 def format_row(r: AttitudeResult) -> str:
     """One CSV row (degrees, m/s, m/s^2), fixed precision so replays compare byte for byte."""
     e, b = r.innovation, r.gyro_bias
-    return (
-        f"{r.t:.6f},{r.roll * _DEG:.6f},{r.pitch * _DEG:.6f},{r.roll_std * _DEG:.6f},"
-        f"{r.pitch_std * _DEG:.6f},{r.speed:.4f},{r.accel:.4f},{r.status},"
-        f"{r.baseline_roll * _DEG:.6f},{r.nis:.4f},{e[0]:.4f},{e[1]:.4f},{e[2]:.4f},"
-        f"{r.paper_roll * _DEG:.6f},{r.paper_pitch * _DEG:.6f},{b[0] * _DEG:.5f},{b[1] * _DEG:.5f},"
-        f"{b[2] * _DEG:.5f},{r.checks}\n"
+    return _ROW_FORMAT % (
+        r.t, r.roll * _DEG, r.pitch * _DEG, r.roll_std * _DEG, r.pitch_std * _DEG, r.speed, r.accel, r.status,
+        r.baseline_roll * _DEG, r.nis, e[0], e[1], e[2], r.paper_roll * _DEG, r.paper_pitch * _DEG,
+        b[0] * _DEG, b[1] * _DEG, b[2] * _DEG, r.checks,
     )
 
 
