@@ -49,9 +49,14 @@ class _LittleEndianPacker:
         return (raw & mask) << start
 
 
+def _limits(signal: Any) -> tuple[float, float]:
+    """A signal's DBC range, infinite where the DBC gives none."""
+    return (signal.minimum if signal.minimum is not None else -math.inf,
+            signal.maximum if signal.maximum is not None else math.inf)
+
+
 def _clip(signal: Any, value: float) -> float:
-    lo = signal.minimum if signal.minimum is not None else -math.inf
-    hi = signal.maximum if signal.maximum is not None else math.inf
+    lo, hi = _limits(signal)
     return lo if value < lo else (hi if value > hi else value)
 
 
@@ -91,8 +96,9 @@ class AttitudeFrameEncoder:
     def _packing(self) -> tuple | None:
         """What ``encode`` needs to pack a finite result without cantools, or None if the message does not allow it.
 
-        (packer, bits of the constant signals, ((result index, signal, conversion, factor), ...) of the
-        angles, ((status bit, bits when set, bits when clear), ...), counter conversion or None).
+        (packer, bits of the constant signals, ((result index, factor from degrees, lowest, highest value,
+        conversion to raw, packer field), ...) of the angles, ((status bit, bits when set, bits when clear), ...),
+        counter conversion or None).
         """
         try:
             packer = _LittleEndianPacker(self.message)
@@ -106,7 +112,8 @@ class AttitudeFrameEncoder:
             status = tuple((bit, constant(name, 1), constant(name, 0)) for name, bit in self._status)
         except ValueError:
             return None
-        angles = tuple((AttitudeResult._fields.index(q), signal, signal.conversion.numeric_scaled_to_raw, factor)
+        angles = tuple((AttitudeResult._fields.index(q), factor, *_limits(signal),
+                        signal.conversion.numeric_scaled_to_raw, packer.fields[signal.name])
                        for q, signal, factor in self._angles)
         counter = self._counter.conversion.numeric_scaled_to_raw if self._counter is not None else None
         return packer, rest, angles, status, counter
@@ -118,13 +125,17 @@ class AttitudeFrameEncoder:
         if packed is None or not finite:
             return self._encode(self._values(result, finite))
         packer, bits, angles, status_bits, counter_raw = packed
-        try:
-            for index, signal, to_raw, factor in angles:
-                bits |= packer.bits(signal.name, to_raw(_clip(signal, math.degrees(result[index]) * factor)))
-            if counter_raw is not None:
+        for index, factor, lo, hi, to_raw, (start, mask, raw_lo, raw_hi) in angles:
+            value = math.degrees(result[index]) * factor
+            raw = to_raw(lo if value < lo else (hi if value > hi else value))  # _clip, then cantools' conversion
+            if not raw_lo <= raw <= raw_hi:  # beyond the signal's bits: cantools says what is wrong
+                return self._encode(self._values(result, finite))
+            bits |= (raw & mask) << start
+        if counter_raw is not None:
+            try:
                 bits |= packer.bits(self._counter.name, counter_raw(self.counter))
-        except ValueError:  # a raw value beyond its signal's bits: cantools says what is wrong
-            return self._encode(self._values(result, finite))
+            except ValueError:
+                return self._encode(self._values(result, finite))
         status = result.status
         for bit, when_set, when_clear in status_bits:
             bits |= when_set if status & bit else when_clear
