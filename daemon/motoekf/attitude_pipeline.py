@@ -21,6 +21,8 @@ from .estimation.attitude_ekf import AttitudeEKF
 from .estimation.attitude_result import (  # noqa: F401  (re-exported: the pipeline's result and status bits)
     CHECK_FROZEN,
     CHECK_GATED_X,
+    CHECK_GATED_Y,
+    CHECK_GATED_Z,
     CHECK_INPUT_LOST,
     CHECK_OUT_OF_RANGE,
     CHECK_REPEATED,
@@ -99,6 +101,12 @@ class AttitudePipeline:
                                             motion_tau_s=config.gyro_bias_motion_s)
         # rolling radius shrinks with lean: V_true = V_wheel * (1 - crown/radius * (1 - cos(roll)))
         self._crown_ratio = {name: (w.crown_radius_m / w.radius_m if w else 0.0) for name, w in config.wheels.items()}
+        # settings read on every sample, looked up once here
+        self._paper = config.model == "paper"
+        self._lean_rate_term = config.lean_rate_term
+        self._max_valid_std = config.max_valid_std
+        self._resettle_s = min(config.settle_s, config.resettle_s)
+        self._gravity = config.gravity
 
     @property
     def resets(self) -> int:
@@ -108,7 +116,7 @@ class AttitudePipeline:
     @property
     def output_filter(self) -> AttitudeEKF | AttitudeBiasEKF:
         """The filter the outputs come from (config estimator.model)."""
-        return self.ekf if self.config.model == "paper" else self.bias_ekf
+        return self.ekf if self._paper else self.bias_ekf
 
     def adopt_state(self, old: AttitudePipeline) -> list[str]:
         """Take over old's objects with state over time (STATE_OBJECTS) whose settings are equal.
@@ -230,15 +238,13 @@ class AttitudePipeline:
         1 - ratio * (1 - cos(its own roll)): the rolling radius shrinks with lean. The
         tuner (``motoekf tune``) feeds its filter bank from here too.
         """
-        if sample.imu_stale:
+        t, g, accel, speed, imu_stale, speed_stale, _ = sample
+        if imu_stale:
             return None
-        speed = sample.speed
-        measure = not sample.speed_stale
-        g = sample.gyro
-        b = self.gyro_bias.update(sample.t, g, measure and speed.standstill)
+        measure = not speed_stale
+        b = self.gyro_bias.update(t, g, measure and speed.standstill)
         gyro = (g[0] - b[0], g[1] - b[1], g[2] - b[2])
-        ratio = self._crown_ratio.get(speed.source, 0.0)
-        return sample.t, gyro, sample.accel, speed.speed_mps, speed.accel_mps2, ratio, measure
+        return t, gyro, accel, speed.speed_mps, speed.accel_mps2, self._crown_ratio.get(speed.source, 0.0), measure
 
     def step(self, sample: Sample, input_lost: bool = False) -> AttitudeResult:
         """Run the input checks and the estimators on one sample and build its status.
@@ -247,19 +253,19 @@ class AttitudePipeline:
         status ``InputRejected``. Both EKFs run on every sample (the paper's as the reference,
         beside the default); ``estimator.model`` chooses the one the outputs come from.
         """
-        self.stats.samples += 1
-        status = 0
+        stats = self.stats
+        stats.samples += 1
+        t_sample, raw_gyro, _, speed, imu_stale, speed_stale, imu_updated = sample
         checks = 0
         ekf, bekf = self.ekf, self.bias_ekf
-        speed = sample.speed
-        if sample.imu_stale:
-            status |= IMU_STALE
-        if sample.speed_stale:
-            status |= SPEED_STALE
-        for name, stale in (("imu", sample.imu_stale), ("speed", sample.speed_stale)):
-            if stale and not self._was_stale[name]:
-                self.stats.stale_events += 1
-            self._was_stale[name] = stale
+        status = (IMU_STALE if imu_stale else 0) | (SPEED_STALE if speed_stale else 0)
+        was_stale = self._was_stale
+        if imu_stale and not was_stale["imu"]:
+            stats.stale_events += 1
+        if speed_stale and not was_stale["speed"]:
+            stats.stale_events += 1
+        was_stale["imu"] = imu_stale
+        was_stale["speed"] = speed_stale
         if speed.wheel_disagree:
             status |= WHEEL_DISAGREE
         if speed.standstill:
@@ -272,50 +278,53 @@ class AttitudePipeline:
             checks |= CHECK_INPUT_LOST
         if inputs is not None:
             t, gyro, accel, v_wheel, vdot_wheel, ratio, measure = inputs
-            verdict = self.integrity.check_imu(t, sample.gyro, accel, v_wheel if measure else 0.0,
-                                               sample.imu_updated)
+            integrity = self.integrity
+            verdict = integrity.check_imu(t, raw_gyro, accel, v_wheel if measure else 0.0, imu_updated)
             if verdict == input_integrity.SKIP:
                 checks |= CHECK_REPEATED  # no new IMU data: no step, the last estimate stands
             elif verdict != input_integrity.OK:
                 status |= INPUT_REJECTED
                 checks |= CHECK_FROZEN if verdict == input_integrity.FROZEN else CHECK_OUT_OF_RANGE
-                self.stats.rejected_samples += 1
+                stats.rejected_samples += 1
             else:
-                if measure and not self.integrity.speed_ok(t, v_wheel):
+                if measure and not integrity.speed_ok(t, v_wheel):
                     measure = False  # this sample's speed is not believable: predict only
                     status |= SPEED_STALE
                     checks |= CHECK_SPEED_JUMP
-                v, vdot = self._speed_at_lean(ekf.roll, ekf.pitch, gyro, v_wheel, vdot_wheel, ratio)
+                v, vdot = speed_at_lean(ekf.roll, ekf.pitch, gyro, v_wheel, vdot_wheel, ratio, self._lean_rate_term)
                 if ekf.step(t, gyro, accel, v, vdot, measure):
                     if measure:
-                        kb = 1.0 - ratio * (1.0 - math.cos(self.baseline.roll))
-                        baseline_roll = self.baseline.step(t, gyro[0], gyro[2], v_wheel * kb)
+                        baseline = self.baseline
+                        kb = 1.0 - ratio * (1.0 - math.cos(baseline.roll))
+                        baseline_roll = baseline.step(t, gyro[0], gyro[2], v_wheel * kb)
                 else:
                     status |= INPUT_REJECTED
-                    self.stats.rejected_samples += 1
+                    stats.rejected_samples += 1
                 bias_checks, bv, bvdot = self._step_bias_ekf(sample, accel, v_wheel, vdot_wheel, ratio, measure)
                 checks |= bias_checks
-                if self.config.model != "paper":
+                if not self._paper:
                     v, vdot = bv, bvdot  # what the default filter was given
         elif speed.source != "none":
             v, vdot = speed.speed_mps, speed.accel_mps2
-        if self.config.model == "paper":
+        if self._paper:
             out = ekf
-            if ekf.start_time is None or sample.t - ekf.start_time < self._settle_s:
+            roll_std, pitch_std = ekf.roll_std, ekf.pitch_std
+            if ekf.start_time is None or t_sample - ekf.start_time < self._settle_s:
                 status |= CONVERGING
         else:
             out = bekf
-            settle = self._settle_s if bekf.resets == 0 else min(self._settle_s, self.config.resettle_s)
-            if bekf.start_time is None or sample.t - bekf.start_time < settle:
+            roll_std, pitch_std = bekf.roll_std, bekf.pitch_std
+            settle = self._settle_s if bekf.resets == 0 else self._resettle_s
+            if bekf.start_time is None or t_sample - bekf.start_time < settle:
                 status |= CONVERGING
-            if self.monitor.degraded(sample.t) or self.corrections.degraded(sample.t):
+            if self.monitor.degraded(t_sample) or self.corrections.degraded(t_sample):
                 status |= DEGRADED
-            if max(bekf.roll_std, bekf.pitch_std) > self.config.max_valid_std:
+            if max(roll_std, pitch_std) > self._max_valid_std:
                 status |= DEGRADED
         if not status & (IMU_STALE | SPEED_STALE | CONVERGING | INPUT_REJECTED | DEGRADED):
             status |= VALID
         return AttitudeResult(
-            sample.t, out.roll, out.pitch, out.roll_std, out.pitch_std,
+            t_sample, out.roll, out.pitch, roll_std, pitch_std,
             v, vdot, baseline_roll, status, out.nis, out.innovation,
             ekf.roll, ekf.pitch, bekf.bias, checks,
         )
@@ -338,25 +347,24 @@ class AttitudePipeline:
             bekf.anchor_bias(anchor)  # a standstill just ended with a bias estimate: anchor the bias states
             self._anchored = gb.updates
         x, raw = bekf.s, sample.gyro
-        v, vdot = self._speed_at_lean(x[0], x[1], (raw[0] - x[2], raw[1] - x[3], raw[2] - x[4]),
-                                      v_wheel, vdot_wheel, ratio)
+        v, vdot = speed_at_lean(x[0], x[1], (raw[0] - x[2], raw[1] - x[3], raw[2] - x[4]),
+                                v_wheel, vdot_wheel, ratio, self._lean_rate_term)
         vdot_var = accel_long_variance(vdot, vdot_wheel)
         if not bekf.step(sample.t, raw, accel, v, vdot, measure, vdot_var):
             if self.bias_ekf_inputs is not None:
                 self.bias_ekf_inputs(sample.t, raw, accel, v_wheel, vdot_wheel, ratio, measure, anchor)
             return 0, v, vdot
         checks = 0
-        if measure and bekf.start_time != sample.t:
+        t = sample.t
+        if measure and bekf.start_time != t:
             gated = bekf.gated_now
-            for i in range(3):
-                if gated[i]:
-                    checks |= CHECK_GATED_X << i
+            checks = (CHECK_GATED_X if gated[0] else 0) | (CHECK_GATED_Y if gated[1] else 0) | (
+                CHECK_GATED_Z if gated[2] else 0)
             mon = self.monitor
-            mon.update(sample.t, bekf.innovation, gated, v, bekf.euler_rates(raw)[0], self.config.gravity,
-                       math.sqrt(vdot_var))
-            bekf.open_bias(mon.open_roll, mon.open_pitch, sample.t + mon.params.hold_s)
+            mon.update(t, bekf.innovation, gated, v, bekf.euler_rates(raw)[0], self._gravity, math.sqrt(vdot_var))
+            bekf.open_bias(mon.open_roll, mon.open_pitch, t + mon.params.hold_s)
             aux = bekf.aux
-            self.corrections.update(sample.t, aux[A_CORR_ROLL], aux[A_CORR_PITCH], sample.t - bekf.start_time)
+            self.corrections.update(t, aux[A_CORR_ROLL], aux[A_CORR_PITCH], t - bekf.start_time)
         if self.bias_ekf_inputs is not None:
-            self.bias_ekf_inputs(sample.t, raw, accel, v_wheel, vdot_wheel, ratio, measure, anchor)
+            self.bias_ekf_inputs(t, raw, accel, v_wheel, vdot_wheel, ratio, measure, anchor)
         return checks, v, vdot

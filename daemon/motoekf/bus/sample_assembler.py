@@ -70,19 +70,20 @@ class SampleAssembler:
         self._stale_imu = config.stale_imu_s
         self._stale_wheel = config.stale_wheel_s
         index = {key: i for i, key in enumerate(IMU_INPUTS)}
-        # frame ID -> (((value position, IMU slot), ...), ((wheel name, add function, positions), ...))
-        self._actions: dict[int, tuple[tuple, tuple]] = {}
+        # frame ID -> (((value position, IMU slot), ...), ((wheel name, add_speed, position), ...),
+        #              ((wheel name, add_frame, tooth count position, edge time position), ...))
+        self._actions: dict[int, tuple[tuple, tuple, tuple]] = {}
         for frame_id, names in keys.items():
             imu = tuple((pos, index[k]) for pos, k in enumerate(names) if k in index)
-            wheel_ops = []
+            speed_ops, edge_ops = [], []
             for wheel in ("front", "rear"):
                 obj = getattr(self.vehicle_speed, wheel)
                 parts = {k.split(".")[1]: pos for pos, k in enumerate(names) if k.startswith(wheel + ".")}
                 if "speed" in parts:
-                    wheel_ops.append((wheel, obj.add_speed, (parts["speed"],)))
+                    speed_ops.append((wheel, obj.add_speed, parts["speed"]))
                 elif parts:
-                    wheel_ops.append((wheel, obj.add_frame, (parts["tooth_count"], parts["edge_time"])))
-            self._actions[frame_id] = (imu, tuple(wheel_ops))
+                    edge_ops.append((wheel, obj.add_frame, parts["tooth_count"], parts["edge_time"]))
+            self._actions[frame_id] = (imu, tuple(speed_ops), tuple(edge_ops))
 
     def reset(self) -> None:
         self._values = [math.nan] * 6
@@ -96,17 +97,20 @@ class SampleAssembler:
 
     def add(self, t: float, frame_id: int, values: tuple[float, ...]) -> Sample | None:
         """Take one decoded frame received at host time t (s)."""
-        imu, wheel_ops = self._actions[frame_id]
-        vals, times = self._values, self._times
-        for pos, slot in imu:
-            vals[slot] = values[pos]
-            times[slot] = t
-        for wheel, add, positions in wheel_ops:
-            if len(positions) == 1:
-                add(t, values[positions[0]])
-            else:
-                add(t, int(values[positions[0]]), int(values[positions[1]]))
-            self._wheel_time[wheel] = t
+        imu, speed_ops, edge_ops = self._actions[frame_id]
+        if imu:
+            vals, times = self._values, self._times
+            for pos, slot in imu:
+                vals[slot] = values[pos]
+                times[slot] = t
+        if speed_ops or edge_ops:
+            wheel_time = self._wheel_time
+            for wheel, add_speed, pos in speed_ops:
+                add_speed(t, values[pos])
+                wheel_time[wheel] = t
+            for wheel, add_frame, count_pos, edge_pos in edge_ops:
+                add_frame(t, values[count_pos], values[edge_pos])  # add_frame takes the integers itself
+                wheel_time[wheel] = t
         if frame_id != self.trigger_id:
             return None
         return self.sample(t)
