@@ -309,13 +309,15 @@ class AttitudePipeline:
         if self._paper:
             out = ekf
             roll_std, pitch_std = ekf.roll_std, ekf.pitch_std
-            if ekf.start_time is None or t_sample - ekf.start_time < self._settle_s:
+            start = ekf.start_time
+            if start is None or t_sample - start < self._settle_s:
                 status |= CONVERGING
         else:
             out = bekf
             roll_std, pitch_std = bekf.roll_std, bekf.pitch_std
             settle = self._settle_s if bekf.resets == 0 else self._resettle_s
-            if bekf.start_time is None or t_sample - bekf.start_time < settle:
+            start = bekf.start_time
+            if start is None or t_sample - start < settle:
                 status |= CONVERGING
             if self.monitor.degraded(t_sample) or self.corrections.degraded(t_sample):
                 status |= DEGRADED

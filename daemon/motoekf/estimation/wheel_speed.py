@@ -448,6 +448,8 @@ class VehicleSpeed:
         "disagree_hold_s",
         "accel_cutoff_hz",
         "_wn",
+        "_sig",
+        "_wd",
         "_dt_c",
         "_p",
         "_t",
@@ -495,6 +497,8 @@ class VehicleSpeed:
         self.braking_mps2 = float(braking_mps2)
         self.max_accel_mps2 = float(max_accel_mps2)
         self._wn = 2.0 * math.pi * self.accel_cutoff_hz
+        self._sig = _ZETA * self._wn  # decay rate and damped frequency of the low-pass (rad/s), for _phi
+        self._wd = self._wn * math.sqrt(1.0 - _ZETA * _ZETA)
         self._dt_c = _NAN
         self._p = (1.0, 0.0, 0.0, 1.0)
         self._selection = FrontRearSelection(self.source, self.braking_mps2)
@@ -517,8 +521,8 @@ class VehicleSpeed:
         if dt == self._dt_c:
             return self._p
         w = self._wn
-        sig = _ZETA * w
-        wd = w * math.sqrt(1.0 - _ZETA * _ZETA)
+        sig = self._sig
+        wd = self._wd
         ex = math.exp(-sig * dt)
         c = math.cos(wd * dt)
         s = math.sin(wd * dt) / wd
