@@ -8,15 +8,15 @@ input and ``--frames-out`` take the streaming path (``read_log`` + ``AttitudePip
 which is the reference: both give the same results, counters and CSV
 (tests/offline/test_batch_replay.py).
 
-Parsing and decoding are about a third of a replay's time; the rest is the sequential pipeline
-in Python. A compiled sequential kernel for that rest would need, as plain float functions that
-numba can type (as attitude_ekf_step.py is for the filter): the sample assembler's latest-value
-table and staleness rules, both wheel-speed estimators (tooth-edge timing, front/rear selection
-and lock hand-over, standstill), the standstill gyro bias, the frequency-separation baseline,
-the status bits and the result record, with their state in arrays instead of objects; and it
-would be a second definition of all of them unless the live service ran the same functions.
-It is not done here: the estimator is being extended (a default filter with bias states), and
-those objects are the single definition for now.
+Parsing and decoding are about a sixth of a replay's time; the rest is the sequential pipeline
+in Python. Both filters' steps are already plain functions on flat state vectors that numba
+compiles (attitude_ekf_step.py, attitude_bias_ekf_step.py; the tuning banks run them). A
+compiled sequential kernel for the rest would need the same for the objects around them: the
+sample assembler's latest-value table and staleness rules, both wheel-speed estimators
+(tooth-edge timing, front/rear selection and lock hand-over, standstill), the standstill gyro
+bias, the input checks, both monitors, the frequency-separation baseline and the status bits,
+with their state in arrays instead of objects, run by the live service too (else it would be
+a second definition of each). Not done yet.
 """
 
 from __future__ import annotations
