@@ -63,9 +63,12 @@ class PipelineStats:
 # line here. The assembler's group holds the pipeline's own time state that belongs with it.
 STATE_OBJECTS: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
     (("ekf",), ("ekf", "gravity")),
-    (("bias_ekf", "monitor", "corrections", "integrity", "_anchored", "_settled_start"), ("bias_ekf", "gravity")),
+    (("bias_ekf", "monitor", "corrections", "integrity", "_settled_start", "_corrected_start"),
+     ("bias_ekf", "gravity")),
     (("baseline",), ("baseline_crossover_hz", "gravity", "ekf")),
-    (("gyro_bias",), ("initial_gyro_bias", "gyro_bias_min_s", "gyro_bias_at_standstill", "gyro_bias_motion_s")),
+    # _anchored counts gyro_bias.updates: it goes where gyro_bias goes
+    (("gyro_bias", "_anchored"),
+     ("initial_gyro_bias", "gyro_bias_min_s", "gyro_bias_at_standstill", "gyro_bias_motion_s")),
     (("assembler", "_last_t", "_was_stale"),
      ("imu", "imu_matrix", "wheels", "trigger_id", "stale_imu_s", "stale_wheel_s", "speed_source", "standstill_s",
       "disagree_rel", "disagree_abs_mps")),
@@ -87,6 +90,7 @@ class AttitudePipeline:
         self.monitor = InnovationMonitor()
         self.corrections = CorrectionMonitor()
         self._settled_start: float | None = None  # the default filter's start_time it was found converged for
+        self._corrected_start: float | None = None  # the start_time the correction sums belong to
         self.integrity = input_integrity.InputIntegrity()
         self._anchored = 0  # standstill bias estimates given to the bias EKF so far
         self.baseline = FrequencySeparationRoll(
@@ -141,7 +145,7 @@ class AttitudePipeline:
         self.bias_ekf.reinitialise()
         self.monitor.reset()
         self.corrections.reset()
-        self._settled_start = None
+        self._settled_start = self._corrected_start = None
         self.integrity.reset()
         self.baseline.reset()
         self.gyro_bias.reset()
@@ -372,8 +376,11 @@ class AttitudePipeline:
             mon = self.monitor
             mon.update(t, bekf.innovation, gated, v, bekf.euler_rates(raw)[0], self._gravity, math.sqrt(vdot_var))
             bekf.open_bias(mon.open_roll, mon.open_pitch, t + mon.params.hold_s)
-            aux = bekf.aux
-            self.corrections.update(t, aux[A_CORR_ROLL], aux[A_CORR_PITCH], t - bekf.start_time)
+            aux, start = bekf.aux, bekf.start_time
+            if start != self._corrected_start:  # a new start: the old filter's corrections are not this one's
+                self.corrections.restart()
+                self._corrected_start = start
+            self.corrections.update(t, aux[A_CORR_ROLL], aux[A_CORR_PITCH], t - start)
         if self.bias_ekf_inputs is not None:
             self.bias_ekf_inputs(t, raw, accel, v_wheel, vdot_wheel, ratio, measure, anchor)
         return checks, v, vdot

@@ -273,3 +273,18 @@ def test_yaw_rate_bias_step_is_not_valid_while_wrong(config, circuit):
     res = [r for f in frames if (r := p.process(*f)) is not None]
     t, roll, _, status, _ = _errors(res, truth)
     assert ((status & VALID > 0) & (np.abs(roll) > 5.0)).sum() > 100
+
+
+def test_reload_with_new_gyro_bias_settings_keeps_anchoring(config, tmp_path_factory):
+    """The anchor count goes with the standstill estimator it counts: a reload that builds a new one
+    (another gyro_bias_motion_s) but keeps the default filter must anchor at the next standstill."""
+    log, _ = _ride(tmp_path_factory, "urban", 60.0, "urban_reload")
+    frames = list(read_log(log))
+    old = AttitudePipeline(config)
+    for f in frames:
+        old.process(*f)
+    assert old.gyro_bias.updates >= 2  # the urban ride stops
+    new = AttitudePipeline(dataclasses.replace(config, gyro_bias_motion_s=0.2))
+    taken = new.adopt_state(old)
+    assert "bias_ekf" in taken and "gyro_bias" not in taken and "_anchored" not in taken
+    assert new._anchored == new.gyro_bias.updates == 0

@@ -43,7 +43,7 @@ def recorded(tmp_path_factory):
     rows = record_bias_ekf_inputs(pipeline)
     for f in read_log(log):
         pipeline.process(*f)
-    arrays = {k: np.array(v, dtype=bool if k == "measure" else float) for k, v in rows.items()}
+    arrays = {k: np.array(v, dtype=bool if k in ("measure", "restart") else float) for k, v in rows.items()}
     return config, arrays, pipeline
 
 
@@ -148,3 +148,44 @@ def test_cli_extended_end_to_end(tmp_path, capsys):
     if importlib.util.find_spec("matplotlib") is not None:
         for name in ("tune_noise.png", "tune_bias_walk.png"):
             assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_configured_member_follows_a_pipeline_restart(tmp_path):
+    """A host clock stepped back restarts the pipeline (and the filter) between two steps; the bank does too."""
+    config = load_config(DEFAULT_CONFIG)
+    log, stepped = tmp_path / "a.log", tmp_path / "b.log"
+    write_candump(simulate("circuit", duration_s=40.0, seed=3), log, config.dbc_path)
+    lines = log.read_text().splitlines()
+    t0 = float(lines[0].split(")")[0][1:])
+    out = []
+    for line in lines:
+        stamp, rest = line.split(")", 1)
+        t = float(stamp[1:])
+        out.append(f"({t - 5.0 if t - t0 > 20.0 else t:.6f}){rest}")  # the clock steps back 5 s at 20 s
+    stepped.write_text("\n".join(out) + "\n")
+    pipeline = AttitudePipeline(config)
+    rows = record_bias_ekf_inputs(pipeline)
+    for f in read_log(stepped):
+        pipeline.process(*f)
+    assert pipeline.stats.clock_steps == 1
+    arrays = {k: np.array(v, dtype=bool if k in ("measure", "restart") else float) for k, v in rows.items()}
+    assert arrays["restart"].sum() == 1
+    got, accepted = _run(AttitudeBiasEKFBank([config.bias_ekf], config.gravity, compiled=False), arrays)
+    assert accepted.all()
+    np.testing.assert_allclose(got[:, 0, 0], arrays["roll"], rtol=0, atol=1e-12)  # before the fix: 40 deg off
+
+
+def test_cli_refuses_a_grid_outside_the_filter_and_an_unwritable_out_dir(tmp_path, capsys):
+    r = simulate("circuit", 12.0, seed=5)
+    log, truth = tmp_path / "c.log", tmp_path / "c.truth.csv"
+    write_candump(r, log)
+    write_truth_csv(r, truth)
+    out = str(tmp_path / "o")
+    assert _cli([f"{log}:{truth}", "--model", "extended", "--gyro-noise-grid", "1e-5:1:3", "-o", out]) == 64
+    err = capsys.readouterr().err
+    assert "--gyro-noise-grid: 1e-05 is outside the filter's range" in err and "Traceback" not in err
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    assert _cli([f"{log}:{truth}", "--model", "extended", "-o", str(blocker / "sub")]) == 73
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--out-dir" in err and "cannot write there" in err

@@ -22,7 +22,7 @@ import numpy as np
 
 from . import attitude_bias_ekf_step as step
 from .attitude_bias_ekf import BiasEkfParams, initial_state, parameter_vector
-from .attitude_bias_ekf_step import A_OPEN_PITCH, A_OPEN_ROLL, A_OUT_PITCH, A_OUT_ROLL, K_ANCHOR_VAR
+from .attitude_bias_ekf_step import A_OPEN_PITCH, A_OPEN_ROLL, A_OUT_PITCH, A_OUT_ROLL, A_RESETS, K_ANCHOR_VAR
 from .attitude_ekf import STANDARD_GRAVITY
 from .jit_compiler import compile_kernel, jit_functions, numba_missing_reason
 from .wheel_speed import accel_long_variance, speed_at_lean
@@ -36,21 +36,24 @@ def make_bias_bank_kernel(f: dict[str, Callable[..., Any]], prange: Callable[...
     """The bank kernel over the step functions ``f`` (by name: plain, or compiled by ``jit_functions``).
 
     ``bias_bank_chunk(i0, i1, t, gyro, accel, v_wheel, vdot_wheel, crown, measure, anchor, anchor_bias,
-    open_until, lean_rate, prm, state, aux, out, accepted)`` advances every member j (``prange``) through
+    open_until, restart, lean_rate, prm, state, aux, out, accepted)`` advances every member j (``prange``) through
     samples i0..i1-1, changing ``state[j]`` and ``aux[j]`` (attitude_bias_ekf_step's layouts) with the
     constants ``prm[j]``, and writes the output roll and pitch to ``out[j][0][i - i0]``,
     ``out[j][1][i - i0]``; member 0 writes ``accepted[i]``. Indexing is ``a[i][k]`` throughout so that
     the same source runs on numpy arrays (compiled) and on nested lists (Python).
     """
-    filter_step, anchor_step = f["filter_step"], f["anchor_step"]
+    filter_step, anchor_step, reset_aux = f["filter_step"], f["anchor_step"], f["reset_aux"]
     lean, vdot_variance = f["speed_at_lean"], f["accel_long_variance"]
 
     def bias_bank_chunk(i0, i1, t, gyro, accel, v_wheel, vdot_wheel, crown, measure, anchor,  # noqa: PLR0913
-                        anchor_bias, open_until, lean_rate, prm, state, aux, out, accepted):
+                        anchor_bias, open_until, restart, lean_rate, prm, state, aux, out, accepted):
         for j in prange(len(prm)):
             s, a, p = state[j], aux[j], prm[j]
             roll_out, pitch_out = out[j][0], out[j][1]
             for i in range(i0, i1):
+                if restart[i]:  # the pipeline restarted before this sample (its clock stepped back)
+                    a[A_RESETS] += 1.0
+                    reset_aux(s, a)
                 if anchor[i]:  # a standstill just ended: its bias estimate (AttitudePipeline._step_bias_ekf)
                     b = anchor_bias[i]
                     anchor_step(s, b[0], b[1], b[2], p[K_ANCHOR_VAR])
@@ -138,13 +141,15 @@ class AttitudeBiasEKFBank:
         measure: np.ndarray,
         anchor_bias: np.ndarray,
         open_until: np.ndarray,
+        restart: np.ndarray | None = None,
         on_chunk: ChunkCallback | None = None,
         chunk: int = 512,
     ) -> np.ndarray:
         """Step through N samples: t (N,) s, raw gyro (N, 3) rad/s, accel (N, 3) m/s^2, wheel V (N,) m/s
         and dV/dt (N,) m/s^2, crown ratio (N,), measure (N,) bool, the standstill bias anchored before
         each sample (N, 3) rad/s (NaN rows: none) and the monitor's open-until times after it (N, 2) s
-        (roll, pitch; -inf: none).
+        (roll, pitch; -inf: none), restart (N,) bool: the pipeline restarted before the sample (a clock
+        step: the filter is re-initialised, as ``AttitudeBiasEKF.reinitialise``; default none).
 
         Every ``chunk`` samples (and at the end) ``on_chunk(start, stop, outputs, accepted)`` gets the
         output roll and pitch of samples start..stop-1 as (stop - start, 2, M) (a reused buffer) and
@@ -163,6 +168,7 @@ class AttitudeBiasEKFBank:
             np.isfinite(anchor_bias).all(axis=1),
             np.nan_to_num(anchor_bias),
             np.ascontiguousarray(open_until, dtype=float).reshape(n, 2),
+            np.zeros(n, dtype=bool) if restart is None else np.ascontiguousarray(restart, dtype=bool),
         )
         accepted = np.zeros(n, dtype=bool)
         size = max(1, min(chunk, n))

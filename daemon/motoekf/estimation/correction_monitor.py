@@ -13,8 +13,9 @@ c rad/s reads c tau_s); beyond ``limits`` the output is degraded for ``hold_s``,
 the bias states to be re-learned in corners, or for a wrong steady state to show again in the
 next one. The first ``settle_s`` after an initialisation, when large corrections are the
 filter converging, do not count; ``quiet`` says whether the sums are back within
-``quiet_fraction`` of the limits (the pipeline calls a re-initialised filter converged only once
-they are: a filter started mid-corner can settle on the gyro first and be corrected after).
+``quiet_fraction`` of the limits (the pipeline calls a filter, after its first start and every
+re-initialisation, converged only once they are: a filter started mid-corner can settle on the
+gyro first and be corrected after).
 Units: s, rad.
 """
 
@@ -47,10 +48,14 @@ class CorrectionMonitor:
         self.reset()
 
     def reset(self) -> None:
+        self.restart()
+        self.degraded_until = -math.inf
+
+    def restart(self) -> None:
+        """Forget the sums (the filter was initialised afresh); a degraded hold stands (its biases are kept)."""
         self.sums = [0.0, 0.0]  # leaky sums of the roll and pitch corrections, rad
         self.quiet = True
         self._prev_t: float | None = None
-        self.degraded_until = -math.inf
 
     def degraded(self, t: float) -> bool:
         return t < self.degraded_until

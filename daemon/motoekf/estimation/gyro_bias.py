@@ -55,8 +55,9 @@ class StandstillGyroBias:
         if not self.enabled:
             return self.bias
         rate = self._rate
-        if rate is None or not t > self._rate_t or self.motion_tau_s <= 0.0:  # first sample, time not advancing,
-            rate = self._rate = [gyro[0], gyro[1], gyro[2]]  # or no low-pass (each sample): start afresh
+        if (rate is None or not t > self._rate_t or self.motion_tau_s <= 0.0  # first sample, time not advancing,
+                or not math.isfinite(rate[0] + rate[1] + rate[2])):  # no low-pass, or a non-finite sample in it
+            rate = self._rate = [gyro[0], gyro[1], gyro[2]]  # start afresh
         else:
             a = min(1.0, (t - self._rate_t) / self.motion_tau_s)
             for i in range(3):

@@ -38,7 +38,8 @@ from .progress_bar import ProgressBar
 from .tuning import RunData, StageResult, _yaml_float
 
 _DEG = 180.0 / math.pi
-INPUT_KEYS = ("t", "gyro", "accel", "v_wheel", "vdot_wheel", "crown", "measure", "anchor_bias", "open_until")
+INPUT_KEYS = ("t", "gyro", "accel", "v_wheel", "vdot_wheel", "crown", "measure", "anchor_bias", "open_until",
+              "restart")
 
 
 @dataclass
@@ -67,6 +68,8 @@ def record_bias_ekf_inputs(pipeline: Any) -> dict[str, list[Any]]:
     nan3 = (math.nan, math.nan, math.nan)
     bekf = pipeline.bias_ekf
     aux = bekf.aux
+    stats = pipeline.stats
+    clock_steps = [stats.clock_steps]
 
     def record(t: float, raw: Sequence[float], accel: Sequence[float], v_wheel: float, vdot_wheel: float,
                ratio: float, measure: bool, anchor: Sequence[float] | None) -> None:
@@ -74,8 +77,9 @@ def record_bias_ekf_inputs(pipeline: Any) -> dict[str, list[Any]]:
                            ("vdot_wheel", vdot_wheel), ("crown", ratio), ("measure", measure),
                            ("anchor_bias", nan3 if anchor is None else tuple(anchor)),
                            ("open_until", (aux[A_OPEN_ROLL], aux[A_OPEN_PITCH])), ("roll", bekf.roll),
-                           ("pitch", bekf.pitch)):
+                           ("pitch", bekf.pitch), ("restart", stats.clock_steps != clock_steps[0])):
             rows[key].append(value)
+        clock_steps[0] = stats.clock_steps
 
     pipeline.bias_ekf_inputs = record
     return rows
@@ -93,7 +97,7 @@ def extract_bias_run(run: RunData, log: str | Path, config_path: str | Path) -> 
         pass
     if not rows["t"]:
         raise ValueError(f"{log}: the default filter took no sample")
-    inputs = {k: np.array(rows[k], dtype=bool if k == "measure" else float) for k in INPUT_KEYS}
+    inputs = {k: np.array(rows[k], dtype=bool if k in ("measure", "restart") else float) for k in INPUT_KEYS}
     t = inputs["t"]
     i, j = match_times(t, run.t)
     ref_roll = np.full(t.size, math.nan)

@@ -51,6 +51,7 @@ from .progress_bar import ProgressBar
 EX_USAGE = 64
 EX_DATAERR = 65
 EX_NOINPUT = 66
+EX_CANTCREAT = 73
 EX_CONFIG = 78
 DEFAULT_TELEMETER_LEFT = "OPTICAL_TELEMETER.DistLeft"
 DEFAULT_TELEMETER_RIGHT = "OPTICAL_TELEMETER.DistRight"
@@ -724,6 +725,15 @@ def tune_command(args: argparse.Namespace) -> int:
     if jobs < 1:
         print(f"motoekf tune: --jobs must be >= 1, got {jobs}", file=err)
         return EX_USAGE
+    try:  # before the work: a folder that cannot be written is one line now, not a traceback at the end
+        out_dir = Path(args.out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / ".motoekf-tune-probe"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        print(f"motoekf tune: --out-dir {args.out_dir}: cannot write there ({exc.strerror or exc})", file=err)
+        return EX_CANTCREAT
     t_start = time.perf_counter()
     try:
         runs = load_runs(specs, args.config, jobs, args.telemeter_left, args.telemeter_right,
@@ -797,6 +807,22 @@ def _tune_extended(args: argparse.Namespace, specs: Sequence[RunSpec], runs: lis
     from .bias_tuning import extract_bias_run, format_bias_snippet, tune_bias_ekf, write_bias_results_csv
 
     err = sys.stderr
+    grids = [log_grid(*g) for g in (args.gyro_noise_grid, args.accel_scale_grid, args.roll_bias_walk_grid,
+                                    args.bias_walk_grid)]
+    base, rad = config.bias_ekf, math.radians
+    for flag, grid, make in (
+        ("--gyro-noise-grid", grids[0], lambda v: dataclasses.replace(base, gyro_noise=rad(v))),
+        ("--accel-scale-grid", grids[1], lambda v: dataclasses.replace(base, accel_noise=tuple(v * a for a in
+                                                                                               base.accel_noise))),
+        ("--roll-bias-walk-grid", grids[2], lambda v: dataclasses.replace(base, roll_bias_walk=rad(v))),
+        ("--bias-walk-grid", grids[3], lambda v: dataclasses.replace(base, bias_walk=rad(v))),
+    ):
+        for value in (grid[0], grid[-1]):
+            try:
+                make(float(value))
+            except ValueError as exc:
+                print(f"motoekf tune: {flag}: {value:g} is outside the filter's range ({exc})", file=err)
+                return EX_USAGE
     try:
         if jobs <= 1 or len(specs) <= 1:
             bias_runs = [extract_bias_run(run, s.log, args.config) for run, s in zip(runs, specs, strict=True)]
@@ -805,8 +831,6 @@ def _tune_extended(args: argparse.Namespace, specs: Sequence[RunSpec], runs: lis
                 futures = [pool.submit(extract_bias_run, run, str(s.log), str(args.config))
                            for run, s in zip(runs, specs, strict=True)]
                 bias_runs = [f.result() for f in futures]
-        grids = [log_grid(*g) for g in (args.gyro_noise_grid, args.accel_scale_grid, args.roll_bias_walk_grid,
-                                        args.bias_walk_grid)]
         result = tune_bias_ekf(bias_runs, config.bias_ekf, *grids, gravity=config.gravity, skip_s=args.skip,
                                use_pitch=args.pitch, lean_rate_term=config.lean_rate_term, jobs=jobs,
                                quiet=args.quiet)
@@ -835,6 +859,9 @@ def _tune_extended(args: argparse.Namespace, specs: Sequence[RunSpec], runs: lis
           f"accel_scale {result.accel_scale:.4g}:")
     print(format_top_table(result.stage2, args.top))
     print(f"\n{snippet}", end="")
+    if delay is not None and delay.on_edge:
+        print(f"note: the IMU delay {delay.lag_s:.3f} s lies on the edge of its grid [0, {DEFAULT_MAX_LAG_S:g}] s; "
+              "the best-fit lag may lie beyond it", file=err)
     names = ("gyro_noise", "accel_scale", "roll_bias_walk", "bias_walk")
     values = (result.gyro_noise_dps, result.accel_scale, result.roll_bias_walk_dps, result.bias_walk_dps)
     for name, value, grid in zip(names, values, grids, strict=True):
