@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -127,32 +128,35 @@ def scenario_rows(s: Scenario) -> list[dict[str, object]]:
     return rows
 
 
-def _cells(row: dict[str, object]) -> list[str]:
+def _cells(row: dict[str, object], columns: Sequence) -> list[str]:
     out = []
-    for _, _, key, fmt in COLUMNS:
+    for _, _, key, fmt in columns:
         v = row.get(key)
         out.append("-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v))
     return out
 
 
-def format_table(rows: list[dict[str, object]], markdown: bool) -> str:
-    heads = [f"{h} [{u}]" if u else h for h, u, _, _ in COLUMNS]
-    cells = [_cells(r) for r in rows]
+def format_table(rows: list[dict[str, object]], markdown: bool, columns: Sequence | None = None) -> str:
+    """The rows under ``columns`` ((head, unit, key, format), default COLUMNS): the first two columns are
+    text (left-aligned), a blank line (plain text) wherever the first column's value changes."""
+    columns = COLUMNS if columns is None else columns
+    heads = [f"{h} [{u}]" if u else h for h, u, _, _ in columns]
+    cells = [_cells(r, columns) for r in rows]
     if markdown:
         lines = ["| " + " | ".join(heads) + " |",
-                 "|" + "|".join(":---" if k in ("scenario", "estimator") else "---:" for _, _, k, _ in COLUMNS) + "|"]
+                 "|" + "|".join(":---" if n < 2 else "---:" for n in range(len(columns))) + "|"]
         lines += ["| " + " | ".join(c) + " |" for c in cells]
         return "\n".join(lines)
     widths = [max(len(h), *(len(c[n]) for c in cells)) for n, h in enumerate(heads)]
-    left = {0, 1}
 
     def line(values: list[str]) -> str:
-        return "  ".join(v.ljust(w) if n in left else v.rjust(w) for n, (v, w) in enumerate(zip(values, widths,
-                                                                                                strict=True)))
+        return "  ".join(v.ljust(w) if n < 2 else v.rjust(w) for n, (v, w) in enumerate(zip(values, widths,
+                                                                                          strict=True)))
 
+    group = columns[0][2]
     out = [line(heads)]
     for n, c in enumerate(cells):
-        if n and rows[n]["scenario"] != rows[n - 1]["scenario"]:
+        if n and rows[n][group] != rows[n - 1][group]:
             out.append("")
         out.append(line(c))
     return "\n".join(out)

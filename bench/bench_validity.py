@@ -36,6 +36,7 @@ from typing import Any
 
 import yaml
 
+from bench_accuracy import format_table as accuracy_table  # the same table layout (bench/ is on sys.path)
 from motoekf.config import DEFAULT_CONFIG, load_config
 from motoekf.offline.replay import replay_log
 from motoekf.sim.ride_simulator import SCENARIOS, simulate, write_candump, write_candump_for_config, write_truth_csv
@@ -184,33 +185,9 @@ def aggregate(rides: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
-def _cells(row: dict[str, Any]) -> list[str]:
-    out = []
-    for _, _, key, fmt in COLUMNS:
-        v = row.get(key)
-        out.append("-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v))
-    return out
-
-
 def format_table(rows: list[dict[str, Any]], markdown: bool) -> str:
-    heads = [f"{h} [{u}]" if u else h for h, u, _, _ in COLUMNS]
-    cells = [_cells(r) for r in rows]
-    if markdown:
-        lines = ["| " + " | ".join(heads) + " |",
-                 "|" + "|".join(":---" if k in ("case", "scenario") else "---:" for _, _, k, _ in COLUMNS) + "|"]
-        return "\n".join(lines + ["| " + " | ".join(c) + " |" for c in cells])
-    widths = [max(len(h), *(len(c[n]) for c in cells)) for n, h in enumerate(heads)]
-
-    def line(values: list[str]) -> str:
-        return "  ".join(v.ljust(w) if n < 2 else v.rjust(w) for n, (v, w) in enumerate(zip(values, widths,
-                                                                                          strict=True)))
-
-    out = [line(heads)]
-    for n, c in enumerate(cells):
-        if n and rows[n]["case"] != rows[n - 1]["case"]:
-            out.append("")
-        out.append(line(c))
-    return "\n".join(out)
+    """bench_accuracy's table layout with this bench's COLUMNS (cases grouped)."""
+    return accuracy_table(rows, markdown, COLUMNS)
 
 
 def _names(known: tuple[str, ...], what: str):
