@@ -702,6 +702,43 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
 
 
+def _imu_delay_or_none(runs: list[RunData], specs: Sequence[RunSpec], args: argparse.Namespace, jobs: int
+                       ) -> LagFit | None:
+    """The IMU delay fit of ``tune``, or None (said on stderr) when no valid estimate meets the reference."""
+    try:
+        return estimate_imu_delay(runs, [s.log for s in specs], args.config, args.skip, jobs)
+    except ValueError as exc:
+        print(f"motoekf tune: IMU delay not estimated ({exc}); the snippet leaves imu_delay_s out", file=sys.stderr)
+        return None
+
+
+def _edge_notes(names: Sequence[str], values: Sequence[float], grids: Sequence[np.ndarray],
+                delay: LagFit | None) -> None:
+    """stderr notes for a best value on the edge of its grid (and the IMU delay on the edge of its own)."""
+    for name, value, grid in zip(names, values, grids, strict=True):
+        if len(grid) > 1 and value in (grid[0], grid[-1]):
+            print(f"note: the best {name} = {value:.4g} lies on the edge of its grid "
+                  f"[{grid[0]:.4g}, {grid[-1]:.4g}]; widen the grid to be sure it is the optimum", file=sys.stderr)
+    if delay is not None and delay.on_edge:
+        print(f"note: the IMU delay {delay.lag_s:.3f} s lies on the edge of its grid [0, {DEFAULT_MAX_LAG_S:g}] s; "
+              "the best-fit lag may lie beyond it", file=sys.stderr)
+
+
+def _write_plots_and_list(args: argparse.Namespace, out_dir: Path,
+                          write_plots: Callable[[], tuple[list[Path], str]]) -> None:
+    """The heat maps (unless --no-plots) and the ``wrote ...`` line of ``tune``."""
+    written = [out_dir / "tune.yaml", out_dir / "tune_results.csv"]
+    if args.no_plots:
+        print("heat maps: skipped (--no-plots)")
+    else:
+        pngs, why = write_plots()
+        if pngs:
+            written += pngs
+        else:
+            print(f"heat maps: skipped, {why}")
+    print("wrote " + ", ".join(str(p) for p in written))
+
+
 def tune_command(args: argparse.Namespace) -> int:
     """Run ``motoekf tune``; returns the exit status (0 ok, 64/66/65 bad RUN, 78 bad config)."""
     err = sys.stderr
@@ -760,13 +797,7 @@ def tune_command(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"motoekf tune: {exc}", file=err)
         return EX_DATAERR
-    try:
-        delay: LagFit | None = estimate_imu_delay(runs, [s.log for s in specs], args.config, args.skip, jobs)
-    except ValueError as exc:
-        delay = None
-        print(f"motoekf tune: IMU delay not estimated ({exc}); the snippet leaves imu_delay_s out", file=err)
-    out_dir = Path(args.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    delay = _imu_delay_or_none(runs, specs, args, jobs)
     snippet = format_snippet(result, args.skip, delay)
     (out_dir / "tune.yaml").write_text(snippet)
     write_results_csv(result, out_dir / "tune_results.csv")
@@ -780,24 +811,8 @@ def tune_command(args: argparse.Namespace) -> int:
     print(f"\nstage 2, q = {result.q:.4g}, r = {result.r:.4g}:")
     print(format_top_table(result.stage2, args.top))
     print(f"\n{snippet}", end="")
-    for name, value, grid in zip(("q", "r", "Kq", "Kr"), (result.q, result.r, result.kq, result.kr), grids,
-                                 strict=True):
-        if len(grid) > 1 and value in (grid[0], grid[-1]):
-            print(f"note: the best {name} = {value:.4g} lies on the edge of its grid "
-                  f"[{grid[0]:.4g}, {grid[-1]:.4g}]; widen the grid to be sure it is the optimum", file=err)
-    if delay is not None and delay.on_edge:
-        print(f"note: the IMU delay {delay.lag_s:.3f} s lies on the edge of its grid [0, {DEFAULT_MAX_LAG_S:g}] s; "
-              "the best-fit lag may lie beyond it", file=err)
-    written = [out_dir / "tune.yaml", out_dir / "tune_results.csv"]
-    if args.no_plots:
-        print("heat maps: skipped (--no-plots)")
-    else:
-        pngs, why = write_heatmaps(result, out_dir)
-        if pngs:
-            written += pngs
-        else:
-            print(f"heat maps: skipped, {why}")
-    print("wrote " + ", ".join(str(p) for p in written))
+    _edge_notes(("q", "r", "Kq", "Kr"), (result.q, result.r, result.kq, result.kr), grids, delay)
+    _write_plots_and_list(args, out_dir, lambda: write_heatmaps(result, out_dir))
     return 0
 
 
@@ -837,13 +852,8 @@ def _tune_extended(args: argparse.Namespace, specs: Sequence[RunSpec], runs: lis
     except (OSError, ValueError) as exc:
         print(f"motoekf tune: {exc}", file=err)
         return EX_DATAERR
-    try:
-        delay: LagFit | None = estimate_imu_delay(runs, [s.log for s in specs], args.config, args.skip, jobs)
-    except ValueError as exc:
-        delay = None
-        print(f"motoekf tune: IMU delay not estimated ({exc}); the snippet leaves imu_delay_s out", file=err)
-    out_dir = Path(args.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    delay = _imu_delay_or_none(runs, specs, args, jobs)
+    out_dir = Path(args.out_dir)  # made and tried writable by tune_command
     snippet = format_bias_snippet(result, args.skip, delay.lag_s if delay is not None else None)
     (out_dir / "tune.yaml").write_text(snippet)
     write_bias_results_csv(result, out_dir / "tune_results.csv")
@@ -859,29 +869,14 @@ def _tune_extended(args: argparse.Namespace, specs: Sequence[RunSpec], runs: lis
           f"accel_scale {result.accel_scale:.4g}:")
     print(format_top_table(result.stage2, args.top))
     print(f"\n{snippet}", end="")
-    if delay is not None and delay.on_edge:
-        print(f"note: the IMU delay {delay.lag_s:.3f} s lies on the edge of its grid [0, {DEFAULT_MAX_LAG_S:g}] s; "
-              "the best-fit lag may lie beyond it", file=err)
-    names = ("gyro_noise", "accel_scale", "roll_bias_walk", "bias_walk")
-    values = (result.gyro_noise_dps, result.accel_scale, result.roll_bias_walk_dps, result.bias_walk_dps)
-    for name, value, grid in zip(names, values, grids, strict=True):
-        if len(grid) > 1 and value in (grid[0], grid[-1]):
-            print(f"note: the best {name} = {value:.4g} lies on the edge of its grid "
-                  f"[{grid[0]:.4g}, {grid[-1]:.4g}]; widen the grid to be sure it is the optimum", file=err)
-    written = [out_dir / "tune.yaml", out_dir / "tune_results.csv"]
-    if args.no_plots:
-        print("heat maps: skipped (--no-plots)")
-    else:
-        unit = " [deg/s/sqrt(s)]"
-        pngs, why = write_stage_heatmaps([
-            (result.stage1, "tune_noise.png", "stage 1 (default filter)", (result.gyro_noise_dps, result.accel_scale),
-             (" [deg/sqrt(s)]", "")),
-            (result.stage2, "tune_bias_walk.png", "stage 2 (default filter)",
-             (result.roll_bias_walk_dps, result.bias_walk_dps), (unit, unit)),
-        ], out_dir)
-        if pngs:
-            written += pngs
-        else:
-            print(f"heat maps: skipped, {why}")
-    print("wrote " + ", ".join(str(p) for p in written))
+    _edge_notes(("gyro_noise", "accel_scale", "roll_bias_walk", "bias_walk"),
+                (result.gyro_noise_dps, result.accel_scale, result.roll_bias_walk_dps, result.bias_walk_dps), grids,
+                delay)
+    unit = " [deg/s/sqrt(s)]"
+    _write_plots_and_list(args, out_dir, lambda: write_stage_heatmaps([
+        (result.stage1, "tune_noise.png", "stage 1 (default filter)", (result.gyro_noise_dps, result.accel_scale),
+         (" [deg/sqrt(s)]", "")),
+        (result.stage2, "tune_bias_walk.png", "stage 2 (default filter)",
+         (result.roll_bias_walk_dps, result.bias_walk_dps), (unit, unit)),
+    ], out_dir))
     return 0
