@@ -162,13 +162,19 @@ def format_table(rows: list[dict[str, object]], markdown: bool, columns: Sequenc
     return "\n".join(out)
 
 
-def parse_scenarios(text: str) -> list[str]:
-    names = [s.strip() for s in text.split(",") if s.strip()]
-    unknown = [s for s in names if s not in SCENARIOS]
-    if unknown or not names:
-        raise argparse.ArgumentTypeError(f"unknown scenario(s) {', '.join(unknown) or '(none)'}; "
-                                         f"known: {', '.join(SCENARIOS)}")
-    return names
+def parse_names(known: Sequence[str], what: str):
+    """An argparse type: a comma list of names out of ``known`` (``what``: the word for one, in errors)."""
+    def parse(text: str) -> list[str]:
+        names = [s.strip() for s in text.split(",") if s.strip()]
+        unknown = [s for s in names if s not in known]
+        if unknown or not names:
+            raise argparse.ArgumentTypeError(f"unknown {what}(s) {', '.join(unknown) or '(none)'}; "
+                                             f"known: {', '.join(known)}")
+        return names
+    return parse
+
+
+parse_scenarios = parse_names(SCENARIOS, "scenario")
 
 
 def main() -> int:

@@ -37,6 +37,7 @@ from typing import Any
 import yaml
 
 from bench_accuracy import format_table as accuracy_table  # the same table layout (bench/ is on sys.path)
+from bench_accuracy import parse_names
 from motoekf.config import DEFAULT_CONFIG, load_config
 from motoekf.offline.replay import replay_log
 from motoekf.sim.ride_simulator import SCENARIOS, simulate, write_candump, write_candump_for_config, write_truth_csv
@@ -190,17 +191,6 @@ def format_table(rows: list[dict[str, Any]], markdown: bool) -> str:
     return accuracy_table(rows, markdown, COLUMNS)
 
 
-def _names(known: tuple[str, ...], what: str):
-    def parse(text: str) -> list[str]:
-        names = [s.strip() for s in text.split(",") if s.strip()]
-        unknown = [s for s in names if s not in known]
-        if unknown or not names:
-            raise argparse.ArgumentTypeError(f"unknown {what}(s) {', '.join(unknown) or '(none)'}; "
-                                             f"known: {', '.join(known)}")
-        return names
-    return parse
-
-
 def _seeds(text: str) -> list[int]:
     try:
         seeds = [int(s) for s in text.split(",") if s.strip()]
@@ -214,9 +204,9 @@ def _seeds(text: str) -> list[int]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=_seeds, default=[1, 2, 3], metavar="LIST", help="simulator seeds (1,2,3)")
-    parser.add_argument("--cases", type=_names(CASE_NAMES, "case"), default=list(CASE_NAMES), metavar="LIST",
+    parser.add_argument("--cases", type=parse_names(CASE_NAMES, "case"), default=list(CASE_NAMES), metavar="LIST",
                         help="comma list of cases (default all: " + ",".join(CASE_NAMES).replace("%", "%%") + ")")
-    parser.add_argument("--scenarios", type=_names(SCENARIOS, "scenario"), default=list(SCENARIOS), metavar="LIST",
+    parser.add_argument("--scenarios", type=parse_names(SCENARIOS, "scenario"), default=list(SCENARIOS), metavar="LIST",
                         help=f"comma list of scenarios (default all: {','.join(SCENARIOS)})")
     parser.add_argument("--duration", type=float, default=90.0, metavar="S",
                         help="ride length in s (faults: 4/3 of it; default %(default)s)")
