@@ -342,11 +342,6 @@ class AttitudePipeline:
             ekf.roll, ekf.pitch, bekf.bias, checks,
         )
 
-    def _speed_at_lean(self, roll: float, pitch: float, gyro: tuple[float, float, float], v_wheel: float,
-                       vdot_wheel: float, ratio: float) -> tuple[float, float]:
-        """``speed_at_lean`` with this config's ``estimator.lean_rate_term``."""
-        return speed_at_lean(roll, pitch, gyro, v_wheel, vdot_wheel, ratio, self.config.lean_rate_term)
-
     def _step_bias_ekf(self, sample: Sample, accel: tuple[float, float, float], v_wheel: float,
                        vdot_wheel: float, ratio: float, measure: bool) -> tuple[int, float, float]:
         """The default filter's step with the raw gyro, its standstill anchor and the monitor.

@@ -20,6 +20,7 @@ from motoekf.config import DEFAULT_CONFIG, load_config
 from motoekf.estimation.attitude_bias_ekf import AttitudeBiasEKF, lever_arm_accel, solve_attitude
 from motoekf.estimation.attitude_ekf import body_rates
 from motoekf.estimation.input_integrity import FROZEN, OK, OUT_OF_RANGE, SKIP, InputIntegrity
+from motoekf.estimation.wheel_speed import speed_at_lean
 from motoekf.offline.accuracy import load_csv_columns, match_times
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
@@ -212,12 +213,12 @@ def test_dvdt_lean_rate_term(config):
         dk = -ratio * math.sin(roll) * math.radians(45.0)
         vdot_wheel = -30.0 * dk / k_roll**2  # the wheel turns faster as the radius shrinks
         gyro = (math.radians(45.0), 0.0, 0.0)
-        v, vdot = p._speed_at_lean(roll, 0.0, gyro, v_wheel, vdot_wheel, ratio)
+        v, vdot = speed_at_lean(roll, 0.0, gyro, v_wheel, vdot_wheel, ratio, p._lean_rate_term)
         worst = max(worst, abs(vdot))
         assert abs(v - 30.0) < 1e-9
     assert worst < 1e-9
     off = AttitudePipeline(dataclasses.replace(config, lean_rate_term=False))
-    _, vdot = off._speed_at_lean(math.radians(40), 0.0, (math.radians(45.0), 0, 0), 31.0, 1.5, ratio)
+    _, vdot = speed_at_lean(math.radians(40), 0.0, (math.radians(45.0), 0, 0), 31.0, 1.5, ratio, off._lean_rate_term)
     assert abs(vdot) > 1.0  # without the term the artefact of the issue (+3.7 m/s^2 peak) is back
 
 
