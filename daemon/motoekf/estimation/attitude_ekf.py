@@ -32,7 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .attitude_ekf_step import predict_step, update_step
+from . import attitude_ekf_step as step
+from .attitude_ekf_step import REFUSED, predict_step, sample_interval, update_step  # noqa: F401  (re-exported)
 
 STANDARD_GRAVITY = 9.80665  # m/s^2
 
@@ -83,28 +84,6 @@ class EkfParams:
 
 
 # --- the model, eq. (3), (5), (6), (9) -------------------------------------------------
-
-
-# --- which samples a filter takes --------------------------------------------------------
-
-REFUSED = -1.0  # sample_interval: the sample is not taken (counted as rejected)
-
-
-def sample_interval(prev_t: float | None, t: float, inputs_sum: float, max_gap_s: float) -> float:
-    """The interval (s) a filter integrates over to the sample at t, for both EKFs.
-
-    REFUSED for a non-finite input (``inputs_sum``: the sum of every input used, NaN or inf if any
-    is) or a time that does not advance; 0.0 for the first sample or after a gap longer than
-    ``max_gap_s`` (start afresh rather than integrate blindly across it); else t - prev_t.
-    """
-    if not math.isfinite(inputs_sum):
-        return REFUSED
-    if prev_t is None:
-        return 0.0
-    ts = t - prev_t
-    if ts <= 0.0:
-        return REFUSED
-    return 0.0 if ts > max_gap_s else ts
 
 
 def euler_rates(phi: float, theta: float, wx: float, wy: float, wz: float) -> tuple[float, float, float]:
@@ -192,6 +171,19 @@ def output_jacobian(x: Sequence[float], u: Sequence[float]) -> np.ndarray:
 # --- the filter ------------------------------------------------------------------------
 
 
+def parameter_vector(params: EkfParams, gravity: float = STANDARD_GRAVITY) -> list[float]:
+    """The constants ``prm`` of ``attitude_ekf_step.filter_step`` (the K_* indices) for these parameters."""
+    p = params
+    prm = [0.0] * step.PRM_SIZE
+    prm[step.K_Q11], prm[step.K_Q22] = p.q, p.q * p.kq
+    prm[step.K_IR1], prm[step.K_IR2], prm[step.K_IR3] = 1.0 / p.r, 1.0 / (p.r * p.kr), 1.0 / p.r
+    prm[step.K_GRAV] = gravity
+    prm[step.K_MAX_ROLL], prm[step.K_MAX_PITCH], prm[step.K_MAX_GAP] = p.max_abs_roll, p.max_abs_pitch, p.max_gap_s
+    prm[step.K_PHI0], prm[step.K_THETA0] = p.initial_roll, p.initial_pitch
+    prm[step.K_P0_11], prm[step.K_P0_22] = p.initial_roll_std**2, p.initial_pitch_std**2
+    return [float(v) for v in prm]
+
+
 class AttitudeEKF:
     """Roll/pitch EKF with a filterpy-like predict/update split.
 
@@ -199,96 +191,111 @@ class AttitudeEKF:
     ``y`` (last innovation, m/s^2), ``nis`` (last normalised innovation squared).
     ``step(t, gyro, accel, speed, accel_long)`` is what the pipeline calls once per
     sample: it predicts with the previous sample's inputs over the measured interval,
-    then updates with this sample.
+    then updates with this sample. The step is ``attitude_ekf_step.filter_step`` on the flat
+    list ``s`` (S_* indices) with the constants ``prm``, the same function the bank compiles.
     """
 
     def __init__(self, params: EkfParams | None = None, gravity: float = STANDARD_GRAVITY) -> None:
         self.params = params or EkfParams()
         self.gravity = float(gravity)
-        p = self.params
-        self._q11, self._q22 = p.q, p.q * p.kq
-        self._ir1, self._ir2, self._ir3 = 1.0 / p.r, 1.0 / (p.r * p.kr), 1.0 / p.r
-        self._p0_11, self._p0_22 = p.initial_roll_std**2, p.initial_pitch_std**2
-        self._max_roll, self._max_pitch = p.max_abs_roll, p.max_abs_pitch
-        self.resets = 0
-        self.rejected = 0
+        self.prm = parameter_vector(self.params, self.gravity)
+        self.s = [0.0] * step.STATE_SIZE
         self.reset()
 
     # plain attributes as numpy views for users; the hot path keeps floats
     @property
     def x(self) -> np.ndarray:
-        return np.array([self._phi, self._theta])
+        return np.array(self.s[step.S_PHI:step.S_THETA + 1])
 
     @property
     def P(self) -> np.ndarray:  # noqa: N802 (filterpy's name)
-        return np.array([[self._p11, self._p12], [self._p12, self._p22]])
+        s = self.s
+        return np.array([[s[step.S_P11], s[step.S_P12]], [s[step.S_P12], s[step.S_P22]]])
 
     @property
     def y(self) -> np.ndarray:
-        return np.array(self._innovation)
+        return np.array(self.innovation)
 
     @property
     def innovation(self) -> tuple[float, float, float]:
         """Last innovation y - g(x-, u) as floats, m/s^2."""
-        return self._innovation
+        s = self.s
+        return s[step.S_E1], s[step.S_E2], s[step.S_E3]
+
+    @property
+    def nis(self) -> float:
+        """Normalised innovation squared of the last update."""
+        return self.s[step.S_NIS]
 
     @property
     def roll(self) -> float:
         """Roll estimate, rad."""
-        return self._phi
+        return self.s[step.S_PHI]
 
     @property
     def pitch(self) -> float:
         """Pitch estimate, rad."""
-        return self._theta
+        return self.s[step.S_THETA]
 
     @property
     def roll_std(self) -> float:
         """Posterior standard deviation of roll, rad."""
-        return math.sqrt(self._p11)
+        return math.sqrt(self.s[step.S_P11])
 
     @property
     def pitch_std(self) -> float:
         """Posterior standard deviation of pitch, rad."""
-        return math.sqrt(self._p22)
+        return math.sqrt(self.s[step.S_P22])
+
+    @property
+    def resets(self) -> int:
+        """Re-initialisations (gaps, requests)."""
+        return int(self.s[step.S_RESETS])
+
+    @property
+    def rejected(self) -> int:
+        """Refused samples (non-finite input, time not advancing)."""
+        return int(self.s[step.S_REJECTED])
+
+    @property
+    def start_time(self) -> float | None:
+        """Time of the first sample since the last (re)start (s), None before one."""
+        t = self.s[step.S_START]
+        return None if math.isnan(t) else t
 
     def reset(self, roll: float | None = None, pitch: float | None = None) -> None:
-        """Back to the configured initial state and covariance (or the given angles)."""
+        """Back to the configured initial state and covariance (or the given angles); counters kept."""
         p = self.params
-        self._phi = p.initial_roll if roll is None else float(roll)
-        self._theta = p.initial_pitch if pitch is None else float(pitch)
-        self._p11 = self._p0_11
-        self._p12 = 0.0
-        self._p22 = self._p0_22
-        self._innovation = (0.0, 0.0, 0.0)
-        self.nis = 0.0
-        self._prev_t: float | None = None
-        self._prev_u: tuple[float, float, float] | None = None
-        self.start_time: float | None = None  # time of the first sample since the last (re)start
+        step.reset_state(self.s, self.prm, p.initial_roll if roll is None else float(roll),
+                         p.initial_pitch if pitch is None else float(pitch))
 
     def set_state(self, x: Sequence[float], P: Sequence[Sequence[float]]) -> None:  # noqa: N803
         """Set state and covariance directly (tests, benchmarks)."""
-        self._phi, self._theta = float(x[0]), float(x[1])
-        self._p11, self._p12, self._p22 = float(P[0][0]), 0.5 * (float(P[0][1]) + float(P[1][0])), float(P[1][1])
+        s = self.s
+        s[step.S_PHI], s[step.S_THETA] = float(x[0]), float(x[1])
+        s[step.S_P11], s[step.S_P12], s[step.S_P22] = float(P[0][0]), 0.5 * (float(P[0][1]) + float(P[1][0])), float(
+            P[1][1])
 
     def predict(self, wx: float, wy: float, wz: float, ts: float) -> None:
         """A priori step over ts seconds with the body rates of the previous sample (eq. 12, 14, 15)."""
-        self._phi, self._theta, self._p11, self._p12, self._p22 = predict_step(
-            self._phi, self._theta, self._p11, self._p12, self._p22, wx, wy, wz, ts,
-            self._q11, self._q22, self._max_roll, self._max_pitch)
+        s, prm = self.s, self.prm
+        s[0], s[1], s[2], s[3], s[4] = predict_step(
+            s[0], s[1], s[2], s[3], s[4], wx, wy, wz, ts, prm[step.K_Q11], prm[step.K_Q22],
+            prm[step.K_MAX_ROLL], prm[step.K_MAX_PITCH])
 
     def update(
         self, ax: float, ay: float, az: float, wx: float, wz: float, vdot: float, v: float
     ) -> None:
         """A posteriori step with the measured specific force and this sample's inputs (eq. 12, 13, 15)."""
+        s, prm = self.s, self.prm
         (phi, theta, p11, p12, p22, e1, e2, e3, nis, restarted) = update_step(
-            self._phi, self._theta, self._p11, self._p12, self._p22, ax, ay, az, wx, wz, vdot, v,
-            self.gravity, self._ir1, self._ir2, self._ir3, self._p0_11, self._p0_22, self._max_roll, self._max_pitch)
+            s[0], s[1], s[2], s[3], s[4], ax, ay, az, wx, wz, vdot, v, prm[step.K_GRAV], prm[step.K_IR1],
+            prm[step.K_IR2], prm[step.K_IR3], prm[step.K_P0_11], prm[step.K_P0_22], prm[step.K_MAX_ROLL],
+            prm[step.K_MAX_PITCH])
         if restarted:
             self.reinitialise()
-        self._phi, self._theta, self._p11, self._p12, self._p22 = phi, theta, p11, p12, p22
-        self._innovation = (e1, e2, e3)
-        self.nis = nis
+        s[0], s[1], s[2], s[3], s[4] = phi, theta, p11, p12, p22
+        s[step.S_E1], s[step.S_E2], s[step.S_E3], s[step.S_NIS] = e1, e2, e3, nis
 
     def step(
         self,
@@ -307,41 +314,11 @@ class AttitudeEKF:
         Returns False (and counts it in ``rejected``) when the sample is refused: a
         non-finite input, or a time that does not advance. An interval longer than
         ``params.max_gap_s`` re-initialises the filter (counted in ``resets``) instead of
-        integrating blindly across the gap.
+        integrating blindly across the gap. (``attitude_ekf_step.filter_step``.)
         """
-        wx, wy, wz = gyro[0], gyro[1], gyro[2]
-        ax, ay, az = accel[0], accel[1], accel[2]
-        total = wx + wy + wz + ax + ay + az + t + ((speed + accel_long) if measure else 0.0)
-        ts = sample_interval(self._prev_t, t, total, self.params.max_gap_s)
-        if ts == REFUSED:
-            self.rejected += 1
-            return False
-        if self._prev_t is not None:
-            if ts == 0.0:  # a gap
-                self.reinitialise()
-            else:
-                pwx, pwy, pwz = self._prev_u  # type: ignore[misc]
-                # predict() and update() inlined: one call each into attitude_ekf_step on the live path
-                self._phi, self._theta, self._p11, self._p12, self._p22 = predict_step(
-                    self._phi, self._theta, self._p11, self._p12, self._p22, pwx, pwy, pwz, ts,
-                    self._q11, self._q22, self._max_roll, self._max_pitch)
-        if measure:
-            (phi, theta, p11, p12, p22, e1, e2, e3, nis, restarted) = update_step(
-                self._phi, self._theta, self._p11, self._p12, self._p22, ax, ay, az, wx, wz, accel_long, speed,
-                self.gravity, self._ir1, self._ir2, self._ir3, self._p0_11, self._p0_22,
-                self._max_roll, self._max_pitch)
-            if restarted:
-                self.reinitialise()
-            self._phi, self._theta, self._p11, self._p12, self._p22 = phi, theta, p11, p12, p22
-            self._innovation = (e1, e2, e3)
-            self.nis = nis
-        if self._prev_t is None:
-            self.start_time = t
-        self._prev_t = t
-        self._prev_u = (wx, wy, wz)
-        return True
+        return step.filter_step(self.s, self.prm, t, gyro[0], gyro[1], gyro[2], accel[0], accel[1], accel[2],
+                                speed, accel_long, measure)
 
     def reinitialise(self) -> None:
         """Re-initialise after a gap or on request; counted in ``resets``."""
-        self.resets += 1
-        self.reset()
+        step.reinitialise_state(self.s, self.prm)

@@ -1,12 +1,11 @@
 """A bank of M attitude EKFs with different (q, r, Kq, Kr), advanced over the same samples.
 
 Every member sees the same inputs; only the tuning differs. Each member is exactly the scalar
-``AttitudeEKF``: the kernel below runs, per member, the same ``predict_step`` and ``update_step``
-(attitude_ekf_step.py, the one definition of the filter step) and ``sample_interval`` (which
-samples a filter takes, attitude_ekf.py) in the same sequence as ``AttitudeEKF.step``:
+``AttitudeEKF``: the kernel below runs, per member, the function ``AttitudeEKF.step`` runs,
+``attitude_ekf_step.filter_step`` (the one definition of the step: which samples are taken,
 Euler-forward prediction with the previous sample's gyro, information-form update,
-re-initialisation after a gap > ``max_gap_s``, predict-only samples (``measure=False``),
-rejection of non-finite samples and non-advancing times, plus the pipeline's lean correction of V.
+re-initialisation after a gap > ``max_gap_s``, predict-only samples, rejected samples), after the
+pipeline's lean correction of V.
 
 With numba (the ``motoekf[fast]`` extra) the kernel is compiled, members in parallel (prange);
 without it the same source runs as Python, one member after the other (slower: about the scalar
@@ -24,105 +23,62 @@ from typing import Any
 
 import numpy as np
 
-from .attitude_ekf import REFUSED, STANDARD_GRAVITY, EkfParams, sample_interval
-from .attitude_ekf_step import predict_step, update_step
-from .jit_compiler import compile_kernel, numba_missing_reason
+from . import attitude_ekf_step as step
+from .attitude_ekf import STANDARD_GRAVITY, EkfParams, parameter_vector
+from .jit_compiler import compile_kernel, jit_functions, numba_missing_reason
 from .wheel_speed import speed_at_lean
 
 ChunkCallback = Callable[[int, int, np.ndarray, np.ndarray], None]
 
-# per-member state row: the scalar filter's attributes, as floats
-_PHI, _THETA, _P11, _P12, _P22, _PREV_T, _PWX, _PWY, _PWZ, _HAS_PREV = range(10)
-_E1, _E2, _E3, _NIS, _RESETS, _REJECTED, _START = range(10, 17)
-_STATE_SIZE = 17
 
+def make_bank_kernel(filter_step: Callable[..., Any], lean: Callable[..., Any], prange: Callable[..., Any]
+                     ) -> Callable[..., None]:
+    """The bank kernel over ``filter_step`` (the scalar filter's whole step, attitude_ekf_step.py) and
+    ``lean`` (the pipeline's V, dV/dt at lean, wheel_speed.speed_at_lean); plain or compiled.
 
-def make_bank_kernel(predict: Callable[..., Any], update: Callable[..., Any], lean: Callable[..., Any],
-                     interval: Callable[..., Any], prange: Callable[..., Any]) -> Callable[..., None]:
-    """The bank kernel over ``predict``/``update`` (the step functions, attitude_ekf_step.py), ``lean``
-    (the pipeline's V, dV/dt at lean, wheel_speed.speed_at_lean) and ``interval`` (which samples a
-    filter takes, attitude_ekf.sample_interval); plain or compiled.
-
-    ``bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown, q11, q22, ir1, ir2,
-    ir3, consts, state, out, accepted)`` advances every member j (``prange``) through samples
-    i0..i1-1: per sample exactly ``AttitudeEKF.step`` (after the pipeline's V, dV/dt lean correction
-    by ``crown``), updating ``state[j]`` (the row layout above) and writing roll and pitch to
-    ``out[j][0][i - i0]``, ``out[j][1][i - i0]``; member 0 writes ``accepted[i]``. ``consts`` =
-    [gravity, max_roll, max_pitch, max_gap_s, initial roll, initial pitch, initial p11, initial p22,
-    lean-rate term (1.0 on, 0.0 off)].
+    ``bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown, prm, lean_rate,
+    state, out, accepted)`` advances every member j (``prange``) through samples i0..i1-1: per
+    sample the pipeline's V, dV/dt lean correction by ``crown`` with the member's state before the
+    step, then ``filter_step(state[j], prm[j], ...)`` (the state and constant layouts S_*, K_* of
+    attitude_ekf_step.py), writing roll and pitch to ``out[j][0][i - i0]``, ``out[j][1][i - i0]``;
+    member 0 writes ``accepted[i]``. ``lean_rate``: the lean-rate term on (True) or off.
     Indexing is ``a[i][k]`` throughout so the same source runs on numpy arrays (compiled) and on
     nested Python lists (plain Python, much faster there than numpy element access).
     """
+    phi_i, theta_i = step.S_PHI, step.S_THETA
 
     def bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown,  # noqa: PLR0913
-                   q11, q22, ir1, ir2, ir3, consts, state, out, accepted):
-        grav, max_roll, max_pitch, max_gap = consts[0], consts[1], consts[2], consts[3]
-        phi0, theta0, p0_11, p0_22 = consts[4], consts[5], consts[6], consts[7]
-        lean_rate = consts[8] != 0.0
-        for j in prange(len(q11)):
-            s = state[j]
-            phi, theta, p11, p12, p22 = s[0], s[1], s[2], s[3], s[4]
-            prev_t, pwx, pwy, pwz, has_prev = s[5], s[6], s[7], s[8], s[9] != 0.0
-            e1, e2, e3, nis = s[10], s[11], s[12], s[13]
-            resets, rejected, start = s[14], s[15], s[16]
-            jq11, jq22, jir1, jir2, jir3 = q11[j], q22[j], ir1[j], ir2[j], ir3[j]
+                   prm, lean_rate, state, out, accepted):
+        for j in prange(len(prm)):
+            s, pj = state[j], prm[j]
             roll_out, pitch_out = out[j][0], out[j][1]
             for i in range(i0, i1):
                 ok = False
                 if feed[i]:
-                    ti = t[i]
                     g, a = gyro[i], accel[i]
-                    wx, wy, wz = g[0], g[1], g[2]
-                    ax, ay, az = a[0], a[1], a[2]
                     meas = measure[i]
                     v, vd = speed[i], accel_long[i]
                     cr = crown[i]
                     if meas and cr != 0.0:  # the pipeline's V, dV/dt at lean, with the state before this step
-                        v, vd = lean(phi, theta, (wx, wy, wz), v, vd, cr, lean_rate)
-                    # --- AttitudeEKF.step ---
-                    total = wx + wy + wz + ax + ay + az + ti + ((v + vd) if meas else 0.0)
-                    ts = interval(prev_t if has_prev else None, ti, total, max_gap)
-                    ok = ts != REFUSED
-                    if not ok:
-                        rejected += 1.0
-                    elif has_prev:
-                        if ts == 0.0:  # a gap
-                            resets += 1.0
-                            phi, theta, p11, p12, p22 = phi0, theta0, p0_11, 0.0, p0_22
-                            e1, e2, e3, nis = 0.0, 0.0, 0.0, 0.0
-                            has_prev = False
-                        else:
-                            phi, theta, p11, p12, p22 = predict(phi, theta, p11, p12, p22, pwx, pwy, pwz, ts,
-                                                                jq11, jq22, max_roll, max_pitch)
-                    if ok:
-                        if meas:
-                            (phi, theta, p11, p12, p22, e1, e2, e3, nis, restarted) = update(
-                                phi, theta, p11, p12, p22, ax, ay, az, wx, wz, vd, v, grav, jir1, jir2, jir3,
-                                p0_11, p0_22, max_roll, max_pitch)
-                            if restarted:
-                                resets += 1.0
-                                has_prev = False
-                        if not has_prev:
-                            start = ti
-                        prev_t, pwx, pwy, pwz, has_prev = ti, wx, wy, wz, True
+                        v, vd = lean(s[phi_i], s[theta_i], (g[0], g[1], g[2]), v, vd, cr, lean_rate)
+                    ok = filter_step(s, pj, t[i], g[0], g[1], g[2], a[0], a[1], a[2], v, vd, meas)
                 if j == 0:
                     accepted[i] = ok
-                roll_out[i - i0] = phi
-                pitch_out[i - i0] = theta
-            s[0], s[1], s[2], s[3], s[4] = phi, theta, p11, p12, p22
-            s[5], s[6], s[7], s[8], s[9] = prev_t, pwx, pwy, pwz, 1.0 if has_prev else 0.0
-            s[10], s[11], s[12], s[13] = e1, e2, e3, nis
-            s[14], s[15], s[16] = resets, rejected, start
+                roll_out[i - i0] = s[phi_i]
+                pitch_out[i - i0] = s[theta_i]
 
     return bank_chunk
 
 
 def _compiled_kernel() -> Callable[..., None] | None:
-    return compile_kernel("attitude_ekf_bank", lambda njit, prange: make_bank_kernel(
-        njit(predict_step), njit(update_step), njit(speed_at_lean), njit(sample_interval), prange), parallel=True)
+    def factory(njit: Callable[..., Any], prange: Callable[..., Any]) -> Callable[..., None]:
+        compiled = jit_functions(njit, step.KERNEL_FUNCTIONS)
+        return make_bank_kernel(compiled["filter_step"], njit(speed_at_lean), prange)
+
+    return compile_kernel("attitude_ekf_bank", factory, parallel=True)
 
 
-_python_kernel = make_bank_kernel(predict_step, update_step, speed_at_lean, sample_interval, range)
+_python_kernel = make_bank_kernel(step.filter_step, speed_at_lean, range)
 
 
 def _member_array(name: str, value: float | Sequence[float] | np.ndarray, m: int | None) -> np.ndarray:
@@ -169,21 +125,20 @@ class AttitudeEKFBank:
         self.size = m
         self.params = params or EkfParams()
         self.gravity = float(gravity)
-        # the same products as AttitudeEKF.__init__
-        self._q11 = self.q.copy()
-        self._q22 = self.q * self.kq
-        self._ir1 = 1.0 / self.r
-        self._ir2 = 1.0 / (self.r * self.kr)
-        self._ir3 = 1.0 / self.r
-        p = self.params
-        self._consts = np.array([self.gravity, p.max_abs_roll, p.max_abs_pitch, p.max_gap_s, p.initial_roll,
-                                 p.initial_pitch, p.initial_roll_std**2, p.initial_pitch_std**2,
-                                 1.0 if lean_rate_term else 0.0])
+        # filter_step's constants per member: the configured ones, with the member's Q and R^-1 as
+        # attitude_ekf.parameter_vector forms them
+        prm = np.tile(np.array(parameter_vector(self.params, self.gravity)), (m, 1))
+        prm[:, step.K_Q11] = self.q
+        prm[:, step.K_Q22] = self.q * self.kq
+        prm[:, step.K_IR1] = 1.0 / self.r
+        prm[:, step.K_IR2] = 1.0 / (self.r * self.kr)
+        prm[:, step.K_IR3] = 1.0 / self.r
+        self._prm = prm
         if compiled and numba_missing_reason():
             raise RuntimeError(numba_missing_reason())
         self._kernel = _compiled_kernel() if compiled is None or compiled else None
         self.compiled = self._kernel is not None
-        self._state = np.empty((m, _STATE_SIZE))
+        self._state = np.zeros((m, step.STATE_SIZE))
         self.reset()
 
     # --- views ---------------------------------------------------------------------------
@@ -194,78 +149,67 @@ class AttitudeEKFBank:
     @property
     def x(self) -> np.ndarray:
         """States (M, 2): [roll, pitch] in rad (a copy)."""
-        return self._state[:, _PHI:_THETA + 1].copy()
+        return self._state[:, step.S_PHI:step.S_THETA + 1].copy()
 
     @property
     def roll(self) -> np.ndarray:
         """Roll estimates (M,), rad."""
-        return self._state[:, _PHI].copy()
+        return self._state[:, step.S_PHI].copy()
 
     @property
     def pitch(self) -> np.ndarray:
         """Pitch estimates (M,), rad."""
-        return self._state[:, _THETA].copy()
+        return self._state[:, step.S_THETA].copy()
 
     @property
     def p11(self) -> np.ndarray:
         """Roll variance (M,), rad^2."""
-        return self._state[:, _P11].copy()
+        return self._state[:, step.S_P11].copy()
 
     @property
     def p12(self) -> np.ndarray:
         """Roll-pitch covariance (M,), rad^2."""
-        return self._state[:, _P12].copy()
+        return self._state[:, step.S_P12].copy()
 
     @property
     def p22(self) -> np.ndarray:
         """Pitch variance (M,), rad^2."""
-        return self._state[:, _P22].copy()
+        return self._state[:, step.S_P22].copy()
 
     @property
     def nis(self) -> np.ndarray:
         """Normalised innovation squared of the last update (M,), as AttitudeEKF.nis."""
-        return self._state[:, _NIS].copy()
+        return self._state[:, step.S_NIS].copy()
 
     @property
     def resets(self) -> int:
         """Re-initialisations (gaps), as AttitudeEKF.resets (member 0's; the sample rules are common)."""
-        return int(self._state[0, _RESETS]) + self._extra_resets
+        return int(self._state[0, step.S_RESETS])
 
     @property
     def rejected(self) -> int:
         """Refused samples, as AttitudeEKF.rejected (member 0's)."""
-        return int(self._state[0, _REJECTED])
+        return int(self._state[0, step.S_REJECTED])
 
     @property
     def start_time(self) -> float | None:
         """Time of the first sample since the last (re)start (member 0's), s."""
-        v = float(self._state[0, _START])
-        return None if math.isnan(v) or not self._state[0, _HAS_PREV] else v
+        v = float(self._state[0, step.S_START])
+        return None if math.isnan(v) else v
 
     # --- state ---------------------------------------------------------------------------
 
-    def _initial_state(self) -> None:
-        p = self.params
-        st = self._state
-        st[:] = 0.0
-        st[:, _PHI] = p.initial_roll
-        st[:, _THETA] = p.initial_pitch
-        st[:, _P11] = p.initial_roll_std**2
-        st[:, _P22] = p.initial_pitch_std**2
-        st[:, _PREV_T] = math.nan
-        st[:, _START] = math.nan
-
     def reset(self) -> None:
         """Back to the configured initial state and covariance for every member; counters to 0."""
-        self._initial_state()
-        self._extra_resets = 0
+        p = self.params
+        self._state[:] = 0.0
+        for s, prm in zip(self._state, self._prm, strict=True):
+            step.reset_state(s, prm, p.initial_roll, p.initial_pitch)
 
     def reinitialise(self) -> None:
         """Re-initialise on request (as after a gap); counted in ``resets``."""
-        counts = self._state[:, _RESETS:_REJECTED + 1].copy()
-        self._initial_state()
-        self._state[:, _RESETS:_REJECTED + 1] = counts
-        self._extra_resets += 1
+        for s, prm in zip(self._state, self._prm, strict=True):
+            step.reinitialise_state(s, prm)
 
     # --- the filter ----------------------------------------------------------------------
 
@@ -327,29 +271,26 @@ class AttitudeEKFBank:
             np.ones(n, dtype=bool) if feed is None else np.ascontiguousarray(feed, dtype=bool),
             np.zeros(n) if crown is None else np.ascontiguousarray(crown, dtype=float),
         )
-        members = (self._q11, self._q22, self._ir1, self._ir2, self._ir3)
+        prm: Any = self._prm
         accepted = np.zeros(n, dtype=bool)
         size = max(1, min(chunk, n))
         buf = np.empty((self.size, 2, size))  # member-major for the kernel; handed out as (samples, 2, M)
         kernel = self._kernel
         if kernel is None:  # plain Python: nested lists index far faster than numpy elements
             cols = tuple(c.tolist() for c in cols)
-            members = tuple(c.tolist() for c in members)
-            consts: Any = self._consts.tolist()
-        else:
-            consts = self._consts
+            prm = prm.tolist()
         acc = [False] * n
         for start in range(0, n, size):
             stop = min(n, start + size)
             if kernel is None:
                 state = self._state.tolist()
                 out = [[[0.0] * (stop - start), [0.0] * (stop - start)] for _ in range(self.size)]
-                _python_kernel(start, stop, *cols, *members, consts, state, out, acc)
+                _python_kernel(start, stop, *cols, prm, self.lean_rate_term, state, out, acc)
                 self._state[:] = state
                 buf[:, :, :stop - start] = out
                 accepted[start:stop] = acc[start:stop]
             else:
-                kernel(start, stop, *cols, *members, consts, self._state, buf, accepted)
+                kernel(start, stop, *cols, prm, self.lean_rate_term, self._state, buf, accepted)
             if on_chunk is not None:
                 on_chunk(start, stop, buf[:, :, :stop - start].transpose(2, 1, 0), accepted[start:stop])
         return accepted

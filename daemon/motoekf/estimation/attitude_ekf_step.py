@@ -1,13 +1,15 @@
-"""The one definition of the attitude EKF's step, as plain functions on floats.
+"""The one definition of the attitude EKF's step, as plain functions on floats and flat vectors.
 
 ``predict_step`` and ``update_step`` are the paper's eq. (11)-(15) in closed form (see
 attitude_ekf.py for the model and the information-form update). They take and return plain
-floats (state phi, theta in rad; covariance p11, p12, p22 in rad^2) and use nothing but
-``math`` and arithmetic, so that:
+floats (state phi, theta in rad; covariance p11, p12, p22 in rad^2). ``filter_step`` is the whole
+per-sample step around them (which samples are taken, ``sample_interval``; re-initialisation after
+a gap; predict-only samples; the counters) on a flat state vector ``s`` (S_* indices) and the
+constants ``prm`` (K_* indices). They use nothing but ``math`` and arithmetic, so that:
 
-- the live filter (``AttitudeEKF``) runs them as ordinary Python, and
-- numba's ``njit`` compiles the very same source into the bank and batch kernels
-  (estimation/compiled_kernels.py), when numba (the ``motoekf[fast]`` extra) is installed.
+- the live filter (``AttitudeEKF``, a holder of ``s`` and ``prm``) runs them as ordinary Python, and
+- numba's ``njit`` compiles the very same source into the bank kernel (attitude_ekf_bank.py,
+  through jit_compiler.jit_functions), when numba (the ``motoekf[fast]`` extra) is installed.
 
 Do not call numpy here, do not raise, do not allocate: numba must type every line, and the
 live path pays for every call.
@@ -16,6 +18,37 @@ live path pays for every call.
 from __future__ import annotations
 
 import math
+
+REFUSED = -1.0  # sample_interval: the sample is not taken (counted as rejected)
+
+# the flat state s of filter_step
+S_PHI, S_THETA, S_P11, S_P12, S_P22 = range(5)  # rad, rad^2
+S_PREV_T, S_PWX, S_PWY, S_PWZ, S_HAS_PREV = range(5, 10)  # the previous sample taken: t (s), gyro (rad/s), 1.0/0.0
+S_E1, S_E2, S_E3, S_NIS = range(10, 14)  # last innovation (m/s^2) and its NIS
+S_RESETS, S_REJECTED, S_START = range(14, 17)  # counters; time of the first sample since the last (re)start or NaN
+STATE_SIZE = 17
+# the constants prm of filter_step
+K_Q11, K_Q22, K_IR1, K_IR2, K_IR3 = range(5)  # Q = diag(q11, q22) added per step (eq. 18), R^-1's diagonal
+K_GRAV, K_MAX_ROLL, K_MAX_PITCH, K_MAX_GAP = range(5, 9)  # m/s^2, rad, rad, s
+K_PHI0, K_THETA0, K_P0_11, K_P0_22 = range(9, 13)  # initial state (rad) and variances (rad^2)
+PRM_SIZE = 13
+
+
+def sample_interval(prev_t: float | None, t: float, inputs_sum: float, max_gap_s: float) -> float:
+    """The interval (s) a filter integrates over to the sample at t, for both EKFs.
+
+    REFUSED for a non-finite input (``inputs_sum``: the sum of every input used, NaN or inf if any
+    is) or a time that does not advance; 0.0 for the first sample or after a gap longer than
+    ``max_gap_s`` (start afresh rather than integrate blindly across it); else t - prev_t.
+    """
+    if not math.isfinite(inputs_sum):
+        return REFUSED
+    if prev_t is None:
+        return 0.0
+    ts = t - prev_t
+    if ts <= 0.0:
+        return REFUSED
+    return 0.0 if ts > max_gap_s else ts
 
 
 def predict_step(
@@ -114,3 +147,59 @@ def update_step(
     nis = e1 * w1 + e2 * w2 + e3 * w3 - (b1 * d1 + b2 * d2)
     return phi, theta, n11, n12, n22, e1, e2, e3, nis, restarted
 
+
+
+def reset_state(s, prm, phi: float, theta: float) -> None:
+    """s back to the state (rad) phi, theta with the initial covariance and no time; counters kept."""
+    s[S_PHI], s[S_THETA], s[S_P11], s[S_P12], s[S_P22] = phi, theta, prm[K_P0_11], 0.0, prm[K_P0_22]
+    s[S_PREV_T], s[S_PWX], s[S_PWY], s[S_PWZ], s[S_HAS_PREV] = math.nan, 0.0, 0.0, 0.0, 0.0
+    s[S_E1], s[S_E2], s[S_E3], s[S_NIS] = 0.0, 0.0, 0.0, 0.0
+    s[S_START] = math.nan
+
+
+def reinitialise_state(s, prm) -> None:
+    """A re-initialisation (after a gap or on request): the configured initial state, counted in S_RESETS."""
+    s[S_RESETS] += 1.0
+    reset_state(s, prm, prm[K_PHI0], prm[K_THETA0])
+
+
+def filter_step(s, prm, t: float, wx: float, wy: float, wz: float, ax: float, ay: float, az: float,
+                v: float, vdot: float, measure: bool) -> bool:
+    """One sample at time t (s): gyro (rad/s), accel (m/s^2), V (m/s), dV/dt (m/s^2), body axes.
+
+    Predicts with the previous sample's gyro over the actual interval, then updates
+    (``measure=False``: predicts only, V and dV/dt ignored). Returns False (counted in
+    S_REJECTED) when the sample is refused: a non-finite input, or a time that does not advance.
+    A gap longer than K_MAX_GAP re-initialises (counted in S_RESETS) instead of integrating blindly.
+    """
+    total = wx + wy + wz + ax + ay + az + t + ((v + vdot) if measure else 0.0)
+    has_prev = s[S_HAS_PREV] != 0.0
+    ts = sample_interval(s[S_PREV_T] if has_prev else None, t, total, prm[K_MAX_GAP])
+    if ts == REFUSED:
+        s[S_REJECTED] += 1.0
+        return False
+    max_roll, max_pitch = prm[K_MAX_ROLL], prm[K_MAX_PITCH]
+    if has_prev and ts == 0.0:  # a gap
+        reinitialise_state(s, prm)
+        has_prev = False
+    phi, theta, p11, p12, p22 = s[S_PHI], s[S_THETA], s[S_P11], s[S_P12], s[S_P22]
+    if has_prev:
+        phi, theta, p11, p12, p22 = predict_step(phi, theta, p11, p12, p22, s[S_PWX], s[S_PWY], s[S_PWZ], ts,
+                                                 prm[K_Q11], prm[K_Q22], max_roll, max_pitch)
+    if measure:
+        (phi, theta, p11, p12, p22, e1, e2, e3, nis, restarted) = update_step(
+            phi, theta, p11, p12, p22, ax, ay, az, wx, wz, vdot, v,
+            prm[K_GRAV], prm[K_IR1], prm[K_IR2], prm[K_IR3], prm[K_P0_11], prm[K_P0_22], max_roll, max_pitch)
+        if restarted:
+            reinitialise_state(s, prm)
+            has_prev = False
+        s[S_E1], s[S_E2], s[S_E3], s[S_NIS] = e1, e2, e3, nis
+    s[S_PHI], s[S_THETA], s[S_P11], s[S_P12], s[S_P22] = phi, theta, p11, p12, p22
+    if not has_prev:
+        s[S_START] = t
+    s[S_PREV_T], s[S_PWX], s[S_PWY], s[S_PWZ], s[S_HAS_PREV] = t, wx, wy, wz, 1.0
+    return True
+
+
+# every function of the step, for jit_compiler.jit_functions
+KERNEL_FUNCTIONS = (sample_interval, predict_step, update_step, reset_state, reinitialise_state, filter_step)
