@@ -31,7 +31,8 @@ from __future__ import annotations
 
 import math
 
-from .attitude_ekf import REFUSED, euler_rates, sample_interval
+from .attitude_ekf import euler_rates
+from .attitude_ekf_step import REFUSED, sample_interval
 
 STATE_SIZE = 20
 ROLL, PITCH, BIAS_X, BIAS_Y, BIAS_Z = range(5)
