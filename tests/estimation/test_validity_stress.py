@@ -66,3 +66,21 @@ def test_noisy_biased_gyro_never_valid_while_wrong(tmp_path, config):
     assert acc["valid_wrong_s"] == 0.0
     assert acc["valid_wrong_pitch_s"] == 0.0
     assert acc["max_valid_error_deg"] < 5.0 and math.isfinite(acc["max_valid_error_deg"])
+
+
+def test_reinitialised_mid_corner_not_valid_while_wrong(tmp_path, config):
+    """bench_validity case pitchy (suspension pitch 1.2 deg per m/s^2, heave 2 cm), faults ride, seed 1.
+
+    The IMU gap at 44.5 s re-initialises the filter at 50 deg of lean, right before a flick to the
+    other side; 1 s after it (the old extended.resettle_s) the filter's gain was still high and the
+    roll transient pulled it 7 deg off while valid (measured 0.16 s, max 7.4 deg). With 2 s: 0 s, max 3.6 deg.
+    """
+    import dataclasses
+
+    options = {"pitch_per_accel": math.radians(1.2), "heave_m": 0.02}
+    assert config.resettle_s == 2.0
+    acc = _replayed(tmp_path, config, "faults", 120.0, 1, **options)
+    assert acc["valid_wrong_s"] == 0.0 and acc["valid_wrong_pitch_s"] == 0.0
+    assert acc["valid_pct"] > 33.0  # measured 38.4 % (39.7 % with 1 s)
+    before = _replayed(tmp_path, dataclasses.replace(config, resettle_s=1.0), "faults", 120.0, 1, **options)
+    assert before["valid_wrong_s"] > 0.0  # the ride still shows what the setting is for

@@ -779,7 +779,10 @@ def _estimator_model(rd: _Reader, f: dict[str, Any]) -> None:
     )
     f["max_valid_std"] = deg(rd.number(ext + "max_valid_std_deg", 2.0, lo=0.1, hi=30.0))
     f["lean_rate_term"] = rd.get("estimator.lean_rate_term", True, bool)
-    f["resettle_s"] = rd.number(ext + "resettle_s", 1.0, allow_zero=True, hi=60.0)
+    # 2 s, not 1: a filter re-initialised mid-corner still has a high gain after 1 s, and the model error of a
+    # roll transient then pulls it 5-7 deg off while valid (bench_validity, faults ride: 4 of 75 rides, 0
+    # with 2 s, 2 points of valid share; 3 s gained nothing more)
+    f["resettle_s"] = rd.number(ext + "resettle_s", 2.0, allow_zero=True, hi=60.0)
 
 
 def _vehicle(rd: _Reader, f: dict[str, Any]) -> None:
