@@ -6,7 +6,7 @@
    for the numba kernel on 1 and on ``--jobs`` threads (with the ``fast`` extra; its first compile
    is timed separately) and for the same kernel run as Python.
 2. Wall time of a 20x20 (q, r) grid over four 5-minute simulated runs (sample extraction
-   through the live pipeline's decoder/assembler timed separately), ``--jobs`` processes.
+   through the live pipeline timed separately), ``--jobs`` processes.
 3. The same for the default filter (``tune --model extended``): ``AttitudeBiasEKFBank`` vs the
    scalar ``AttitudeBiasEKF.step`` loop on the inputs the pipeline gave it, and a 20x20
    (gyro_noise, accel_scale) grid over the four runs (their pass through the pipeline timed
@@ -41,7 +41,7 @@ from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 def scalar_steps_per_s(run, n: int, params) -> float:
     t, g, a = run.t[:n].tolist(), run.gyro[:n].tolist(), run.accel[:n].tolist()
     v, vd = run.speed[:n].tolist(), run.accel_long[:n].tolist()
-    meas = (~run.speed_stale[:n]).tolist()
+    meas = run.measured[:n].tolist()
     f = AttitudeEKF(params)
     t0 = time.perf_counter()
     for i in range(n):
@@ -54,7 +54,7 @@ def bank_steps_per_s(run, n: int, params, m: int, compiled: bool) -> float:
     qq, rr = np.meshgrid(log_grid(1e-8, 1e-1, side), log_grid(1.0, 1e4, m // side), indexing="ij")
     bank = AttitudeEKFBank(qq.ravel(), rr.ravel(), 1.0, 1.0, params=params, compiled=compiled)
     t0 = time.perf_counter()
-    bank.run(run.t[:n], run.gyro[:n], run.accel[:n], run.speed[:n], run.accel_long[:n], ~run.speed_stale[:n])
+    bank.run(run.t[:n], run.gyro[:n], run.accel[:n], run.speed[:n], run.accel_long[:n], run.measured[:n])
     return bank.size * n / (time.perf_counter() - t0)
 
 
@@ -102,7 +102,7 @@ def main() -> int:
         t0 = time.perf_counter()
         runs = load_runs(specs, DEFAULT_CONFIG, args.jobs)
         t_extract = time.perf_counter() - t0
-        print(f"sample extraction (decoder + assembler, {args.jobs} processes): {t_extract:.2f} s, "
+        print(f"sample extraction (through the pipeline, {args.jobs} processes): {t_extract:.2f} s, "
               f"{sum(r.n for r in runs)} samples")
 
         run = runs[0]

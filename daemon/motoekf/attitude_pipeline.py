@@ -87,6 +87,9 @@ class AttitudePipeline:
         # offline: called after each of the default filter's steps with its inputs (t, raw gyro, accel, wheel
         # V and dV/dt, crown ratio, measure, the standstill bias anchored before it or None), for the bank
         self.bias_ekf_inputs: Callable[..., None] | None = None
+        # offline: called before each step of the paper's filter with its inputs (t, gyro less the standstill
+        # bias, accel, wheel V and dV/dt, crown ratio, measure), for the bank of ``motoekf tune``
+        self.paper_ekf_inputs: Callable[..., None] | None = None
         self.monitor = InnovationMonitor()
         self.corrections = CorrectionMonitor()
         self._settled_start: float | None = None  # the default filter's start_time it was found converged for
@@ -298,6 +301,8 @@ class AttitudePipeline:
                     status |= SPEED_STALE
                     checks |= CHECK_SPEED_JUMP
                 v, vdot = speed_at_lean(ekf.roll, ekf.pitch, gyro, v_wheel, vdot_wheel, ratio, self._lean_rate_term)
+                if self.paper_ekf_inputs is not None:
+                    self.paper_ekf_inputs(t, gyro, accel, v_wheel, vdot_wheel, ratio, measure)
                 if ekf.step(t, gyro, accel, v, vdot, measure):
                     if measure:
                         baseline = self.baseline

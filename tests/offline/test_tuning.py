@@ -137,30 +137,48 @@ def test_bank_step_api_and_validation(compiled):
 # --- samples and references -----------------------------------------------------------------
 
 
-def test_samples_are_the_live_pipelines(logs):
-    """The bank on the extracted samples reproduces `motoekf replay`'s pipeline roll exactly."""
-    log, truth = logs[0]
-    config = load_config(DEFAULT_CONFIG)
-    run = extract_run(RunSpec(log, truth))
-    pipe = AttitudePipeline(config)
-    roll = []
-    for t, arb, data, ext in read_log(log):
-        res = pipe.process(t, arb, data, ext)
-        if res is not None:
-            roll.append((res.t, res.paper_roll, res.paper_pitch))  # the paper's EKF, which tune tunes
-    ref = np.array(roll)
-    assert run.n == len(ref) and np.array_equal(run.t, ref[:, 0])
-    e = config.ekf
+def _paper_roll_of_replay(log):
+    """(t, paper roll, paper pitch) of every result of the pipeline over log, and the pipeline."""
+    pipe = AttitudePipeline(load_config(DEFAULT_CONFIG))
+    rows = [(r.t, r.paper_roll, r.paper_pitch) for r in (pipe.process(*f) for f in read_log(log)) if r is not None]
+    return np.array(rows), pipe
+
+
+def _bank_roll(run):
+    e, config = load_config(DEFAULT_CONFIG).ekf, load_config(DEFAULT_CONFIG)
     bank = AttitudeEKFBank([e.q], [e.r], [e.kq], [e.kr], params=e, gravity=config.gravity)
     rec = np.empty((run.n, 2))
 
     def keep(start, stop, states, accepted):
         rec[start:stop] = states[:, :, 0]
 
-    bank.run(run.t, run.gyro, run.accel, run.speed, run.accel_long, ~run.speed_stale, ~run.imu_stale, run.crown,
-             keep)
-    assert np.max(np.abs(rec - ref[:, 1:])) <= 1e-12
+    bank.run(run.t, run.gyro, run.accel, run.speed, run.accel_long, run.measured, run.fed, run.crown, keep)
+    return rec
+
+
+def test_samples_are_the_live_pipelines(logs):
+    """The bank on the extracted samples reproduces `motoekf replay`'s pipeline roll exactly."""
+    log, truth = logs[0]
+    run = extract_run(RunSpec(log, truth))
+    ref, _ = _paper_roll_of_replay(log)  # the paper's EKF, which tune tunes
+    assert run.n == len(ref) and np.array_equal(run.t, ref[:, 0])
+    assert np.max(np.abs(_bank_roll(run) - ref[:, 1:])) <= 1e-12
     assert run.reference == "truth" and np.isfinite(run.ref_roll).all() and run.ref_pitch is not None
+
+
+def test_samples_are_the_pipelines_on_a_faults_ride(tmp_path):
+    """A ride with frozen and out-of-range IMU values, gaps and lost wheels: the bank gets what the pipeline's
+    paper filter got after its input checks (the extraction used to skip them: frozen samples reached the bank)."""
+    ride = simulate("faults", duration_s=120.0, seed=3)
+    log, truth = tmp_path / "f.log", tmp_path / "f.truth.csv"
+    write_candump(ride, log)
+    write_truth_csv(ride, truth)
+    run = extract_run(RunSpec(log, truth))
+    ref, pipe = _paper_roll_of_replay(log)
+    assert pipe.integrity.frozen > 0 and pipe.stats.rejected_samples > 0  # the ride has what the checks refuse
+    assert run.n == len(ref) and np.array_equal(run.t, ref[:, 0])
+    assert np.max(np.abs(_bank_roll(run) - ref[:, 1:])) <= 1e-12
+    assert (~run.fed).sum() >= pipe.stats.rejected_samples
 
 
 def test_telemeter_reference_geometry():
@@ -207,7 +225,7 @@ def _brute_force(runs, q, r, kq, kr, params, gravity, skip_s):
         mses = []
         for run in runs:
             x, ok, _ = _scalar_trajectory(p, run.t, run.gyro, run.accel, run.speed, run.accel_long,
-                                          ~run.speed_stale, ~run.imu_stale, run.crown, gravity)
+                                          run.measured, run.fed, run.crown, gravity)
             sel = ok & (run.t >= run.t[0] + skip_s) & np.isfinite(run.ref_roll)
             mses.append(np.mean(np.degrees(x[sel, 0] - run.ref_roll[sel]) ** 2))
         out.append(np.mean(mses))

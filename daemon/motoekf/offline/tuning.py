@@ -112,7 +112,7 @@ def telemeter_roll(d1: np.ndarray | float, d2: np.ndarray | float, spacing_m: fl
 
 @dataclass
 class RunData:
-    """The estimator inputs of one run (as the live pipeline builds them) and its reference."""
+    """The paper filter's inputs over one run (what the pipeline gave it, one row per sample) and its reference."""
 
     name: str
     t: np.ndarray  # (N,) s, host time of each sample
@@ -120,8 +120,8 @@ class RunData:
     accel: np.ndarray  # (N, 3) m/s^2, specific force, body axes
     speed: np.ndarray  # (N,) m/s
     accel_long: np.ndarray  # (N,) m/s^2
-    imu_stale: np.ndarray  # (N,) bool
-    speed_stale: np.ndarray  # (N,) bool
+    fed: np.ndarray  # (N,) bool: the pipeline stepped the paper's filter (not: IMU stale, inputs lost or rejected)
+    measured: np.ndarray  # (N,) bool: with a measurement update (a believable speed)
     crown: np.ndarray  # (N,) crown/rolling radius of the speed source (lean correction of V), 0 = none
     ref_roll: np.ndarray  # (N,) rad, NaN where no reference
     ref_pitch: np.ndarray | None  # (N,) rad or None (telemeter reference)
@@ -154,28 +154,34 @@ def extract_run(
     telemeter_right: str = DEFAULT_TELEMETER_RIGHT,
     telemeter_spacing_m: float = DEFAULT_TELEMETER_SPACING_M,
 ) -> RunData:
-    """Decode one log through the pipeline's decoder and assembler and attach its reference roll."""
-    from ..attitude_pipeline import AttitudePipeline
+    """One log through the pipeline (``AttitudePipeline.paper_ekf_inputs`` records what its paper filter got,
+    after the E2E and input checks) and the run's reference roll at each sample."""
+    from ..attitude_pipeline import MAX_ABS_TIMESTAMP_S, AttitudePipeline
 
     config = load_config(config_path)
     pipeline = AttitudePipeline(config)
-    add = pipeline.assembler.add
-    bias = getattr(pipeline, "gyro_bias", None)
-    crown_ratio = {name: (getattr(w, "crown_radius_m", 0.0) / w.radius_m if w else 0.0)
-                   for name, w in config.wheels.items()}
+    fed: list[tuple[float, ...] | None] = [None]
+
+    def record(t: float, gyro: Sequence[float], accel: Sequence[float], v_wheel: float, vdot_wheel: float,
+               ratio: float, measure: bool) -> None:
+        fed[0] = (t, *gyro, *accel, v_wheel, vdot_wheel, ratio if measure else 0.0, True, measure)
+
+    pipeline.paper_ekf_inputs = record
+    process = pipeline.process_decoded
     want_tel = spec.truth is None
+    tel_msgs: dict[int, Any] = {}
     if want_tel:
         db = config.db
         left = _signal_spec(db, telemeter_left, "telemeter left")
         right = _signal_spec(db, telemeter_right, "telemeter right")
         tel_msgs = {fid: db.get_message_by_frame_id(fid) for fid in {left[0], right[0]}}
+    keep = frozenset(tel_msgs) | (frozenset(pipeline.decoder.frame_ids) if pipeline.e2e is not None else frozenset())
     d_latest = {"l": math.nan, "r": math.nan}
     rows: list[tuple[float, ...]] = []
     tel: list[tuple[float, float]] = []
     stats = LogStats()
-    for t, arb, data, values in decoded_frames(pipeline, spec.log, stats,
-                                               frozenset(tel_msgs) if want_tel else frozenset()):
-        if data is not None:
+    for t, arb, data, values in decoded_frames(pipeline, spec.log, stats, keep):
+        if data is not None and arb in tel_msgs:
             try:
                 tel_values = tel_msgs[arb].decode(data, decode_choices=False)
             except Exception:  # noqa: BLE001 - a bad telemeter frame just leaves the last value
@@ -184,21 +190,13 @@ def extract_run(
                 d_latest["l"] = float(tel_values[left[1]]) * left[2]
             if arb == right[0] and right[1] in tel_values:
                 d_latest["r"] = float(tel_values[right[1]]) * right[2]
-        if values is None:
+        if values is None or not -MAX_ABS_TIMESTAMP_S <= t <= MAX_ABS_TIMESTAMP_S:  # as AttitudePipeline.assemble
             continue
-        s = add(t, arb, values)
-        if s is None:
+        result = process(t, arb, values, data or b"")
+        if result is None:
             continue
-        g = s.gyro
-        crown = 0.0
-        if not s.imu_stale:  # what AttitudePipeline.step does before ekf.step
-            measure = not s.speed_stale
-            if bias is not None:
-                b = bias.update(s.t, g, measure and s.speed.standstill)
-                g = (g[0] - b[0], g[1] - b[1], g[2] - b[2])
-            if measure:
-                crown = crown_ratio.get(s.speed.source, 0.0)
-        rows.append((s.t, *g, *s.accel, s.speed.speed_mps, s.speed.accel_mps2, crown, s.imu_stale, s.speed_stale))
+        row, fed[0] = fed[0], None
+        rows.append(row if row is not None else (result.t, *([0.0] * 9), False, False))  # not given to the filter
         if want_tel:
             tel.append((d_latest["l"], d_latest["r"]))
     if not rows:
@@ -232,8 +230,8 @@ def extract_run(
         reference = "telemeter"
     return RunData(
         name=spec.name, t=t, gyro=arr[:, 1:4].copy(), accel=arr[:, 4:7].copy(), speed=arr[:, 7].copy(),
-        accel_long=arr[:, 8].copy(), crown=arr[:, 9].copy(), imu_stale=np.array([r[10] for r in rows], dtype=bool),
-        speed_stale=np.array([r[11] for r in rows], dtype=bool), ref_roll=ref_roll, ref_pitch=ref_pitch,
+        accel_long=arr[:, 8].copy(), crown=arr[:, 9].copy(), fed=np.array([r[10] for r in rows], dtype=bool),
+        measured=np.array([r[11] for r in rows], dtype=bool), ref_roll=ref_roll, ref_pitch=ref_pitch,
         reference=reference,
     )
 
@@ -288,8 +286,8 @@ def run_mse(
         if progress is not None:
             progress((stop - start) * m)
 
-    bank.run(run.t, run.gyro, run.accel, run.speed, run.accel_long, measure=~run.speed_stale,
-             feed=~run.imu_stale, crown=run.crown, on_chunk=on_chunk)
+    bank.run(run.t, run.gyro, run.accel, run.speed, run.accel_long, measure=run.measured,
+             feed=run.fed, crown=run.crown, on_chunk=on_chunk)
     n_r, n_p = counts
     if n_r == 0:
         raise ValueError(f"{run.name}: no sample with a reference after the first {skip_s:g} s")
