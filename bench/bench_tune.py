@@ -100,7 +100,7 @@ def main() -> int:
             specs.append(RunSpec(log, truth))
         print(f"simulated 4 x {args.duration:g} s runs in {time.perf_counter() - t0:.1f} s")
         t0 = time.perf_counter()
-        runs = load_runs(specs, DEFAULT_CONFIG, args.jobs)
+        runs = load_runs(specs, DEFAULT_CONFIG, args.jobs, record_bias=True)  # both filters' inputs, one pass
         t_extract = time.perf_counter() - t0
         print(f"sample extraction (through the pipeline, {args.jobs} processes): {t_extract:.2f} s, "
               f"{sum(r.n for r in runs)} samples")
@@ -144,9 +144,9 @@ def main() -> int:
 
         # --- the default filter (tune --model extended) ---
         t0 = time.perf_counter()
-        bias_runs = [extract_bias_run(r, spec.log, DEFAULT_CONFIG) for r, spec in zip(runs, specs, strict=True)]
-        t_extract_b = time.perf_counter() - t0
-        print(f"\ndefault filter: the four runs through the pipeline (inputs recorded): {t_extract_b:.2f} s, "
+        bias_runs = [extract_bias_run(r) for r in runs]  # recorded in the extraction's pipeline pass
+        t_extract_b = t_extract + time.perf_counter() - t0
+        print(f"\ndefault filter: its inputs from the same pass through the pipeline: {t_extract_b:.2f} s, "
               f"{sum(r.n for r in bias_runs)} steps")
         brun = bias_runs[0]
         nb = min(args.steps, brun.n)

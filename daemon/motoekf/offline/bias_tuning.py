@@ -28,8 +28,6 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from ..bus.can_log import LogStats, read_log
-from ..config import load_config
 from ..estimation.attitude_bias_ekf import BiasEkfParams
 from ..estimation.attitude_bias_ekf_bank import A_OPEN_PITCH, A_OPEN_ROLL, AttitudeBiasEKFBank
 from ..estimation.jit_compiler import numba_missing_reason, set_kernel_threads
@@ -85,18 +83,14 @@ def record_bias_ekf_inputs(pipeline: Any) -> dict[str, list[Any]]:
     return rows
 
 
-def extract_bias_run(run: RunData, log: str | Path, config_path: str | Path) -> BiasRunData:
-    """The default filter's inputs over ``log`` through the pipeline, with ``run``'s reference at its steps."""
-    from ..attitude_pipeline import AttitudePipeline
-    from .replay import run_frames
-
-    config = load_config(config_path)
-    pipeline = AttitudePipeline(dataclasses.replace(config, model="extended"))
-    rows = record_bias_ekf_inputs(pipeline)
-    for _ in run_frames(pipeline, read_log(log, LogStats())):
-        pass
+def extract_bias_run(run: RunData) -> BiasRunData:
+    """The default filter's inputs over a run (``tuning.extract_run(..., record_bias=True)`` recorded them in the
+    same pipeline pass), with the run's reference at its steps."""
+    rows = run.bias_rows
+    if rows is None:
+        raise ValueError(f"{run.name}: the run was read without the default filter's inputs (record_bias)")
     if not rows["t"]:
-        raise ValueError(f"{log}: the default filter took no sample")
+        raise ValueError(f"{run.name}: the default filter took no sample")
     inputs = {k: np.array(rows[k], dtype=bool if k in ("measure", "restart") else float) for k in INPUT_KEYS}
     t = inputs["t"]
     i, j = match_times(t, run.t)

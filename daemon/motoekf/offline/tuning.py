@@ -126,6 +126,8 @@ class RunData:
     ref_roll: np.ndarray  # (N,) rad, NaN where no reference
     ref_pitch: np.ndarray | None  # (N,) rad or None (telemeter reference)
     reference: str  # "truth" or "telemeter"
+    # the default filter's inputs from the same pass (bias_tuning.record_bias_ekf_inputs), when asked for
+    bias_rows: dict[str, list[Any]] | None = None
 
     @property
     def n(self) -> int:
@@ -153,13 +155,17 @@ def extract_run(
     telemeter_left: str = DEFAULT_TELEMETER_LEFT,
     telemeter_right: str = DEFAULT_TELEMETER_RIGHT,
     telemeter_spacing_m: float = DEFAULT_TELEMETER_SPACING_M,
+    record_bias: bool = False,
 ) -> RunData:
     """One log through the pipeline (``AttitudePipeline.paper_ekf_inputs`` records what its paper filter got,
-    after the E2E and input checks) and the run's reference roll at each sample."""
+    after the E2E and input checks) and the run's reference roll at each sample; ``record_bias``: the
+    default filter's inputs too, from the same pass (``bias_rows``, for ``bias_tuning.extract_bias_run``)."""
     from ..attitude_pipeline import MAX_ABS_TIMESTAMP_S, AttitudePipeline
+    from .bias_tuning import record_bias_ekf_inputs
 
     config = load_config(config_path)
     pipeline = AttitudePipeline(config)
+    bias_rows = record_bias_ekf_inputs(pipeline) if record_bias else None
     fed: list[tuple[float, ...] | None] = [None]
 
     def record(t: float, gyro: Sequence[float], accel: Sequence[float], v_wheel: float, vdot_wheel: float,
@@ -232,7 +238,7 @@ def extract_run(
         name=spec.name, t=t, gyro=arr[:, 1:4].copy(), accel=arr[:, 4:7].copy(), speed=arr[:, 7].copy(),
         accel_long=arr[:, 8].copy(), crown=arr[:, 9].copy(), fed=np.array([r[10] for r in rows], dtype=bool),
         measured=np.array([r[11] for r in rows], dtype=bool), ref_roll=ref_roll, ref_pitch=ref_pitch,
-        reference=reference,
+        reference=reference, bias_rows=bias_rows,
     )
 
 
@@ -320,8 +326,9 @@ def _eval_unit(i_run: int, q: np.ndarray, r: np.ndarray, kq: np.ndarray, kr: np.
     return run_mse(run, q, r, kq, kr, params, gravity, skip_s, use_pitch, _worker_progress)
 
 
-def _extract_unit(spec: RunSpec, config_path: str, left: str, right: str, spacing: float) -> RunData:
-    return extract_run(spec, config_path, left, right, spacing)
+def _extract_unit(spec: RunSpec, config_path: str, left: str, right: str, spacing: float,
+                  record_bias: bool) -> RunData:
+    return extract_run(spec, config_path, left, right, spacing, record_bias)
 
 
 class Evaluator:
@@ -399,13 +406,14 @@ class Evaluator:
 
 
 def load_runs(specs: Sequence[RunSpec], config_path: str | Path, jobs: int, left: str = DEFAULT_TELEMETER_LEFT,
-              right: str = DEFAULT_TELEMETER_RIGHT, spacing_m: float = DEFAULT_TELEMETER_SPACING_M
-              ) -> list[RunData]:
+              right: str = DEFAULT_TELEMETER_RIGHT, spacing_m: float = DEFAULT_TELEMETER_SPACING_M,
+              record_bias: bool = False) -> list[RunData]:
     """Extract the samples of every run (in ``jobs`` processes when there are several runs)."""
     if jobs <= 1 or len(specs) <= 1:
-        return [extract_run(s, config_path, left, right, spacing_m) for s in specs]
+        return [extract_run(s, config_path, left, right, spacing_m, record_bias) for s in specs]
     with cf.ProcessPoolExecutor(min(jobs, len(specs))) as pool:
-        futures = [pool.submit(_extract_unit, s, str(config_path), left, right, spacing_m) for s in specs]
+        futures = [pool.submit(_extract_unit, s, str(config_path), left, right, spacing_m, record_bias)
+                   for s in specs]
         return [f.result() for f in futures]
 
 
@@ -769,10 +777,15 @@ def tune_command(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"motoekf tune: --out-dir {args.out_dir}: cannot write there ({exc.strerror or exc})", file=err)
         return EX_CANTCREAT
+    extended_grids = None
+    if args.model == "extended":  # before the work: a grid outside the filter's range is refused now
+        extended_grids = _extended_grids(args, config)
+        if extended_grids is None:
+            return EX_USAGE
     t_start = time.perf_counter()
     try:
         runs = load_runs(specs, args.config, jobs, args.telemeter_left, args.telemeter_right,
-                         args.telemeter_spacing)
+                         args.telemeter_spacing, record_bias=extended_grids is not None)
     except RunArgumentError as exc:
         print(f"motoekf tune: {exc}", file=err)
         return exc.exit_code
@@ -786,8 +799,8 @@ def tune_command(args: argparse.Namespace) -> int:
     if numba_missing_reason():
         print(f"note: the filter bank runs as plain Python, one member after the other (much slower): "
               f"{numba_missing_reason()}", file=err)
-    if args.model == "extended":
-        return _tune_extended(args, specs, runs, config, jobs, t_start)
+    if extended_grids is not None:
+        return _tune_extended(args, specs, runs, config, jobs, t_start, extended_grids)
     grids = [log_grid(*g) for g in (args.q_grid, args.r_grid, args.kq_grid, args.kr_grid)]
     try:
         result = tune(runs, *grids, params=config.ekf, gravity=config.gravity, skip_s=args.skip,
@@ -814,12 +827,8 @@ def tune_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def _tune_extended(args: argparse.Namespace, specs: Sequence[RunSpec], runs: list[RunData], config: Any, jobs: int,
-                   t_start: float) -> int:
-    """``motoekf tune --model extended`` after the runs are read (offline/bias_tuning.py)."""
-    from .bias_tuning import extract_bias_run, format_bias_snippet, tune_bias_ekf, write_bias_results_csv
-
-    err = sys.stderr
+def _extended_grids(args: argparse.Namespace, config: Any) -> list[np.ndarray] | None:
+    """``--model extended``'s four grids, or None (said on stderr) when an end is outside the filter's range."""
     grids = [log_grid(*g) for g in (args.gyro_noise_grid, args.accel_scale_grid, args.roll_bias_walk_grid,
                                     args.bias_walk_grid)]
     base, rad = config.bias_ekf, math.radians
@@ -834,16 +843,20 @@ def _tune_extended(args: argparse.Namespace, specs: Sequence[RunSpec], runs: lis
             try:
                 make(float(value))
             except ValueError as exc:
-                print(f"motoekf tune: {flag}: {value:g} is outside the filter's range ({exc})", file=err)
-                return EX_USAGE
+                print(f"motoekf tune: {flag}: {value:g} is outside the filter's range ({exc})", file=sys.stderr)
+                return None
+    return grids
+
+
+def _tune_extended(args: argparse.Namespace, specs: Sequence[RunSpec], runs: list[RunData], config: Any, jobs: int,
+                   t_start: float, grids: list[np.ndarray]) -> int:
+    """``motoekf tune --model extended`` after the runs are read with the default filter's inputs
+    (offline/bias_tuning.py)."""
+    from .bias_tuning import extract_bias_run, format_bias_snippet, tune_bias_ekf, write_bias_results_csv
+
+    err = sys.stderr
     try:
-        if jobs <= 1 or len(specs) <= 1:
-            bias_runs = [extract_bias_run(run, s.log, args.config) for run, s in zip(runs, specs, strict=True)]
-        else:
-            with cf.ProcessPoolExecutor(min(jobs, len(specs))) as pool:
-                futures = [pool.submit(extract_bias_run, run, str(s.log), str(args.config))
-                           for run, s in zip(runs, specs, strict=True)]
-                bias_runs = [f.result() for f in futures]
+        bias_runs = [extract_bias_run(run) for run in runs]
         result = tune_bias_ekf(bias_runs, config.bias_ekf, *grids, gravity=config.gravity, skip_s=args.skip,
                                use_pitch=args.pitch, lean_rate_term=config.lean_rate_term, jobs=jobs,
                                quiet=args.quiet)
