@@ -41,11 +41,12 @@ from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 def scalar_steps_per_s(run, n: int, params) -> float:
     t, g, a = run.t[:n].tolist(), run.gyro[:n].tolist(), run.accel[:n].tolist()
     v, vd = run.speed[:n].tolist(), run.accel_long[:n].tolist()
-    meas = run.measured[:n].tolist()
+    meas, fed = run.measured[:n].tolist(), run.fed[:n].tolist()
     f = AttitudeEKF(params)
     t0 = time.perf_counter()
     for i in range(n):
-        f.step(t[i], g[i], a[i], v[i], vd[i], meas[i])
+        if fed[i]:
+            f.step(t[i], g[i], a[i], v[i], vd[i], meas[i])
     return n / (time.perf_counter() - t0)
 
 
@@ -54,7 +55,7 @@ def bank_steps_per_s(run, n: int, params, m: int, compiled: bool) -> float:
     qq, rr = np.meshgrid(log_grid(1e-8, 1e-1, side), log_grid(1.0, 1e4, m // side), indexing="ij")
     bank = AttitudeEKFBank(qq.ravel(), rr.ravel(), 1.0, 1.0, params=params, compiled=compiled)
     t0 = time.perf_counter()
-    bank.run(run.t[:n], run.gyro[:n], run.accel[:n], run.speed[:n], run.accel_long[:n], run.measured[:n])
+    bank.run(run.t[:n], run.gyro[:n], run.accel[:n], run.speed[:n], run.accel_long[:n], run.measured[:n], run.fed[:n])
     return bank.size * n / (time.perf_counter() - t0)
 
 

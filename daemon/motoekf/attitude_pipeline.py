@@ -245,7 +245,8 @@ class AttitudePipeline:
         Returns (t, gyro - standstill bias, accel, V, dV/dt as the wheels give them, the
         source wheel's crown/radius ratio, measure). The estimator scales V and dV/dt by
         1 - ratio * (1 - cos(its own roll)): the rolling radius shrinks with lean. The
-        tuner (``motoekf tune``) feeds its filter bank from here too.
+        tuner (``motoekf tune``) records what the filters got through ``paper_ekf_inputs`` and
+        ``bias_ekf_inputs``.
         """
         t, g, accel, speed, imu_stale, speed_stale, _ = sample
         if imu_stale:

@@ -138,9 +138,10 @@ def test_bank_step_api_and_validation(compiled):
 
 
 def _paper_roll_of_replay(log):
-    """(t, paper roll, paper pitch) of every result of the pipeline over log, and the pipeline."""
+    """(t, paper roll, paper pitch, status) of every result of the pipeline over log, and the pipeline."""
     pipe = AttitudePipeline(load_config(DEFAULT_CONFIG))
-    rows = [(r.t, r.paper_roll, r.paper_pitch) for r in (pipe.process(*f) for f in read_log(log)) if r is not None]
+    rows = [(r.t, r.paper_roll, r.paper_pitch, r.status) for r in (pipe.process(*f) for f in read_log(log))
+            if r is not None]
     return np.array(rows), pipe
 
 
@@ -152,7 +153,8 @@ def _bank_roll(run):
     def keep(start, stop, states, accepted):
         rec[start:stop] = states[:, :, 0]
 
-    bank.run(run.t, run.gyro, run.accel, run.speed, run.accel_long, run.measured, run.fed, run.crown, keep)
+    bank.run(run.t, run.gyro, run.accel, run.speed, run.accel_long, run.measured, run.fed, run.crown, keep,
+             restart=run.restart)
     return rec
 
 
@@ -162,23 +164,38 @@ def test_samples_are_the_live_pipelines(logs):
     run = extract_run(RunSpec(log, truth))
     ref, _ = _paper_roll_of_replay(log)  # the paper's EKF, which tune tunes
     assert run.n == len(ref) and np.array_equal(run.t, ref[:, 0])
-    assert np.max(np.abs(_bank_roll(run) - ref[:, 1:])) <= 1e-12
+    assert np.max(np.abs(_bank_roll(run) - ref[:, 1:3])) <= 1e-12
     assert run.reference == "truth" and np.isfinite(run.ref_roll).all() and run.ref_pitch is not None
 
 
 def test_samples_are_the_pipelines_on_a_faults_ride(tmp_path):
-    """A ride with frozen and out-of-range IMU values, gaps and lost wheels: the bank gets what the pipeline's
-    paper filter got after its input checks (the extraction used to skip them: frozen samples reached the bank)."""
+    """A ride with frozen and out-of-range IMU values, gaps and lost wheels, and the host clock stepped back
+    5 s halfway: the bank gets what the pipeline's paper filter got after its input checks and restarts
+    (the extraction used to skip the checks: frozen samples reached the bank; and the bank did not restart)."""
+    import re
+
+    from motoekf.attitude_pipeline import IMU_STALE
+
     ride = simulate("faults", duration_s=120.0, seed=3)
-    log, truth = tmp_path / "f.log", tmp_path / "f.truth.csv"
+    log, stepped, truth = tmp_path / "f.log", tmp_path / "s.log", tmp_path / "f.truth.csv"
     write_candump(ride, log)
     write_truth_csv(ride, truth)
-    run = extract_run(RunSpec(log, truth))
-    ref, pipe = _paper_roll_of_replay(log)
-    assert pipe.integrity.frozen > 0 and pipe.stats.rejected_samples > 0  # the ride has what the checks refuse
-    assert run.n == len(ref) and np.array_equal(run.t, ref[:, 0])
-    assert np.max(np.abs(_bank_roll(run) - ref[:, 1:])) <= 1e-12
-    assert (~run.fed).sum() >= pipe.stats.rejected_samples
+    lines = log.read_text().splitlines()
+    half = len(lines) // 2
+    out = []
+    for i, line in enumerate(lines):
+        m = re.match(r"\((\d+\.\d+)\)(.*)", line)
+        out.append(f"({float(m.group(1)) - (5.0 if i >= half else 0.0):.6f}){m.group(2)}")
+    stepped.write_text("\n".join(out) + "\n")
+    for path, steps in ((log, 0), (stepped, 1)):
+        run = extract_run(RunSpec(path, truth))
+        ref, pipe = _paper_roll_of_replay(path)
+        assert pipe.stats.clock_steps == steps == int(run.restart.sum())
+        assert pipe.integrity.frozen > 0 and pipe.stats.rejected_samples > 0  # the ride has what the checks refuse
+        assert run.n == len(ref) and np.array_equal(run.t, ref[:, 0])
+        assert np.max(np.abs(_bank_roll(run) - ref[:, 1:3])) <= 1e-12
+        stale = (ref[:, 3].astype(int) & IMU_STALE) != 0
+        assert (~run.fed & ~stale).sum() > 0  # samples the old extraction fed and the pipeline's checks did not
 
 
 def test_telemeter_reference_geometry():

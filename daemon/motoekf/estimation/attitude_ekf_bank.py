@@ -31,14 +31,16 @@ from .wheel_speed import speed_at_lean
 ChunkCallback = Callable[[int, int, np.ndarray, np.ndarray], None]
 
 
-def make_bank_kernel(filter_step: Callable[..., Any], lean: Callable[..., Any], prange: Callable[..., Any]
-                     ) -> Callable[..., None]:
-    """The bank kernel over ``filter_step`` (the scalar filter's whole step, attitude_ekf_step.py) and
-    ``lean`` (the pipeline's V, dV/dt at lean, wheel_speed.speed_at_lean); plain or compiled.
+def make_bank_kernel(filter_step: Callable[..., Any], reinitialise: Callable[..., Any], lean: Callable[..., Any],
+                     prange: Callable[..., Any]) -> Callable[..., None]:
+    """The bank kernel over ``filter_step`` and ``reinitialise`` (the scalar filter's whole step and its
+    re-initialisation, attitude_ekf_step.py) and ``lean`` (the pipeline's V, dV/dt at lean,
+    wheel_speed.speed_at_lean); plain or compiled.
 
-    ``bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown, prm, lean_rate,
+    ``bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown, restart, prm, lean_rate,
     state, out, accepted)`` advances every member j (``prange``) through samples i0..i1-1: per
-    sample the pipeline's V, dV/dt lean correction by ``crown`` with the member's state before the
+    sample a re-initialisation where ``restart`` (the pipeline restarted before it: its clock stepped
+    back), the pipeline's V, dV/dt lean correction by ``crown`` with the member's state before the
     step, then ``filter_step(state[j], prm[j], ...)`` (the state and constant layouts S_*, K_* of
     attitude_ekf_step.py), writing roll and pitch to ``out[j][0][i - i0]``, ``out[j][1][i - i0]``;
     member 0 writes ``accepted[i]``. ``lean_rate``: the lean-rate term on (True) or off.
@@ -47,13 +49,15 @@ def make_bank_kernel(filter_step: Callable[..., Any], lean: Callable[..., Any], 
     """
     phi_i, theta_i = step.S_PHI, step.S_THETA
 
-    def bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown,  # noqa: PLR0913
+    def bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown, restart,  # noqa: PLR0913
                    prm, lean_rate, state, out, accepted):
         for j in prange(len(prm)):
             s, pj = state[j], prm[j]
             roll_out, pitch_out = out[j][0], out[j][1]
             for i in range(i0, i1):
                 ok = False
+                if restart[i]:
+                    reinitialise(s, pj)
                 if feed[i]:
                     g, a = gyro[i], accel[i]
                     meas = measure[i]
@@ -73,12 +77,12 @@ def make_bank_kernel(filter_step: Callable[..., Any], lean: Callable[..., Any], 
 def _compiled_kernel() -> Callable[..., None] | None:
     def factory(njit: Callable[..., Any], prange: Callable[..., Any]) -> Callable[..., None]:
         compiled = jit_functions(njit, step.KERNEL_FUNCTIONS)
-        return make_bank_kernel(compiled["filter_step"], njit(speed_at_lean), prange)
+        return make_bank_kernel(compiled["filter_step"], compiled["reinitialise_state"], njit(speed_at_lean), prange)
 
     return compile_kernel("attitude_ekf_bank", factory, parallel=True)
 
 
-_python_kernel = make_bank_kernel(step.filter_step, speed_at_lean, range)
+_python_kernel = make_bank_kernel(step.filter_step, step.reinitialise_state, speed_at_lean, range)
 
 
 def _member_array(name: str, value: float | Sequence[float] | np.ndarray, m: int | None) -> np.ndarray:
@@ -249,11 +253,13 @@ class AttitudeEKFBank:
         crown: np.ndarray | None = None,
         on_chunk: ChunkCallback | None = None,
         chunk: int = 512,
+        restart: np.ndarray | None = None,
     ) -> np.ndarray:
         """Step through N samples: t (N,) s, gyro (N, 3) rad/s, accel (N, 3) m/s^2, speed (N,) m/s,
         accel_long (N,) m/s^2, measure (N,) bool (default all True), feed (N,) bool: samples to
         give the filter at all (the pipeline skips IMU-stale samples; default all), crown (N,)
-        the per-sample ``crown_ratio`` of ``step`` (default 0).
+        the per-sample ``crown_ratio`` of ``step`` (default 0), restart (N,) bool: re-initialise every
+        member before the sample, as the pipeline does when the host clock stepped back (default none).
 
         After each sample the states are recorded; every ``chunk`` samples (and at the end)
         ``on_chunk(start, stop, states, accepted)`` gets the states of samples start..stop-1 as
@@ -270,6 +276,7 @@ class AttitudeEKFBank:
             np.ones(n, dtype=bool) if measure is None else np.ascontiguousarray(measure, dtype=bool),
             np.ones(n, dtype=bool) if feed is None else np.ascontiguousarray(feed, dtype=bool),
             np.zeros(n) if crown is None else np.ascontiguousarray(crown, dtype=float),
+            np.zeros(n, dtype=bool) if restart is None else np.ascontiguousarray(restart, dtype=bool),
         )
         prm: Any = self._prm
         accepted = np.zeros(n, dtype=bool)

@@ -122,6 +122,7 @@ class RunData:
     accel_long: np.ndarray  # (N,) m/s^2
     fed: np.ndarray  # (N,) bool: the pipeline stepped the paper's filter (not: IMU stale, inputs lost or rejected)
     measured: np.ndarray  # (N,) bool: with a measurement update (a believable speed)
+    restart: np.ndarray  # (N,) bool: the pipeline restarted (host clock stepped back) since the previous sample
     crown: np.ndarray  # (N,) crown/rolling radius of the speed source (lean correction of V), 0 = none
     ref_roll: np.ndarray  # (N,) rad, NaN where no reference
     ref_pitch: np.ndarray | None  # (N,) rad or None (telemeter reference)
@@ -184,6 +185,8 @@ def extract_run(
     keep = frozenset(tel_msgs) | (frozenset(pipeline.decoder.frame_ids) if pipeline.e2e is not None else frozenset())
     d_latest = {"l": math.nan, "r": math.nan}
     rows: list[tuple[float, ...]] = []
+    restarts: list[bool] = []
+    clock_steps = 0
     tel: list[tuple[float, float]] = []
     stats = LogStats()
     for t, arb, data, values in decoded_frames(pipeline, spec.log, stats, keep):
@@ -203,6 +206,8 @@ def extract_run(
             continue
         row, fed[0] = fed[0], None
         rows.append(row if row is not None else (result.t, *([0.0] * 9), False, False))  # not given to the filter
+        restarts.append(pipeline.stats.clock_steps != clock_steps)
+        clock_steps = pipeline.stats.clock_steps
         if want_tel:
             tel.append((d_latest["l"], d_latest["r"]))
     if not rows:
@@ -237,7 +242,8 @@ def extract_run(
     return RunData(
         name=spec.name, t=t, gyro=arr[:, 1:4].copy(), accel=arr[:, 4:7].copy(), speed=arr[:, 7].copy(),
         accel_long=arr[:, 8].copy(), crown=arr[:, 9].copy(), fed=np.array([r[10] for r in rows], dtype=bool),
-        measured=np.array([r[11] for r in rows], dtype=bool), ref_roll=ref_roll, ref_pitch=ref_pitch,
+        measured=np.array([r[11] for r in rows], dtype=bool), restart=np.array(restarts, dtype=bool),
+        ref_roll=ref_roll, ref_pitch=ref_pitch,
         reference=reference, bias_rows=bias_rows,
     )
 
@@ -293,7 +299,7 @@ def run_mse(
             progress((stop - start) * m)
 
     bank.run(run.t, run.gyro, run.accel, run.speed, run.accel_long, measure=run.measured,
-             feed=run.fed, crown=run.crown, on_chunk=on_chunk)
+             feed=run.fed, crown=run.crown, on_chunk=on_chunk, restart=run.restart)
     n_r, n_p = counts
     if n_r == 0:
         raise ValueError(f"{run.name}: no sample with a reference after the first {skip_s:g} s")
