@@ -146,7 +146,8 @@ def _paper_roll_of_replay(log):
 
 
 def _bank_roll(run):
-    e, config = load_config(DEFAULT_CONFIG).ekf, load_config(DEFAULT_CONFIG)
+    config = load_config(DEFAULT_CONFIG)
+    e = config.ekf
     bank = AttitudeEKFBank([e.q], [e.r], [e.kq], [e.kr], params=e, gravity=config.gravity)
     rec = np.empty((run.n, 2))
 
