@@ -14,6 +14,7 @@ are passed to ``FrameDecoder.decode`` itself, which counts them and keeps the er
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -47,11 +48,9 @@ class BulkDecoder:
         self.decoder = decoder
         self._fields = {fid: _byte_fields(decoder.plan(fid)) for fid in decoder.frame_ids}
 
-    def decode_block(self, block: FrameBlock) -> list[tuple[Any, ...] | None]:
-        """Decoded values (or None) for each row of ``block``, in row order."""
-        n = len(block)
-        out: list[tuple[Any, ...] | None] = [None] * n
-        done = np.zeros(n, dtype=bool)
+    def _struct_rows(self, block: FrameBlock) -> Iterator[tuple[np.ndarray, list[np.ndarray]]]:
+        """(rows, value columns) of the vectorised messages' good rows, counted as decoded; the rows it does not
+        yield are for ``FrameDecoder.decode`` itself."""
         c = self.decoder.counters
         arb, ext, dlc, payload = block.arb, block.ext, block.dlc, block.payload
         for fid, fields in self._fields.items():
@@ -77,15 +76,46 @@ class BulkDecoder:
             ok_rows = rows[good]
             c.received += int(ok_rows.size)
             c.decoded += int(ok_rows.size)
+            yield ok_rows, [col[good] for col in columns]
+
+    def decode_block(self, block: FrameBlock) -> list[tuple[Any, ...] | None]:
+        """Decoded values (or None) for each row of ``block``, in row order."""
+        n = len(block)
+        out: list[tuple[Any, ...] | None] = [None] * n
+        done = np.zeros(n, dtype=bool)
+        for ok_rows, columns in self._struct_rows(block):
             done[ok_rows] = True
-            decoded = zip(*(col[good].tolist() for col in columns), strict=True)
-            for r, values in zip(ok_rows.tolist(), decoded, strict=True):
+            for r, values in zip(ok_rows.tolist(), zip(*(col.tolist() for col in columns), strict=True), strict=True):
                 out[r] = values
         # everything else, one by one through the reference decoder (counts and error texts)
         rest = np.flatnonzero(~done)
         if rest.size:
             decode = self.decoder.decode
-            arb_l, ext_l = arb.tolist(), ext.tolist()
+            arb_l, ext_l = block.arb.tolist(), block.ext.tolist()
             for r in rest.tolist():
                 out[r] = decode(arb_l[r], block.data(r), ext_l[r])
         return out
+
+    def decode_block_array(self, block: FrameBlock, width: int) -> tuple[np.ndarray, np.ndarray]:
+        """``decode_block`` as arrays: (decoded (n,) bool, values (n, width) float64, each row's values first).
+
+        ``width``: at least the most values any frame decodes to. The values are the same numbers
+        (integers < 2^53 are exact in float64).
+        """
+        n = len(block)
+        decoded = np.zeros(n, dtype=bool)
+        values = np.zeros((n, width))
+        for ok_rows, columns in self._struct_rows(block):
+            decoded[ok_rows] = True
+            for k, col in enumerate(columns):
+                values[ok_rows, k] = col
+        rest = np.flatnonzero(~decoded)
+        if rest.size:
+            decode = self.decoder.decode
+            arb_l, ext_l = block.arb.tolist(), block.ext.tolist()
+            for r in rest.tolist():
+                v = decode(arb_l[r], block.data(r), ext_l[r])
+                if v is not None:
+                    decoded[r] = True
+                    values[r, :len(v)] = v
+        return decoded, values
