@@ -52,12 +52,20 @@ rough acceleration, see EncoderWheel.add_frame.) Pure noise at constant speed
 with 0.5 % tooth errors, 15 ms / 8 Hz, measured before that correction was
 added: ~0.15 m/s^2 RMS at 5-25 m/s (~0.3 with 1 %). Against the unfiltered true
 dV/dt the RMS error is ~0.95 m/s^2 on that profile, almost all of it delay.
+
+One definition: every formula is a plain function on flat float vectors (``wheel_*``,
+``encoder_*``, ``signal_*``, ``vehicle_*``): a wheel's constants ``wp`` (WP_*) and state ``w``
+(W_*), the vehicle's constants ``vp`` (VP_*) and state ``vs`` (V_*). They use nothing but
+``math``, arithmetic, comparisons and indexing (booleans and integers stored as floats, the
+tooth history a ring buffer in ``w``), so the classes below, thin holders of those vectors, run
+them as ordinary Python and numba compiles the same source for a batch kernel
+(``KERNEL_FUNCTIONS``, jit_compiler.jit_functions). Do not raise, allocate or use numpy there.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
+from collections.abc import Sequence
 from typing import NamedTuple
 
 __all__ = ["SpeedEstimate", "EncoderWheel", "SpeedSignalWheel", "VehicleSpeed"]
@@ -66,10 +74,64 @@ _COUNT_MASK = 0xFFFF
 _COUNT_HALF = 1 << 15
 _TIME_MASK = 0xFFFFFFFF
 _TIME_HALF = 1 << 31
+_COUNT_MOD = 65536.0  # tooth counts wrap at 2^16
+_TIME_MOD = 4294967296.0  # edge times wrap at 2^32 us
+_EXACT_INT = 4503599627370496.0  # 2^52: every float at least this large is an integer
+_COUNT_HALF_F = float(_COUNT_HALF)
+_TIME_HALF_F = float(_TIME_HALF)
+# the previous edge is so long ago (~32 min) that the 32-bit edge time may have wrapped more than once, s
+_WRAP_GUARD_S = _TIME_HALF * 0.9e-6
 _NAN = math.nan
 _ZETA = math.sqrt(0.5)  # Butterworth damping of the dV/dt filter
 # below this a repeated V usually means "no tooth this frame", not a lost frame: no extrapolation
 _EXTRAPOLATE_MIN_MPS = 3.0
+_SLOPE_TAU_S = 0.05  # smoothing of each wheel's own slope for the braking test, s
+_LOCK_MARGIN = 0.02  # under braking, the other wheel drives V when it reads this much faster
+_LOCK_MARGIN_MPS = 0.3  # ... and by this much more (tooth quantisation at low speed)
+
+# which wheel drives V (SpeedEstimate.source), stored as a float in the vectors
+SOURCE_NONE, SOURCE_FRONT, SOURCE_REAR = 0, 1, 2
+SOURCE_NAMES = ("none", "front", "rear")
+_SRC_NONE, _SRC_FRONT, _SRC_REAR = float(SOURCE_NONE), float(SOURCE_FRONT), float(SOURCE_REAR)
+# the kind of a wheel, wp[WP_KIND]
+WHEEL_NONE, WHEEL_ENCODER, WHEEL_SIGNAL = 0, 1, 2
+
+# a wheel's constants wp (one layout for every kind; unused fields 0)
+WP_KIND, WP_STALE_S = 0, 1  # WHEEL_*; no frame for this long (s) -> unavailable
+WP_TEETH, WP_RADIUS, WP_PITCH, WP_WINDOW_S, WP_MIN_TEETH = range(2, 7)  # encoder: -, m, m, s, teeth
+WP_STANDSTILL_S, WP_JITTER_S, WP_MAX_SPEED, WP_VMAX_TOOTH_US = range(7, 11)  # s, s, m/s, us per tooth
+WP_WIN_US, WP_SPAN_US, WP_HISTORY = range(11, 14)  # edge timing: window (us), points kept (us, count)
+WP_STANDSTILL_MPS = 14  # speed signal: below this (m/s) -> 0
+WP_SIZE = 15
+
+# a wheel's state w
+W_RESETS = 0  # encoder resets (counter, every kind)
+# encoder: the newest raw frame (W_HAS_RAW 1/0), unwrapped count and edge time (us), host times (s), V (m/s)
+W_HAS_RAW, W_RAW_COUNT, W_RAW_EDGE, W_COUNT, W_EDGE_US = range(1, 6)
+W_EDGE_HOST, W_LAST_RX, W_V_EDGE = range(6, 9)
+# edge timing: window mean (m/s), its centre (us), rough acceleration (m/s^2), ring head and length
+W_V_WIN, W_C_WIN, W_A_HAT, W_HEAD, W_LEN = range(9, 14)
+W_RING = 14  # ring of points: counts at W_RING + k, edge times at W_RING + history + k
+# speed signal: held value (m/s) and its receive time (s)
+W_SIG_V, W_SIG_T = 1, 2
+_SIGNAL_STATE_SIZE = 3
+
+# the vehicle's constants vp
+VP_SOURCE, VP_DIS_REL, VP_DIS_ABS, VP_DIS_HOLD, VP_CUTOFF_HZ = range(5)  # SOURCE_*, -, m/s, s, Hz
+VP_MAX_EXTRAPOLATE, VP_BRAKING, VP_MAX_ACCEL = range(5, 8)  # s, m/s^2, m/s^2
+VP_WN, VP_SIG, VP_WD = range(8, 11)  # low-pass natural frequency, decay rate, damped frequency, rad/s
+VP_SIZE = 11
+
+# the vehicle's state vs
+V_T, V_X1, V_X2, V_U, V_SRC = range(5)  # last filter update (s), low-passed V (m/s), dV/dt, last input, source
+V_DIS_SINCE, V_V_RAW, V_T_NEW = range(5, 8)  # disagreement start (s), last raw V (m/s), when it changed (s)
+V_DT_C, V_P11, V_P12, V_P21, V_P22 = range(8, 13)  # cached interval (s) and its transition matrix
+V_SL_T, V_SL_VF, V_SL_VR, V_SL_AF, V_SL_AR, V_LOCK = range(13, 19)  # selection: last t, vf, vr, slopes, lock
+VEHICLE_STATE_SIZE = 19
+
+# out of vehicle_update: SpeedEstimate's fields in order (source as SOURCE_*, booleans 1.0/0.0)
+E_SPEED, E_ACCEL, E_FRONT, E_REAR, E_SOURCE, E_DISAGREE, E_STANDSTILL = range(7)
+ESTIMATE_SIZE = 7
 
 
 class SpeedEstimate(NamedTuple):
@@ -87,81 +149,576 @@ class SpeedEstimate(NamedTuple):
     standstill: bool  # every available wheel reports exactly 0 m/s
 
 
+# --- the functions (Python and numba) ------------------------------------------------------
+
+
+def wheel_mask(x: float, modulus: float) -> float:
+    """``int(x) & (modulus - 1)`` for a finite x and a power-of-two modulus (< 2^53), exactly, as a float."""
+    if -_EXACT_INT < x < _EXACT_INT:  # larger magnitudes are integers already
+        x = float(int(x))  # truncated toward zero
+    return x % modulus  # floor modulo, exact for an integer x (numba has no math.fmod)
+
+
+def wheel_timing_reset(w) -> None:
+    """Forget all points of the edge timing."""
+    w[W_HEAD] = 0.0
+    w[W_LEN] = 0.0
+    w[W_V_WIN] = _NAN  # mean speed over the newest window, m/s
+    w[W_C_WIN] = 0.0  # centre time of that window, us (encoder clock, unwrapped)
+    w[W_A_HAT] = 0.0  # rough acceleration for the window-centre correction, m/s^2
+
+
+def wheel_timing_restart(w, wp, count: float, edge_us: float) -> None:
+    """Start the edge timing afresh from this one point (tooth count, edge time in us); no speed yet."""
+    w[W_HEAD] = 0.0
+    w[W_LEN] = 1.0
+    w[W_RING] = count
+    w[W_RING + int(wp[WP_HISTORY])] = edge_us
+    w[W_V_WIN] = _NAN
+    w[W_A_HAT] = 0.0
+
+
+def wheel_timing_add_edge(w, wp, c_n: float, e_n: float) -> float:
+    """Add a newer point (unwrapped tooth count, edge time in us); the speed at that edge (m/s, >= 0).
+
+    The speed is the mean over the newest window of at least WP_WIN_US and WP_MIN_TEETH,
+    referred to the newest edge with a rough acceleration. Points older than WP_SPAN_US are
+    dropped; at most WP_HISTORY points are kept (the oldest is overwritten).
+    """
+    hist = int(wp[WP_HISTORY])
+    ring_e = W_RING + hist
+    head = int(w[W_HEAD])
+    n = int(w[W_LEN])
+    if n < hist:
+        k = head + n
+        if k >= hist:
+            k -= hist
+        n += 1
+    else:  # full: overwrite the oldest
+        k = head
+        head += 1
+        if head >= hist:
+            head = 0
+    w[W_RING + k] = c_n
+    w[ring_e + k] = e_n
+    span = wp[WP_SPAN_US]
+    while n > 2 and e_n - w[ring_e + head] > span:
+        head += 1
+        if head >= hist:
+            head = 0
+        n -= 1
+    w[W_HEAD] = head
+    w[W_LEN] = n
+    # newest older point at least window_s and min_teeth back (else the oldest kept)
+    win = wp[WP_WIN_US]
+    mt = wp[WP_MIN_TEETH]
+    j = n - 2
+    k = head + j
+    if k >= hist:
+        k -= hist
+    while j > 0 and (e_n - w[ring_e + k] < win or c_n - w[W_RING + k] < mt):
+        j -= 1
+        k -= 1
+        if k < 0:
+            k += hist
+    span = e_n - w[ring_e + k]
+    v_win = (c_n - w[W_RING + k]) * wp[WP_PITCH] * 1e6 / span
+    centre = e_n - 0.5 * span
+    # The window mean is the speed at the window centre, whose age varies from frame to frame;
+    # refer it to the newest edge with a rough acceleration (EMA over ~30 ms of window-to-window
+    # slopes, clamped to +-15 m/s^2), which removes that jitter and most of the window delay.
+    v_prev = w[W_V_WIN]
+    a_hat = w[W_A_HAT]
+    if span > 100_000:  # > 0.1 s: low speed / restart, no correction
+        a_hat = 0.0
+        w[W_A_HAT] = 0.0
+    elif v_prev == v_prev:
+        dc_us = centre - w[W_C_WIN]
+        if dc_us > 0.0:
+            a_raw = (v_win - v_prev) * 1e6 / dc_us
+            a_hat += (a_raw - a_hat) * (1.0 - math.exp(-dc_us * (1e-6 / 0.03)))
+            a_hat = 15.0 if a_hat > 15.0 else (-15.0 if a_hat < -15.0 else a_hat)
+            w[W_A_HAT] = a_hat
+    w[W_V_WIN] = v_win
+    w[W_C_WIN] = centre
+    v = v_win + a_hat * 0.5 * span * 1e-6
+    return v if v > 0.0 else 0.0
+
+
+def encoder_reset(w, wp) -> None:
+    """Forget all frames of an encoder wheel (W_RESETS is kept)."""
+    w[W_HAS_RAW] = 0.0
+    w[W_RAW_COUNT] = 0.0
+    w[W_RAW_EDGE] = 0.0
+    w[W_COUNT] = 0.0  # unwrapped tooth count
+    w[W_EDGE_US] = 0.0  # unwrapped edge time, us
+    wheel_timing_reset(w)
+    w[W_EDGE_HOST] = _NAN  # host receive time of the first frame showing the newest edge, s
+    w[W_LAST_RX] = _NAN  # host receive time of the newest accepted frame, s
+    w[W_V_EDGE] = _NAN  # edge-timed speed, referred to the newest edge, m/s
+
+
+def encoder_restart(w, wp, t_rx: float, count: float, edge: float) -> None:
+    """History restarts from this frame (host time t_rx in s, raw count, raw edge time in us)."""
+    w[W_HAS_RAW] = 1.0
+    w[W_RAW_COUNT] = count
+    w[W_RAW_EDGE] = edge
+    w[W_COUNT] = count
+    w[W_EDGE_US] = edge
+    wheel_timing_restart(w, wp, count, edge)
+    w[W_EDGE_HOST] = t_rx
+    w[W_LAST_RX] = t_rx
+    w[W_V_EDGE] = _NAN
+
+
+def encoder_add_frame(w, wp, t_rx: float, tooth_count: float, edge_time_us: float) -> None:
+    """Add a frame: host receive time t_rx (s), tooth count (mod 2^16), edge time (us, mod 2^32).
+
+    Non-finite values are ignored; fractions are truncated toward zero as ``int()`` does.
+    """
+    if not (math.isfinite(tooth_count) and math.isfinite(edge_time_us) and math.isfinite(t_rx)):
+        return
+    count = wheel_mask(tooth_count, _COUNT_MOD)
+    edge = wheel_mask(edge_time_us, _TIME_MOD)
+    if w[W_HAS_RAW] == 0.0:
+        encoder_restart(w, wp, t_rx, count, edge)
+        return
+    if t_rx < w[W_LAST_RX]:  # out of order: ignore
+        return
+    w[W_LAST_RX] = t_rx
+    dc = count - w[W_RAW_COUNT]
+    if dc < 0.0:
+        dc += _COUNT_MOD
+    de = edge - w[W_RAW_EDGE]
+    if de < 0.0:
+        de += _TIME_MOD
+    if dc == 0.0:
+        if de == 0.0:
+            return  # no new edge
+        w[W_RESETS] += 1.0  # edge time changed without a tooth
+        encoder_restart(w, wp, t_rx, count, edge)
+        return
+    if t_rx - w[W_EDGE_HOST] > _WRAP_GUARD_S:
+        # the previous edge is so long ago (~32 min) that the 32-bit edge time may have wrapped
+        # more than once: start afresh from this edge (not a sensor fault)
+        encoder_restart(w, wp, t_rx, count, edge)
+        return
+    if dc >= _COUNT_HALF_F or de == 0.0 or de >= _TIME_HALF_F or de < dc * wp[WP_VMAX_TOOTH_US]:
+        w[W_RESETS] += 1.0  # backwards count / time, or implausibly fast
+        encoder_restart(w, wp, t_rx, count, edge)
+        return
+    w[W_RAW_COUNT] = count
+    w[W_RAW_EDGE] = edge
+    c_n = w[W_COUNT] + dc
+    e_n = w[W_EDGE_US] + de
+    w[W_COUNT] = c_n
+    w[W_EDGE_US] = e_n
+    w[W_EDGE_HOST] = t_rx
+    w[W_V_EDGE] = wheel_timing_add_edge(w, wp, c_n, e_n)
+
+
+def encoder_speed_at(w, wp, t: float) -> float:
+    """Encoder wheel speed (m/s) at host time t (s); nan if never seen, stale, or not enough edges yet."""
+    last_rx = w[W_LAST_RX]
+    if not t - last_rx <= wp[WP_STALE_S]:  # also catches nan (never seen)
+        return _NAN
+    elapsed = last_rx - w[W_EDGE_HOST]
+    if elapsed >= wp[WP_STANDSTILL_S]:
+        return 0.0
+    v = w[W_V_EDGE]
+    e = elapsed - wp[WP_JITTER_S]
+    if e > 0.0:
+        bound = wp[WP_PITCH] / e
+        if bound < v:
+            return bound
+    return v
+
+
+def signal_reset(w, wp) -> None:
+    """Forget the held value of a speed-signal wheel."""
+    w[W_SIG_V] = _NAN
+    w[W_SIG_T] = _NAN
+
+
+def signal_add_speed(w, wp, t_rx: float, speed_mps: float) -> None:
+    """Add a speed value (m/s) received at host time t_rx (s); < 0 or non-finite: ignored."""
+    v = float(speed_mps)
+    if not (v >= 0.0 and math.isfinite(v) and math.isfinite(t_rx)):
+        return
+    w[W_SIG_V] = 0.0 if v < wp[WP_STANDSTILL_MPS] else v
+    w[W_SIG_T] = t_rx
+
+
+def signal_speed_at(w, wp, t: float) -> float:
+    """Latest speed (m/s) at host time t (s); nan before the first value or when stale."""
+    if not t - w[W_SIG_T] <= wp[WP_STALE_S]:
+        return _NAN
+    return w[W_SIG_V]
+
+
+def wheel_reset(w, wp) -> None:
+    """Forget all frames of any wheel kind (W_RESETS is kept)."""
+    kind = wp[WP_KIND]
+    if kind == WHEEL_ENCODER:
+        encoder_reset(w, wp)
+    elif kind == WHEEL_SIGNAL:
+        signal_reset(w, wp)
+
+
+def wheel_speed_at(w, wp, t: float) -> float:
+    """Speed (m/s) of any wheel kind at host time t (s); always nan for an absent wheel."""
+    kind = wp[WP_KIND]
+    if kind == WHEEL_ENCODER:
+        return encoder_speed_at(w, wp, t)
+    if kind == WHEEL_SIGNAL:
+        return signal_speed_at(w, wp, t)
+    return _NAN
+
+
+def vehicle_select(vs, vp, t: float, vf: float, vr: float, f_ok: bool, r_ok: bool) -> tuple[float, float]:
+    """(source as SOURCE_*, V in m/s) at host time t (s) from the wheel speeds vf, vr (m/s; f_ok/r_ok: not nan).
+
+    VP_SOURCE is preferred while it is available, the other is the fallback. While both wheels
+    decelerate harder than VP_BRAKING (each wheel's own smoothed slope, m/s^2) and the other
+    wheel reads clearly faster, the preferred one is locking: the other drives V (the lock
+    hand-over, V_LOCK) until the two agree again.
+    """
+    if vp[VP_SOURCE] == _SRC_FRONT:
+        if f_ok:
+            src, v = _SRC_FRONT, vf
+        elif r_ok:
+            src, v = _SRC_REAR, vr
+        else:
+            src, v = _SRC_NONE, _NAN
+    elif r_ok:
+        src, v = _SRC_REAR, vr
+    elif f_ok:
+        src, v = _SRC_FRONT, vf
+    else:
+        src, v = _SRC_NONE, _NAN
+    if f_ok and r_ok:
+        dt = t - vs[V_SL_T]
+        if 0.0 < dt < 0.2 and vs[V_SL_VF] == vs[V_SL_VF] and vs[V_SL_VR] == vs[V_SL_VR]:
+            a = dt / (dt + _SLOPE_TAU_S)
+            vs[V_SL_AF] += a * ((vf - vs[V_SL_VF]) / dt - vs[V_SL_AF])
+            vs[V_SL_AR] += a * ((vr - vs[V_SL_VR]) / dt - vs[V_SL_AR])
+        else:
+            vs[V_SL_AF] = 0.0
+            vs[V_SL_AR] = 0.0
+        vs[V_SL_T] = t
+        vs[V_SL_VF] = vf
+        vs[V_SL_VR] = vr
+        lock = vs[V_LOCK]
+        if lock == _SRC_NONE:
+            # both wheels slowing down and the other one clearly faster: the preferred one locks
+            if src == _SRC_FRONT:
+                other, vo = _SRC_REAR, vr
+            else:
+                other, vo = _SRC_FRONT, vf
+            braking = vp[VP_BRAKING]
+            if vs[V_SL_AF] < -braking and vs[V_SL_AR] < -braking \
+                    and vo > v * (1.0 + _LOCK_MARGIN) + _LOCK_MARGIN_MPS:
+                lock = other
+        else:  # stay on the faster wheel until the two agree again (also while the other spins up)
+            if lock == _SRC_FRONT:
+                vl, vn = vf, vr
+            else:
+                vl, vn = vr, vf
+            if vl <= vn * (1.0 + 0.5 * _LOCK_MARGIN) + 0.5 * _LOCK_MARGIN_MPS:
+                lock = _SRC_NONE
+        vs[V_LOCK] = lock
+        if lock != _SRC_NONE:
+            src = lock
+            v = vf if lock == _SRC_FRONT else vr
+    else:
+        vs[V_SL_T] = _NAN
+        vs[V_LOCK] = _SRC_NONE
+    return src, v
+
+
+def vehicle_phi(vs, vp, dt: float) -> tuple[float, float, float, float]:
+    """State transition of the 2nd-order low-pass over dt (s), exact, cached in vs for repeated dt."""
+    if dt == vs[V_DT_C]:
+        return vs[V_P11], vs[V_P12], vs[V_P21], vs[V_P22]
+    w = vp[VP_WN]
+    sig = vp[VP_SIG]
+    wd = vp[VP_WD]
+    ex = math.exp(-sig * dt)
+    c = math.cos(wd * dt)
+    s = math.sin(wd * dt) / wd
+    p11, p12, p21, p22 = ex * (c + sig * s), ex * s, -ex * w * w * s, ex * (c - sig * s)
+    vs[V_DT_C] = dt
+    vs[V_P11] = p11
+    vs[V_P12] = p12
+    vs[V_P21] = p21
+    vs[V_P22] = p22
+    return p11, p12, p21, p22
+
+
+def vehicle_reset(vs, vp) -> None:
+    """Restart the dV/dt filter, the disagreement timer and the front/rear selection (not the wheels)."""
+    vs[V_T] = _NAN  # time of the previous filter update, s
+    vs[V_X1] = _NAN  # low-passed V, m/s
+    vs[V_X2] = 0.0  # its derivative, m/s^2
+    vs[V_U] = _NAN  # previous filter input, m/s
+    vs[V_SRC] = _SRC_NONE
+    vs[V_DIS_SINCE] = _NAN
+    vs[V_V_RAW] = _NAN  # last raw V of the selected wheel, m/s
+    vs[V_T_NEW] = _NAN  # time it last changed, s
+    vs[V_SL_T] = _NAN  # t, vf, vr of the last selection; smoothed slopes (m/s^2)
+    vs[V_SL_VF] = _NAN
+    vs[V_SL_VR] = _NAN
+    vs[V_SL_AF] = 0.0
+    vs[V_SL_AR] = 0.0
+    vs[V_LOCK] = _SRC_NONE  # the wheel that drives V while the preferred one locks under braking
+
+
+def vehicle_update_speeds(vs, vp, vf: float, vr: float, t: float, out, o: int) -> None:
+    """The estimate at host time t (s) from the wheel speeds vf, vr (m/s, nan: unavailable) into out[o:o+7]."""
+    f_ok = vf == vf
+    r_ok = vr == vr
+    src, v = vehicle_select(vs, vp, t, vf, vr, f_ok, r_ok)
+
+    # front/rear disagreement, held for disagree_hold_s
+    disagree = False
+    if f_ok and r_ok:
+        hi = vf if vf > vr else vr
+        thr = vp[VP_DIS_REL] * hi
+        if thr < vp[VP_DIS_ABS]:
+            thr = vp[VP_DIS_ABS]
+        if abs(vf - vr) > thr:
+            if vs[V_DIS_SINCE] != vs[V_DIS_SINCE]:
+                vs[V_DIS_SINCE] = t
+            disagree = t - vs[V_DIS_SINCE] >= vp[VP_DIS_HOLD]
+        else:
+            vs[V_DIS_SINCE] = _NAN
+    else:
+        vs[V_DIS_SINCE] = _NAN
+    out[o + E_FRONT] = vf
+    out[o + E_REAR] = vr
+    out[o + E_DISAGREE] = 1.0 if disagree else 0.0
+
+    if src == _SRC_NONE:
+        vs[V_T] = _NAN
+        vs[V_X1] = _NAN
+        vs[V_X2] = 0.0
+        vs[V_U] = _NAN
+        vs[V_SRC] = _SRC_NONE
+        vs[V_V_RAW] = _NAN
+        out[o + E_SPEED] = _NAN
+        out[o + E_ACCEL] = _NAN
+        out[o + E_SOURCE] = _SRC_NONE
+        out[o + E_STANDSTILL] = 0.0
+        return
+
+    standstill = (not f_ok or vf == 0.0) and (not r_ok or vr == 0.0)
+    out[o + E_SOURCE] = src
+    out[o + E_STANDSTILL] = 1.0 if standstill else 0.0
+    x1 = vs[V_X1]
+    if x1 != x1:  # (re)initialise at rest on the first valid V
+        vs[V_X1] = v
+        vs[V_X2] = 0.0
+        vs[V_U] = v
+        vs[V_T] = t
+        vs[V_SRC] = src
+        vs[V_V_RAW] = v
+        vs[V_T_NEW] = t
+        out[o + E_SPEED] = v
+        out[o + E_ACCEL] = 0.0
+        return
+    if src != vs[V_SRC]:  # shift the filter so a source switch is not seen as acceleration
+        x1 += v - vs[V_U]
+        vs[V_U] = v
+        vs[V_SRC] = src
+        vs[V_V_RAW] = v
+        vs[V_T_NEW] = t
+    elif v != vs[V_V_RAW] or v < _EXTRAPOLATE_MIN_MPS:
+        vs[V_V_RAW] = v
+        vs[V_T_NEW] = t
+    else:  # same value again: no new information, extrapolate with the smoothed dV/dt
+        age = t - vs[V_T_NEW]
+        if 0.0 < age <= vp[VP_MAX_EXTRAPOLATE]:
+            v += vs[V_X2] * age
+            if v < 0.0:
+                v = 0.0
+    dt = t - vs[V_T]
+    if dt > 0.0:
+        p11, p12, p21, p22 = vehicle_phi(vs, vp, dt)
+        u = 0.5 * (vs[V_U] + v)  # input averaged over the interval (first-order hold)
+        d1 = x1 - u
+        x2 = vs[V_X2]
+        vs[V_X1] = u + p11 * d1 + p12 * x2
+        vs[V_X2] = p21 * d1 + p22 * x2
+        vs[V_T] = t
+        vs[V_U] = v
+    else:
+        vs[V_X1] = x1
+    # no motorcycle changes speed faster than max_accel_mps2: a wheel that locks or spins up
+    # faster than that is not the vehicle, so dV/dt is clipped to the physical range
+    a = vs[V_X2]
+    amax = vp[VP_MAX_ACCEL]
+    a = -amax if a < -amax else (amax if a > amax else a)
+    out[o + E_SPEED] = v
+    out[o + E_ACCEL] = a
+
+
+def vehicle_update_at(vs, vp, fw, fp, rw, rp, t: float, out, o: int) -> None:
+    """``vehicle_update`` into out[o:o+7]."""
+    vehicle_update_speeds(vs, vp, wheel_speed_at(fw, fp, t), wheel_speed_at(rw, rp, t), t, out, o)
+
+
+def vehicle_update(vs, vp, fw, fp, rw, rp, t: float, out) -> None:
+    """The estimate at host time t (s) from the front (fw, fp) and rear (rw, rp) wheels into out[0:7].
+
+    out: V (m/s), dV/dt (m/s^2), front and rear speed (m/s), source (SOURCE_*),
+    wheel_disagree and standstill (1.0/0.0): SpeedEstimate's fields in order.
+    """
+    vehicle_update_at(vs, vp, fw, fp, rw, rp, t, out, 0)
+
+
+# every function of the wheel speed, for jit_compiler.jit_functions
+KERNEL_FUNCTIONS = (wheel_mask, wheel_timing_reset, wheel_timing_restart, wheel_timing_add_edge, encoder_reset,
+                    encoder_restart, encoder_add_frame, encoder_speed_at, signal_reset, signal_add_speed,
+                    signal_speed_at, wheel_reset, wheel_speed_at, vehicle_select, vehicle_phi, vehicle_reset,
+                    vehicle_update_speeds, vehicle_update_at, vehicle_update)
+
+
+# --- the constants (set-up, may raise) --------------------------------------------------------
+
+
+def encoder_parameters(teeth: int = 48, radius_m: float = 0.30, window_s: float = 0.015, standstill_s: float = 0.5,
+                       min_teeth: int = 1, stale_s: float = 0.1, jitter_s: float = 0.002,
+                       max_speed_mps: float = 120.0, history: int = 32) -> list[float]:
+    """The constants wp of an encoder wheel (see EncoderWheel); ValueError for bad ones."""
+    if teeth < 1 or not radius_m > 0 or not window_s >= 0 or not standstill_s > 0:
+        raise ValueError("teeth >= 1, radius_m > 0, window_s >= 0 and standstill_s > 0 required")
+    if min_teeth < 1 or not stale_s > 0 or not jitter_s >= 0 or not max_speed_mps > 0 or history < 2:
+        raise ValueError("min_teeth >= 1, stale_s > 0, jitter_s >= 0, max_speed_mps > 0, history >= 2")
+    wp = [0.0] * WP_SIZE
+    wp[WP_KIND] = float(WHEEL_ENCODER)
+    teeth = int(teeth)
+    radius_m = float(radius_m)
+    window_s = float(window_s)
+    standstill_s = float(standstill_s)
+    max_speed_mps = float(max_speed_mps)
+    pitch = 2.0 * math.pi * radius_m / teeth
+    wp[WP_TEETH], wp[WP_RADIUS], wp[WP_PITCH] = float(teeth), radius_m, pitch
+    wp[WP_WINDOW_S], wp[WP_MIN_TEETH] = window_s, float(int(min_teeth))
+    wp[WP_STANDSTILL_S], wp[WP_STALE_S], wp[WP_JITTER_S] = standstill_s, float(stale_s), float(jitter_s)
+    wp[WP_MAX_SPEED] = max_speed_mps
+    wp[WP_VMAX_TOOTH_US] = pitch / max_speed_mps * 1e6  # minimum plausible edge-time difference per tooth, us
+    wp[WP_WIN_US] = window_s * 1e6
+    wp[WP_SPAN_US] = max(window_s, standstill_s) * 1e6
+    wp[WP_HISTORY] = float(int(history))
+    return wp
+
+
+def signal_parameters(standstill_mps: float = 0.3, stale_s: float = 0.5) -> list[float]:
+    """The constants wp of a speed-signal wheel (see SpeedSignalWheel); ValueError for bad ones."""
+    if not standstill_mps >= 0 or not stale_s > 0:
+        raise ValueError("standstill_mps >= 0 and stale_s > 0 required")
+    wp = [0.0] * WP_SIZE
+    wp[WP_KIND] = float(WHEEL_SIGNAL)
+    wp[WP_STANDSTILL_MPS] = float(standstill_mps)
+    wp[WP_STALE_S] = float(stale_s)
+    return wp
+
+
+def no_wheel_parameters() -> list[float]:
+    """The constants wp of an absent wheel (its speed is always nan)."""
+    wp = [0.0] * WP_SIZE
+    wp[WP_KIND] = float(WHEEL_NONE)
+    return wp
+
+
+def wheel_initial_state(wp: Sequence[float]) -> list[float]:
+    """A fresh state w for a wheel with the constants wp (no frames, no resets)."""
+    kind = wp[WP_KIND]
+    if kind == WHEEL_ENCODER:
+        size = W_RING + 2 * int(wp[WP_HISTORY])
+    elif kind == WHEEL_SIGNAL:
+        size = _SIGNAL_STATE_SIZE
+    else:
+        size = 1
+    w = [0.0] * size
+    wheel_reset(w, wp)
+    return w
+
+
+def vehicle_parameters(source_code: int = SOURCE_FRONT, disagree_rel: float = 0.2, disagree_abs_mps: float = 1.5,
+                       disagree_hold_s: float = 0.2, accel_cutoff_hz: float = 8.0, max_extrapolate_s: float = 0.1,
+                       braking_mps2: float = 2.0, max_accel_mps2: float = 15.0) -> list[float]:
+    """The constants vp of the vehicle speed (see VehicleSpeed; source_code SOURCE_FRONT or SOURCE_REAR)."""
+    if source_code not in (SOURCE_FRONT, SOURCE_REAR):
+        raise ValueError("source must be 'front' or 'rear'")
+    if not accel_cutoff_hz > 0 or not disagree_rel >= 0 or not disagree_abs_mps >= 0:
+        raise ValueError("accel_cutoff_hz > 0, disagree_rel >= 0 and disagree_abs_mps >= 0 required")
+    if not disagree_hold_s >= 0:
+        raise ValueError("disagree_hold_s >= 0 required")
+    vp = [0.0] * VP_SIZE
+    vp[VP_SOURCE] = float(source_code)
+    vp[VP_DIS_REL], vp[VP_DIS_ABS], vp[VP_DIS_HOLD] = float(disagree_rel), float(disagree_abs_mps), float(
+        disagree_hold_s)
+    vp[VP_CUTOFF_HZ] = float(accel_cutoff_hz)
+    vp[VP_MAX_EXTRAPOLATE], vp[VP_BRAKING] = float(max_extrapolate_s), float(braking_mps2)
+    vp[VP_MAX_ACCEL] = float(max_accel_mps2)
+    wn = 2.0 * math.pi * vp[VP_CUTOFF_HZ]
+    vp[VP_WN] = wn
+    vp[VP_SIG] = _ZETA * wn  # decay rate and damped frequency of the low-pass (rad/s), for vehicle_phi
+    vp[VP_WD] = wn * math.sqrt(1.0 - _ZETA * _ZETA)
+    return vp
+
+
+def vehicle_initial_state(vp: Sequence[float]) -> list[float]:
+    """A fresh state vs for the vehicle speed with the constants vp."""
+    vs = [0.0] * VEHICLE_STATE_SIZE
+    vs[V_DT_C], vs[V_P11], vs[V_P22] = _NAN, 1.0, 1.0
+    vehicle_reset(vs, vp)
+    return vs
+
+
+# --- the holders (the live objects) ----------------------------------------------------------
+
+
 class ToothEdgeTiming:
     """Edge-timed speed of one wheel from its unwrapped (tooth count, edge time) points.
 
     pitch_m: arc length per tooth (m). The speed is the mean over the newest window
     of at least window_s (s) and min_teeth teeth, referred to the newest edge with a
     rough acceleration. Points older than span_s (s) are dropped; at most
-    ``history`` points are kept.
+    ``history`` points are kept. (``wheel_timing_*`` on an encoder-shaped ``w``, ``wp``.)
     """
 
-    __slots__ = ("pitch_m", "min_teeth", "_win_us", "_span_us", "_hc", "_he", "_v_win", "_c_win", "_a_hat")
+    __slots__ = ("w", "wp")
 
     def __init__(self, pitch_m: float, window_s: float, min_teeth: int, span_s: float, history: int) -> None:
-        self.pitch_m = pitch_m
-        self.min_teeth = min_teeth
-        self._win_us = window_s * 1e6
-        self._span_us = span_s * 1e6
-        self._hc: deque[int] = deque(maxlen=history)
-        self._he: deque[int] = deque(maxlen=history)
+        wp = [0.0] * WP_SIZE
+        wp[WP_KIND] = float(WHEEL_ENCODER)
+        wp[WP_PITCH], wp[WP_MIN_TEETH] = pitch_m, float(min_teeth)
+        wp[WP_WIN_US], wp[WP_SPAN_US], wp[WP_HISTORY] = window_s * 1e6, span_s * 1e6, float(int(history))
+        self.wp = wp
+        self.w = [0.0] * (W_RING + 2 * int(history))
         self.reset()
+
+    @property
+    def pitch_m(self) -> float:
+        return self.wp[WP_PITCH]
+
+    @property
+    def min_teeth(self) -> int:
+        return int(self.wp[WP_MIN_TEETH])
 
     def reset(self) -> None:
         """Forget all points."""
-        self._hc.clear()
-        self._he.clear()
-        self._v_win = _NAN  # mean speed over the newest window, m/s
-        self._c_win = 0.0  # centre time of that window, us (encoder clock, unwrapped)
-        self._a_hat = 0.0  # rough acceleration for the window-centre correction, m/s^2
+        wheel_timing_reset(self.w)
 
     def restart(self, count: int, edge_us: int) -> None:
         """Start afresh from this one point (tooth count, edge time in us); no speed yet."""
-        self._hc.clear()
-        self._he.clear()
-        self._hc.append(count)
-        self._he.append(edge_us)
-        self._v_win = _NAN
-        self._a_hat = 0.0
+        wheel_timing_restart(self.w, self.wp, float(count), float(edge_us))
 
     def add_edge(self, c_n: int, e_n: int) -> float:
         """Add a newer point (unwrapped tooth count, edge time in us); the speed at that edge (m/s, >= 0)."""
-        hc = self._hc
-        he = self._he
-        hc.append(c_n)
-        he.append(e_n)
-        span = self._span_us
-        while len(he) > 2 and e_n - he[0] > span:
-            he.popleft()
-            hc.popleft()
-        # newest older point at least window_s and min_teeth back (else the oldest kept)
-        win = self._win_us
-        mt = self.min_teeth
-        j = len(he) - 2
-        while j > 0 and (e_n - he[j] < win or c_n - hc[j] < mt):
-            j -= 1
-        span = e_n - he[j]
-        v_win = (c_n - hc[j]) * self.pitch_m * 1e6 / span
-        centre = e_n - 0.5 * span
-        # The window mean is the speed at the window centre, whose age varies from frame to frame;
-        # refer it to the newest edge with a rough acceleration (EMA over ~30 ms of window-to-window
-        # slopes, clamped to +-15 m/s^2), which removes that jitter and most of the window delay.
-        v_prev = self._v_win
-        a_hat = self._a_hat
-        if span > 100_000:  # > 0.1 s: low speed / restart, no correction
-            a_hat = 0.0
-            self._a_hat = 0.0
-        elif v_prev == v_prev:
-            dc_us = centre - self._c_win
-            if dc_us > 0.0:
-                a_raw = (v_win - v_prev) * 1e6 / dc_us
-                a_hat += (a_raw - a_hat) * (1.0 - math.exp(-dc_us * (1e-6 / 0.03)))
-                a_hat = 15.0 if a_hat > 15.0 else (-15.0 if a_hat < -15.0 else a_hat)
-                self._a_hat = a_hat
-        self._v_win = v_win
-        self._c_win = centre
-        v = v_win + a_hat * 0.5 * span * 1e-6
-        return v if v > 0.0 else 0.0
+        return wheel_timing_add_edge(self.w, self.wp, float(c_n), float(e_n))
 
 
 class EncoderWheel:
@@ -175,29 +732,10 @@ class EncoderWheel:
     jitter_s: slack (s) subtracted from the time since the last edge before
     applying the pitch / time bound, against receive-time jitter.
     max_speed_mps: faster apparent jumps are treated as a sensor reset.
+    (``encoder_*`` on the state ``w`` with the constants ``wp``.)
     """
 
-    __slots__ = (
-        "teeth",
-        "radius_m",
-        "pitch_m",
-        "window_s",
-        "min_teeth",
-        "standstill_s",
-        "stale_s",
-        "jitter_s",
-        "max_speed_mps",
-        "resets",
-        "_vmax_tooth_us",
-        "_raw_count",
-        "_raw_edge",
-        "_count",
-        "_edge_us",
-        "_timing",
-        "_edge_host",
-        "_last_rx",
-        "_v_edge",
-    )
+    __slots__ = ("w", "wp")
 
     def __init__(
         self,
@@ -212,46 +750,32 @@ class EncoderWheel:
         max_speed_mps: float = 120.0,
         history: int = 32,
     ) -> None:
-        if teeth < 1 or not radius_m > 0 or not window_s >= 0 or not standstill_s > 0:
-            raise ValueError("teeth >= 1, radius_m > 0, window_s >= 0 and standstill_s > 0 required")
-        if min_teeth < 1 or not stale_s > 0 or not jitter_s >= 0 or not max_speed_mps > 0 or history < 2:
-            raise ValueError("min_teeth >= 1, stale_s > 0, jitter_s >= 0, max_speed_mps > 0, history >= 2")
-        self.teeth = int(teeth)
-        self.radius_m = float(radius_m)
-        self.pitch_m = 2.0 * math.pi * self.radius_m / self.teeth
-        self.window_s = float(window_s)
-        self.min_teeth = int(min_teeth)
-        self.standstill_s = float(standstill_s)
-        self.stale_s = float(stale_s)
-        self.jitter_s = float(jitter_s)
-        self.max_speed_mps = float(max_speed_mps)
-        # minimum plausible edge-time difference per tooth, in us
-        self._vmax_tooth_us = self.pitch_m / self.max_speed_mps * 1e6
-        self._timing = ToothEdgeTiming(self.pitch_m, self.window_s, self.min_teeth,
-                                       max(self.window_s, self.standstill_s), int(history))
-        self.resets = 0
-        self.reset()
+        self.wp = encoder_parameters(teeth, radius_m, window_s, standstill_s, min_teeth, stale_s, jitter_s,
+                                     max_speed_mps, history)
+        self.w = wheel_initial_state(self.wp)
+
+    teeth = property(lambda self: int(self.wp[WP_TEETH]), doc="Encoder teeth per revolution.")
+    radius_m = property(lambda self: self.wp[WP_RADIUS], doc="Rolling radius, m.")
+    pitch_m = property(lambda self: self.wp[WP_PITCH], doc="Arc length per tooth, m.")
+    window_s = property(lambda self: self.wp[WP_WINDOW_S], doc="Minimum edge-timing window, s.")
+    min_teeth = property(lambda self: int(self.wp[WP_MIN_TEETH]), doc="Minimum teeth in the window.")
+    standstill_s = property(lambda self: self.wp[WP_STANDSTILL_S], doc="No edge this long -> 0 m/s, s.")
+    stale_s = property(lambda self: self.wp[WP_STALE_S], doc="No frame this long -> unavailable, s.")
+    jitter_s = property(lambda self: self.wp[WP_JITTER_S], doc="Receive-time jitter slack, s.")
+    max_speed_mps = property(lambda self: self.wp[WP_MAX_SPEED], doc="Faster jumps are a reset, m/s.")
+
+    @property
+    def resets(self) -> int:
+        """Sensor resets seen (diagnostic counter, kept by reset())."""
+        return int(self.w[W_RESETS])
+
+    @resets.setter
+    def resets(self, value: int) -> None:
+        self.w[W_RESETS] = float(value)
 
     def reset(self) -> None:
         """Forget all frames (the ``resets`` diagnostic counter is kept)."""
-        self._raw_count: int | None = None
-        self._raw_edge = 0
-        self._count = 0  # unwrapped tooth count
-        self._edge_us = 0  # unwrapped edge time, us
-        self._timing.reset()
-        self._edge_host = _NAN  # host receive time of the first frame showing the newest edge, s
-        self._last_rx = _NAN  # host receive time of the newest accepted frame, s
-        self._v_edge = _NAN  # edge-timed speed, referred to the newest edge, m/s
-
-    def _restart(self, t_rx: float, count: int, edge: int) -> None:
-        self._raw_count = count
-        self._raw_edge = edge
-        self._count = count
-        self._edge_us = edge
-        self._timing.restart(count, edge)
-        self._edge_host = t_rx
-        self._last_rx = t_rx
-        self._v_edge = _NAN
+        encoder_reset(self.w, self.wp)
 
     def add_frame(self, t_rx: float, tooth_count: int, edge_time_us: int) -> None:
         """Add a frame: host receive time t_rx (s), tooth count (mod 2^16), edge time (us, mod 2^32)."""
@@ -261,56 +785,11 @@ class EncoderWheel:
             t_rx = float(t_rx)
         except (TypeError, ValueError, OverflowError):
             return
-        if not math.isfinite(t_rx):
-            return
-        last_rx = self._last_rx
-        if self._raw_count is None:
-            self._restart(t_rx, count, edge)
-            return
-        if t_rx < last_rx:  # out of order: ignore
-            return
-        self._last_rx = t_rx
-        dc = (count - self._raw_count) & _COUNT_MASK
-        de = (edge - self._raw_edge) & _TIME_MASK
-        if dc == 0:
-            if de == 0:
-                return  # no new edge
-            self.resets += 1  # edge time changed without a tooth
-            self._restart(t_rx, count, edge)
-            return
-        if t_rx - self._edge_host > _TIME_HALF * 0.9e-6:
-            # the previous edge is so long ago (~32 min) that the 32-bit edge time may have wrapped
-            # more than once: start afresh from this edge (not a sensor fault)
-            self._restart(t_rx, count, edge)
-            return
-        if dc >= _COUNT_HALF or de == 0 or de >= _TIME_HALF or de < dc * self._vmax_tooth_us:
-            self.resets += 1  # backwards count / time, or implausibly fast
-            self._restart(t_rx, count, edge)
-            return
-        self._raw_count = count
-        self._raw_edge = edge
-        c_n = self._count + dc
-        e_n = self._edge_us + de
-        self._count = c_n
-        self._edge_us = e_n
-        self._edge_host = t_rx
-        self._v_edge = self._timing.add_edge(c_n, e_n)
+        encoder_add_frame(self.w, self.wp, t_rx, float(count), float(edge))
 
     def speed(self, t: float) -> float:
         """Wheel speed (m/s) at host time t (s); nan if never seen, stale, or not enough edges yet."""
-        last_rx = self._last_rx
-        if not t - last_rx <= self.stale_s:  # also catches nan (never seen)
-            return _NAN
-        elapsed = last_rx - self._edge_host
-        if elapsed >= self.standstill_s:
-            return 0.0
-        v = self._v_edge
-        e = elapsed - self.jitter_s
-        if e > 0.0:
-            bound = self.pitch_m / e
-            if bound < v:
-                return bound
-        return v
+        return encoder_speed_at(self.w, self.wp, t)
 
 
 class SpeedSignalWheel:
@@ -320,21 +799,21 @@ class SpeedSignalWheel:
     ignored (they neither change the value nor refresh it). Values below
     ``standstill_mps`` (m/s) are reported as exactly 0 (standstill). After
     ``stale_s`` (s) without an accepted value the wheel is unavailable (nan).
+    (``signal_*`` on the state ``w`` with the constants ``wp``.)
     """
 
-    __slots__ = ("standstill_mps", "stale_s", "_v", "_t")
+    __slots__ = ("w", "wp")
 
     def __init__(self, standstill_mps: float = 0.3, *, stale_s: float = 0.5) -> None:
-        if not standstill_mps >= 0 or not stale_s > 0:
-            raise ValueError("standstill_mps >= 0 and stale_s > 0 required")
-        self.standstill_mps = float(standstill_mps)
-        self.stale_s = float(stale_s)
-        self.reset()
+        self.wp = signal_parameters(standstill_mps, stale_s)
+        self.w = wheel_initial_state(self.wp)
+
+    standstill_mps = property(lambda self: self.wp[WP_STANDSTILL_MPS], doc="Below this -> 0, m/s.")
+    stale_s = property(lambda self: self.wp[WP_STALE_S], doc="No value this long -> unavailable, s.")
 
     def reset(self) -> None:
         """Forget the held value."""
-        self._v = _NAN
-        self._t = _NAN
+        signal_reset(self.w, self.wp)
 
     def add_speed(self, t_rx: float, speed_mps: float) -> None:
         """Add a speed value (m/s) received at host time t_rx (s)."""
@@ -343,21 +822,11 @@ class SpeedSignalWheel:
             t_rx = float(t_rx)
         except (TypeError, ValueError, OverflowError):
             return
-        if not (v >= 0.0 and math.isfinite(v) and math.isfinite(t_rx)):
-            return
-        self._v = 0.0 if v < self.standstill_mps else v
-        self._t = t_rx
+        signal_add_speed(self.w, self.wp, t_rx, v)
 
     def speed(self, t: float) -> float:
         """Latest speed (m/s) at host time t (s); nan before the first value or when stale."""
-        if not t - self._t <= self.stale_s:
-            return _NAN
-        return self._v
-
-
-_SLOPE_TAU_S = 0.05  # smoothing of each wheel's own slope for the braking test, s
-_LOCK_MARGIN = 0.02  # under braking, the other wheel drives V when it reads this much faster
-_LOCK_MARGIN_MPS = 0.3  # ... and by this much more (tooth quantisation at low speed)
+        return signal_speed_at(self.w, self.wp, t)
 
 
 class FrontRearSelection:
@@ -367,53 +836,30 @@ class FrontRearSelection:
     the fallback. While both wheels decelerate harder than braking_mps2 (each
     wheel's own smoothed slope, m/s^2) and the other wheel reads clearly faster,
     the preferred one is locking: the other drives V (the lock hand-over) until
-    the two agree again.
+    the two agree again. (``vehicle_select`` on a vehicle state ``vs``.)
     """
 
-    __slots__ = ("source", "braking_mps2", "_slopes", "_lock")
+    __slots__ = ("vs", "vp")
 
     def __init__(self, source: str, braking_mps2: float) -> None:
-        self.source = source
-        self.braking_mps2 = braking_mps2
-        self.reset()
+        self.vp = vehicle_parameters(SOURCE_FRONT if source == "front" else SOURCE_REAR, braking_mps2=braking_mps2)
+        self.vs = vehicle_initial_state(self.vp)
+
+    source = property(lambda self: SOURCE_NAMES[int(self.vp[VP_SOURCE])], doc='"front" or "rear".')
+    braking_mps2 = property(lambda self: self.vp[VP_BRAKING], doc="Braking threshold, m/s^2.")
 
     def reset(self) -> None:
         """Forget the slopes and any lock hand-over."""
-        self._slopes = [_NAN, _NAN, _NAN, 0.0, 0.0]  # t, vf, vr of the last update; smoothed slopes (m/s^2)
-        self._lock = "none"  # the wheel that drives V while the preferred one locks under braking
+        vehicle_reset(self.vs, self.vp)
 
     def select(self, t: float, vf: float, vr: float, f_ok: bool, r_ok: bool) -> tuple[str, float]:
         """(source, V) at host time t (s) from the wheel speeds vf, vr (m/s; f_ok/r_ok: not nan)."""
-        if self.source == "front":
-            src, v = ("front", vf) if f_ok else (("rear", vr) if r_ok else ("none", _NAN))
-        else:
-            src, v = ("rear", vr) if r_ok else (("front", vf) if f_ok else ("none", _NAN))
-        if f_ok and r_ok:
-            sl = self._slopes
-            dt = t - sl[0]
-            if 0.0 < dt < 0.2 and sl[1] == sl[1] and sl[2] == sl[2]:
-                a = dt / (dt + _SLOPE_TAU_S)
-                sl[3] += a * ((vf - sl[1]) / dt - sl[3])
-                sl[4] += a * ((vr - sl[2]) / dt - sl[4])
-            else:
-                sl[3] = sl[4] = 0.0
-            sl[0], sl[1], sl[2] = t, vf, vr
-            if self._lock == "none":
-                # both wheels slowing down and the other one clearly faster: the preferred one locks
-                other, vo = ("rear", vr) if src == "front" else ("front", vf)
-                if sl[3] < -self.braking_mps2 and sl[4] < -self.braking_mps2 \
-                        and vo > v * (1.0 + _LOCK_MARGIN) + _LOCK_MARGIN_MPS:
-                    self._lock = other
-            else:  # stay on the faster wheel until the two agree again (also while the other spins up)
-                vl, vn = (vf, vr) if self._lock == "front" else (vr, vf)
-                if vl <= vn * (1.0 + 0.5 * _LOCK_MARGIN) + 0.5 * _LOCK_MARGIN_MPS:
-                    self._lock = "none"
-            if self._lock != "none":
-                src, v = (self._lock, vf if self._lock == "front" else vr)
-        else:
-            self._slopes[0] = _NAN
-            self._lock = "none"
-        return src, v
+        src, v = vehicle_select(self.vs, self.vp, t, vf, vr, f_ok, r_ok)
+        return SOURCE_NAMES[int(src)], v
+
+
+_NO_WHEEL_WP = no_wheel_parameters()
+_OUR_WHEELS = (EncoderWheel, SpeedSignalWheel)
 
 
 class VehicleSpeed:
@@ -437,34 +883,12 @@ class VehicleSpeed:
     (no new frame/edge, e.g. lost frames), V is extrapolated from it with the
     smoothed dV/dt for up to this long (s), clipped at 0; this avoids a flat-then-
     step input that would show up as a dV/dt spike.
+
+    ``vehicle_update`` on the state ``vs`` with the constants ``vp``; ``fw, fp`` and ``rw, rp``
+    are the front and rear wheels' vectors (an absent wheel's when None).
     """
 
-    __slots__ = (
-        "front",
-        "rear",
-        "source",
-        "disagree_rel",
-        "disagree_abs_mps",
-        "disagree_hold_s",
-        "accel_cutoff_hz",
-        "_wn",
-        "_sig",
-        "_wd",
-        "_dt_c",
-        "_p",
-        "_t",
-        "_x1",
-        "_x2",
-        "_u",
-        "_src",
-        "_dis_since",
-        "max_extrapolate_s",
-        "_v_raw",
-        "_t_new",
-        "braking_mps2",
-        "_selection",
-        "max_accel_mps2",
-    )
+    __slots__ = ("_front", "_rear", "vs", "vp", "fw", "fp", "rw", "rp", "_ours", "_out")
 
     def __init__(
         self,
@@ -482,133 +906,42 @@ class VehicleSpeed:
     ) -> None:
         if source not in ("front", "rear"):
             raise ValueError("source must be 'front' or 'rear'")
-        if not accel_cutoff_hz > 0 or not disagree_rel >= 0 or not disagree_abs_mps >= 0:
-            raise ValueError("accel_cutoff_hz > 0, disagree_rel >= 0 and disagree_abs_mps >= 0 required")
-        if not disagree_hold_s >= 0:
-            raise ValueError("disagree_hold_s >= 0 required")
-        self.front = front
-        self.rear = rear
-        self.source = source
-        self.disagree_rel = float(disagree_rel)
-        self.disagree_abs_mps = float(disagree_abs_mps)
-        self.disagree_hold_s = float(disagree_hold_s)
-        self.accel_cutoff_hz = float(accel_cutoff_hz)
-        self.max_extrapolate_s = float(max_extrapolate_s)
-        self.braking_mps2 = float(braking_mps2)
-        self.max_accel_mps2 = float(max_accel_mps2)
-        self._wn = 2.0 * math.pi * self.accel_cutoff_hz
-        self._sig = _ZETA * self._wn  # decay rate and damped frequency of the low-pass (rad/s), for _phi
-        self._wd = self._wn * math.sqrt(1.0 - _ZETA * _ZETA)
-        self._dt_c = _NAN
-        self._p = (1.0, 0.0, 0.0, 1.0)
-        self._selection = FrontRearSelection(self.source, self.braking_mps2)
-        self.reset()
+        self.vp = vehicle_parameters(SOURCE_NAMES.index(source), disagree_rel, disagree_abs_mps, disagree_hold_s,
+                                     accel_cutoff_hz, max_extrapolate_s, braking_mps2, max_accel_mps2)
+        self.vs = vehicle_initial_state(self.vp)
+        self._front = front
+        self._rear = rear
+        # a wheel of ours (or none) runs inside vehicle_update; anything else with speed(t) is asked in Python
+        self._ours = all(x is None or isinstance(x, _OUR_WHEELS) for x in (front, rear))
+        self.fw, self.fp = ([0.0], _NO_WHEEL_WP) if not isinstance(front, _OUR_WHEELS) else (front.w, front.wp)
+        self.rw, self.rp = ([0.0], _NO_WHEEL_WP) if not isinstance(rear, _OUR_WHEELS) else (rear.w, rear.wp)
+        self._out = [0.0] * ESTIMATE_SIZE
+
+    front = property(lambda self: self._front, doc="The front wheel object, or None.")
+    rear = property(lambda self: self._rear, doc="The rear wheel object, or None.")
+    source = property(lambda self: SOURCE_NAMES[int(self.vp[VP_SOURCE])], doc='Preferred wheel, "front" or "rear".')
+    disagree_rel = property(lambda self: self.vp[VP_DIS_REL], doc="Relative disagreement threshold.")
+    disagree_abs_mps = property(lambda self: self.vp[VP_DIS_ABS], doc="Absolute disagreement threshold, m/s.")
+    disagree_hold_s = property(lambda self: self.vp[VP_DIS_HOLD], doc="Disagreement hold time, s.")
+    accel_cutoff_hz = property(lambda self: self.vp[VP_CUTOFF_HZ], doc="dV/dt low-pass cutoff, Hz.")
+    max_extrapolate_s = property(lambda self: self.vp[VP_MAX_EXTRAPOLATE], doc="Extrapolation limit, s.")
+    braking_mps2 = property(lambda self: self.vp[VP_BRAKING], doc="Braking threshold of the lock hand-over, m/s^2.")
+    max_accel_mps2 = property(lambda self: self.vp[VP_MAX_ACCEL], doc="dV/dt clip, m/s^2.")
 
     def reset(self) -> None:
         """Restart the dV/dt filter and the disagreement timer (the wheels are not reset)."""
-        self._t = _NAN  # time of the previous filter update, s
-        self._x1 = _NAN  # low-passed V, m/s
-        self._x2 = 0.0  # its derivative, m/s^2
-        self._u = _NAN  # previous filter input, m/s
-        self._src = "none"
-        self._dis_since = _NAN
-        self._v_raw = _NAN  # last raw V of the selected wheel, m/s
-        self._t_new = _NAN  # time it last changed, s
-        self._selection.reset()
-
-    def _phi(self, dt: float) -> tuple[float, float, float, float]:
-        """State transition of the 2nd-order low-pass over dt (s), exact, cached for repeated dt."""
-        if dt == self._dt_c:
-            return self._p
-        w = self._wn
-        sig = self._sig
-        wd = self._wd
-        ex = math.exp(-sig * dt)
-        c = math.cos(wd * dt)
-        s = math.sin(wd * dt) / wd
-        p = (ex * (c + sig * s), ex * s, -ex * w * w * s, ex * (c - sig * s))
-        self._dt_c = dt
-        self._p = p
-        return p
+        vehicle_reset(self.vs, self.vp)
 
     def update(self, t: float) -> SpeedEstimate:
         """Estimate at host time t (s); call once per estimator sample, t monotonic."""
-        f = self.front
-        r = self.rear
-        vf = f.speed(t) if f is not None else _NAN
-        vr = r.speed(t) if r is not None else _NAN
-        f_ok = vf == vf
-        r_ok = vr == vr
-        src, v = self._selection.select(t, vf, vr, f_ok, r_ok)
-
-        # front/rear disagreement, held for disagree_hold_s
-        disagree = False
-        if f_ok and r_ok:
-            hi = vf if vf > vr else vr
-            thr = self.disagree_rel * hi
-            if thr < self.disagree_abs_mps:
-                thr = self.disagree_abs_mps
-            if abs(vf - vr) > thr:
-                if self._dis_since != self._dis_since:
-                    self._dis_since = t
-                disagree = t - self._dis_since >= self.disagree_hold_s
-            else:
-                self._dis_since = _NAN
+        o = self._out
+        if self._ours:
+            vehicle_update(self.vs, self.vp, self.fw, self.fp, self.rw, self.rp, t, o)
         else:
-            self._dis_since = _NAN
-
-        if src == "none":
-            self._t = _NAN
-            self._x1 = _NAN
-            self._x2 = 0.0
-            self._u = _NAN
-            self._src = "none"
-            self._v_raw = _NAN
-            return SpeedEstimate(_NAN, _NAN, vf, vr, "none", disagree, False)
-
-        standstill = (not f_ok or vf == 0.0) and (not r_ok or vr == 0.0)
-        x1 = self._x1
-        if x1 != x1:  # (re)initialise at rest on the first valid V
-            self._x1 = v
-            self._x2 = 0.0
-            self._u = v
-            self._t = t
-            self._src = src
-            self._v_raw = v
-            self._t_new = t
-            return SpeedEstimate(v, 0.0, vf, vr, src, disagree, standstill)
-        if src != self._src:  # shift the filter so a source switch is not seen as acceleration
-            x1 += v - self._u
-            self._u = v
-            self._src = src
-            self._v_raw = v
-            self._t_new = t
-        elif v != self._v_raw or v < _EXTRAPOLATE_MIN_MPS:
-            self._v_raw = v
-            self._t_new = t
-        else:  # same value again: no new information, extrapolate with the smoothed dV/dt
-            age = t - self._t_new
-            if 0.0 < age <= self.max_extrapolate_s:
-                v += self._x2 * age
-                if v < 0.0:
-                    v = 0.0
-        dt = t - self._t
-        if dt > 0.0:
-            p11, p12, p21, p22 = self._phi(dt)
-            u = 0.5 * (self._u + v)  # input averaged over the interval (first-order hold)
-            d1 = x1 - u
-            x2 = self._x2
-            self._x1 = u + p11 * d1 + p12 * x2
-            self._x2 = p21 * d1 + p22 * x2
-            self._t = t
-            self._u = v
-        else:
-            self._x1 = x1
-        # no motorcycle changes speed faster than max_accel_mps2: a wheel that locks or spins up
-        # faster than that is not the vehicle, so dV/dt is clipped to the physical range
-        a, amax = self._x2, self.max_accel_mps2
-        a = -amax if a < -amax else (amax if a > amax else a)
-        return SpeedEstimate(v, a, vf, vr, src, disagree, standstill)
+            f, r = self._front, self._rear
+            vehicle_update_speeds(self.vs, self.vp, f.speed(t) if f is not None else _NAN,
+                                  r.speed(t) if r is not None else _NAN, t, o, 0)
+        return SpeedEstimate(o[0], o[1], o[2], o[3], SOURCE_NAMES[int(o[4])], o[5] != 0.0, o[6] != 0.0)
 
 
 def speed_at_lean(roll: float, pitch: float, gyro: tuple[float, float, float], v_wheel: float, vdot_wheel: float,
