@@ -444,3 +444,27 @@ def test_standstill_longer_than_the_edge_time_wrap_gives_no_spurious_speed():
     est = vs.update(t + 0.001)
     assert not est.speed_mps > 0.5  # nan (not enough edges yet) or ~0, never the phantom 5.3 m/s
     assert w.resets == 0
+
+
+def test_any_object_with_speed_is_a_wheel():
+    """VehicleSpeed takes anything with speed(t) (asked in Python), with the same estimates as our wheels."""
+
+    class Wrapped:  # not one of ours: VehicleSpeed asks its speed(t)
+        def __init__(self) -> None:
+            self.inner = SpeedSignalWheel()
+
+        def speed(self, t: float) -> float:
+            return self.inner.speed(t)
+
+    ours, theirs = SpeedSignalWheel(), Wrapped()
+    a, b = VehicleSpeed(None, theirs, source="rear"), VehicleSpeed(None, ours, source="rear")
+    sources = set()
+    for k in range(200):
+        t = 0.01 * k
+        if k < 120 and k % 2 == 0:
+            for w in (ours, theirs.inner):
+                w.add_speed(t, 5.0 + 2.0 * t)
+        ea, eb = a.update(t), b.update(t)
+        assert repr(ea) == repr(eb)  # nan too
+        sources.add(ea.source)
+    assert sources == {"rear", "none"}

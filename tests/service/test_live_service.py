@@ -477,7 +477,8 @@ def test_non_finite_timestamps_are_counted_and_dropped_live_and_in_replay(config
 STAGES = {
     "decode": ("motoekf.bus.frame_decoder", "FrameDecoder", "decode"),
     "assembly": ("motoekf.bus.sample_assembler", "SampleAssembler", "add"),
-    "wheel speed": ("motoekf.estimation.wheel_speed", "VehicleSpeed", "update"),
+    # the assembler runs the wheel-speed functions itself (not VehicleSpeed.update): the one it calls
+    "wheel speed": ("motoekf.bus.sample_assembler", None, "vehicle_update_at"),
     "estimator": ("motoekf.estimation.attitude_ekf", "AttitudeEKF", "step"),
     "encoding": ("motoekf.bus.attitude_frames", "AttitudeFrameEncoder", "encode"),
     "diagnostics encoding": ("motoekf.bus.attitude_frames", "DiagnosticsFrameEncoder", "encode"),
@@ -496,7 +497,8 @@ def test_an_exception_from_any_stage_is_counted_and_the_loop_goes_on(config, mon
     notifier = None
     if stage in STAGES:
         module, cls, name = STAGES[stage]
-        monkeypatch.setattr(getattr(importlib.import_module(module), cls), name, boom)
+        target = importlib.import_module(module)
+        monkeypatch.setattr(target if cls is None else getattr(target, cls), name, boom)
     elif stage == "status":
         notifier = RecordingNotifier()
         monkeypatch.setattr(notifier, "status", boom)

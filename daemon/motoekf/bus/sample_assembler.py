@@ -3,15 +3,65 @@
 Keeps the latest value of each IMU input with its receive time, feeds wheel
 frames to the wheel-speed objects, and on the trigger message emits a ``Sample``
 in body axes (the configured IMU mounting applied) with staleness flags. No I/O.
+
+One definition: ``assembler_add`` and ``assembler_sample`` are plain functions on the flat
+state ``a`` (A_* indices), the constants ``ap`` (AP_*), one row of the action table (R_*: what
+to do with each value of that frame) and the wheel-speed vectors (estimation/wheel_speed.py),
+writing a flat sample (Q_* indices). ``SampleAssembler`` holds those vectors and runs them as
+ordinary Python; numba compiles the same source for a batch kernel (``KERNEL_FUNCTIONS``).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 from ..config import IMU_INPUTS, Config
-from ..estimation.wheel_speed import EncoderWheel, SpeedEstimate, SpeedSignalWheel, VehicleSpeed
+from ..estimation import wheel_speed as ws
+from ..estimation.wheel_speed import (
+    SOURCE_FRONT,
+    SOURCE_NAMES,
+    SOURCE_NONE,
+    SOURCE_REAR,
+    EncoderWheel,
+    SpeedEstimate,
+    SpeedSignalWheel,
+    VehicleSpeed,
+    encoder_add_frame,
+    signal_add_speed,
+    vehicle_reset,
+    vehicle_update_at,
+    wheel_reset,
+)
+
+# the flat sample written by assembler_sample: t (s), gyro (rad/s), accel (m/s^2), the 7 fields of
+# SpeedEstimate (wheel_speed.E_* order: source as SOURCE_*, booleans 1.0/0.0), the staleness flags (1.0/0.0)
+Q_T, Q_GX, Q_GY, Q_GZ, Q_AX, Q_AY, Q_AZ = range(7)
+Q_SPEED, Q_ACCEL_LONG, Q_FRONT, Q_REAR, Q_SOURCE, Q_DISAGREE, Q_STANDSTILL = range(7, 14)
+Q_IMU_STALE, Q_SPEED_STALE, Q_IMU_UPDATED = range(14, 17)
+SAMPLE_SIZE = 17
+
+# the assembler's constants ap
+AP_STALE_IMU, AP_STALE_WHEEL, AP_PERMUTED = range(3)  # s, s, 1.0 when the mounting is a signed permutation
+AP_PERM = 3  # (sensor axis, sign) of body x, y, z: 6 values
+AP_MATRIX = 9  # body = matrix @ sensor, row-major: 9 values
+AP_SIZE = 18
+
+# the assembler's state a
+A_VALUES = 0  # latest IMU values, IMU_INPUTS order (sensor axes): 6 values
+A_TIMES = 6  # their receive times, s: 6 values
+A_LAST_SAMPLE_T, A_WHEEL_T_FRONT, A_WHEEL_T_REAR = range(12, 15)  # s
+ASSEMBLER_STATE_SIZE = 15
+
+# one row of the action table (one input frame ID)
+OP_NONE, OP_SPEED, OP_EDGE = 0, 1, 2  # what a frame gives a wheel: nothing, a speed, a tooth count and edge time
+R_IMU_N = 0  # number of IMU values in the frame
+R_IMU = 1  # (value position, IMU slot) pairs: 6 x 2
+R_FRONT_OP, R_FRONT_A, R_FRONT_B = range(13, 16)  # OP_*, position of the speed or tooth count, of the edge time
+R_REAR_OP, R_REAR_A, R_REAR_B = range(16, 19)
+R_TRIGGER = 19  # 1.0 on the trigger frame
+ROW_SIZE = 20
 
 
 class Sample(NamedTuple):
@@ -24,6 +74,111 @@ class Sample(NamedTuple):
     imu_stale: bool
     speed_stale: bool
     imu_updated: bool = True  # every IMU value was received again since the previous sample
+
+
+# --- the functions (Python and numba) ------------------------------------------------------
+
+
+def assembler_reset(a, fw, fp, rw, rp, vs, vp) -> None:
+    """Forget every value and time, restart the vehicle speed and both wheels (their counters kept)."""
+    for k in range(6):
+        a[A_VALUES + k] = math.nan
+        a[A_TIMES + k] = -math.inf
+    a[A_LAST_SAMPLE_T] = -math.inf
+    a[A_WHEEL_T_FRONT] = -math.inf
+    a[A_WHEEL_T_REAR] = -math.inf
+    vehicle_reset(vs, vp)
+    wheel_reset(fw, fp)
+    wheel_reset(rw, rp)
+
+
+def assembler_sample(a, ap, fw, fp, rw, rp, vs, vp, t: float, out) -> None:
+    """The sample at host time t (s) from the latest values into out (Q_*; normally at the trigger frame)."""
+    limit = t - ap[AP_STALE_IMU]
+    oldest = a[A_TIMES]
+    for k in range(1, 6):
+        if a[A_TIMES + k] < oldest:
+            oldest = a[A_TIMES + k]
+    imu_stale = oldest < limit
+    imu_updated = oldest > a[A_LAST_SAMPLE_T]
+    a[A_LAST_SAMPLE_T] = t
+    out[Q_T] = t
+    if ap[AP_PERMUTED] != 0.0:
+        gx, sx = int(ap[AP_PERM]), ap[AP_PERM + 1]
+        gy, sy = int(ap[AP_PERM + 2]), ap[AP_PERM + 3]
+        gz, sz = int(ap[AP_PERM + 4]), ap[AP_PERM + 5]
+        out[Q_GX] = sx * a[A_VALUES + gx]
+        out[Q_GY] = sy * a[A_VALUES + gy]
+        out[Q_GZ] = sz * a[A_VALUES + gz]
+        out[Q_AX] = sx * a[A_VALUES + 3 + gx]
+        out[Q_AY] = sy * a[A_VALUES + 3 + gy]
+        out[Q_AZ] = sz * a[A_VALUES + 3 + gz]
+    else:
+        m00, m01, m02 = ap[AP_MATRIX], ap[AP_MATRIX + 1], ap[AP_MATRIX + 2]
+        m10, m11, m12 = ap[AP_MATRIX + 3], ap[AP_MATRIX + 4], ap[AP_MATRIX + 5]
+        m20, m21, m22 = ap[AP_MATRIX + 6], ap[AP_MATRIX + 7], ap[AP_MATRIX + 8]
+        va, vb, vc = a[A_VALUES], a[A_VALUES + 1], a[A_VALUES + 2]
+        vd, ve, vf = a[A_VALUES + 3], a[A_VALUES + 4], a[A_VALUES + 5]
+        out[Q_GX] = m00 * va + m01 * vb + m02 * vc
+        out[Q_GY] = m10 * va + m11 * vb + m12 * vc
+        out[Q_GZ] = m20 * va + m21 * vb + m22 * vc
+        out[Q_AX] = m00 * vd + m01 * ve + m02 * vf
+        out[Q_AY] = m10 * vd + m11 * ve + m12 * vf
+        out[Q_AZ] = m20 * vd + m21 * ve + m22 * vf
+    vehicle_update_at(vs, vp, fw, fp, rw, rp, t, out, Q_SPEED)
+    source = out[Q_SOURCE]
+    if source == SOURCE_FRONT:
+        wheel_t = a[A_WHEEL_T_FRONT]
+    elif source == SOURCE_REAR:
+        wheel_t = a[A_WHEEL_T_REAR]
+    else:
+        wheel_t = -math.inf
+    speed_stale = (
+        source == SOURCE_NONE
+        or t - wheel_t > ap[AP_STALE_WHEEL]
+        or not math.isfinite(out[Q_SPEED])
+        or not math.isfinite(out[Q_ACCEL_LONG])
+    )
+    out[Q_IMU_STALE] = 1.0 if imu_stale else 0.0
+    out[Q_SPEED_STALE] = 1.0 if speed_stale else 0.0
+    out[Q_IMU_UPDATED] = 1.0 if imu_updated else 0.0
+
+
+def assembler_add(a, ap, row, fw, fp, rw, rp, vs, vp, t: float, values, out) -> bool:
+    """Take one decoded frame received at host time t (s): ``row`` its action-table row, ``values`` its values.
+
+    True, with the sample in out (Q_*), on the trigger frame.
+    """
+    for k in range(int(row[R_IMU_N])):
+        slot = int(row[R_IMU + 2 * k + 1])
+        a[A_VALUES + slot] = values[int(row[R_IMU + 2 * k])]
+        a[A_TIMES + slot] = t
+    op = row[R_FRONT_OP]
+    if op == OP_SPEED:
+        signal_add_speed(fw, fp, t, values[int(row[R_FRONT_A])])
+        a[A_WHEEL_T_FRONT] = t
+    elif op == OP_EDGE:
+        encoder_add_frame(fw, fp, t, values[int(row[R_FRONT_A])], values[int(row[R_FRONT_B])])
+        a[A_WHEEL_T_FRONT] = t
+    op = row[R_REAR_OP]
+    if op == OP_SPEED:
+        signal_add_speed(rw, rp, t, values[int(row[R_REAR_A])])
+        a[A_WHEEL_T_REAR] = t
+    elif op == OP_EDGE:
+        encoder_add_frame(rw, rp, t, values[int(row[R_REAR_A])], values[int(row[R_REAR_B])])
+        a[A_WHEEL_T_REAR] = t
+    if row[R_TRIGGER] == 0.0:
+        return False
+    assembler_sample(a, ap, fw, fp, rw, rp, vs, vp, t, out)
+    return True
+
+
+# every function of the assembly, wheel speed included, for jit_compiler.jit_functions (they call one
+# another by their global names, so call none of them through a module attribute here)
+KERNEL_FUNCTIONS = (*ws.KERNEL_FUNCTIONS, assembler_reset, assembler_sample, assembler_add)
+
+
+# --- the constants (set-up) -------------------------------------------------------------------
 
 
 def make_vehicle_speed(config: Config) -> VehicleSpeed:
@@ -46,98 +201,104 @@ def make_vehicle_speed(config: Config) -> VehicleSpeed:
     )
 
 
+def assembler_parameters(config: Config) -> list[float]:
+    """The constants ap: staleness limits (s) and the IMU mounting (a signed permutation when it is one)."""
+    ap = [0.0] * AP_SIZE
+    ap[AP_STALE_IMU] = float(config.stale_imu_s)
+    ap[AP_STALE_WHEEL] = float(config.stale_wheel_s)
+    m = config.imu_matrix
+    # a signed axis permutation (the usual case) needs no multiplications
+    if all(sum(1 for v in row if v != 0.0) == 1 and abs(sum(row)) == 1.0 for row in m):
+        ap[AP_PERMUTED] = 1.0
+        for k, row in enumerate(m):
+            ap[AP_PERM + 2 * k] = float(next(i for i, v in enumerate(row) if v != 0.0))
+            ap[AP_PERM + 2 * k + 1] = float(sum(row))
+    for k in range(9):
+        ap[AP_MATRIX + k] = float(m[k // 3][k % 3])
+    return ap
+
+
+def assembler_action_table(config: Config, keys: dict[int, tuple[str, ...]]) -> tuple[list[int], list[list[float]]]:
+    """(frame IDs, one ROW_SIZE row each): what to do with each value of each input frame.
+
+    ``keys`` maps each input frame ID to the names of the values its decoder yields
+    (``FrameDecoder.keys``).
+    """
+    index = {key: i for i, key in enumerate(IMU_INPUTS)}
+    ids, rows = [], []
+    for frame_id, names in keys.items():
+        row = [0.0] * ROW_SIZE
+        imu = [(pos, index[k]) for pos, k in enumerate(names) if k in index]
+        row[R_IMU_N] = float(len(imu))
+        for k, (pos, slot) in enumerate(imu):
+            row[R_IMU + 2 * k], row[R_IMU + 2 * k + 1] = float(pos), float(slot)
+        for wheel, op_at in (("front", R_FRONT_OP), ("rear", R_REAR_OP)):
+            parts = {k.split(".")[1]: pos for pos, k in enumerate(names) if k.startswith(wheel + ".")}
+            if "speed" in parts:
+                row[op_at], row[op_at + 1] = float(OP_SPEED), float(parts["speed"])
+            elif parts:
+                row[op_at], row[op_at + 1], row[op_at + 2] = (float(OP_EDGE), float(parts["tooth_count"]),
+                                                              float(parts["edge_time"]))
+        row[R_TRIGGER] = 1.0 if frame_id == config.trigger_id else 0.0
+        ids.append(frame_id)
+        rows.append(row)
+    return ids, rows
+
+
+def assembler_initial_state() -> list[float]:
+    """A fresh state a: no values (nan), no times (-inf)."""
+    a = [0.0] * ASSEMBLER_STATE_SIZE
+    for k in range(6):
+        a[A_VALUES + k] = math.nan
+        a[A_TIMES + k] = -math.inf
+    a[A_LAST_SAMPLE_T] = a[A_WHEEL_T_FRONT] = a[A_WHEEL_T_REAR] = -math.inf
+    return a
+
+
+# --- the holder ---------------------------------------------------------------------------------
+
+
 class SampleAssembler:
     """Collects decoded values; ``add`` returns a Sample when the trigger message arrives.
 
     ``keys`` maps each input frame ID to the names of the values its decoder yields
-    (``FrameDecoder.keys``); what to do with each value is worked out once, here.
+    (``FrameDecoder.keys``); what to do with each value is worked out once, here, into the
+    action table (``action_ids``, ``action_rows``; ``rows`` by frame ID). The state ``a``, the
+    constants ``ap`` and ``vehicle_speed``'s vectors are what ``assembler_add`` runs on.
     """
 
     def __init__(self, config: Config, keys: dict[int, tuple[str, ...]]) -> None:
         self.config = config
         self.trigger_id = config.trigger_id
         self.vehicle_speed = make_vehicle_speed(config)
-        self._values = [math.nan] * 6
-        self._times = [-math.inf] * 6
-        self._last_sample_t = -math.inf
-        self._wheel_time = {"front": -math.inf, "rear": -math.inf}
-        m = config.imu_matrix
-        # a signed axis permutation (the usual case) needs no multiplications
-        self._permutation = None
-        if all(sum(1 for v in row if v != 0.0) == 1 and abs(sum(row)) == 1.0 for row in m):
-            self._permutation = tuple((next(i for i, v in enumerate(row) if v != 0.0), sum(row)) for row in m)
-        self._matrix = m
-        self._stale_imu = config.stale_imu_s
-        self._stale_wheel = config.stale_wheel_s
-        index = {key: i for i, key in enumerate(IMU_INPUTS)}
-        # frame ID -> (((value position, IMU slot), ...), ((wheel name, add_speed, position), ...),
-        #              ((wheel name, add_frame, tooth count position, edge time position), ...))
-        self._actions: dict[int, tuple[tuple, tuple, tuple]] = {}
-        for frame_id, names in keys.items():
-            imu = tuple((pos, index[k]) for pos, k in enumerate(names) if k in index)
-            speed_ops, edge_ops = [], []
-            for wheel in ("front", "rear"):
-                obj = getattr(self.vehicle_speed, wheel)
-                parts = {k.split(".")[1]: pos for pos, k in enumerate(names) if k.startswith(wheel + ".")}
-                if "speed" in parts:
-                    speed_ops.append((wheel, obj.add_speed, parts["speed"]))
-                elif parts:
-                    edge_ops.append((wheel, obj.add_frame, parts["tooth_count"], parts["edge_time"]))
-            self._actions[frame_id] = (imu, tuple(speed_ops), tuple(edge_ops))
+        self.ap = assembler_parameters(config)
+        self.a = assembler_initial_state()
+        self.action_ids, self.action_rows = assembler_action_table(config, keys)
+        self.rows = dict(zip(self.action_ids, self.action_rows, strict=True))
+        self.out = [0.0] * SAMPLE_SIZE
+        v = self.vehicle_speed
+        self._vectors = (v.fw, v.fp, v.rw, v.rp, v.vs, v.vp)
 
     def reset(self) -> None:
-        self._values = [math.nan] * 6
-        self._times = [-math.inf] * 6
-        self._last_sample_t = -math.inf
-        self._wheel_time = {"front": -math.inf, "rear": -math.inf}
-        self.vehicle_speed.reset()
-        for wheel in (self.vehicle_speed.front, self.vehicle_speed.rear):
-            if wheel is not None:
-                wheel.reset()
+        """Forget every value, the vehicle speed's filter and both wheels' frames."""
+        assembler_reset(self.a, *self._vectors)
 
-    def add(self, t: float, frame_id: int, values: tuple[float, ...]) -> Sample | None:
+    def add(self, t: float, frame_id: int, values: Sequence[float]) -> Sample | None:
         """Take one decoded frame received at host time t (s)."""
-        imu, speed_ops, edge_ops = self._actions[frame_id]
-        if imu:
-            vals, times = self._values, self._times
-            for pos, slot in imu:
-                vals[slot] = values[pos]
-                times[slot] = t
-        if speed_ops or edge_ops:
-            wheel_time = self._wheel_time
-            for wheel, add_speed, pos in speed_ops:
-                add_speed(t, values[pos])
-                wheel_time[wheel] = t
-            for wheel, add_frame, count_pos, edge_pos in edge_ops:
-                add_frame(t, values[count_pos], values[edge_pos])  # add_frame takes the integers itself
-                wheel_time[wheel] = t
-        if frame_id != self.trigger_id:
+        fw, fp, rw, rp, vs, vp = self._vectors
+        if not assembler_add(self.a, self.ap, self.rows[frame_id], fw, fp, rw, rp, vs, vp, t, values, self.out):
             return None
-        return self.sample(t)
+        return self._sample(t)
 
     def sample(self, t: float) -> Sample:
         """The sample at host time t (s) from the latest values (normally at the trigger frame)."""
-        limit = t - self._stale_imu
-        oldest = min(self._times)
-        imu_stale = oldest < limit
-        imu_updated = oldest > self._last_sample_t
-        self._last_sample_t = t
-        v = self._values
-        if self._permutation is not None:
-            (gx, sx), (gy, sy), (gz, sz) = self._permutation
-            gyro = (sx * v[gx], sy * v[gy], sz * v[gz])
-            accel = (sx * v[3 + gx], sy * v[3 + gy], sz * v[3 + gz])
-        else:
-            (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = self._matrix
-            a, b, c, d, e, f = v
-            gyro = (m00 * a + m01 * b + m02 * c, m10 * a + m11 * b + m12 * c, m20 * a + m21 * b + m22 * c)
-            accel = (m00 * d + m01 * e + m02 * f, m10 * d + m11 * e + m12 * f, m20 * d + m21 * e + m22 * f)
-        speed = self.vehicle_speed.update(t)
-        source = speed.source
-        speed_stale = (
-            source == "none"
-            or t - self._wheel_time.get(source, -math.inf) > self._stale_wheel
-            or not math.isfinite(speed.speed_mps)
-            or not math.isfinite(speed.accel_mps2)
-        )
-        return Sample(t, gyro, accel, speed, imu_stale, speed_stale, imu_updated)
+        fw, fp, rw, rp, vs, vp = self._vectors
+        assembler_sample(self.a, self.ap, fw, fp, rw, rp, vs, vp, t, self.out)
+        return self._sample(t)
+
+    def _sample(self, t: float) -> Sample:
+        o = self.out
+        speed = SpeedEstimate(o[Q_SPEED], o[Q_ACCEL_LONG], o[Q_FRONT], o[Q_REAR], SOURCE_NAMES[int(o[Q_SOURCE])],
+                              o[Q_DISAGREE] != 0.0, o[Q_STANDSTILL] != 0.0)
+        return Sample(t, (o[Q_GX], o[Q_GY], o[Q_GZ]), (o[Q_AX], o[Q_AY], o[Q_AZ]), speed,
+                      o[Q_IMU_STALE] != 0.0, o[Q_SPEED_STALE] != 0.0, o[Q_IMU_UPDATED] != 0.0)
