@@ -10,13 +10,13 @@ which is the reference: both give the same results, counters and CSV
 
 Parsing and decoding are about a sixth of a replay's time; the rest is the sequential pipeline
 in Python. Both filters' steps are already plain functions on flat state vectors that numba
-compiles (attitude_ekf_step.py, attitude_bias_ekf_step.py; the tuning banks run them). A
-compiled sequential kernel for the rest would need the same for the objects around them: the
-sample assembler's latest-value table and staleness rules, both wheel-speed estimators
-(tooth-edge timing, front/rear selection and lock hand-over, standstill), the standstill gyro
-bias, the input checks, both monitors, the frequency-separation baseline and the status bits,
-with their state in arrays instead of objects, run by the live service too (else it would be
-a second definition of each). Not done yet.
+compiles (attitude_ekf_step.py, attitude_bias_ekf_step.py; the tuning banks run them), and so
+are the sample assembly (bus/sample_assembler.py: latest-value table, staleness rules, an action
+table per frame ID) and both wheel-speed estimators (estimation/wheel_speed.py: tooth-edge
+timing, front/rear selection and lock hand-over, standstill), which the live service runs as
+Python through their holders. A compiled sequential kernel would need the same for the rest:
+the standstill gyro bias, the input checks, both monitors, the frequency-separation baseline
+and the status bits. Not done yet.
 """
 
 from __future__ import annotations
