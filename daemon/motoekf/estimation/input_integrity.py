@@ -16,7 +16,13 @@
   sample (the filter predicts only): a one-sample glitch is dropped, a new level (the other
   wheel taking over) is taken from its second sample on.
 
-Units: rad/s, m/s^2, m/s, s. Values are compared exactly as they arrive (decoded, body axes).
+Units: rad/s, m/s^2, m/s, s. Values are compared exactly as they arrive (decoded, body axes);
+a NaN never equals anything, not even the previous sample's NaN.
+
+The checks are plain functions on a flat state vector ``s`` (S_* indices) and the constants
+``prm`` (K_* indices, ``integrity_parameters``), like attitude_ekf_step.py: ``InputIntegrity``
+holds ``s`` and ``prm`` and runs them as Python; numba compiles the same source offline
+(``KERNEL_FUNCTIONS``, jit_compiler.jit_functions). No numpy, no exceptions, no allocation there.
 """
 
 from __future__ import annotations
@@ -25,11 +31,28 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from .state_slot import StateSlot
+
 # verdicts of check_imu
 OK = 0
 SKIP = 1  # no new IMU data in this sample: no step, not an error
 FROZEN = 2
 OUT_OF_RANGE = 3
+
+# the flat state s
+S_HAS_PREV = 0  # 1.0 once a sample was seen (since the last reset), else 0.0
+S_PREV_G0, S_PREV_G1, S_PREV_G2, S_PREV_A0, S_PREV_A1, S_PREV_A2 = range(1, 7)  # the previous sample (rad/s, m/s^2)
+S_CHANGED = 7  # 6 slots from here: time (s) each of the 6 values last changed
+S_CHECKED_T = 13  # time (s) of the last sample compared with its predecessor
+S_HAS_ACC, S_ACC_T, S_ACC_G0, S_ACC_G1, S_ACC_G2 = range(14, 19)  # the last accepted sample: has, t (s), gyro (rad/s)
+S_HAS_PREV_V, S_PREV_V, S_PREV_VT = range(19, 22)  # the last accepted wheel speed: has, V (m/s), t (s)
+S_HAS_SEEN_V, S_SEEN_V = range(22, 24)  # the last wheel speed seen (m/s), accepted or not
+S_FROZEN, S_OUT_OF_RANGE, S_SPEED_JUMPS = range(24, 27)  # counters since start (kept by a reset)
+STATE_SIZE = 27
+# the constants prm
+K_MAX_RATE, K_MAX_ACCEL, K_MAX_RATE_CHANGE, K_RATE_STEP = range(4)  # rad/s, m/s^2, rad/s^2, rad/s
+K_STUCK_S, K_MOVING_MPS, K_MAX_DVDT, K_JUMP_MPS = range(4, 8)  # s, m/s, m/s^2, m/s
+PRM_SIZE = 8
 
 
 @dataclass(frozen=True)
@@ -44,72 +67,159 @@ class IntegrityParams:
     jump_mps: float = 2.0
 
 
+def integrity_parameters(params: IntegrityParams) -> list[float]:
+    """The constants prm (K_* indices) of the checks: rad/s, m/s^2, rad/s^2, rad/s, s, m/s, m/s^2, m/s."""
+    return [float(params.max_rate), float(params.max_accel), float(params.max_rate_change),
+            float(params.rate_step), float(params.stuck_s), float(params.moving_mps), float(params.max_dvdt),
+            float(params.jump_mps)]
+
+
+parameter_vector = integrity_parameters  # the name the kernel's plan gave it
+
+
+def integrity_reset(s) -> None:
+    """Forget every sample seen (as after a restart); the counters are kept."""
+    s[S_HAS_PREV] = 0.0
+    for i in range(6):
+        s[S_PREV_G0 + i] = 0.0
+        s[S_CHANGED + i] = -math.inf
+    s[S_CHECKED_T] = -math.inf
+    s[S_HAS_ACC], s[S_ACC_T], s[S_ACC_G0], s[S_ACC_G1], s[S_ACC_G2] = 0.0, 0.0, 0.0, 0.0, 0.0
+    s[S_HAS_PREV_V], s[S_PREV_V], s[S_PREV_VT] = 0.0, 0.0, -math.inf
+    s[S_HAS_SEEN_V], s[S_SEEN_V] = 0.0, 0.0
+
+
+def integrity_initial_state() -> list[float]:
+    """A fresh state s: nothing seen, counters 0."""
+    s = [0.0] * STATE_SIZE
+    integrity_reset(s)
+    return s
+
+
+def integrity_check_imu(s, prm, t: float, g0: float, g1: float, g2: float, a0: float, a1: float, a2: float,
+                        speed: float, updated: bool) -> int:
+    """Verdict for the sample at t (s), gyro g (rad/s), accel a (m/s^2), V (m/s): OK, SKIP, FROZEN, OUT_OF_RANGE.
+
+    ``updated``: every IMU value was received again since the previous sample (else SKIP).
+    FROZEN and OUT_OF_RANGE are counted in S_FROZEN, S_OUT_OF_RANGE.
+    """
+    has_prev = s[S_HAS_PREV] != 0.0
+    if not updated and has_prev:
+        return SKIP
+    p0, p1, p2, p3, p4, p5 = s[S_PREV_G0], s[S_PREV_G1], s[S_PREV_G2], s[S_PREV_A0], s[S_PREV_A1], s[S_PREV_A2]
+    s[S_PREV_G0], s[S_PREV_G1], s[S_PREV_G2], s[S_PREV_A0], s[S_PREV_A1], s[S_PREV_A2] = g0, g1, g2, a0, a1, a2
+    s[S_HAS_PREV] = 1.0
+    has_acc = s[S_HAS_ACC] != 0.0
+    max_rate, max_accel = prm[K_MAX_RATE], prm[K_MAX_ACCEL]
+    out = (abs(g0) > max_rate or abs(g1) > max_rate or abs(g2) > max_rate
+           or abs(a0) > max_accel or abs(a1) > max_accel or abs(a2) > max_accel)
+    if not out and has_acc:
+        dt = t - s[S_ACC_T]
+        allowed = prm[K_MAX_RATE_CHANGE] * (dt if dt > 0.0 else 0.0) + prm[K_RATE_STEP]
+        change = abs(g0 - s[S_ACC_G0])  # the largest of the three, NaN if the first is (as Python's max)
+        d = abs(g1 - s[S_ACC_G1])
+        if d > change:
+            change = d
+        d = abs(g2 - s[S_ACC_G2])
+        if d > change:
+            change = d
+        out = change > allowed
+    if out:
+        s[S_OUT_OF_RANGE] += 1.0
+        return OUT_OF_RANGE
+    if not has_prev:
+        for i in range(6):
+            s[S_CHANGED + i] = t
+        s[S_CHECKED_T] = t
+        s[S_HAS_ACC], s[S_ACC_T], s[S_ACC_G0], s[S_ACC_G1], s[S_ACC_G2] = 1.0, t, g0, g1, g2
+        return OK
+    if t - s[S_CHECKED_T] > 0.1:  # samples missed in between: what did not change then is unknown
+        for i in range(6):
+            s[S_CHANGED + i] = t
+    s[S_CHECKED_T] = t
+    if g0 != p0:
+        s[S_CHANGED] = t
+    if g1 != p1:
+        s[S_CHANGED + 1] = t
+    if g2 != p2:
+        s[S_CHANGED + 2] = t
+    if a0 != p3:
+        s[S_CHANGED + 3] = t
+    if a1 != p4:
+        s[S_CHANGED + 4] = t
+    if a2 != p5:
+        s[S_CHANGED + 5] = t
+    repeated = (g0 == p0 and g1 == p1 and g2 == p2) or (a0 == p3 and a1 == p4 and a2 == p5)
+    stuck = False
+    if speed > prm[K_MOVING_MPS]:
+        oldest = s[S_CHANGED]  # the earliest change, as Python's min
+        for i in range(1, 6):
+            c = s[S_CHANGED + i]
+            if c < oldest:
+                oldest = c
+        stuck = oldest < t - prm[K_STUCK_S]
+    if repeated or stuck:
+        s[S_FROZEN] += 1.0
+        return FROZEN
+    s[S_HAS_ACC], s[S_ACC_T], s[S_ACC_G0], s[S_ACC_G1], s[S_ACC_G2] = 1.0, t, g0, g1, g2
+    return OK
+
+
+def integrity_speed_ok(s, prm, t: float, speed: float) -> bool:
+    """False (counted in S_SPEED_JUMPS) for a wheel speed (m/s) at t (s) that jumped implausibly since the last
+    accepted one and is not confirmed by the one seen before."""
+    has_prev, prev, dt = s[S_HAS_PREV_V] != 0.0, s[S_PREV_V], t - s[S_PREV_VT]
+    has_seen, seen = s[S_HAS_SEEN_V] != 0.0, s[S_SEEN_V]
+    s[S_HAS_SEEN_V], s[S_SEEN_V] = 1.0, speed
+    jump = prm[K_JUMP_MPS]
+    if has_prev and 0.0 < dt < 1.0 and abs(speed - prev) > prm[K_MAX_DVDT] * dt + jump and not (
+            has_seen and abs(speed - seen) <= jump):
+        s[S_SPEED_JUMPS] += 1.0
+        return False
+    s[S_HAS_PREV_V], s[S_PREV_V], s[S_PREV_VT] = 1.0, speed, t
+    return True
+
+
+# every function of the checks, for jit_compiler.jit_functions
+KERNEL_FUNCTIONS = (integrity_reset, integrity_check_imu, integrity_speed_ok)
+
+
 class InputIntegrity:
-    """Per-sample checks; counters per cause (``frozen``, ``out_of_range``, ``speed_jumps``)."""
+    """Per-sample checks; counters per cause (``frozen``, ``out_of_range``, ``speed_jumps``).
+
+    Holds the state ``s`` and constants ``prm`` of the functions above.
+    """
+
+    frozen = StateSlot(S_FROZEN, int)
+    out_of_range = StateSlot(S_OUT_OF_RANGE, int)
+    speed_jumps = StateSlot(S_SPEED_JUMPS, int)
 
     def __init__(self, params: IntegrityParams | None = None) -> None:
+        self.s = integrity_initial_state()
         self.params = params or IntegrityParams()
-        self.frozen = 0
-        self.out_of_range = 0
-        self.speed_jumps = 0
-        self.reset()
+
+    @property
+    def params(self) -> IntegrityParams:
+        return self._params
+
+    @params.setter
+    def params(self, params: IntegrityParams) -> None:
+        self._params = params
+        self.prm = integrity_parameters(params)
 
     def reset(self) -> None:
-        self._prev: tuple[float, ...] | None = None
-        self._changed_at = [-math.inf] * 6
-        self._checked_t = -math.inf
-        self._accepted: tuple[float, float, float, float] | None = None  # t, gyro of the last accepted
-        self._prev_v: float | None = None
-        self._seen_v: float | None = None
-        self._prev_t = -math.inf
+        """Forget every sample seen; the counters are kept."""
+        integrity_reset(self.s)
 
     def check_imu(self, t: float, gyro: Sequence[float], accel: Sequence[float], speed: float,
                   updated: bool = True) -> int:
-        """Verdict for this sample's IMU values: OK, SKIP, FROZEN or OUT_OF_RANGE.
+        """Verdict for this sample's IMU values (t in s, rad/s, m/s^2, V in m/s): OK, SKIP, FROZEN or OUT_OF_RANGE.
 
         ``updated``: every IMU value was received again since the previous sample (else SKIP).
         """
-        p = self.params
-        if not updated and self._prev is not None:
-            return SKIP
-        values = (gyro[0], gyro[1], gyro[2], accel[0], accel[1], accel[2])
-        prev = self._prev
-        self._prev = values
-        acc = self._accepted
-        allowed = math.inf if acc is None else p.max_rate_change * max(0.0, t - acc[0]) + p.rate_step
-        if (any(abs(v) > p.max_rate for v in values[:3]) or any(abs(v) > p.max_accel for v in values[3:])
-                or (acc is not None and max(abs(values[0] - acc[1]), abs(values[1] - acc[2]),
-                                            abs(values[2] - acc[3])) > allowed)):
-            self.out_of_range += 1
-            return OUT_OF_RANGE
-        if prev is None:
-            self._changed_at = [t] * 6
-            self._checked_t = t
-            self._accepted = (t, values[0], values[1], values[2])
-            return OK
-        changed = self._changed_at
-        if t - self._checked_t > 0.1:  # samples missed in between: what did not change then is unknown
-            changed[:] = [t] * 6
-        self._checked_t = t
-        for i in range(6):
-            if values[i] != prev[i]:
-                changed[i] = t
-        repeated = values[:3] == prev[:3] or values[3:] == prev[3:]
-        stuck = speed > p.moving_mps and min(changed) < t - p.stuck_s
-        if repeated or stuck:
-            self.frozen += 1
-            return FROZEN
-        self._accepted = (t, values[0], values[1], values[2])
-        return OK
+        return integrity_check_imu(self.s, self.prm, t, gyro[0], gyro[1], gyro[2], accel[0], accel[1], accel[2],
+                                   speed, updated)
 
     def speed_ok(self, t: float, speed: float) -> bool:
         """False for a wheel speed (m/s) that jumped implausibly since the last accepted one."""
-        p = self.params
-        prev, dt = self._prev_v, t - self._prev_t
-        seen, self._seen_v = self._seen_v, speed
-        if prev is not None and 0.0 < dt < 1.0 and abs(speed - prev) > p.max_dvdt * dt + p.jump_mps and not (
-                seen is not None and abs(speed - seen) <= p.jump_mps):
-            self.speed_jumps += 1
-            return False
-        self._prev_v, self._prev_t = speed, t
-        return True
+        return integrity_speed_ok(self.s, self.prm, t, speed)
