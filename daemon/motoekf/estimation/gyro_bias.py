@@ -14,17 +14,136 @@ staying below ``max_rate``, not by each sample: a single sample of a noisy gyro 
 of 2 deg/s and a noise of 1 deg/s exceeds 3 deg/s one time in five, so such a sensor never
 had a standstill of its own and its bias, the very one that needs measuring, was never measured
 (bench/bench_validity.py, case gyro_bad). Units: rad/s, s.
+
+The estimate is plain functions on a flat state vector ``s`` (S_* indices) and the constants
+``prm`` (K_* indices, ``gyro_bias_parameters``), like attitude_ekf_step.py: ``StandstillGyroBias``
+holds ``s`` and ``prm`` and runs them as Python; numba compiles the same source offline
+(``KERNEL_FUNCTIONS``, jit_compiler.jit_functions). The samples waiting out ``tail_s`` sit in a
+ring buffer of RING_CAPACITY samples inside ``s``; when it is full, the oldest is taken into the
+mean early. That only happens with more than RING_CAPACITY samples within ``tail_s``: beyond
+about 2.5 kHz, or a clock that stands still or runs back through a standstill (a queue without
+bound grew there before).
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Sequence
+
+from .state_slot import StateSlot
+
+RING_CAPACITY = 1024  # samples waiting out tail_s, at most
+
+# the flat state s
+S_BIAS_X, S_BIAS_Y, S_BIAS_Z = range(3)  # the bias to subtract, rad/s
+S_UPDATES = 3  # standstills that produced a bias estimate (a count)
+S_HAS_RATE, S_RATE_X, S_RATE_Y, S_RATE_Z, S_RATE_T = range(4, 9)  # the rates low-passed over motion_tau_s: has,
+# rad/s, time (s) of the last sample
+S_HAS_START, S_START = 9, 10  # in a standstill since S_START (s)
+S_SUM_X, S_SUM_Y, S_SUM_Z, S_N = range(11, 15)  # sum of the rates taken (rad/s) and their number
+S_HAS_FIRST, S_FIRST_USED, S_COUNTED = range(15, 18)  # time (s) of the first sample taken; counted in S_UPDATES
+S_HEAD, S_COUNT = 18, 19  # ring buffer: slot of the oldest waiting sample, the number waiting
+S_RING = 20  # RING_CAPACITY slots of (t in s, gx, gy, gz in rad/s) from here
+STATE_SIZE = S_RING + 4 * RING_CAPACITY
+# the constants prm
+K_MIN_S, K_LEAD_S, K_TAIL_S, K_MAX_RATE, K_ENABLED, K_MOTION_TAU_S = range(6)  # s, s, s, rad/s, 1.0/0.0, s
+PRM_SIZE = 6
+
+
+def gyro_bias_parameters(min_s: float, lead_s: float, tail_s: float, max_rate: float, enabled: bool,
+                         motion_tau_s: float) -> list[float]:
+    """The constants prm (K_* indices): s, s, s, rad/s, 1.0/0.0, s."""
+    return [float(min_s), float(lead_s), float(tail_s), float(max_rate), 1.0 if enabled else 0.0,
+            float(motion_tau_s)]
+
+
+def gyro_bias_initial_state(initial: Sequence[float]) -> list[float]:
+    """A fresh state s with the bias ``initial`` (rad/s, body x, y, z) and no standstill seen."""
+    s = [0.0] * STATE_SIZE
+    s[S_BIAS_X], s[S_BIAS_Y], s[S_BIAS_Z] = float(initial[0]), float(initial[1]), float(initial[2])
+    s[S_RATE_T] = -math.inf
+    return s
+
+
+def gyro_bias_reset(s) -> None:
+    """Forget the low-passed rates and the standstill under way; the bias and the count are kept."""
+    s[S_HAS_START] = 0.0
+    s[S_HAS_RATE] = 0.0
+    s[S_RATE_T] = -math.inf
+
+
+def gyro_bias_take_oldest(s, prm) -> None:
+    """Take the oldest waiting sample into the mean; the bias once the samples taken span min_s (s)."""
+    i = int(s[S_HEAD])
+    k = S_RING + 4 * i
+    ts, gx, gy, gz = s[k], s[k + 1], s[k + 2], s[k + 3]
+    s[S_HEAD] = float((i + 1) % RING_CAPACITY)
+    s[S_COUNT] -= 1.0
+    if s[S_HAS_FIRST] == 0.0:
+        s[S_HAS_FIRST], s[S_FIRST_USED] = 1.0, ts
+    s[S_SUM_X] += gx
+    s[S_SUM_Y] += gy
+    s[S_SUM_Z] += gz
+    s[S_N] += 1.0
+    if ts - s[S_FIRST_USED] >= prm[K_MIN_S]:
+        n = s[S_N]
+        s[S_BIAS_X], s[S_BIAS_Y], s[S_BIAS_Z] = s[S_SUM_X] / n, s[S_SUM_Y] / n, s[S_SUM_Z] / n
+        if s[S_COUNTED] == 0.0:
+            s[S_COUNTED] = 1.0
+            s[S_UPDATES] += 1.0
+
+
+def gyro_bias_step(s, prm, t: float, g0: float, g1: float, g2: float, standstill: bool) -> None:
+    """One sample: t (s), gyro (rad/s), the wheel standstill flag; the bias (S_BIAS_*) moves at a standstill's end."""
+    if prm[K_ENABLED] == 0.0:
+        return
+    r0, r1, r2, tau = s[S_RATE_X], s[S_RATE_Y], s[S_RATE_Z], prm[K_MOTION_TAU_S]
+    if (s[S_HAS_RATE] == 0.0 or not t > s[S_RATE_T] or tau <= 0.0  # first sample, time not advancing,
+            or not math.isfinite(r0 + r1 + r2)):  # no low-pass, or a non-finite sample in it
+        r0, r1, r2 = g0, g1, g2  # start afresh
+    else:
+        a = (t - s[S_RATE_T]) / tau
+        a = a if a < 1.0 else 1.0
+        r0 = r0 + a * (g0 - r0)
+        r1 = r1 + a * (g1 - r1)
+        r2 = r2 + a * (g2 - r2)
+    s[S_HAS_RATE], s[S_RATE_X], s[S_RATE_Y], s[S_RATE_Z], s[S_RATE_T] = 1.0, r0, r1, r2, t
+    m = prm[K_MAX_RATE]
+    if not (standstill and abs(r0) < m and abs(r1) < m and abs(r2) < m):
+        s[S_HAS_START] = 0.0
+        return
+    if s[S_HAS_START] == 0.0:
+        s[S_HAS_START], s[S_START], s[S_HEAD], s[S_COUNT] = 1.0, t, 0.0, 0.0
+        s[S_SUM_X], s[S_SUM_Y], s[S_SUM_Z], s[S_N] = 0.0, 0.0, 0.0, 0.0
+        s[S_HAS_FIRST], s[S_COUNTED] = 0.0, 0.0
+    if t - s[S_START] >= prm[K_LEAD_S]:
+        if s[S_COUNT] >= RING_CAPACITY:  # full: the oldest goes into the mean before tail_s
+            gyro_bias_take_oldest(s, prm)
+        k = S_RING + 4 * ((int(s[S_HEAD]) + int(s[S_COUNT])) % RING_CAPACITY)
+        s[k], s[k + 1], s[k + 2], s[k + 3] = t, g0, g1, g2
+        s[S_COUNT] += 1.0
+    tail = prm[K_TAIL_S]
+    while s[S_COUNT] > 0.0 and t - s[S_RING + 4 * int(s[S_HEAD])] >= tail:
+        gyro_bias_take_oldest(s, prm)
+
+
+# every function of the estimate, for jit_compiler.jit_functions
+KERNEL_FUNCTIONS = (gyro_bias_reset, gyro_bias_take_oldest, gyro_bias_step)
 
 
 class StandstillGyroBias:
-    """Mean gyro over the middle of each standstill with at least ``min_s`` seconds of usable samples."""
+    """Mean gyro over the middle of each standstill with at least ``min_s`` seconds of usable samples.
+
+    Holds the state ``s`` and constants ``prm`` of the functions above.
+    """
+
+    updates = StateSlot(S_UPDATES, int)  # standstills that produced a bias estimate
+    min_s = StateSlot(K_MIN_S, float, "prm")
+    lead_s = StateSlot(K_LEAD_S, float, "prm")
+    tail_s = StateSlot(K_TAIL_S, float, "prm")
+    max_rate = StateSlot(K_MAX_RATE, float, "prm")
+    enabled = StateSlot(K_ENABLED, bool, "prm")
+    motion_tau_s = StateSlot(K_MOTION_TAU_S, float, "prm")
 
     def __init__(
         self,
@@ -36,64 +155,25 @@ class StandstillGyroBias:
         enabled: bool = True,
         motion_tau_s: float = 0.1,
     ) -> None:
-        self.bias = (float(initial[0]), float(initial[1]), float(initial[2]))
-        self.min_s, self.lead_s, self.tail_s, self.max_rate = min_s, lead_s, tail_s, max_rate
-        self.motion_tau_s = motion_tau_s
-        self._rate: list[float] | None = None  # the rates low-passed over motion_tau_s
-        self._rate_t = -math.inf
-        self.enabled = enabled
-        self.updates = 0  # standstills that produced a bias estimate
-        self._start: float | None = None
-        self._pending: deque[tuple[float, float, float, float]] = deque()
-        self._sum = [0.0, 0.0, 0.0]
-        self._n = 0
-        self._first_used: float | None = None
-        self._counted = False
+        self.prm = gyro_bias_parameters(min_s, lead_s, tail_s, max_rate, enabled, motion_tau_s)
+        self.s = gyro_bias_initial_state(initial)
+
+    @property
+    def bias(self) -> tuple[float, float, float]:
+        """The bias to subtract (rad/s, body x, y, z)."""
+        s = self.s
+        return s[S_BIAS_X], s[S_BIAS_Y], s[S_BIAS_Z]
+
+    @bias.setter
+    def bias(self, bias: Sequence[float]) -> None:
+        self.s[S_BIAS_X], self.s[S_BIAS_Y], self.s[S_BIAS_Z] = float(bias[0]), float(bias[1]), float(bias[2])
 
     def update(self, t: float, gyro: Sequence[float], standstill: bool) -> tuple[float, float, float]:
         """Feed one sample (t in s, gyro in rad/s); returns the bias to subtract (rad/s)."""
-        if not self.enabled:
-            return self.bias
-        rate = self._rate
-        if (rate is None or not t > self._rate_t or self.motion_tau_s <= 0.0  # first sample, time not advancing,
-                or not math.isfinite(rate[0] + rate[1] + rate[2])):  # no low-pass, or a non-finite sample in it
-            rate = self._rate = [gyro[0], gyro[1], gyro[2]]  # start afresh
-        else:
-            a = min(1.0, (t - self._rate_t) / self.motion_tau_s)
-            for i in range(3):
-                rate[i] += a * (gyro[i] - rate[i])
-        self._rate_t = t
-        m = self.max_rate
-        if not (standstill and abs(rate[0]) < m and abs(rate[1]) < m and abs(rate[2]) < m):
-            self._start = None
-            return self.bias
-        if self._start is None:
-            self._start = t
-            self._pending.clear()
-            self._sum = [0.0, 0.0, 0.0]
-            self._n = 0
-            self._first_used = None
-            self._counted = False
-        if t - self._start >= self.lead_s:
-            self._pending.append((t, gyro[0], gyro[1], gyro[2]))
-        pending, s = self._pending, self._sum
-        while pending and t - pending[0][0] >= self.tail_s:
-            ts, gx, gy, gz = pending.popleft()
-            if self._first_used is None:
-                self._first_used = ts
-            s[0] += gx
-            s[1] += gy
-            s[2] += gz
-            self._n += 1
-            if ts - self._first_used >= self.min_s:
-                n = self._n
-                self.bias = (s[0] / n, s[1] / n, s[2] / n)
-                if not self._counted:
-                    self._counted = True
-                    self.updates += 1
-        return self.bias
+        s = self.s
+        gyro_bias_step(s, self.prm, t, gyro[0], gyro[1], gyro[2], standstill)
+        return s[S_BIAS_X], s[S_BIAS_Y], s[S_BIAS_Z]
 
     def reset(self) -> None:
-        self._start = None
-        self._rate = None
-        self._rate_t = -math.inf
+        """Forget the low-passed rates and the standstill under way; the bias is kept."""
+        gyro_bias_reset(self.s)
