@@ -17,6 +17,11 @@ monitor low-passes each axis' innovation:
   follows a bias step within seconds instead of minutes.
 
 Gated samples do not enter the averages (a kerb strike is no persistent misfit). Units: s, m/s^2.
+
+The monitor is plain functions on a flat state vector ``s`` (S_* indices) and the constants
+``prm`` (K_* indices, ``monitor_parameters``), like attitude_ekf_step.py: ``InnovationMonitor``
+holds ``s`` and ``prm`` and runs them as Python; numba compiles the same source offline
+(``KERNEL_FUNCTIONS``, jit_compiler.jit_functions).
 """
 
 from __future__ import annotations
@@ -24,6 +29,23 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+
+from .state_slot import StateSlot
+
+# the flat state s
+S_FAST = 0  # 3 slots: the innovations low-passed over tau_s (m/s^2, body x, y, z)
+S_SLOW = 3  # 3 slots: ... over open_tau_s
+S_SLIP, S_SLIP_SLOW, S_BASE, S_LONG = range(6, 10)  # roll-in allowance over tau_s, over open_tau_s; the lateral
+# misfit's long-run level; the dV/dt uncertainty over tau_s (all m/s^2)
+S_HAS_PREV_T, S_PREV_T = 10, 11  # time (s) of the previous update
+S_DEGRADED_UNTIL, S_OPEN_ROLL, S_OPEN_PITCH = range(12, 15)  # s; 1.0/0.0
+S_ALARMS = 15  # times the output turned degraded (kept by a reset)
+STATE_SIZE = 16
+# the constants prm
+K_TAU_S, K_LIMIT_X, K_LIMIT_Y, K_LIMIT_Z = range(4)  # s, m/s^2
+K_OPEN_TAU_S, K_OPEN_LIMIT_X, K_OPEN_LIMIT_Y, K_HOLD_S = range(4, 8)  # s, m/s^2, m/s^2, s
+K_DEGRADE_LIMIT, K_BASELINE_TAU_S, K_SLIP_GAIN = range(8, 11)  # m/s^2, s, rad per m/s^2
+PRM_SIZE = 11
 
 
 @dataclass(frozen=True)
@@ -38,63 +60,126 @@ class MonitorParams:
     slip_gain: float = 0.006  # rad of sideslip per m/s^2 of lateral acceleration: allowance on the y limit
 
 
+def monitor_parameters(params: MonitorParams) -> list[float]:
+    """The constants prm (K_* indices) of the monitor, s and m/s^2."""
+    return [float(params.tau_s), float(params.limits[0]), float(params.limits[1]), float(params.limits[2]),
+            float(params.open_tau_s), float(params.open_limits[0]), float(params.open_limits[1]),
+            float(params.hold_s), float(params.degrade_limit), float(params.baseline_tau_s),
+            float(params.slip_gain)]
+
+
+def monitor_reset(s) -> None:
+    """Forget the averages and the hold; the alarm count is kept."""
+    for i in range(3):
+        s[S_FAST + i] = 0.0
+        s[S_SLOW + i] = 0.0
+    s[S_SLIP], s[S_SLIP_SLOW], s[S_BASE], s[S_LONG] = 0.0, 0.0, 0.0, 0.0
+    s[S_HAS_PREV_T], s[S_PREV_T] = 0.0, 0.0
+    s[S_DEGRADED_UNTIL], s[S_OPEN_ROLL], s[S_OPEN_PITCH] = -math.inf, 0.0, 0.0
+
+
+def monitor_initial_state() -> list[float]:
+    """A fresh state s: no update seen, no alarm."""
+    s = [0.0] * STATE_SIZE
+    monitor_reset(s)
+    return s
+
+
+def monitor_degraded(s, t: float) -> bool:
+    """Whether the output at t (s) is within a degraded hold."""
+    return t < s[S_DEGRADED_UNTIL]
+
+
+def monitor_axis(s, i: int, e: float, a_fast: float, a_slow: float, limit: float) -> bool:
+    """Axis i's innovation e (m/s^2) into its averages; True when the fast one is beyond limit (m/s^2)."""
+    fast = s[S_FAST + i]
+    fast = fast + a_fast * (e - fast)
+    s[S_FAST + i] = fast
+    slow = s[S_SLOW + i]
+    s[S_SLOW + i] = slow + a_slow * (e - slow)
+    return abs(fast) > limit
+
+
+def monitor_update(s, prm, t: float, e0: float, e1: float, e2: float, gated_x: bool, gated_y: bool,
+                   gated_z: bool, speed: float, roll_rate: float, gravity: float, accel_long_std: float) -> None:
+    """One filter update at time t (s): innovation e (m/s^2), gated axes, V (m/s), roll rate (rad/s), gravity
+    (m/s^2) and the uncertainty of dV/dt (m/s^2, std) the filter was given."""
+    dt = t - s[S_PREV_T] if s[S_HAS_PREV_T] != 0.0 else 0.0
+    s[S_HAS_PREV_T], s[S_PREV_T] = 1.0, t
+    dt = dt if dt > 0.0 else 0.0  # as max(0.0, dt): NaN counts as 0
+    a_fast = dt / prm[K_TAU_S]
+    a_fast = a_fast if a_fast < 1.0 else 1.0
+    a_slow = dt / prm[K_OPEN_TAU_S]
+    a_slow = a_slow if a_slow < 1.0 else 1.0
+    slip = prm[K_SLIP_GAIN] * gravity * abs(speed * roll_rate)
+    s[S_SLIP] += a_fast * (slip - s[S_SLIP])
+    s[S_SLIP_SLOW] += a_slow * (slip - s[S_SLIP_SLOW])  # the same allowance, low-passed like the slow averages
+    s[S_LONG] += a_fast * (accel_long_std - s[S_LONG])
+    alarm = False
+    if not gated_x and monitor_axis(s, 0, e0, a_fast, a_slow, prm[K_LIMIT_X] + s[S_LONG]):
+        alarm = True
+    if not gated_y and monitor_axis(s, 1, e1, a_fast, a_slow, prm[K_LIMIT_Y] + s[S_SLIP]):
+        alarm = True
+    if not gated_z and monitor_axis(s, 2, e2, a_fast, a_slow, prm[K_LIMIT_Z]):
+        alarm = True
+    s[S_OPEN_PITCH] = 1.0 if abs(s[S_SLOW]) > prm[K_OPEN_LIMIT_X] else 0.0
+    s[S_OPEN_ROLL] = 1.0 if abs(s[S_SLOW + 1]) > prm[K_OPEN_LIMIT_Y] else 0.0
+    if not gated_y and not monitor_degraded(s, t):  # learn the long-run level only from trusted stretches
+        a_base = dt / prm[K_BASELINE_TAU_S]
+        s[S_BASE] += (a_base if a_base < 1.0 else 1.0) * (e1 - s[S_BASE])
+    if abs(s[S_SLOW + 1] - s[S_BASE]) > prm[K_DEGRADE_LIMIT] + s[S_SLIP_SLOW]:
+        alarm = True  # a roll-rate bias moving outside a roll-in: roll itself is moving
+    if alarm:
+        if not monitor_degraded(s, t):
+            s[S_ALARMS] += 1.0
+        s[S_DEGRADED_UNTIL] = t + prm[K_HOLD_S]
+
+
+# every function of the monitor, for jit_compiler.jit_functions
+KERNEL_FUNCTIONS = (monitor_reset, monitor_degraded, monitor_axis, monitor_update)
+
+
 class InnovationMonitor:
-    """Feed ``update`` once per filter update; ``degraded`` says whether the output may be trusted."""
+    """Feed ``update`` once per filter update; ``degraded`` says whether the output may be trusted.
+
+    Holds the state ``s`` and constants ``prm`` of the functions above.
+    """
+
+    alarms = StateSlot(S_ALARMS, int)  # times the output turned degraded
+    degraded_until = StateSlot(S_DEGRADED_UNTIL)  # s
+    open_roll = StateSlot(S_OPEN_ROLL, bool)  # let the roll-rate bias move fast
+    open_pitch = StateSlot(S_OPEN_PITCH, bool)  # let the pitch-rate bias move fast
 
     def __init__(self, params: MonitorParams | None = None) -> None:
+        self.s = monitor_initial_state()
         self.params = params or MonitorParams()
-        self.alarms = 0  # times the output turned degraded
-        self.reset()
+
+    @property
+    def params(self) -> MonitorParams:
+        return self._params
+
+    @params.setter
+    def params(self, params: MonitorParams) -> None:
+        self._params = params
+        self.prm = monitor_parameters(params)
 
     def reset(self) -> None:
-        self._fast = [0.0, 0.0, 0.0]
-        self._slow = [0.0, 0.0, 0.0]
-        self._slip = 0.0
-        self._slip_slow = 0.0
-        self._base = 0.0
-        self._long = 0.0
-        self._prev_t: float | None = None
-        self.degraded_until = -math.inf
-        self.open_roll = self.open_pitch = False
+        """Forget the averages and the hold; the alarm count is kept."""
+        monitor_reset(self.s)
 
     def degraded(self, t: float) -> bool:
-        return t < self.degraded_until
+        """Whether the output at t (s) is within a degraded hold."""
+        return t < self.s[S_DEGRADED_UNTIL]
 
     def update(self, t: float, innovation: Sequence[float], gated: Sequence[bool], speed: float = 0.0,
                roll_rate: float = 0.0, gravity: float = 9.80665, accel_long_std: float = 0.0) -> None:
         """One filter update at time t (s): innovation (m/s^2), gated axes, V (m/s), roll rate (rad/s), and the
         uncertainty of dV/dt (m/s^2, std) the filter was given."""
-        p = self.params
-        dt = 0.0 if self._prev_t is None else t - self._prev_t
-        self._prev_t = t
-        a_fast = min(1.0, max(0.0, dt) / p.tau_s)
-        a_slow = min(1.0, max(0.0, dt) / p.open_tau_s)
-        slip = p.slip_gain * gravity * abs(speed * roll_rate)
-        self._slip += a_fast * (slip - self._slip)
-        self._slip_slow += a_slow * (slip - self._slip_slow)  # the same allowance, low-passed like _slow
-        self._long += a_fast * (accel_long_std - self._long)
-        limits = (p.limits[0] + self._long, p.limits[1] + self._slip, p.limits[2])
-        alarm = False
-        for i in range(3):
-            if gated[i]:
-                continue
-            e = innovation[i]
-            self._fast[i] += a_fast * (e - self._fast[i])
-            self._slow[i] += a_slow * (e - self._slow[i])
-            if abs(self._fast[i]) > limits[i]:
-                alarm = True
-        self.open_pitch = abs(self._slow[0]) > p.open_limits[0]
-        self.open_roll = abs(self._slow[1]) > p.open_limits[1]
-        if not gated[1] and not self.degraded(t):  # learn the long-run level only from trusted stretches
-            self._base += min(1.0, max(0.0, dt) / p.baseline_tau_s) * (innovation[1] - self._base)
-        if abs(self._slow[1] - self._base) > p.degrade_limit + self._slip_slow:
-            alarm = True  # a roll-rate bias moving outside a roll-in: roll itself is moving
-        if alarm:
-            if not self.degraded(t):
-                self.alarms += 1
-            self.degraded_until = t + p.hold_s
+        monitor_update(self.s, self.prm, t, innovation[0], innovation[1], innovation[2], bool(gated[0]),
+                       bool(gated[1]), bool(gated[2]), speed, roll_rate, gravity, accel_long_std)
 
     @property
     def level(self) -> tuple[float, float, float]:
         """The low-passed innovations (m/s^2) that ``limits`` apply to."""
-        return self._fast[0], self._fast[1], self._fast[2]
+        s = self.s
+        return s[S_FAST], s[S_FAST + 1], s[S_FAST + 2]
