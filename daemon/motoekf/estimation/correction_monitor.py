@@ -17,12 +17,29 @@ filter converging, do not count; ``quiet`` says whether the sums are back within
 re-initialisation, converged only once they are: a filter started mid-corner can settle on the
 gyro first and be corrected after).
 Units: s, rad.
+
+The monitor is plain functions on a flat state vector ``s`` (S_* indices) and the constants
+``prm`` (K_* indices, ``corrections_parameters``), like attitude_ekf_step.py: ``CorrectionMonitor``
+holds ``s`` and ``prm`` and runs them as Python; numba compiles the same source offline
+(``KERNEL_FUNCTIONS``, jit_compiler.jit_functions).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+from .state_slot import StateSlot
+
+# the flat state s
+S_SUM_ROLL, S_SUM_PITCH = 0, 1  # leaky sums of the roll and pitch corrections, rad
+S_QUIET = 2  # 1.0 when the sums are within quiet_fraction of the limits, else 0.0
+S_HAS_PREV_T, S_PREV_T = 3, 4  # time (s) of the previous update since the last restart
+S_DEGRADED_UNTIL, S_ALARMS = 5, 6  # s; times the output turned degraded (kept by a reset)
+STATE_SIZE = 7
+# the constants prm
+K_TAU_S, K_LIMIT_ROLL, K_LIMIT_PITCH, K_HOLD_S, K_SETTLE_S, K_QUIET_FRACTION = range(6)  # s, rad, rad, s, s, 1
+PRM_SIZE = 6
 
 
 @dataclass(frozen=True)
@@ -39,42 +56,106 @@ class CorrectionParams:
     quiet_fraction: float = 0.5  # sums within this share of the limits: the filter has stopped correcting
 
 
+def corrections_parameters(params: CorrectionParams) -> list[float]:
+    """The constants prm (K_* indices) of the monitor: s, rad, rad, s, s, a fraction."""
+    return [float(params.tau_s), float(params.limits[0]), float(params.limits[1]), float(params.hold_s),
+            float(params.settle_s), float(params.quiet_fraction)]
+
+
+def corrections_restart(s) -> None:
+    """Forget the sums (the filter was initialised afresh); a degraded hold stands (its biases are kept)."""
+    s[S_SUM_ROLL], s[S_SUM_PITCH], s[S_QUIET] = 0.0, 0.0, 1.0
+    s[S_HAS_PREV_T], s[S_PREV_T] = 0.0, 0.0
+
+
+def corrections_reset(s) -> None:
+    """Forget the sums and the hold; the alarm count is kept."""
+    corrections_restart(s)
+    s[S_DEGRADED_UNTIL] = -math.inf
+
+
+def corrections_initial_state() -> list[float]:
+    """A fresh state s: no update seen, no alarm."""
+    s = [0.0] * STATE_SIZE
+    corrections_reset(s)
+    return s
+
+
+def corrections_degraded(s, t: float) -> bool:
+    """Whether the output at t (s) is within a degraded hold."""
+    return t < s[S_DEGRADED_UNTIL]
+
+
+def corrections_update(s, prm, t: float, d_roll: float, d_pitch: float, since_start: float) -> None:
+    """One update at time t (s) that moved roll and pitch by d_roll, d_pitch (rad), since_start (s)
+    after the filter's last initialisation."""
+    tau = prm[K_TAU_S]
+    dt = 0.0
+    if s[S_HAS_PREV_T] != 0.0:
+        dt = t - s[S_PREV_T]
+        dt = dt if dt > 0.0 else 0.0  # as min(tau, max(0.0, dt)): NaN counts as 0
+        dt = dt if dt < tau else tau
+    s[S_HAS_PREV_T], s[S_PREV_T] = 1.0, t
+    leak = dt / tau
+    s[S_SUM_ROLL] += d_roll - leak * s[S_SUM_ROLL]
+    s[S_SUM_PITCH] += d_pitch - leak * s[S_SUM_PITCH]
+    q = prm[K_QUIET_FRACTION]
+    limit_roll, limit_pitch = prm[K_LIMIT_ROLL], prm[K_LIMIT_PITCH]
+    quiet = abs(s[S_SUM_ROLL]) <= q * limit_roll and abs(s[S_SUM_PITCH]) <= q * limit_pitch
+    s[S_QUIET] = 1.0 if quiet else 0.0
+    if since_start < prm[K_SETTLE_S]:
+        return
+    if abs(s[S_SUM_ROLL]) > limit_roll or abs(s[S_SUM_PITCH]) > limit_pitch:
+        if not corrections_degraded(s, t):
+            s[S_ALARMS] += 1.0
+        s[S_DEGRADED_UNTIL] = t + prm[K_HOLD_S]
+
+
+# every function of the monitor, for jit_compiler.jit_functions
+KERNEL_FUNCTIONS = (corrections_restart, corrections_reset, corrections_degraded, corrections_update)
+
+
 class CorrectionMonitor:
-    """Feed ``update`` once per filter step that had a measurement update; ``degraded`` as InnovationMonitor's."""
+    """Feed ``update`` once per filter step that had a measurement update; ``degraded`` as InnovationMonitor's.
+
+    Holds the state ``s`` and constants ``prm`` of the functions above.
+    """
+
+    quiet = StateSlot(S_QUIET, bool)  # the sums are back within quiet_fraction of the limits
+    degraded_until = StateSlot(S_DEGRADED_UNTIL)  # s
+    alarms = StateSlot(S_ALARMS, int)  # times the output turned degraded
 
     def __init__(self, params: CorrectionParams | None = None) -> None:
+        self.s = corrections_initial_state()
         self.params = params or CorrectionParams()
-        self.alarms = 0  # times the output turned degraded
-        self.reset()
+
+    @property
+    def params(self) -> CorrectionParams:
+        return self._params
+
+    @params.setter
+    def params(self, params: CorrectionParams) -> None:
+        self._params = params
+        self.prm = corrections_parameters(params)
+
+    @property
+    def sums(self) -> list[float]:
+        """The leaky sums of the roll and pitch corrections (rad), a copy."""
+        return [self.s[S_SUM_ROLL], self.s[S_SUM_PITCH]]
 
     def reset(self) -> None:
-        self.restart()
-        self.degraded_until = -math.inf
+        """Forget the sums and the hold; the alarm count is kept."""
+        corrections_reset(self.s)
 
     def restart(self) -> None:
         """Forget the sums (the filter was initialised afresh); a degraded hold stands (its biases are kept)."""
-        self.sums = [0.0, 0.0]  # leaky sums of the roll and pitch corrections, rad
-        self.quiet = True
-        self._prev_t: float | None = None
+        corrections_restart(self.s)
 
     def degraded(self, t: float) -> bool:
-        return t < self.degraded_until
+        """Whether the output at t (s) is within a degraded hold."""
+        return t < self.s[S_DEGRADED_UNTIL]
 
     def update(self, t: float, d_roll: float, d_pitch: float, since_start: float) -> None:
         """One update at time t (s) that moved roll and pitch by d_roll, d_pitch (rad), since_start (s)
         after the filter's last initialisation."""
-        p = self.params
-        dt = 0.0 if self._prev_t is None else min(p.tau_s, max(0.0, t - self._prev_t))
-        self._prev_t = t
-        leak = dt / p.tau_s
-        sums = self.sums
-        sums[0] += d_roll - leak * sums[0]
-        sums[1] += d_pitch - leak * sums[1]
-        q = p.quiet_fraction
-        self.quiet = abs(sums[0]) <= q * p.limits[0] and abs(sums[1]) <= q * p.limits[1]
-        if since_start < p.settle_s:
-            return
-        if abs(sums[0]) > p.limits[0] or abs(sums[1]) > p.limits[1]:
-            if not self.degraded(t):
-                self.alarms += 1
-            self.degraded_until = t + p.hold_s
+        corrections_update(self.s, self.prm, t, d_roll, d_pitch, since_start)
