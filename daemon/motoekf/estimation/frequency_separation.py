@@ -9,6 +9,11 @@ are blended by first-order complementary filters with one crossover frequency:
 
 discretised as phi_k = a (phi_{k-1} + wx Ts) + (1 - a) phi_lf,k with a = tau / (tau + Ts).
 Units: rad, rad/s, m/s, s.
+
+The step is a plain function on a flat state vector ``s`` (S_* indices) and the constants
+``prm`` (K_* indices, ``baseline_parameters``), like attitude_ekf_step.py:
+``FrequencySeparationRoll`` holds ``s`` and ``prm`` and runs it as Python; numba compiles the
+same source offline (``KERNEL_FUNCTIONS``, jit_compiler.jit_functions).
 """
 
 from __future__ import annotations
@@ -16,8 +21,16 @@ from __future__ import annotations
 import math
 
 from .attitude_ekf import STANDARD_GRAVITY
+from .state_slot import StateSlot
 
 DEFAULT_CROSSOVER_HZ = 0.02
+
+# the flat state s
+S_ROLL, S_HAS_PREV_T, S_PREV_T, S_PREV_WX = range(4)  # roll (rad); the previous step: has, t (s), wx (rad/s)
+STATE_SIZE = 4
+# the constants prm
+K_CROSSOVER_HZ, K_TAU, K_GRAVITY, K_MAX_GAP_S = range(4)  # Hz, s (1 / (2 pi crossover)), m/s^2, s
+PRM_SIZE = 4
 
 
 def kinematic_roll(speed: float, yaw_rate: float, gravity: float = STANDARD_GRAVITY) -> float:
@@ -26,8 +39,59 @@ def kinematic_roll(speed: float, yaw_rate: float, gravity: float = STANDARD_GRAV
     return math.asin(1.0 if s > 1.0 else (-1.0 if s < -1.0 else s))
 
 
+def baseline_parameters(crossover_hz: float, gravity: float = STANDARD_GRAVITY, max_gap_s: float = 0.1
+                        ) -> list[float]:
+    """The constants prm (K_* indices): crossover (Hz), its time constant (s), gravity (m/s^2), max gap (s).
+
+    Raises ValueError for a crossover that is not a positive finite number.
+    """
+    if not (math.isfinite(crossover_hz) and crossover_hz > 0.0):
+        raise ValueError(f"crossover_hz must be a positive finite number, got {crossover_hz!r}")
+    return [float(crossover_hz), 1.0 / (2.0 * math.pi * crossover_hz), float(gravity), float(max_gap_s)]
+
+
+def baseline_reset(s) -> None:
+    """Roll back to 0 rad and no previous step: the next step starts from the kinematic roll."""
+    s[S_ROLL], s[S_HAS_PREV_T] = 0.0, 0.0
+
+
+def baseline_initial_state() -> list[float]:
+    """A fresh state s: roll 0 rad, no step yet."""
+    s = [0.0] * STATE_SIZE
+    baseline_reset(s)
+    return s
+
+
+def baseline_step(s, prm, t: float, wx: float, wz: float, speed: float) -> float:
+    """Advance to time t (s) with roll rate wx, yaw rate wz (rad/s) and V (m/s); returns roll (rad)."""
+    lf = kinematic_roll(speed, wz, prm[K_GRAVITY])
+    prev_t = s[S_PREV_T]
+    if s[S_HAS_PREV_T] == 0.0 or not (0.0 < t - prev_t <= prm[K_MAX_GAP_S]):
+        roll = lf  # start (or restart after a gap) from the kinematic roll
+    else:
+        ts = t - prev_t
+        tau = prm[K_TAU]
+        a = tau / (tau + ts)
+        roll = a * (s[S_ROLL] + s[S_PREV_WX] * ts) + (1.0 - a) * lf
+    s[S_ROLL], s[S_HAS_PREV_T], s[S_PREV_T], s[S_PREV_WX] = roll, 1.0, t, wx
+    return roll
+
+
+# every function of the step, for jit_compiler.jit_functions
+KERNEL_FUNCTIONS = (kinematic_roll, baseline_reset, baseline_step)
+
+
 class FrequencySeparationRoll:
-    """Complementary roll estimator with a configurable crossover frequency (Hz)."""
+    """Complementary roll estimator with a configurable crossover frequency (Hz).
+
+    Holds the state ``s`` and constants ``prm`` of the functions above.
+    """
+
+    crossover_hz = StateSlot(K_CROSSOVER_HZ, float, "prm")  # Hz
+    tau = StateSlot(K_TAU, float, "prm")  # s
+    gravity = StateSlot(K_GRAVITY, float, "prm")  # m/s^2
+    max_gap_s = StateSlot(K_MAX_GAP_S, float, "prm")  # s
+    roll = StateSlot(S_ROLL)  # rad
 
     def __init__(
         self,
@@ -35,30 +99,13 @@ class FrequencySeparationRoll:
         gravity: float = STANDARD_GRAVITY,
         max_gap_s: float = 0.1,
     ) -> None:
-        if not (math.isfinite(crossover_hz) and crossover_hz > 0.0):
-            raise ValueError(f"crossover_hz must be a positive finite number, got {crossover_hz!r}")
-        self.crossover_hz = crossover_hz
-        self.tau = 1.0 / (2.0 * math.pi * crossover_hz)
-        self.gravity = gravity
-        self.max_gap_s = max_gap_s
-        self.roll = 0.0
-        self._prev_t: float | None = None
-        self._prev_wx = 0.0
+        self.prm = baseline_parameters(crossover_hz, gravity, max_gap_s)
+        self.s = baseline_initial_state()
 
     def reset(self) -> None:
-        self.roll = 0.0
-        self._prev_t = None
+        """Roll back to 0 rad; the next step starts from the kinematic roll."""
+        baseline_reset(self.s)
 
     def step(self, t: float, wx: float, wz: float, speed: float) -> float:
         """Advance to time t (s) with roll rate wx, yaw rate wz (rad/s) and V (m/s); returns roll (rad)."""
-        lf = kinematic_roll(speed, wz, self.gravity)
-        prev_t = self._prev_t
-        if prev_t is None or not (0.0 < t - prev_t <= self.max_gap_s):
-            self.roll = lf  # start (or restart after a gap) from the kinematic roll
-        else:
-            ts = t - prev_t
-            a = self.tau / (self.tau + ts)
-            self.roll = a * (self.roll + self._prev_wx * ts) + (1.0 - a) * lf
-        self._prev_t = t
-        self._prev_wx = wx
-        return self.roll
+        return baseline_step(self.s, self.prm, t, wx, wz, speed)
