@@ -38,7 +38,7 @@ S_HAS_PREV_T, S_PREV_T = 3, 4  # time (s) of the previous update since the last 
 S_DEGRADED_UNTIL, S_ALARMS = 5, 6  # s; times the output turned degraded (kept by a reset)
 STATE_SIZE = 7
 # the constants prm
-K_TAU_S, K_LIMIT_ROLL, K_LIMIT_PITCH, K_HOLD_S, K_SETTLE_S, K_QUIET_FRACTION = range(6)  # s, rad, rad, s, s, 1
+K_TAU_S, K_LIMIT_ROLL, K_LIMIT_PITCH, K_HOLD, K_SETTLE_S, K_QUIET_FRACTION = range(6)  # s, rad, rad, s, s, 1
 PRM_SIZE = 6
 
 
@@ -108,7 +108,7 @@ def corrections_update(s, prm, t: float, d_roll: float, d_pitch: float, since_st
     if abs(s[S_SUM_ROLL]) > limit_roll or abs(s[S_SUM_PITCH]) > limit_pitch:
         if not corrections_degraded(s, t):
             s[S_ALARMS] += 1.0
-        s[S_DEGRADED_UNTIL] = t + prm[K_HOLD_S]
+        s[S_DEGRADED_UNTIL] = t + prm[K_HOLD]
 
 
 # every function of the monitor, for jit_compiler.jit_functions

@@ -43,7 +43,7 @@ S_ALARMS = 15  # times the output turned degraded (kept by a reset)
 STATE_SIZE = 16
 # the constants prm
 K_TAU_S, K_LIMIT_X, K_LIMIT_Y, K_LIMIT_Z = range(4)  # s, m/s^2
-K_OPEN_TAU_S, K_OPEN_LIMIT_X, K_OPEN_LIMIT_Y, K_HOLD_S = range(4, 8)  # s, m/s^2, m/s^2, s
+K_OPEN_TAU_S, K_OPEN_LIMIT_X, K_OPEN_LIMIT_Y, K_HOLD = range(4, 8)  # s, m/s^2, m/s^2, s
 K_DEGRADE_LIMIT, K_BASELINE_TAU_S, K_SLIP_GAIN = range(8, 11)  # m/s^2, s, rad per m/s^2
 PRM_SIZE = 11
 
@@ -132,7 +132,7 @@ def monitor_update(s, prm, t: float, e0: float, e1: float, e2: float, gated_x: b
     if alarm:
         if not monitor_degraded(s, t):
             s[S_ALARMS] += 1.0
-        s[S_DEGRADED_UNTIL] = t + prm[K_HOLD_S]
+        s[S_DEGRADED_UNTIL] = t + prm[K_HOLD]
 
 
 # every function of the monitor, for jit_compiler.jit_functions
