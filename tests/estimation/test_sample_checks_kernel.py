@@ -278,3 +278,21 @@ def test_baseline_compiled_equals_python(compiled, seed):
     holder, results = _replay(compiled, "baseline", seed)
     rolls = [r for name, r, _ in results if name == "step"]
     assert sum(math.isfinite(r) and r != 0.0 for r in rolls) > len(rolls) // 2
+
+
+def test_holders_keep_their_vectors_in_place():
+    """A holder's s and prm stay the same list objects (a kernel may hold them): through reset, restart and a
+    new params, which change the constants in place."""
+    holders = [ii.InputIntegrity(), gb.StandstillGyroBias(), im.InnovationMonitor(), cm.CorrectionMonitor(),
+               fsep.FrequencySeparationRoll()]
+    vectors = [(h.s, h.prm) for h in holders]
+    for h in holders:
+        h.reset()
+    holders[3].restart()
+    holders[0].params = ii.IntegrityParams(max_rate=1.0)
+    holders[2].params = im.MonitorParams(hold_s=7.0)
+    holders[3].params = cm.CorrectionParams(hold_s=9.0)
+    holders[1].min_s = 2.5
+    assert all(h.s is s and h.prm is prm for h, (s, prm) in zip(holders, vectors, strict=True))
+    assert holders[0].prm[ii.K_MAX_RATE] == 1.0 and holders[2].prm[im.K_HOLD] == 7.0
+    assert holders[3].prm[cm.K_HOLD] == 9.0 and holders[1].prm[gb.K_MIN_S] == 2.5

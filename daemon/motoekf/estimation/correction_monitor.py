@@ -127,6 +127,7 @@ class CorrectionMonitor:
 
     def __init__(self, params: CorrectionParams | None = None) -> None:
         self.s = corrections_initial_state()
+        self.prm = [0.0] * PRM_SIZE
         self.params = params or CorrectionParams()
 
     @property
@@ -136,7 +137,7 @@ class CorrectionMonitor:
     @params.setter
     def params(self, params: CorrectionParams) -> None:
         self._params = params
-        self.prm = corrections_parameters(params)
+        self.prm[:] = corrections_parameters(params)  # in place: whoever holds the vector sees the new constants
 
     @property
     def sums(self) -> list[float]:

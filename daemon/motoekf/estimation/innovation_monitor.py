@@ -152,6 +152,7 @@ class InnovationMonitor:
 
     def __init__(self, params: MonitorParams | None = None) -> None:
         self.s = monitor_initial_state()
+        self.prm = [0.0] * PRM_SIZE
         self.params = params or MonitorParams()
 
     @property
@@ -161,7 +162,7 @@ class InnovationMonitor:
     @params.setter
     def params(self, params: MonitorParams) -> None:
         self._params = params
-        self.prm = monitor_parameters(params)
+        self.prm[:] = monitor_parameters(params)  # in place: whoever holds the vector sees the new constants
 
     def reset(self) -> None:
         """Forget the averages and the hold; the alarm count is kept."""

@@ -196,6 +196,7 @@ class InputIntegrity:
 
     def __init__(self, params: IntegrityParams | None = None) -> None:
         self.s = integrity_initial_state()
+        self.prm = [0.0] * PRM_SIZE
         self.params = params or IntegrityParams()
 
     @property
@@ -205,7 +206,7 @@ class InputIntegrity:
     @params.setter
     def params(self, params: IntegrityParams) -> None:
         self._params = params
-        self.prm = integrity_parameters(params)
+        self.prm[:] = integrity_parameters(params)  # in place: whoever holds the vector sees the new constants
 
     def reset(self) -> None:
         """Forget every sample seen; the counters are kept."""
