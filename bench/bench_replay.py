@@ -2,13 +2,16 @@
 
     python bench/bench_replay.py [--minutes 30] [--repeats 3]
 
-Prints, median of K runs (the two paths alternate in each run): seconds, frames/s and x real
+Prints, median of K runs (the paths take turns in each run): seconds, frames/s and x real
 time for (a) iterating the log with python-can's can.LogReader (no decoding at all), the full
 replay (parse, decode, wheel speed, EKF, baseline, CSV) on (b) the streaming path (read_log +
-AttitudePipeline.process, the reference) and (c) the batch path of ``motoekf replay`` (numpy
-bulk parse and decode + AttitudePipeline.process_decoded); checks that (b) and (c) wrote the
-same CSV and prints the ratios. Then the peak RSS of ``motoekf replay --truth`` on a 5-minute
-and a --minutes log, each in its own process (ru_maxrss of the child): flat, replay streams.
+AttitudePipeline.process, the reference), (c) the batch path in Python (numpy bulk parse and
+decode + AttitudePipeline.process_decoded) and, with numba (the fast extra), (d) the batch path
+with the pipeline's step compiled (``run_log_kernel``, what ``motoekf replay`` takes then; the
+kernel compiled or loaded from its cache once before, that time printed apart); checks that
+(b), (c) and (d) wrote the same CSV and prints the ratios. Then the peak RSS of ``motoekf replay
+--truth`` on a 5-minute and a --minutes log, each in its own process (ru_maxrss of the child):
+flat, replay streams.
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ import can
 from motoekf.attitude_pipeline import AttitudePipeline
 from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, load_config
-from motoekf.offline.batch_replay import run_log_batch
+from motoekf.estimation.jit_compiler import numba_missing_reason
+from motoekf.offline.batch_replay import replay_kernel, run_log_batch, run_log_kernel
 from motoekf.offline.replay import run_frames, write_results
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
@@ -42,12 +46,15 @@ def time_python_can(log: Path) -> tuple[float, int]:
     return time.perf_counter() - start, n
 
 
-def time_replay(log: Path, config, batch: bool) -> tuple[float, int, str]:
+def time_replay(log: Path, config, path: str) -> tuple[float, int, str]:
     start = time.perf_counter()
     pipeline = AttitudePipeline(config)
     out = io.StringIO()
     ids = frozenset(config.input_ids)  # as motoekf replay: the live service's kernel filters
-    results = run_log_batch(pipeline, log, None, ids) if batch else run_frames(pipeline, read_log(log, None, ids))
+    if path == "streaming":
+        results = run_frames(pipeline, read_log(log, None, ids))
+    else:
+        results = (run_log_batch if path == "batch" else run_log_kernel)(pipeline, log, None, ids)
     steps = write_results(results, out)
     return time.perf_counter() - start, steps, out.getvalue()
 
@@ -89,25 +96,37 @@ def main() -> None:
         log, truth, frames = make_log(Path(tmp), args.minutes)
         print(f"simulated and wrote {args.minutes:g} min, {frames} frames in {time.perf_counter() - t0:.1f} s")
         if not args.rss_only:
-            base, stream, batch = [], [], []
+            paths = ["streaming", "batch"]
+            if numba_missing_reason():
+                print(f"no compiled kernel: {numba_missing_reason()}")
+            else:
+                t0 = time.perf_counter()
+                replay_kernel()
+                print(f"replay kernel compiled or loaded from its cache in {time.perf_counter() - t0:.1f} s "
+                      "(once per process)")
+                paths.append("kernel")
+            base: list[float] = []
+            times: dict[str, list[float]] = {p: [] for p in paths}
             for k in range(args.repeats):
                 base.append(time_python_can(log)[0])
                 csv = {}
-                for b in ((False, True) if k % 2 == 0 else (True, False)):
-                    dt, steps, csv[b] = time_replay(log, config, b)
-                    (batch if b else stream).append(dt)
-                if csv[True] != csv[False]:
-                    raise SystemExit("the batch and the streaming path wrote different CSVs")
+                for p in paths[k % len(paths):] + paths[:k % len(paths)]:  # each path first in turn
+                    dt, steps, csv[p] = time_replay(log, config, p)
+                    times[p].append(dt)
+                if len(set(csv.values())) != 1:
+                    raise SystemExit(f"the paths wrote different CSVs: {[p for p in paths if csv[p] != csv[paths[0]]]}")
                 del csv
             real = args.minutes * 60.0
-            b, s, f = statistics.median(base), statistics.median(stream), statistics.median(batch)
+            b = statistics.median(base)
+            med = {p: statistics.median(v) for p, v in times.items()}
             print(f"python-can LogReader only : {b:6.2f} s  {frames / b:9.0f} frames/s  {real / b:6.0f}x real time")
-            print(f"replay, streaming path    : {s:6.2f} s  {frames / s:9.0f} frames/s  {real / s:6.0f}x real time  "
-                  f"({steps} estimator steps)")
-            print(f"replay, batch path        : {f:6.2f} s  {frames / f:9.0f} frames/s  {real / f:6.0f}x real time  "
-                  "(same CSV)")
-            print(f"ratio batch / streaming   : {f / s:.2f}  (median of {args.repeats}; streaming / LogReader "
-                  f"{s / b:.2f}, batch / LogReader {f / b:.2f})")
+            names = {"streaming": "streaming path   ", "batch": "batch path       ", "kernel": "batch path, numba"}
+            for p in paths:
+                f = med[p]
+                print(f"replay, {names[p]} : {f:6.2f} s  {frames / f:9.0f} frames/s  {real / f:6.0f}x real time  "
+                      + (f"({steps} estimator steps)" if p == "streaming" else "(same CSV)"))
+            for p in paths[1:]:
+                print(f"ratio {p} / streaming : {med[p] / med['streaming']:.2f}  (median of {args.repeats})")
         short, short_truth, _ = make_log(Path(tmp), 5.0)
         for minutes, lg, tr in ((5.0, short, short_truth), (args.minutes, log, truth)):
             argv = [sys.executable, "-m", "motoekf", "replay", str(lg), "--out", os.devnull, "--truth", str(tr)]

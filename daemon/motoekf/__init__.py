@@ -13,7 +13,9 @@ The package is in rooms along the data flow; a room imports only lower rooms
   separation, the result type; pure, SI units, no I/O.
 - ``config``: YAML file -> validated ``Config`` (EKF presets from estimation).
 - ``bus``: frames in (decoder, sample assembler), our frames out, log files.
-- ``attitude_pipeline`` (the pipeline): frame -> sample -> EKF + baseline -> result.
+- ``attitude_pipeline`` (the pipeline): frame -> sample -> EKF + baseline -> result;
+  ``attitude_pipeline_step``: its step as plain functions on state vectors (the
+  live pipeline runs them as Python, replay's kernel compiles them).
 - ``service``: the live service; ``offline``: replay, accuracy, tuning (peers:
   neither imports the other).
 - ``sim``: ride simulator and demo; ``cli``: the table of subcommands.

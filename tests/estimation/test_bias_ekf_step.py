@@ -19,6 +19,7 @@ from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, load_config
 from motoekf.estimation import attitude_bias_ekf_step as step
 from motoekf.estimation.attitude_bias_ekf import AttitudeBiasEKF, measurement_model
+from motoekf.estimation.wheel_speed import accel_long_variance, speed_at_lean
 from motoekf.sim.ride_simulator import simulate, write_candump
 
 
@@ -32,29 +33,45 @@ def _frames(tmp_path, scenario, duration, seed):
 @pytest.mark.parametrize(("scenario", "duration", "seed"), [("faults", 150.0, 11), ("mountain", 90.0, 4),
                                                             ("slalom", 40.0, 2)])
 def test_plain_step_follows_the_numpy_reference(tmp_path, scenario, duration, seed):
+    """Whole rides through the pipeline; beside it the numpy reference gets what the default filter got
+    (the pipeline's bias_ekf_inputs hook: inputs, anchors, the monitor's bias windows, restarts)."""
     config, frames = _frames(tmp_path, scenario, duration, seed)
-    new, ref = AttitudePipeline(config), AttitudePipeline(config)
-    ref.bias_ekf = ReferenceBiasEKF(config.bias_ekf, gravity=config.gravity)
+    pipe = AttitudePipeline(config)
+    ref = ReferenceBiasEKF(config.bias_ekf, gravity=config.gravity)
+    e = pipe.bias_ekf
+    before = {"open": (-math.inf, -math.inf), "clock_steps": 0}  # the pipeline's bias windows before this step
     n = worst = 0
-    for f in frames:
-        a, b = new.process(*f), ref.process(*f)
-        assert (a is None) == (b is None)
-        if a is None:
-            continue
+
+    def follow(t, raw, accel, v_wheel, vdot_wheel, ratio, measure, anchor):
+        nonlocal n, worst
+        if pipe.stats.clock_steps != before["clock_steps"]:  # the pipeline restarted its filters
+            ref.reinitialise()
+            before["clock_steps"], before["open"] = pipe.stats.clock_steps, (-math.inf, -math.inf)
+        if anchor is not None:
+            ref.anchor_bias(anchor)
+        ref._open_roll_until, ref._open_pitch_until = before["open"]
+        x = ref.s
+        v, vdot = speed_at_lean(x[0], x[1], (raw[0] - x[2], raw[1] - x[3], raw[2] - x[4]), v_wheel, vdot_wheel,
+                                ratio, config.lean_rate_term)
+        ref.step(t, raw, accel, v, vdot, measure, accel_long_variance(vdot, vdot_wheel))
+        before["open"] = (e.aux[step.A_OPEN_ROLL], e.aux[step.A_OPEN_PITCH])
         n += 1
-        assert a.status == b.status, f"t={a.t}: status {a.status} != {b.status}"
-        assert a.checks == b.checks
-        got = (a.roll, a.pitch, a.roll_std, a.pitch_std, *a.gyro_bias, *a.innovation, a.nis)
-        want = (b.roll, b.pitch, b.roll_std, b.pitch_std, *b.gyro_bias, *b.innovation, b.nis)
-        worst = max(worst, max(abs(x - y) / (1.0 + abs(y)) for x, y in zip(got, want, strict=True)))
+        assert e.gated_now == ref.gated_now, f"t={t}"
+        got = (e.roll, e.pitch, e.roll_std, e.pitch_std, *e.bias, *e.innovation, e.nis)
+        want = (ref.roll, ref.pitch, ref.roll_std, ref.pitch_std, *ref.bias, *ref.innovation, ref.nis)
+        worst = max(worst, max(abs(a - b) / (1.0 + abs(b)) for a, b in zip(got, want, strict=True)))
+
+    pipe.bias_ekf_inputs = follow
+    for f in frames:
+        pipe.process(*f)
     assert n > 3000
     print(scenario, "worst relative difference", worst)
     assert worst < 1e-11, worst
-    e, r = new.bias_ekf, ref.bias_ekf
-    assert (e.resets, e.rejected, e.gated) == (r.resets, r.rejected, r.gated)
+    assert (e.resets, e.rejected, e.gated) == (ref.resets, ref.rejected, ref.gated)
     assert sum(e.gated) > 0 or scenario != "faults"  # the kerb strikes were gated
-    np.testing.assert_allclose(e.P, r.P, rtol=1e-7, atol=1e-14)
-    np.testing.assert_allclose(e.x, r.x, rtol=1e-9, atol=1e-12)
+    assert e.resets > 0 or scenario != "faults"  # and the IMU gaps re-initialised it
+    np.testing.assert_allclose(e.P, ref.P, rtol=1e-7, atol=1e-14)
+    np.testing.assert_allclose(e.x, ref.x, rtol=1e-9, atol=1e-12)
 
 
 def test_sequential_axes_equal_the_joint_update():
@@ -141,26 +158,33 @@ def test_numba_compiles_the_same_step(tmp_path):
     fs = jit_functions(numba.njit, _bias_step_functions())
     config, frames = _frames(tmp_path, "faults", 60.0, 3)
     pipeline = AttitudePipeline(config)
-    calls = []
     live = pipeline.bias_ekf
-    orig = live.step
+    after = []  # the filter's state after each step, with that step's inputs (the pipeline's hook)
 
-    def recording_step(*args):
-        calls.append((np.array(live.s), np.array(live.aux), args))
-        return orig(*args)
+    def record(t, raw, accel, v_wheel, vdot_wheel, ratio, measure, anchor):
+        after.append((np.array(live.s), np.array(live.aux), t, raw, accel, v_wheel, vdot_wheel, ratio, measure,
+                      anchor))
 
-    live.step = recording_step
+    pipeline.bias_ekf_inputs = record
     for f in frames:
         pipeline.process(*f)
-    assert len(calls) > 5000
+    assert len(after) > 5000 and pipeline.stats.clock_steps == 0
     prm = np.array(live.prm)
     worst = 0.0
-    for s0, aux0, (t, gyro, accel, v, vdot, measure, vdot_var) in calls[::7]:
-        s_py, aux_py = list(s0), list(aux0)
+    for k in range(1, len(after), 7):
+        s0, aux0 = after[k - 1][0].copy(), after[k - 1][1].copy()
+        _, _, t, gyro, accel, v_wheel, vdot_wheel, ratio, measure, anchor = after[k]
+        if anchor is not None:
+            step.anchor_step(s0, *anchor, prm[step.K_ANCHOR_VAR])
+        v, vdot = speed_at_lean(s0[0], s0[1], (gyro[0] - s0[2], gyro[1] - s0[3], gyro[2] - s0[4]), v_wheel,
+                                vdot_wheel, ratio, config.lean_rate_term)
+        vdot_var = accel_long_variance(vdot, vdot_wheel)
+        s_py, aux_py = [float(x) for x in s0], [float(x) for x in aux0]
         s_nb, aux_nb = s0.copy(), aux0.copy()
         a = step.filter_step(s_py, aux_py, list(prm), t, *gyro, *accel, v, vdot, measure, vdot_var)
         b = fs["filter_step"](s_nb, aux_nb, prm, t, *gyro, *accel, v, vdot, measure, vdot_var)
         assert a == b
+        np.testing.assert_array_equal(np.array(s_py), after[k][0])  # the step replayed = the pipeline's, exactly
         np.testing.assert_array_equal(np.isfinite(aux_py), np.isfinite(aux_nb))
         fin = np.isfinite(aux_nb)
         worst = max(worst, float(np.max(np.abs(np.array(s_py) - s_nb) / (1.0 + np.abs(s_nb)))),

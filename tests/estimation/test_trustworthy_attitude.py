@@ -213,12 +213,12 @@ def test_dvdt_lean_rate_term(config):
         dk = -ratio * math.sin(roll) * math.radians(45.0)
         vdot_wheel = -30.0 * dk / k_roll**2  # the wheel turns faster as the radius shrinks
         gyro = (math.radians(45.0), 0.0, 0.0)
-        v, vdot = speed_at_lean(roll, 0.0, gyro, v_wheel, vdot_wheel, ratio, p._lean_rate_term)
+        v, vdot = speed_at_lean(roll, 0.0, gyro, v_wheel, vdot_wheel, ratio, config.lean_rate_term)
         worst = max(worst, abs(vdot))
         assert abs(v - 30.0) < 1e-9
     assert worst < 1e-9
     off = AttitudePipeline(dataclasses.replace(config, lean_rate_term=False))
-    _, vdot = speed_at_lean(math.radians(40), 0.0, (math.radians(45.0), 0, 0), 31.0, 1.5, ratio, off._lean_rate_term)
+    _, vdot = speed_at_lean(math.radians(40), 0.0, (math.radians(45.0), 0, 0), 31.0, 1.5, ratio, False)
     assert abs(vdot) > 1.0  # without the term the artefact of the issue (+3.7 m/s^2 peak) is back
 
 

@@ -11,7 +11,8 @@ from motoekf.attitude_pipeline import AttitudePipeline
 from motoekf.bus.can_log import LogError, LogFormatError, LogStats, read_log
 from motoekf.cli import main
 from motoekf.config import REPO_ROOT, load_config
-from motoekf.offline.batch_replay import run_log_batch
+from motoekf.estimation.jit_compiler import numba_missing_reason
+from motoekf.offline.batch_replay import run_log_batch, run_log_kernel
 from motoekf.offline.replay import write_results
 from motoekf.sim.ride_simulator import SCENARIOS, simulate, write_candump, write_candump_for_config
 from odd_candump_lines import ODD_LINES
@@ -25,10 +26,21 @@ def streaming_results(pipeline, log, stats, ids, strict=False, channel=None):
             yield r
 
 
-def replay_both(config, log, strict: bool = False, channel: str | None = None):
-    """(CSV, stats, decoder counters, pipeline counters, pipeline stats, resets, error): streaming, batch."""
+# the batch path in Python, and with the pipeline's step compiled (numba, the fast extra)
+PATHS = [pytest.param(run_log_batch, id="python"), pytest.param(run_log_kernel, id="kernel", marks=pytest.mark.numba)]
+
+
+def replay_both(config, log, strict: bool = False, channel: str | None = None, batch_path=run_log_batch):
+    """(CSV, stats, decoder counters, pipeline counters, pipeline stats, resets, error, final filter states):
+    streaming, batch (``batch_path``: run_log_batch or run_log_kernel)."""
+    if batch_path is run_log_kernel:
+        if numba_missing_reason():
+            pytest.skip(numba_missing_reason())
+        if config.e2e:
+            pytest.skip("the compiled kernel runs no E2E checks (they read the frames' bytes in Python): "
+                        "configs with inputs.e2e take the Python batch path (test_e2e_configs_take_the_python_path)")
     out = []
-    for run in (streaming_results, run_log_batch):
+    for run in (streaming_results, batch_path):
         pipeline = AttitudePipeline(config)
         stats = LogStats()
         csv = io.StringIO()
@@ -38,13 +50,15 @@ def replay_both(config, log, strict: bool = False, channel: str | None = None):
         except (LogFormatError, LogError) as exc:
             error = (type(exc).__name__, str(exc), getattr(exc, "exit_code", None))
         out.append((csv.getvalue(), dataclasses.asdict(stats), dataclasses.asdict(pipeline.decoder.counters),
-                    pipeline.counters(), dataclasses.asdict(pipeline.stats), pipeline.resets, error))
+                    pipeline.counters(), pipeline.stats.as_dict(), pipeline.resets, error,
+                    [[repr(float(x)) for x in v] for v in pipeline.state_vectors]))  # NaN == NaN, bit for bit
     return out
 
 
+@pytest.mark.parametrize("batch_path", PATHS)
 @pytest.mark.parametrize("config_name", ["motoekf.yaml", "mm710_abs.yaml"])
 @pytest.mark.parametrize("scenario", SCENARIOS)
-def test_batch_and_streaming_write_identical_csvs(tmp_path, scenario, config_name):
+def test_batch_and_streaming_write_identical_csvs(tmp_path, scenario, config_name, batch_path):
     config = load_config(REPO_ROOT / "config" / config_name)
     ride = simulate(scenario, duration_s=20.0, seed=4)
     log = tmp_path / f"{scenario}.log"
@@ -52,12 +66,13 @@ def test_batch_and_streaming_write_identical_csvs(tmp_path, scenario, config_nam
         write_candump(ride, log)
     else:
         write_candump_for_config(ride, log, config)
-    streaming, batch = replay_both(config, log)
+    streaming, batch = replay_both(config, log, batch_path=batch_path)
     assert streaming[0].count("\n") > 1900  # one row per 100 Hz cycle, header included
     assert batch == streaming
 
 
-def test_malformed_and_odd_lines_are_counted_identically(tmp_path):
+@pytest.mark.parametrize("batch_path", PATHS)
+def test_malformed_and_odd_lines_are_counted_identically(tmp_path, batch_path):
     """Bad lines of every kind in a simulated log: the same rows, the same counts and reasons."""
     config = load_config(REPO_ROOT / "config" / "motoekf.yaml")
     log = tmp_path / "odd.log"
@@ -67,10 +82,10 @@ def test_malformed_and_odd_lines_are_counted_identically(tmp_path):
         lines.insert(37 * k + 5, odd)
     lines.insert(400, "(1700000000.3) can0 101#0102")  # an input frame of the wrong length: decode error
     log.write_bytes(("\n".join(lines) + "\n").encode())
-    streaming, batch = replay_both(config, log)
+    streaming, batch = replay_both(config, log, batch_path=batch_path)
     assert batch == streaming
     assert streaming[1]["malformed"] >= 6 and streaming[2]["wrong_length"] >= 1
-    strict_streaming, strict_batch = replay_both(config, log, strict=True)
+    strict_streaming, strict_batch = replay_both(config, log, strict=True, batch_path=batch_path)
     assert strict_streaming[6] and strict_batch == strict_streaming
 
 
@@ -93,7 +108,8 @@ def test_replay_command_takes_the_batch_path_for_candump(tmp_path, monkeypatch):
     assert (tmp_path / "batch.csv").read_text() == csv.getvalue()
 
 
-def test_interfaces_bad_timestamps_and_plain_candump(tmp_path):
+@pytest.mark.parametrize("batch_path", PATHS)
+def test_interfaces_bad_timestamps_and_plain_candump(tmp_path, batch_path):
     """Several interfaces (refused without --channel, one kept with it), absurd timestamps (BadTimestamps),
     plain candump output and direction fields: the batch path behaves as the streaming one."""
     config = load_config(REPO_ROOT / "config" / "motoekf.yaml")
@@ -107,16 +123,16 @@ def test_interfaces_bad_timestamps_and_plain_candump(tmp_path):
         lines.insert(pos, extra[pos])
     log.write_text("\n".join(lines) + "\n")
     for channel in (None, "can0", "can1", "can9"):
-        streaming, batch = replay_both(config, log, channel=channel)
+        streaming, batch = replay_both(config, log, channel=channel, batch_path=batch_path)
         assert batch == streaming, channel
-    assert replay_both(config, log)[0][6][0] == "LogError"  # several interfaces without a choice
+    assert replay_both(config, log, batch_path=batch_path)[0][6][0] == "LogError"  # several interfaces, no choice
     single = tmp_path / "single.log"
     single.write_text("\n".join(x for x in lines if " can1 " not in x) + "\n")
-    streaming, batch = replay_both(config, single)
+    streaming, batch = replay_both(config, single, batch_path=batch_path)
     assert batch == streaming and streaming[6] is None and streaming[4]["bad_timestamps"] == 1
     none = tmp_path / "nots.log"
     none.write_text("  can0  100   [8]  00 01 02 03 04 05 06 07\n" + "\n".join(lines[:50]) + "\n")
-    streaming, batch = replay_both(config, none)
+    streaming, batch = replay_both(config, none, batch_path=batch_path)
     assert batch == streaming and streaming[6][0] == "LogError"
 
 
@@ -146,8 +162,9 @@ def test_tuning_samples_are_the_same_on_both_paths(tmp_path, monkeypatch, with_t
     assert batch.n > 1000 and (batch.reference == "truth") == with_truth
 
 
+@pytest.mark.parametrize("batch_path", PATHS)
 @pytest.mark.parametrize("config_name", ["motoekf.yaml", "mm710_abs.yaml"])
-def test_faults_ride_at_full_length(tmp_path, config_name):
+def test_faults_ride_at_full_length(tmp_path, config_name, batch_path):
     """The faults scenario at its full length (every fault: frozen IMU, spikes, lost frames, receive-time
     jitter, encoder resets, lost wheels): the same CSV and counters on both paths."""
     config = load_config(REPO_ROOT / "config" / config_name)
@@ -157,5 +174,5 @@ def test_faults_ride_at_full_length(tmp_path, config_name):
         write_candump(ride, log)
     else:
         write_candump_for_config(ride, log, config)
-    streaming, batch = replay_both(config, log)
+    streaming, batch = replay_both(config, log, batch_path=batch_path)
     assert batch == streaming and streaming[0].count("\n") > 20000

@@ -476,10 +476,12 @@ def test_non_finite_timestamps_are_counted_and_dropped_live_and_in_replay(config
 
 STAGES = {
     "decode": ("motoekf.bus.frame_decoder", "FrameDecoder", "decode"),
-    "assembly": ("motoekf.bus.sample_assembler", "SampleAssembler", "add"),
+    # the pipeline runs the plain step functions of attitude_pipeline_step.py: the ones that module calls
+    "assembly": ("motoekf.attitude_pipeline_step", None, "assembler_add"),
     # the assembler runs the wheel-speed functions itself (not VehicleSpeed.update): the one it calls
     "wheel speed": ("motoekf.bus.sample_assembler", None, "vehicle_update_at"),
-    "estimator": ("motoekf.estimation.attitude_ekf", "AttitudeEKF", "step"),
+    "estimator": ("motoekf.attitude_pipeline_step", None, "bias_filter_step"),
+    "paper estimator": ("motoekf.attitude_pipeline_step", None, "paper_filter_step"),
     "encoding": ("motoekf.bus.attitude_frames", "AttitudeFrameEncoder", "encode"),
     "diagnostics encoding": ("motoekf.bus.attitude_frames", "DiagnosticsFrameEncoder", "encode"),
 }

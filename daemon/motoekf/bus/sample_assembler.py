@@ -297,8 +297,27 @@ class SampleAssembler:
         return self._sample(t)
 
     def _sample(self, t: float) -> Sample:
-        o = self.out
-        speed = SpeedEstimate(o[Q_SPEED], o[Q_ACCEL_LONG], o[Q_FRONT], o[Q_REAR], SOURCE_NAMES[int(o[Q_SOURCE])],
-                              o[Q_DISAGREE] != 0.0, o[Q_STANDSTILL] != 0.0)
-        return Sample(t, (o[Q_GX], o[Q_GY], o[Q_GZ]), (o[Q_AX], o[Q_AY], o[Q_AZ]), speed,
-                      o[Q_IMU_STALE] != 0.0, o[Q_SPEED_STALE] != 0.0, o[Q_IMU_UPDATED] != 0.0)
+        return sample_of(self.out)
+
+
+def sample_of(o: Sequence[float]) -> Sample:
+    """The Sample of a flat sample (Q_* layout)."""
+    speed = SpeedEstimate(o[Q_SPEED], o[Q_ACCEL_LONG], o[Q_FRONT], o[Q_REAR], SOURCE_NAMES[int(o[Q_SOURCE])],
+                          o[Q_DISAGREE] != 0.0, o[Q_STANDSTILL] != 0.0)
+    return Sample(o[Q_T], (o[Q_GX], o[Q_GY], o[Q_GZ]), (o[Q_AX], o[Q_AY], o[Q_AZ]), speed,
+                  o[Q_IMU_STALE] != 0.0, o[Q_SPEED_STALE] != 0.0, o[Q_IMU_UPDATED] != 0.0)
+
+
+def sample_vector(sample: Sample, out: list[float]) -> None:
+    """A Sample written into a flat sample out (Q_* layout): ``sample_of``'s inverse."""
+    sp = sample.speed
+    out[Q_T] = sample.t
+    out[Q_GX], out[Q_GY], out[Q_GZ] = sample.gyro
+    out[Q_AX], out[Q_AY], out[Q_AZ] = sample.accel
+    out[Q_SPEED], out[Q_ACCEL_LONG], out[Q_FRONT], out[Q_REAR] = sp.speed_mps, sp.accel_mps2, sp.front_mps, sp.rear_mps
+    out[Q_SOURCE] = float(SOURCE_NAMES.index(sp.source))
+    out[Q_DISAGREE] = 1.0 if sp.wheel_disagree else 0.0
+    out[Q_STANDSTILL] = 1.0 if sp.standstill else 0.0
+    out[Q_IMU_STALE] = 1.0 if sample.imu_stale else 0.0
+    out[Q_SPEED_STALE] = 1.0 if sample.speed_stale else 0.0
+    out[Q_IMU_UPDATED] = 1.0 if sample.imu_updated else 0.0

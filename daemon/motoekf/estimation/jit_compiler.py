@@ -1,10 +1,15 @@
 """numba, when it is installed (the ``motoekf[fast]`` extra), for the offline kernels only.
 
 Nothing imports numba until an offline kernel is first asked for (``compile_kernel``); the
-live service never asks. Kernels are compiled once per process with numba's on-disk cache
-off (``cache=False``): the systemd unit's file system is read-only, and the first compile of
-the bank kernel takes about a second (bench/bench_tune.py prints it), small against any tuning.
-Without numba, ``compile_kernel`` returns None and callers run the same source as Python.
+live service never asks (its systemd unit forbids writable executable memory, so it could not
+JIT anyway). The bank kernels compile once per process (about a second, bench/bench_tune.py
+prints it, small against any tuning). Replay's kernel is larger (the whole pipeline step): it
+is kept in numba's on-disk cache (``cache_sources``), in ``kernel_cache_dir()``: the directory
+``MOTOEKF_CACHE_DIR`` names, else ``$XDG_CACHE_HOME/motoekf`` or ``~/.cache/motoekf``; a
+sub-directory per numba version and per content of the kernel's source files (numba itself
+checks only the file of each function it caches, not the files of the functions it calls). A
+directory that cannot be written means no cache, never an error. Without numba,
+``compile_kernel`` returns None and callers run the same source as Python.
 
 Why numba (measured on the 2-core development machine under load, bank kernel at M = 400, one
 thread, per member-step, scalar AttitudeEKF loop in the same run = 1x):
@@ -22,7 +27,10 @@ compiler wherever the package is installed (or a wheel per platform); numba ship
 
 from __future__ import annotations
 
+import hashlib
+import os
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 _compiled: dict[str, Callable[..., Any]] = {}
@@ -41,20 +49,59 @@ def numba_missing_reason() -> str:
     return _missing[0]
 
 
-def compile_kernel(name: str, factory: Callable[..., Callable[..., Any]], parallel: bool = False
-                   ) -> Callable[..., Any] | None:
+def kernel_cache_dir() -> Path:
+    """Where compiled kernels are kept on disk (MOTOEKF_CACHE_DIR, else the user's cache directory)."""
+    explicit = os.environ.get("MOTOEKF_CACHE_DIR")
+    if explicit:
+        return Path(explicit)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "motoekf"
+
+
+def _cache_subdir(sources: Sequence[Callable[..., Any]], version: str) -> Path | None:
+    """A writable cache directory for kernels built from these functions' files, or None."""
+    digest = hashlib.sha256(version.encode())
+    for path in sorted({f.__code__.co_filename for f in sources}):
+        try:
+            digest.update(path.encode() + Path(path).read_bytes())
+        except OSError:
+            return None  # a source that cannot be read: nothing to key the cache by
+    directory = kernel_cache_dir() / f"numba-{version}-{digest.hexdigest()[:16]}"
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        probe = directory / f".probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError:
+        return None
+    return directory
+
+
+def kernel_in_cache(name: str, factory: Callable[..., Any], cache_sources: Sequence[Callable[..., Any]]) -> bool:
+    """True when numba is there and the kernel ``compile_kernel(name, factory, cache_sources=...)`` compiles is
+    already in the on-disk cache (it then loads in about a second instead of compiling)."""
+    if numba_missing_reason():
+        return False
+    import numba
+
+    directory = _cache_subdir((*cache_sources, factory), numba.__version__)
+    return directory is not None and any(directory.rglob(f"*{name}*.nbi"))
+
+
+def compile_kernel(name: str, factory: Callable[..., Callable[..., Any]], parallel: bool = False,
+                   cache_sources: Sequence[Callable[..., Any]] = ()) -> Callable[..., Any] | None:
     """``factory(njit, prange)`` compiled with numba (cached per process), or None without numba.
 
     The factory gets numba's ``njit`` (to compile the plain step functions it closes over) and
     ``prange`` (numba's parallel range, or ``range`` when ``parallel`` is False) and returns the
-    plain-Python kernel, which is then compiled with ``njit(parallel=parallel)``.
+    plain-Python kernel, which is then compiled with ``njit(parallel=parallel)``. ``cache_sources``:
+    every function the kernel runs (and the factory); given, the compiled code is also kept on disk
+    (module docstring), keyed by the content of their files.
     """
     if name in _compiled:
         return _compiled[name]
     if numba_missing_reason():
         return None
-    import os
-
     import numba
 
     if parallel and "NUMBA_THREADING_LAYER" not in os.environ:
@@ -62,33 +109,50 @@ def compile_kernel(name: str, factory: Callable[..., Callable[..., Any]], parall
         # (``motoekf tune`` extracts runs in a process pool): take a fork-safe layer instead
         numba.config.THREADING_LAYER = "forksafe"
 
-    def njit(func: Callable[..., Any]) -> Callable[..., Any]:
-        return numba.njit(cache=False)(func)
+    cache = False
+    if cache_sources:
+        directory = _cache_subdir((*cache_sources, factory), numba.__version__)
+        if directory is not None:
+            numba.config.CACHE_DIR = str(directory)  # read when a cached function is first compiled
+            cache = True
 
-    kernel = numba.njit(cache=False, parallel=parallel)(factory(njit, numba.prange if parallel else range))
+    def njit(func: Callable[..., Any]) -> Callable[..., Any]:
+        return numba.njit(cache=cache)(func)
+
+    kernel = numba.njit(cache=cache, parallel=parallel)(factory(njit, numba.prange if parallel else range))
     _compiled[name] = kernel
     return kernel
 
 
 def jit_functions(njit: Callable[[Callable[..., Any]], Callable[..., Any]], funcs: Sequence[Callable[..., Any]]
                   ) -> dict[str, Callable[..., Any]]:
-    """``njit``-compiled copies of plain functions that call one another by their global names.
+    """``njit``-compiled copies of plain functions that call one another through their modules' globals.
 
-    Each copy runs the function's own code object with its module's globals, in which the names of
-    all ``funcs`` are bound to their compiled copies (numba cannot call a plain Python function from
-    compiled code); the source and the module are not touched. Names must be unique within ``funcs``.
+    Each copy runs the function's own code object with a copy of its module's globals, in which every
+    name bound to one of ``funcs`` (under its own name or an alias, ``from m import f as g``) is bound
+    to that function's compiled copy instead (numba cannot call a plain Python function from compiled
+    code); the source and the modules are not touched. Returns the copies by ``module.name`` and, for
+    names that only one of ``funcs`` has, by plain name too.
     """
     import types
 
-    compiled: dict[str, Callable[..., Any]] = {}
+    copies: dict[int, Callable[..., Any]] = {}
     namespaces = []
-    for f in funcs:
+    for f in dict.fromkeys(funcs):
         namespace = dict(f.__globals__)
         copy = types.FunctionType(f.__code__, namespace, f.__name__, f.__defaults__, f.__closure__)
-        compiled[f.__name__] = njit(copy)
+        copies[id(f)] = njit(copy)
         namespaces.append(namespace)
     for namespace in namespaces:  # before the first call, when numba resolves the globals
-        namespace.update(compiled)
+        for name, value in list(namespace.items()):
+            if id(value) in copies and callable(value):
+                namespace[name] = copies[id(value)]
+    compiled: dict[str, Callable[..., Any]] = {}
+    names = [f.__name__ for f in dict.fromkeys(funcs)]
+    for f in dict.fromkeys(funcs):
+        compiled[f"{f.__module__}.{f.__name__}"] = copies[id(f)]
+        if names.count(f.__name__) == 1:
+            compiled[f.__name__] = copies[id(f)]
     return compiled
 
 

@@ -21,14 +21,25 @@ and the status bits. Not done yet.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from ..attitude_pipeline import MAX_ABS_TIMESTAMP_S, AttitudePipeline, AttitudeResult
+import numpy as np
+
+from .. import attitude_pipeline_step as step
+from ..attitude_pipeline import MAX_ABS_TIMESTAMP_S, AttitudePipeline, AttitudeResult, result_of
+from ..attitude_pipeline_step import (
+    P_BAD_TIMESTAMPS,
+    RECORD_SIZE,
+    RESULT_SIZE,
+    X_PIPE,
+)
 from ..bus.bulk_decoder import BulkDecoder
 from ..bus.can_log import CANDUMP_SUFFIXES, STDIN, LogStats, read_log
 from ..bus.candump_bulk import FrameBlock, read_candump_blocks
+from ..bus.sample_assembler import SAMPLE_SIZE
+from ..estimation.jit_compiler import compile_kernel, jit_functions, kernel_in_cache, numba_missing_reason
 
 
 def batch_readable(path: str | Path) -> bool:
@@ -48,10 +59,106 @@ def _timed_blocks(pipeline: AttitudePipeline, blocks: Iterator[FrameBlock]) -> I
         yield block
 
 
+def _kernel_factory(njit: Callable[..., Any], prange: Callable[..., Any]) -> Callable[..., Any]:
+    """The replay kernel: attitude_pipeline_step.frame_step over a block of decoded frames."""
+    frame_step = jit_functions(njit, step.KERNEL_FUNCTIONS)["frame_step"]
+
+    def replay_block(st, prm, table, rows, t, values, out, q, rec):  # pragma: no cover - compiled
+        n = 0
+        for i in range(t.shape[0]):
+            r = rows[i]
+            if r >= 0 and frame_step(st, prm, table[r], t[i], values[i], q, out[n], rec):
+                n += 1
+        return n
+
+    return replay_block
+
+
+def replay_kernel() -> Callable[..., Any] | None:
+    """The compiled replay kernel, or None without numba (the ``fast`` extra)."""
+    return compile_kernel("replay_block", _kernel_factory, cache_sources=step.KERNEL_FUNCTIONS)
+
+
+ENGINES = ("auto", "numba", "python")
+# below these sizes of candump text (about 1.4 MB a minute at 100 Hz), loading the kernel from the cache
+# (~1 s), or compiling it (~11 s), costs more than it saves (~0.23 s per MB; bench/bench_replay.py)
+KERNEL_MIN_BYTES_CACHED = 4_000_000
+KERNEL_MIN_BYTES_COLD = 48_000_000
+
+
+class EngineError(ValueError):
+    """``--engine numba`` asked for where the compiled kernel cannot run (the message says why)."""
+
+
+def choose_engine(pipeline: AttitudePipeline, path: str | Path, engine: str = "auto") -> str:
+    """"numba" (``run_log_kernel``) or "python" (``run_log_batch``) for a candump log.
+
+    auto: numba when it is installed, the config has no E2E checks (they read the frames' bytes, in
+    Python) and the log is large enough to pay for loading the kernel (KERNEL_MIN_BYTES_*).
+    """
+    if engine == "python":
+        return "python"
+    why_not = numba_missing_reason() or (
+        "the config has E2E checks (inputs.e2e), which the compiled kernel does not run" if pipeline.e2e else "")
+    if engine == "numba":
+        if why_not:
+            raise EngineError(f"--engine numba: {why_not}")
+        return "numba"
+    if why_not:
+        return "python"
+    try:
+        size = Path(path).stat().st_size
+    except OSError:
+        return "python"  # the reader reports it
+    if size >= KERNEL_MIN_BYTES_COLD:
+        return "numba"
+    if size >= KERNEL_MIN_BYTES_CACHED and kernel_in_cache("replay_block", _kernel_factory, step.KERNEL_FUNCTIONS):
+        return "numba"
+    return "python"
+
+
+def run_log_kernel(pipeline: AttitudePipeline, path: str | Path, stats: LogStats | None = None,
+                   ids: frozenset[int] | None = None, strict: bool = False, channel: str | None = None
+                   ) -> Iterator[AttitudeResult]:
+    """``run_log_batch`` with the pipeline's step compiled (numba): the same results, counters and final state.
+
+    The pipeline's state vectors are copied into arrays for the kernel and back after every block.
+    """
+    kernel = replay_kernel()
+    if kernel is None or pipeline.e2e is not None:
+        raise EngineError(f"the compiled kernel cannot run here: {numba_missing_reason() or 'E2E checks'}")
+    bulk = BulkDecoder(pipeline.decoder)
+    frame_ids, table = pipeline.assembler.action_ids, pipeline.assembler.action_rows
+    order = np.argsort(np.array(frame_ids, dtype=np.int64))
+    sorted_ids = np.array(frame_ids, dtype=np.int64)[order]
+    table = np.array(table, dtype=float).reshape(len(frame_ids), -1)
+    width = max([len(pipeline.decoder.keys(i)) for i in pipeline.decoder.frame_ids] + [1])
+    lists = pipeline.state_vectors
+    st = tuple(np.array(v, dtype=float) for v in lists)
+    prm = tuple(np.array(v, dtype=float) for v in pipeline.constant_vectors)
+    q = np.zeros(SAMPLE_SIZE)
+    rec = np.zeros(RECORD_SIZE)
+    try:
+        for block in _timed_blocks(pipeline, read_candump_blocks(path, stats, ids, strict, channel)):
+            st[X_PIPE][P_BAD_TIMESTAMPS] = pipeline.stats.bad_timestamps  # _timed_blocks counts in the list
+            decoded, values = bulk.decode_block_array(block, width)
+            arb = block.arb.astype(np.int64)
+            pos = np.minimum(np.searchsorted(sorted_ids, arb), len(sorted_ids) - 1)
+            rows = np.where(decoded & (sorted_ids[pos] == arb), order[pos], -1)
+            out = np.empty((len(block), RESULT_SIZE))
+            n = kernel(st, prm, table, rows, block.t, values, out, q, rec)
+            for v, a in zip(lists, st, strict=True):
+                v[:] = a.tolist()
+            yield from map(result_of, out[:n].tolist())
+    finally:
+        for v, a in zip(lists, st, strict=True):
+            v[:] = a.tolist()
+
+
 def run_log_batch(pipeline: AttitudePipeline, path: str | Path, stats: LogStats | None = None,
                   ids: frozenset[int] | None = None, strict: bool = False, channel: str | None = None
                   ) -> Iterator[AttitudeResult]:
-    """Results of a candump log through the pipeline, parsed and decoded in blocks."""
+    """Results of a candump log through the pipeline, parsed and decoded in blocks (in Python)."""
     bulk = BulkDecoder(pipeline.decoder)
     process = pipeline.process_decoded
     e2e = pipeline.e2e is not None

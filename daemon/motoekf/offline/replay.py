@@ -27,7 +27,7 @@ from ..bus.attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
 from ..bus.can_log import STDIN, Frame, LogError, LogFormatError, LogStats, read_log
 from ..config import DEFAULT_CONFIG, Config, ConfigError, load_config
 from .accuracy import Accuracy, AccuracySums, TimeMatcher, iter_csv_rows
-from .batch_replay import batch_readable, run_log_batch
+from .batch_replay import ENGINES, EngineError, batch_readable, choose_engine, run_log_batch, run_log_kernel
 from .progress_bar import ProgressBar
 
 CSV_HEADER = (
@@ -315,8 +315,12 @@ def no_step_reason(log: str, config: Config, stats: LogStats, decode_errors: int
 
 
 def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str | None = None, skip_s: float = 0.0,
-               strict: bool = False, channel: str | None = None, frames_out: str | None = None) -> ReplaySummary:
-    """One log through a fresh pipeline: CSV rows to ``out``; ReplayError / LogError / LogFormatError on failure."""
+               strict: bool = False, channel: str | None = None, frames_out: str | None = None,
+               engine: str = "auto") -> ReplaySummary:
+    """One log through a fresh pipeline: CSV rows to ``out``; ReplayError / LogError / LogFormatError on failure.
+
+    ``engine`` (batch_replay.ENGINES): how a candump log's frames are stepped, the same results either way.
+    """
     pipeline = AttitudePipeline(config)
     stats = LogStats()
     ids = frozenset(config.input_ids)
@@ -350,8 +354,17 @@ def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str 
                     yield r
 
         # candump text: the batch path (offline/batch_replay.py), the same results as frame by frame
-        batch = recorder is None and batch_readable(log)
-        for r in run_log_batch(pipeline, log, stats, ids, strict, channel) if batch else frame_results():
+        results = frame_results()
+        if recorder is None and batch_readable(log):
+            try:
+                kernel = choose_engine(pipeline, log, engine) == "numba"
+            except EngineError as exc:
+                raise ReplayError(str(exc), EX_UNAVAILABLE) from None
+            results = (run_log_kernel if kernel else run_log_batch)(pipeline, log, stats, ids, strict, channel)
+        elif engine == "numba":
+            raise ReplayError("--engine numba: only candump text logs without --frames-out take the compiled "
+                              "kernel", EX_USAGE)
+        for r in results:
             steps += 1
             rows.append(format_row(r))
             if len(rows) >= 4096:
@@ -404,6 +417,11 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames-out", metavar="FILE",
                         help="write the log's frames with the attitude and diagnostics frames merged in "
                              f"(by extension: {', '.join(FRAME_SUFFIXES)})")
+    parser.add_argument("--engine", choices=ENGINES, default="auto",
+                        help="how candump logs are stepped: numba = the pipeline's step compiled (the fast extra; "
+                             "no E2E checks), python = the same step in Python; auto = numba where it pays "
+                             "(a log of 4 MB or more with the kernel in its cache, 48 MB to compile it). "
+                             "The same CSV either way")
     parser.add_argument("--strict", action="store_true",
                         help="stop at the first malformed log line (exit 65) instead of counting and skipping it")
 
@@ -424,7 +442,7 @@ def _replay_one(log: str, out_path: str, config: Config, args: argparse.Namespac
     try:
         if out_path == STDIN:
             summary = replay_log(log, config, sys.stdout, "<stdout>", args.truth, args.skip, args.strict,
-                                 args.channel, args.frames_out)
+                                 args.channel, args.frames_out, args.engine)
         else:
             if not (log == STDIN or Path(log).exists()):
                 raise LogError(f"{log}: no such log file", 66)
@@ -434,7 +452,7 @@ def _replay_one(log: str, out_path: str, config: Config, args: argparse.Namespac
                 raise ReplayError(f"{out_path}: cannot write: {exc.strerror or exc}", 73) from None
             with out:
                 summary = replay_log(log, config, out, out_path, args.truth, args.skip, args.strict, args.channel,
-                                     args.frames_out)
+                                     args.frames_out, args.engine)
     except LogFormatError as exc:
         return EX_DATAERR, [], f"motoekf: malformed line (--strict): {exc}"
     except (LogError, ReplayError) as exc:

@@ -1,0 +1,371 @@
+"""The one definition of the pipeline's step, as plain functions on flat state vectors.
+
+``sample_step`` is what ``AttitudePipeline.step`` does with one sample: the standstill gyro
+bias, the input checks, both filters, the frequency-separation baseline, both monitors and the
+status bits. ``frame_step`` is one decoded frame without E2E checks: the host-clock check, the
+sample assembly and, on the trigger frame, ``sample_step``. Their state is a tuple ``st`` of
+flat float vectors and their constants a tuple ``prm`` (the X_* indices below), each the state or
+constants of one of the pipeline's objects (the objects hold them): Python lists in the live
+pipeline, which runs these functions as ordinary Python, and float64 arrays in replay's compiled
+kernel (offline/batch_replay.py), which numba compiles from this very source.
+
+As in the filters' steps: only ``math``, arithmetic and indexing here; no numpy, no raising, no
+allocation. Units: rad, rad/s, m/s, m/s^2, s.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .bus.sample_assembler import (
+    KERNEL_FUNCTIONS as ASSEMBLER_FUNCTIONS,
+)
+from .bus.sample_assembler import (
+    Q_ACCEL_LONG,
+    Q_AX,
+    Q_AY,
+    Q_AZ,
+    Q_DISAGREE,
+    Q_GX,
+    Q_GY,
+    Q_GZ,
+    Q_IMU_STALE,
+    Q_IMU_UPDATED,
+    Q_SOURCE,
+    Q_SPEED,
+    Q_SPEED_STALE,
+    Q_STANDSTILL,
+    Q_T,
+    assembler_add,
+    assembler_reset,
+)
+from .estimation import attitude_bias_ekf_step as bias_step_module
+from .estimation import attitude_ekf_step as paper_step_module
+from .estimation.attitude_bias_ekf_step import (
+    A_CORR_PITCH,
+    A_CORR_ROLL,
+    A_E0,
+    A_E1,
+    A_E2,
+    A_GATED_NOW,
+    A_NIS,
+    A_OPEN_PITCH,
+    A_OPEN_ROLL,
+    A_OUT_PITCH,
+    A_OUT_ROLL,
+    A_RESETS,
+    A_START,
+    K_ANCHOR_VAR,
+    K_FLOOR2,
+    P00,
+    P11,
+    anchor_step,
+    reset_aux,
+)
+from .estimation.attitude_bias_ekf_step import filter_step as bias_filter_step
+from .estimation.attitude_ekf import euler_rates
+from .estimation.attitude_ekf_step import S_E1, S_E2, S_E3, S_NIS, S_P11, S_P22, S_PHI, S_START, S_THETA
+from .estimation.attitude_ekf_step import filter_step as paper_filter_step
+from .estimation.attitude_ekf_step import reinitialise_state as paper_reinitialise
+from .estimation.attitude_result import (
+    CHECK_FROZEN,
+    CHECK_GATED_X,
+    CHECK_GATED_Y,
+    CHECK_GATED_Z,
+    CHECK_INPUT_LOST,
+    CHECK_OUT_OF_RANGE,
+    CHECK_REPEATED,
+    CHECK_SPEED_JUMP,
+    CONVERGING,
+    DEGRADED,
+    IMU_STALE,
+    INPUT_REJECTED,
+    SPEED_STALE,
+    STANDSTILL,
+    VALID,
+    WHEEL_DISAGREE,
+)
+from .estimation.correction_monitor import KERNEL_FUNCTIONS as CORRECTION_FUNCTIONS
+from .estimation.correction_monitor import S_QUIET as COR_QUIET
+from .estimation.correction_monitor import (
+    corrections_degraded,
+    corrections_reset,
+    corrections_restart,
+    corrections_update,
+)
+from .estimation.frequency_separation import KERNEL_FUNCTIONS as BASELINE_FUNCTIONS
+from .estimation.frequency_separation import S_ROLL as BL_ROLL
+from .estimation.frequency_separation import baseline_reset, baseline_step
+from .estimation.gyro_bias import KERNEL_FUNCTIONS as GYRO_BIAS_FUNCTIONS
+from .estimation.gyro_bias import S_BIAS_X, S_BIAS_Y, S_BIAS_Z, S_UPDATES, gyro_bias_reset, gyro_bias_step
+from .estimation.innovation_monitor import K_HOLD as MON_HOLD
+from .estimation.innovation_monitor import KERNEL_FUNCTIONS as MONITOR_FUNCTIONS
+from .estimation.innovation_monitor import S_OPEN_PITCH as MON_OPEN_PITCH
+from .estimation.innovation_monitor import S_OPEN_ROLL as MON_OPEN_ROLL
+from .estimation.innovation_monitor import monitor_degraded, monitor_reset, monitor_update
+from .estimation.input_integrity import FROZEN, OK, SKIP, integrity_check_imu, integrity_reset, integrity_speed_ok
+from .estimation.input_integrity import KERNEL_FUNCTIONS as INTEGRITY_FUNCTIONS
+from .estimation.wheel_speed import KERNEL_FUNCTIONS as WHEEL_FUNCTIONS
+from .estimation.wheel_speed import SOURCE_FRONT, SOURCE_REAR, accel_long_variance, speed_at_lean
+
+CLOCK_STEP_S = 1.0  # a frame this much older than the newest one means the host clock stepped back
+
+# the tuple st (states) and prm (constants): which object's vector is where (prm has None-like
+# placeholders, an empty vector, where an object has no constants of its own)
+(X_PIPE, X_EKF, X_BEKF, X_BEKF_AUX, X_MONITOR, X_CORRECTIONS, X_INTEGRITY, X_GYRO_BIAS, X_BASELINE,
+ X_ASSEMBLER, X_FRONT, X_REAR, X_VEHICLE) = range(13)
+STATE_VECTORS = 13
+
+# the pipeline's own state st[X_PIPE]: its counters, then its time state by the object it goes with
+(P_SAMPLES, P_REJECTED_SAMPLES, P_STALE_EVENTS, P_CLOCK_STEPS, P_BAD_TIMESTAMPS,  # counters (PipelineStats)
+ P_LAST_T, P_WAS_STALE_IMU, P_WAS_STALE_SPEED,  # with the assembler: newest frame time (s), staleness seen
+ P_ANCHORED,  # with the gyro bias: standstill bias estimates given to the default filter so far
+ P_SETTLED_START, P_CORRECTED_START) = range(11)  # with the default filter: its start times (s, NaN: none)
+PIPE_STATE_SIZE = 11
+
+# the pipeline's constants prm[X_PIPE]
+(C_PAPER, C_LEAN_RATE_TERM, C_MAX_VALID_STD, C_SETTLE, C_RESETTLE, C_GRAVITY, C_CROWN_FRONT,
+ C_CROWN_REAR) = range(8)
+PIPE_PRM_SIZE = 8
+
+# one result res (AttitudeResult's fields, flattened: innovation and gyro bias as three each)
+(R_T, R_ROLL, R_PITCH, R_ROLL_STD, R_PITCH_STD, R_SPEED, R_ACCEL, R_BASELINE, R_STATUS, R_NIS, R_E0, R_E1,
+ R_E2, R_PAPER_ROLL, R_PAPER_PITCH, R_BIAS_X, R_BIAS_Y, R_BIAS_Z, R_CHECKS) = range(19)
+RESULT_SIZE = 19
+
+# what the filters were given in this sample (rec), for the tuner's hooks (AttitudePipeline.paper_ekf_inputs,
+# bias_ekf_inputs): the paper filter's inputs (gyro less the standstill bias), the default filter's anchor
+# (both filters are given a sample, or neither: REC_FED)
+(REC_FED, REC_T, REC_GX, REC_GY, REC_GZ, REC_AX, REC_AY, REC_AZ, REC_V_WHEEL, REC_VDOT_WHEEL, REC_RATIO,
+ REC_MEASURE, REC_ANCHORED, REC_ANCHOR_X, REC_ANCHOR_Y, REC_ANCHOR_Z) = range(16)
+RECORD_SIZE = 16
+
+
+def initial_pipe_state() -> list[float]:
+    """st[X_PIPE] of a new pipeline: no counts, no time, inputs not yet fresh (no stale event at start)."""
+    ps = [0.0] * PIPE_STATE_SIZE
+    ps[P_LAST_T] = -math.inf
+    ps[P_WAS_STALE_IMU] = ps[P_WAS_STALE_SPEED] = 1.0
+    ps[P_SETTLED_START] = ps[P_CORRECTED_START] = math.nan
+    return ps
+
+
+def pipeline_restart(st, prm) -> None:
+    """Forget every time-dependent state (inputs, wheels, filters, monitors); keep counters and the gyro bias.
+
+    (The E2E checks, which the live pipeline runs in Python, are reset by ``AttitudePipeline.restart``.)
+    """
+    assembler_reset(st[X_ASSEMBLER], st[X_FRONT], prm[X_FRONT], st[X_REAR], prm[X_REAR], st[X_VEHICLE],
+                    prm[X_VEHICLE])
+    paper_reinitialise(st[X_EKF], prm[X_EKF])
+    b_aux = st[X_BEKF_AUX]
+    b_aux[A_RESETS] += 1.0
+    reset_aux(st[X_BEKF], b_aux)
+    monitor_reset(st[X_MONITOR])
+    corrections_reset(st[X_CORRECTIONS])
+    integrity_reset(st[X_INTEGRITY])
+    baseline_reset(st[X_BASELINE])
+    gyro_bias_reset(st[X_GYRO_BIAS])
+    ps = st[X_PIPE]
+    ps[P_SETTLED_START] = ps[P_CORRECTED_START] = math.nan
+    ps[P_LAST_T] = -math.inf
+    ps[P_WAS_STALE_IMU] = ps[P_WAS_STALE_SPEED] = 1.0
+
+
+def clock_stepped_back(ps, t: float) -> bool:
+    """Keep the newest frame time; True when a frame at host time t (s) says the clock was stepped back.
+
+    A frame a little out of order (less than CLOCK_STEP_S) passes: the wheels and the filters ignore
+    what is older. The caller restarts the pipeline on True (and counts it).
+    """
+    last = ps[P_LAST_T]
+    if t < last:
+        return t < last - CLOCK_STEP_S
+    ps[P_LAST_T] = t
+    return False
+
+
+def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: float, measure: bool,
+                      res, rec) -> int:
+    """The default filter's step with the raw gyro, its standstill anchor and the monitors.
+
+    Returns the CHECK_* bits; leaves the V and dV/dt it was given in res[R_SPEED], res[R_ACCEL].
+    """
+    ps, b_s, b_aux, b_prm = st[X_PIPE], st[X_BEKF], st[X_BEKF_AUX], prm[X_BEKF]
+    gb = st[X_GYRO_BIAS]
+    rec[REC_ANCHORED] = 0.0
+    if gb[S_UPDATES] > ps[P_ANCHORED] and q[Q_STANDSTILL] == 0.0:
+        # a standstill just ended with a bias estimate: anchor the bias states
+        bx, by, bz = gb[S_BIAS_X], gb[S_BIAS_Y], gb[S_BIAS_Z]
+        anchor_step(b_s, bx, by, bz, b_prm[K_ANCHOR_VAR])
+        ps[P_ANCHORED] = gb[S_UPDATES]
+        rec[REC_ANCHORED], rec[REC_ANCHOR_X], rec[REC_ANCHOR_Y], rec[REC_ANCHOR_Z] = 1.0, bx, by, bz
+    t, gx, gy, gz = q[Q_T], q[Q_GX], q[Q_GY], q[Q_GZ]
+    ax, ay, az = q[Q_AX], q[Q_AY], q[Q_AZ]
+    v, vdot = speed_at_lean(b_s[0], b_s[1], (gx - b_s[2], gy - b_s[3], gz - b_s[4]), v_wheel, vdot_wheel, ratio,
+                            prm[X_PIPE][C_LEAN_RATE_TERM] != 0.0)
+    res[R_SPEED], res[R_ACCEL] = v, vdot
+    vdot_var = accel_long_variance(vdot, vdot_wheel)
+    if not bias_filter_step(b_s, b_aux, b_prm, t, gx, gy, gz, ax, ay, az, v, vdot, measure, vdot_var):
+        return 0
+    checks = 0
+    if measure and b_aux[A_START] != t:
+        gated = int(b_aux[A_GATED_NOW])
+        checks = (CHECK_GATED_X if gated & 1 else 0) | (CHECK_GATED_Y if gated & 2 else 0) | (
+            CHECK_GATED_Z if gated & 4 else 0)
+        mon, mon_prm = st[X_MONITOR], prm[X_MONITOR]
+        roll_rate = euler_rates(b_s[0], b_s[1], gx - b_s[2], gy - b_s[3], gz - b_s[4])[0]
+        monitor_update(mon, mon_prm, t, b_aux[A_E0], b_aux[A_E1], b_aux[A_E2], (gated & 1) != 0, (gated & 2) != 0,
+                       (gated & 4) != 0, v, roll_rate, prm[X_PIPE][C_GRAVITY], math.sqrt(vdot_var))
+        until = t + mon_prm[MON_HOLD]  # the monitor lets the bias states follow a step for its hold time
+        if mon[MON_OPEN_ROLL] != 0.0:
+            b_aux[A_OPEN_ROLL] = max(b_aux[A_OPEN_ROLL], until)
+        if mon[MON_OPEN_PITCH] != 0.0:
+            b_aux[A_OPEN_PITCH] = max(b_aux[A_OPEN_PITCH], until)
+        start = b_aux[A_START]
+        cor = st[X_CORRECTIONS]
+        if start != ps[P_CORRECTED_START]:  # a new start: the old filter's corrections are not this one's
+            corrections_restart(cor)
+            ps[P_CORRECTED_START] = start
+        corrections_update(cor, prm[X_CORRECTIONS], t, b_aux[A_CORR_ROLL], b_aux[A_CORR_PITCH], t - start)
+    return checks
+
+
+def sample_step(st, prm, q, input_lost: bool, res, rec) -> None:
+    """One assembled sample q (bus/sample_assembler.py's Q_* layout) through the estimators: the result in res.
+
+    ``input_lost``: an input frame of this sample was dropped (E2E): no estimator step, status
+    InputRejected. Both filters run on every sample (the paper's as the reference, beside the
+    default); prm[X_PIPE][C_PAPER] chooses the one the outputs come from. rec: what the filters got.
+    """
+    ps, pp = st[X_PIPE], prm[X_PIPE]
+    ekf = st[X_EKF]
+    b_s, b_aux, b_prm = st[X_BEKF], st[X_BEKF_AUX], prm[X_BEKF]
+    ps[P_SAMPLES] += 1.0
+    t_sample = q[Q_T]
+    imu_stale = q[Q_IMU_STALE] != 0.0
+    speed_stale = q[Q_SPEED_STALE] != 0.0
+    source = q[Q_SOURCE]
+    checks = 0
+    status = (IMU_STALE if imu_stale else 0) | (SPEED_STALE if speed_stale else 0)
+    if imu_stale and ps[P_WAS_STALE_IMU] == 0.0:
+        ps[P_STALE_EVENTS] += 1.0
+    if speed_stale and ps[P_WAS_STALE_SPEED] == 0.0:
+        ps[P_STALE_EVENTS] += 1.0
+    ps[P_WAS_STALE_IMU] = 1.0 if imu_stale else 0.0
+    ps[P_WAS_STALE_SPEED] = 1.0 if speed_stale else 0.0
+    if q[Q_DISAGREE] != 0.0:
+        status |= WHEEL_DISAGREE
+    standstill = q[Q_STANDSTILL] != 0.0
+    if standstill:
+        status |= STANDSTILL
+    baseline = st[X_BASELINE]
+    baseline_roll = baseline[BL_ROLL]
+    rec[REC_FED] = 0.0
+    v = vdot = math.nan
+    if input_lost:
+        status |= INPUT_REJECTED
+        checks |= CHECK_INPUT_LOST
+    elif not imu_stale:
+        # the estimators' inputs: gyro less the standstill bias, V and dV/dt as the wheels give them, the
+        # source wheel's crown ratio (each filter scales V by 1 - ratio (1 - cos roll) at its own roll)
+        t = t_sample
+        measure = not speed_stale
+        gb = st[X_GYRO_BIAS]
+        rgx, rgy, rgz = q[Q_GX], q[Q_GY], q[Q_GZ]
+        gyro_bias_step(gb, prm[X_GYRO_BIAS], t, rgx, rgy, rgz, measure and standstill)
+        gyro = (rgx - gb[S_BIAS_X], rgy - gb[S_BIAS_Y], rgz - gb[S_BIAS_Z])
+        ax, ay, az = q[Q_AX], q[Q_AY], q[Q_AZ]
+        v_wheel, vdot_wheel = q[Q_SPEED], q[Q_ACCEL_LONG]
+        ratio = pp[C_CROWN_FRONT] if source == SOURCE_FRONT else (pp[C_CROWN_REAR] if source == SOURCE_REAR else 0.0)
+        integrity = st[X_INTEGRITY]
+        verdict = integrity_check_imu(integrity, prm[X_INTEGRITY], t, rgx, rgy, rgz, ax, ay, az,
+                                      v_wheel if measure else 0.0, q[Q_IMU_UPDATED] != 0.0)
+        if verdict == SKIP:
+            checks |= CHECK_REPEATED  # no new IMU data: no step, the last estimate stands
+        elif verdict != OK:
+            status |= INPUT_REJECTED
+            checks |= CHECK_FROZEN if verdict == FROZEN else CHECK_OUT_OF_RANGE
+            ps[P_REJECTED_SAMPLES] += 1.0
+        else:
+            if measure and not integrity_speed_ok(integrity, prm[X_INTEGRITY], t, v_wheel):
+                measure = False  # this sample's speed is not believable: predict only
+                status |= SPEED_STALE
+                checks |= CHECK_SPEED_JUMP
+            lean_rate_term = pp[C_LEAN_RATE_TERM] != 0.0
+            v, vdot = speed_at_lean(ekf[S_PHI], ekf[S_THETA], gyro, v_wheel, vdot_wheel, ratio, lean_rate_term)
+            rec[REC_FED], rec[REC_T], rec[REC_GX], rec[REC_GY], rec[REC_GZ] = 1.0, t, gyro[0], gyro[1], gyro[2]
+            rec[REC_AX], rec[REC_AY], rec[REC_AZ] = ax, ay, az
+            rec[REC_V_WHEEL], rec[REC_VDOT_WHEEL] = v_wheel, vdot_wheel
+            rec[REC_RATIO], rec[REC_MEASURE] = ratio, 1.0 if measure else 0.0
+            if paper_filter_step(ekf, prm[X_EKF], t, gyro[0], gyro[1], gyro[2], ax, ay, az, v, vdot, measure):
+                if measure:
+                    kb = 1.0 - ratio * (1.0 - math.cos(baseline[BL_ROLL]))
+                    baseline_roll = baseline_step(baseline, prm[X_BASELINE], t, gyro[0], gyro[2], v_wheel * kb)
+            else:
+                status |= INPUT_REJECTED
+                ps[P_REJECTED_SAMPLES] += 1.0
+            paper_v, paper_vdot = v, vdot
+            checks |= _bias_filter_step(st, prm, q, v_wheel, vdot_wheel, ratio, measure, res, rec)
+            if pp[C_PAPER] != 0.0:
+                v, vdot = paper_v, paper_vdot
+            else:
+                v, vdot = res[R_SPEED], res[R_ACCEL]  # what the default filter was given
+    if (input_lost or imu_stale) and source != 0.0:  # no estimator step: V and dV/dt as the wheels give them
+        v, vdot = q[Q_SPEED], q[Q_ACCEL_LONG]
+    if pp[C_PAPER] != 0.0:
+        roll, pitch = ekf[S_PHI], ekf[S_THETA]
+        roll_std, pitch_std = math.sqrt(ekf[S_P11]), math.sqrt(ekf[S_P22])
+        start = ekf[S_START]
+        if start != start or t_sample - start < pp[C_SETTLE]:
+            status |= CONVERGING
+        nis, e0, e1, e2 = ekf[S_NIS], ekf[S_E1], ekf[S_E2], ekf[S_E3]
+    else:
+        roll, pitch = b_aux[A_OUT_ROLL], b_aux[A_OUT_PITCH]
+        floor2 = b_prm[K_FLOOR2]
+        roll_std, pitch_std = math.sqrt(b_s[P00] + floor2), math.sqrt(b_s[P11] + floor2)
+        settle = pp[C_SETTLE] if b_aux[A_RESETS] == 0.0 else pp[C_RESETTLE]
+        start = b_aux[A_START]
+        if start != start or t_sample - start < settle:
+            status |= CONVERGING
+        elif ps[P_SETTLED_START] != start:  # converged once the accelerometers stopped correcting it
+            if st[X_CORRECTIONS][COR_QUIET] != 0.0:
+                ps[P_SETTLED_START] = start
+            else:
+                status |= CONVERGING
+        if monitor_degraded(st[X_MONITOR], t_sample) or corrections_degraded(st[X_CORRECTIONS], t_sample):
+            status |= DEGRADED
+        if max(roll_std, pitch_std) > pp[C_MAX_VALID_STD]:
+            status |= DEGRADED
+        nis, e0, e1, e2 = b_aux[A_NIS], b_aux[A_E0], b_aux[A_E1], b_aux[A_E2]
+    if not status & (IMU_STALE | SPEED_STALE | CONVERGING | INPUT_REJECTED | DEGRADED):
+        status |= VALID
+    res[R_T], res[R_ROLL], res[R_PITCH], res[R_ROLL_STD], res[R_PITCH_STD] = t_sample, roll, pitch, roll_std, pitch_std
+    res[R_SPEED], res[R_ACCEL], res[R_BASELINE], res[R_STATUS], res[R_NIS] = v, vdot, baseline_roll, status, nis
+    res[R_E0], res[R_E1], res[R_E2], res[R_PAPER_ROLL], res[R_PAPER_PITCH] = e0, e1, e2, ekf[S_PHI], ekf[S_THETA]
+    res[R_BIAS_X], res[R_BIAS_Y], res[R_BIAS_Z], res[R_CHECKS] = b_s[2], b_s[3], b_s[4], checks
+
+
+def frame_step(st, prm, row, t: float, values, q, res, rec) -> bool:
+    """One decoded frame at host time t (s) without E2E checks: True with the result in res on the trigger frame.
+
+    ``row``: the frame's row of the assembler's action table; ``values``: its decoded values.
+    """
+    ps = st[X_PIPE]
+    if clock_stepped_back(ps, t):
+        pipeline_restart(st, prm)  # the host clock was stepped back (NTP, RTC): old times mean nothing now
+        ps[P_CLOCK_STEPS] += 1.0
+    if not assembler_add(st[X_ASSEMBLER], prm[X_ASSEMBLER], row, st[X_FRONT], prm[X_FRONT], st[X_REAR], prm[X_REAR],
+                         st[X_VEHICLE], prm[X_VEHICLE], t, values, q):
+        return False
+    sample_step(st, prm, q, False, res, rec)
+    return True
+
+
+# every function of the step with its callees, for jit_compiler.jit_functions
+KERNEL_FUNCTIONS = tuple(dict.fromkeys((
+    *paper_step_module.KERNEL_FUNCTIONS, *bias_step_module.KERNEL_FUNCTIONS, *WHEEL_FUNCTIONS, *ASSEMBLER_FUNCTIONS,
+    *INTEGRITY_FUNCTIONS, *GYRO_BIAS_FUNCTIONS, *MONITOR_FUNCTIONS, *CORRECTION_FUNCTIONS, *BASELINE_FUNCTIONS,
+    speed_at_lean, accel_long_variance, pipeline_restart, clock_stepped_back,
+    _bias_filter_step, sample_step, frame_step,
+)))
