@@ -28,8 +28,9 @@ from motoekf.estimation import jit_compiler
 from motoekf.estimation.wheel_speed import SOURCE_NAMES
 from motoekf.sim.ride_simulator import simulate, write_candump_for_config
 
-pytestmark = pytest.mark.skipif(bool(jit_compiler.numba_missing_reason()), reason=jit_compiler.numba_missing_reason()
-                                or "numba is installed")
+pytestmark = [pytest.mark.numba,  # .ci/run runs these again with the fast extra installed
+              pytest.mark.skipif(bool(jit_compiler.numba_missing_reason()), reason=jit_compiler.numba_missing_reason()
+                                 or "numba is installed")]
 
 ODD_VALUES = (math.nan, math.inf, -math.inf, -1.0, 1e20, 3.7, -0.5)
 DEFAULT = (REPO_ROOT / "config" / "motoekf.yaml").read_text()

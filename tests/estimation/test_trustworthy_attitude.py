@@ -203,7 +203,7 @@ def test_input_integrity_verdicts():
 
 def test_dvdt_lean_rate_term(config):
     """Leaning 0 -> 45 deg in 1 s at constant 30 m/s: the wheel-derived dV/dt must stay near 0."""
-    p = AttitudePipeline(config)
+    assert config.lean_rate_term  # the default
     ratio = config.wheels["front"].crown_radius_m / config.wheels["front"].radius_m
     worst = 0.0
     for k in range(101):
@@ -217,7 +217,6 @@ def test_dvdt_lean_rate_term(config):
         worst = max(worst, abs(vdot))
         assert abs(v - 30.0) < 1e-9
     assert worst < 1e-9
-    off = AttitudePipeline(dataclasses.replace(config, lean_rate_term=False))
     _, vdot = speed_at_lean(math.radians(40), 0.0, (math.radians(45.0), 0, 0), 31.0, 1.5, ratio, False)
     assert abs(vdot) > 1.0  # without the term the artefact of the issue (+3.7 m/s^2 peak) is back
 

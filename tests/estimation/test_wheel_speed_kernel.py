@@ -18,8 +18,9 @@ from motoekf.estimation import jit_compiler
 from motoekf.estimation import wheel_speed as ws
 from motoekf.estimation.wheel_speed import EncoderWheel, SpeedSignalWheel, VehicleSpeed
 
-pytestmark = pytest.mark.skipif(bool(jit_compiler.numba_missing_reason()), reason=jit_compiler.numba_missing_reason()
-                                or "numba is installed")
+pytestmark = [pytest.mark.numba,  # .ci/run runs these again with the fast extra installed
+              pytest.mark.skipif(bool(jit_compiler.numba_missing_reason()), reason=jit_compiler.numba_missing_reason()
+                                 or "numba is installed")]
 
 ODD_VALUES = (math.nan, math.inf, -math.inf, -1.0, 1e20, -1e20, 3.7, -0.5, 2.0**53 + 2.0, 65535.9)
 

@@ -176,3 +176,68 @@ def test_faults_ride_at_full_length(tmp_path, config_name, batch_path):
         write_candump_for_config(ride, log, config)
     streaming, batch = replay_both(config, log, batch_path=batch_path)
     assert batch == streaming and streaming[0].count("\n") > 20000
+
+
+def test_e2e_configs_take_the_python_path(tmp_path, monkeypatch, capsys):
+    """The compiled kernel runs no E2E checks: auto takes the Python batch path for such a config, and
+    ``--engine numba`` is refused with one line (exit 69), as it is without numba."""
+    import motoekf.offline.batch_replay as batch_replay
+
+    config = load_config(REPO_ROOT / "config" / "mm710_abs.yaml")
+    log = tmp_path / "mm.log"
+    write_candump_for_config(simulate("urban", duration_s=4.0, seed=2), log, config)
+    monkeypatch.setattr(batch_replay, "KERNEL_MIN_BYTES_COLD", 0)  # large enough, if the kernel could run
+    pipeline = AttitudePipeline(config)
+    assert batch_replay.choose_engine(pipeline, log, "auto") == "python"
+    with pytest.raises(batch_replay.EngineError, match="E2E"):
+        batch_replay.choose_engine(pipeline, log, "numba")
+    args = ["replay", str(log), "-c", str(REPO_ROOT / "config" / "mm710_abs.yaml"), "--out", str(tmp_path / "o.csv")]
+    assert main([*args, "--engine", "numba"]) == 69
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--engine numba" in err[0] and "E2E" in err[0], err
+    monkeypatch.setattr(batch_replay, "numba_missing_reason", lambda: "numba is not installed (test)")
+    assert batch_replay.choose_engine(AttitudePipeline(load_config(REPO_ROOT / "config" / "motoekf.yaml")), log,
+                                      "auto") == "python"
+    assert main(["replay", str(log), "--out", str(tmp_path / "p.csv"), "--engine", "numba"]) == 69
+    assert "numba is not installed (test)" in capsys.readouterr().err
+
+
+@pytest.mark.numba
+def test_replay_engines_write_the_same_csv(tmp_path, monkeypatch):
+    """`motoekf replay --engine numba|python|auto`: the same CSV. auto takes Python for a small log while the
+    kernel is not in the cache, and the kernel once a run in another process has put it there."""
+    import subprocess
+    import sys
+
+    import motoekf.offline.batch_replay as batch_replay
+    import motoekf.offline.replay as replay
+
+    if numba_missing_reason():
+        pytest.skip(numba_missing_reason())
+    log = tmp_path / "c.log"
+    write_candump(simulate("circuit", duration_s=30.0, seed=8), log)
+    assert log.stat().st_size < batch_replay.KERNEL_MIN_BYTES_CACHED  # small: auto compiles nothing for it
+    taken = []
+    for name in ("run_log_batch", "run_log_kernel"):
+        real = getattr(replay, name)
+        monkeypatch.setattr(replay, name, lambda *a, _r=real, _n=name, **k: taken.append(_n) or _r(*a, **k))
+    csv = {}
+    for engine in ("python", "numba", "auto"):
+        out = tmp_path / f"{engine}.csv"
+        assert main(["replay", str(log), "--out", str(out), "--engine", engine]) == 0
+        csv[engine] = out.read_text()
+    assert csv["python"] == csv["numba"] == csv["auto"] and csv["python"].count("\n") > 2900
+    assert taken == ["run_log_batch", "run_log_kernel", "run_log_batch"]
+    # a fresh process compiles the kernel into an empty cache directory; then auto takes it for a log of
+    # KERNEL_MIN_BYTES_CACHED (lowered here to this log's size)
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("MOTOEKF_CACHE_DIR", str(cache))
+    pipeline = AttitudePipeline(load_config(REPO_ROOT / "config" / "motoekf.yaml"))
+    monkeypatch.setattr(batch_replay, "KERNEL_MIN_BYTES_CACHED", log.stat().st_size)
+    assert batch_replay.choose_engine(pipeline, log) == "python"
+    out = tmp_path / "fresh.csv"
+    subprocess.run([sys.executable, "-m", "motoekf", "replay", str(log), "--out", str(out), "--engine", "numba"],
+                   check=True, capture_output=True)
+    assert out.read_text() == csv["python"]
+    assert any(cache.rglob("*.nbi"))
+    assert batch_replay.choose_engine(pipeline, log) == "numba"
