@@ -8,15 +8,18 @@ input and ``--frames-out`` take the streaming path (``read_log`` + ``AttitudePip
 which is the reference: both give the same results, counters and CSV
 (tests/offline/test_batch_replay.py).
 
-Parsing and decoding are about a sixth of a replay's time; the rest is the sequential pipeline
-in Python. Both filters' steps are already plain functions on flat state vectors that numba
-compiles (attitude_ekf_step.py, attitude_bias_ekf_step.py; the tuning banks run them), and so
-are the sample assembly (bus/sample_assembler.py: latest-value table, staleness rules, an action
-table per frame ID) and both wheel-speed estimators (estimation/wheel_speed.py: tooth-edge
-timing, front/rear selection and lock hand-over, standstill), which the live service runs as
-Python through their holders. A compiled sequential kernel would need the same for the rest:
-the standstill gyro bias, the input checks, both monitors, the frequency-separation baseline
-and the status bits. Not done yet.
+Two engines step the decoded frames (``choose_engine``; ``motoekf replay --engine``):
+
+- python (``run_log_batch``): each frame into ``AttitudePipeline.process_decoded``, which runs the
+  pipeline's step functions (attitude_pipeline_step.py) as Python, as the live service does;
+- numba (``run_log_kernel``, the ``fast`` extra): the same functions compiled into one kernel
+  that steps a whole block of frames on the pipeline's state vectors (copied into arrays and back
+  after each block, so the pipeline's counters and state are as after the Python engine). It runs
+  no E2E checks (they read each frame's bytes, in Python): configs with ``inputs.e2e`` take the
+  Python engine. Compiling the kernel takes about 16 s; numba's on-disk cache keeps it
+  (jit_compiler.kernel_cache_dir), after which it loads in about 2 s. ``auto`` takes it
+  where that pays: logs of KERNEL_MIN_BYTES_CACHED with the kernel in the cache, or of
+  KERNEL_MIN_BYTES_COLD without.
 """
 
 from __future__ import annotations
@@ -81,9 +84,10 @@ def replay_kernel() -> Callable[..., Any] | None:
 
 ENGINES = ("auto", "numba", "python")
 # below these sizes of candump text (about 1.4 MB a minute at 100 Hz), loading the kernel from the cache
-# (~1 s), or compiling it (~11 s), costs more than it saves (~0.23 s per MB; bench/bench_replay.py)
-KERNEL_MIN_BYTES_CACHED = 4_000_000
-KERNEL_MIN_BYTES_COLD = 48_000_000
+# (~2 s with numba's import), or compiling it (~16 s), costs more than it saves (0.23 s per MB: 0.30 s
+# in Python, 0.07 s compiled; bench/bench_replay.py and a cold and a warm `motoekf replay --engine numba`)
+KERNEL_MIN_BYTES_CACHED = 10_000_000
+KERNEL_MIN_BYTES_COLD = 70_000_000
 
 
 class EngineError(ValueError):

@@ -420,7 +420,7 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--engine", choices=ENGINES, default="auto",
                         help="how candump logs are stepped: numba = the pipeline's step compiled (the fast extra; "
                              "no E2E checks), python = the same step in Python; auto = numba where it pays "
-                             "(a log of 4 MB or more with the kernel in its cache, 48 MB to compile it). "
+                             "(a log of 10 MB or more with the kernel in its cache, 70 MB to compile it). "
                              "The same CSV either way")
     parser.add_argument("--strict", action="store_true",
                         help="stop at the first malformed log line (exit 65) instead of counting and skipping it")
