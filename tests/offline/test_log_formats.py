@@ -281,3 +281,40 @@ def test_read_log_raises_log_error_for_unknown_formats(tmp_path):
     with pytest.raises(LogError, match="unknown log format '.pcap'") as info:
         list(read_log(p))
     assert info.value.exit_code == 65
+
+
+@pytest.mark.parametrize("engine", ["python", pytest.param("numba", marks=pytest.mark.numba)])
+@pytest.mark.parametrize("kind", sorted(FORMATS))
+def test_each_log_kind_takes_the_batch_path_with_the_streaming_results(ride, kind, engine, tmp_path):
+    """Every log file goes through replay's batch path (python-can's formats gathered into blocks): the same
+    CSV, log stats and counters as frame by frame, on both engines."""
+    import dataclasses
+    import io
+
+    from motoekf.attitude_pipeline import AttitudePipeline
+    from motoekf.estimation.jit_compiler import numba_missing_reason
+    from motoekf.offline.batch_replay import batch_readable, run_log_batch, run_log_kernel
+    from motoekf.offline.replay import write_results
+
+    if kind == "mf4" and not HAS_ASAMMDF:
+        pytest.skip("asammdf is not installed (pip install motoekf[mf4])")
+    if engine == "numba" and numba_missing_reason():
+        pytest.skip(numba_missing_reason())
+    root, log, truth, est = ride
+    suffix, write, _ = FORMATS[kind]
+    other = tmp_path / f"ride{suffix}"
+    write(log, other)
+    assert batch_readable(other)
+    config = load_config(DEFAULT_CONFIG)
+    ids = frozenset(config.input_ids)
+    got = []
+    for run in ("streaming", engine):
+        pipeline, stats, csv = AttitudePipeline(config), LogStats(), io.StringIO()
+        if run == "streaming":
+            results = (r for f in read_log(other, stats, ids) if (r := pipeline.process(*f)) is not None)
+        else:
+            results = (run_log_batch if run == "python" else run_log_kernel)(pipeline, other, stats, ids)
+        write_results(results, csv)
+        got.append((csv.getvalue(), dataclasses.asdict(stats), pipeline.counters()))
+    assert got[0][0].count("\n") > 1000
+    assert got[1] == got[0]

@@ -18,7 +18,7 @@ correctly rounded IEEE division: the same double as ``float(text)``.
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -370,6 +370,54 @@ def _merge(cols: list[np.ndarray], slow: list[tuple[int, tuple[float, int, bytes
         if len(f[2]) > CLASSIC_MAX:
             block.long_data[int(position[row.size + k])] = f[2]
     return block
+
+
+FRAMES_PER_BLOCK = 65536  # frames_to_blocks: about a MiB of candump text
+
+
+def frames_to_blocks(frames: Iterable[tuple[float, int, bytes, bool]], size: int = FRAMES_PER_BLOCK
+                     ) -> Iterator[FrameBlock]:
+    """Blocks of ``size`` frames (t, ID, data, extended) from any reader, in order (``read_log`` for the logs
+    python-can reads); where the reader raises, the block up to that frame is yielded first."""
+    t: list[float] = []
+    arb: list[int] = []
+    ext: list[bool] = []
+    dlc: list[int] = []
+    payload = bytearray()
+    long_data: dict[int, bytes] = {}
+
+    def block() -> FrameBlock:
+        return FrameBlock(np.array(t, dtype=np.float64), np.array(arb, dtype=np.int64), np.array(ext, dtype=bool),
+                          np.array(dlc, dtype=np.int64),
+                          np.frombuffer(bytes(payload), dtype=np.uint8).reshape(-1, CLASSIC_MAX), dict(long_data))
+
+    pad = bytes(CLASSIC_MAX)
+    it = iter(frames)
+    while True:
+        try:
+            ft, fa, fd, fe = next(it)
+        except StopIteration:
+            break
+        except Exception:  # the reader's error (LogError, ...) comes after the frames before it
+            if t:
+                yield block()
+            raise
+        n = len(fd)
+        if n > CLASSIC_MAX:
+            long_data[len(t)] = fd
+            payload += pad
+        else:
+            payload += fd
+            payload += pad[n:]
+        t.append(ft)
+        arb.append(fa)
+        ext.append(fe)
+        dlc.append(n)
+        if len(t) >= size:
+            yield block()
+            t, arb, ext, dlc, payload, long_data = [], [], [], [], bytearray(), {}
+    if t:
+        yield block()
 
 
 def read_candump_blocks(path: str | Path, stats: LogStats | None = None, ids: frozenset[int] | None = None,

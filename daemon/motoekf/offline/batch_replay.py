@@ -39,15 +39,25 @@ from ..attitude_pipeline_step import (
     X_PIPE,
 )
 from ..bus.bulk_decoder import BulkDecoder
-from ..bus.can_log import CANDUMP_SUFFIXES, STDIN, LogStats, read_log
-from ..bus.candump_bulk import FrameBlock, read_candump_blocks
+from ..bus.can_log import CANDUMP_SUFFIXES, PYTHON_CAN_SUFFIXES, STDIN, LogStats, read_log
+from ..bus.candump_bulk import FrameBlock, frames_to_blocks, read_candump_blocks
 from ..bus.sample_assembler import SAMPLE_SIZE
 from ..estimation.jit_compiler import compile_kernel, jit_functions, kernel_in_cache, numba_missing_reason
 
 
 def batch_readable(path: str | Path) -> bool:
-    """True for the logs the batch path reads: candump text, as ``read_log`` decides (not standard input)."""
-    return str(path) != STDIN and Path(path).suffix.lower() in CANDUMP_SUFFIXES
+    """True for the logs the batch path reads: every log file ``read_log`` reads (not standard input, whose
+    rows should come as its frames do)."""
+    return str(path) != STDIN and Path(path).suffix.lower() in CANDUMP_SUFFIXES | PYTHON_CAN_SUFFIXES
+
+
+def log_blocks(path: str | Path, stats: LogStats | None = None, ids: frozenset[int] | None = None,
+               strict: bool = False, channel: str | None = None) -> Iterator[FrameBlock]:
+    """The frames of a log file in blocks: candump text parsed in bulk, the other formats (python-can's
+    readers, through ``read_log``) gathered into blocks; the same frames, stats and errors as ``read_log``."""
+    if Path(path).suffix.lower() in CANDUMP_SUFFIXES:
+        return read_candump_blocks(path, stats, ids, strict, channel)
+    return frames_to_blocks(read_log(path, stats, ids, strict, channel))
 
 
 def _timed_blocks(pipeline: AttitudePipeline, blocks: Iterator[FrameBlock]) -> Iterator[FrameBlock]:
@@ -143,7 +153,7 @@ def run_log_kernel(pipeline: AttitudePipeline, path: str | Path, stats: LogStats
     q = np.zeros(SAMPLE_SIZE)
     rec = np.zeros(RECORD_SIZE)
     try:
-        for block in _timed_blocks(pipeline, read_candump_blocks(path, stats, ids, strict, channel)):
+        for block in _timed_blocks(pipeline, log_blocks(path, stats, ids, strict, channel)):
             st[X_PIPE][P_BAD_TIMESTAMPS] = pipeline.stats.bad_timestamps  # _timed_blocks counts in the list
             decoded, values = bulk.decode_block_array(block, width)
             arb = block.arb.astype(np.int64)
@@ -166,7 +176,7 @@ def run_log_batch(pipeline: AttitudePipeline, path: str | Path, stats: LogStats 
     bulk = BulkDecoder(pipeline.decoder)
     process = pipeline.process_decoded
     e2e = pipeline.e2e is not None
-    for block in _timed_blocks(pipeline, read_candump_blocks(path, stats, ids, strict, channel)):
+    for block in _timed_blocks(pipeline, log_blocks(path, stats, ids, strict, channel)):
         values = bulk.decode_block(block)
         if e2e:  # the E2E checks read the frame's bytes
             rows = zip(range(len(block)), block.t.tolist(), block.arb.tolist(), values, strict=True)
@@ -194,7 +204,7 @@ def decoded_frames(pipeline: AttitudePipeline, path: str | Path, stats: LogStats
             yield t, arb, (data if arb in keep_data else None), decode(arb, data, ext)
         return
     bulk = BulkDecoder(decoder)
-    for block in read_candump_blocks(path, stats):
+    for block in log_blocks(path, stats):
         values = bulk.decode_block(block)
         arb = block.arb.tolist()
         for i, t in enumerate(block.t.tolist()):
