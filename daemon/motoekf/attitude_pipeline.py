@@ -67,10 +67,7 @@ from .attitude_pipeline_step import (
     REC_VDOT_WHEEL,
     RECORD_SIZE,
     RESULT_SIZE,
-    X_ASSEMBLER,
-    X_FRONT,
-    X_REAR,
-    X_VEHICLE,
+    assemble_checked,
     clock_stepped_back,
     frame_step,
     initial_pipe_state,
@@ -86,8 +83,6 @@ from .bus.sample_assembler import (
     SAMPLE_SIZE,
     Sample,
     SampleAssembler,
-    assembler_add,
-    assembler_sample,
     sample_of,
     sample_vector,
 )
@@ -335,7 +330,7 @@ class AttitudePipeline:
         ``data`` is needed only for the E2E checks (``self.e2e``)."""
         if self.e2e is None:
             if not frame_step(self.state_vectors, self.constant_vectors, self._rows[frame_id], t, values, self._q,
-                              self._res, self._rec):
+                              self._res, self._rec, 0):
                 return None
             return self._result()
         lost = self._assemble_checked(t, frame_id, values, data)
@@ -347,20 +342,14 @@ class AttitudePipeline:
     def _assemble_checked(self, t: float, frame_id: int, values: Sequence[float], data: bytes) -> bool | None:
         """The clock check, the E2E checks and the assembly of one frame into ``self._q``: None without a sample,
         else whether an input frame of the sample was lost (dropped by the E2E checks or its group disagrees)."""
-        st, prm = self.state_vectors, self.constant_vectors
         if clock_stepped_back(self._ps, t):
             self.restart()  # the host clock was stepped back (NTP, RTC): old times mean nothing now
             self._ps[P_CLOCK_STEPS] += 1.0
         e2e = self.e2e
-        if e2e is None or e2e.check(frame_id, data):
-            if not assembler_add(st[X_ASSEMBLER], prm[X_ASSEMBLER], self._rows[frame_id], st[X_FRONT], prm[X_FRONT],
-                                 st[X_REAR], prm[X_REAR], st[X_VEHICLE], prm[X_VEHICLE], t, values, self._q):
-                return None
-        elif frame_id == self.assembler.trigger_id:  # its values are not used, but the step happens (rejected)
-            assembler_sample(st[X_ASSEMBLER], prm[X_ASSEMBLER], st[X_FRONT], prm[X_FRONT], st[X_REAR], prm[X_REAR],
-                             st[X_VEHICLE], prm[X_VEHICLE], t, self._q)
-        else:
-            return None  # dropped (counted) before it reaches the assembler
+        dropped = e2e is not None and not e2e.check(frame_id, data)
+        if not assemble_checked(self.state_vectors, self.constant_vectors, self._rows[frame_id], t, values, self._q,
+                                dropped):
+            return None
         return e2e is not None and not e2e.sample_ok()
 
     def assemble(self, t: float, frame_id: int, data: bytes, is_extended: bool = False) -> tuple[Sample, bool] | None:

@@ -36,8 +36,10 @@ from .bus.sample_assembler import (
     Q_SPEED_STALE,
     Q_STANDSTILL,
     Q_T,
+    R_TRIGGER,
     assembler_add,
     assembler_reset,
+    assembler_sample,
 )
 from .estimation import attitude_bias_ekf_step as bias_step_module
 from .estimation import attitude_ekf_step as paper_step_module
@@ -140,6 +142,10 @@ RESULT_SIZE = 19
  REC_MEASURE, REC_ANCHORED, REC_ANCHOR_X, REC_ANCHOR_Y, REC_ANCHOR_Z) = range(16)
 RECORD_SIZE = 16
 
+# a frame's E2E verdict (bus/e2e.py, run in Python before frame_step): bits of ``code``
+E2E_DROPPED = 1  # the frame failed its E2E checks: its values are not used
+E2E_LOST = 2  # at a trigger frame: an input frame of this sample was lost (the sample is not used)
+
 
 def initial_pipe_state() -> list[float]:
     """st[X_PIPE] of a new pipeline: no counts, no time, inputs not yet fresh (no stale event at start)."""
@@ -168,8 +174,13 @@ def pipeline_restart(st, prm) -> None:
     gyro_bias_reset(st[X_GYRO_BIAS])
     ps = st[X_PIPE]
     ps[P_SETTLED_START] = ps[P_CORRECTED_START] = math.nan
-    ps[P_LAST_T] = -math.inf
+    forget_last_time(ps)
     ps[P_WAS_STALE_IMU] = ps[P_WAS_STALE_SPEED] = 1.0
+
+
+def forget_last_time(ps) -> None:
+    """No frame seen yet, for ``clock_stepped_back`` (part of a restart)."""
+    ps[P_LAST_T] = -math.inf
 
 
 def clock_stepped_back(ps, t: float) -> bool:
@@ -346,19 +357,34 @@ def sample_step(st, prm, q, input_lost: bool, res, rec) -> None:
     res[R_BIAS_X], res[R_BIAS_Y], res[R_BIAS_Z], res[R_CHECKS] = b_s[2], b_s[3], b_s[4], checks
 
 
-def frame_step(st, prm, row, t: float, values, q, res, rec) -> bool:
-    """One decoded frame at host time t (s) without E2E checks: True with the result in res on the trigger frame.
+def assemble_checked(st, prm, row, t: float, values, q, dropped: bool) -> bool:
+    """One frame at host time t (s) into the assembly, after the clock check and its E2E verdict (``dropped``):
+    True with the sample in q on the trigger frame (a dropped one too: its values are not used, but the step
+    happens, rejected)."""
+    if not dropped:
+        return assembler_add(st[X_ASSEMBLER], prm[X_ASSEMBLER], row, st[X_FRONT], prm[X_FRONT], st[X_REAR],
+                             prm[X_REAR], st[X_VEHICLE], prm[X_VEHICLE], t, values, q)
+    if row[R_TRIGGER] == 0.0:
+        return False  # dropped (counted by the E2E checks) before it reaches the assembler
+    assembler_sample(st[X_ASSEMBLER], prm[X_ASSEMBLER], st[X_FRONT], prm[X_FRONT], st[X_REAR], prm[X_REAR],
+                     st[X_VEHICLE], prm[X_VEHICLE], t, q)
+    return True
 
-    ``row``: the frame's row of the assembler's action table; ``values``: its decoded values.
+
+def frame_step(st, prm, row, t: float, values, q, res, rec, code: int) -> bool:
+    """One decoded frame at host time t (s): True with the result in res on the trigger frame.
+
+    ``row``: the frame's row of the assembler's action table; ``values``: its decoded values; ``code``: its
+    E2E verdict (E2E_* bits; 0 without E2E checks), which the caller worked out for this frame after the
+    same clock check (a restart resets the E2E checks' history).
     """
     ps = st[X_PIPE]
     if clock_stepped_back(ps, t):
         pipeline_restart(st, prm)  # the host clock was stepped back (NTP, RTC): old times mean nothing now
         ps[P_CLOCK_STEPS] += 1.0
-    if not assembler_add(st[X_ASSEMBLER], prm[X_ASSEMBLER], row, st[X_FRONT], prm[X_FRONT], st[X_REAR], prm[X_REAR],
-                         st[X_VEHICLE], prm[X_VEHICLE], t, values, q):
+    if not assemble_checked(st, prm, row, t, values, q, (code & E2E_DROPPED) != 0):
         return False
-    sample_step(st, prm, q, False, res, rec)
+    sample_step(st, prm, q, (code & E2E_LOST) != 0, res, rec)
     return True
 
 
@@ -366,6 +392,6 @@ def frame_step(st, prm, row, t: float, values, q, res, rec) -> bool:
 KERNEL_FUNCTIONS = tuple(dict.fromkeys((
     *paper_step_module.KERNEL_FUNCTIONS, *bias_step_module.KERNEL_FUNCTIONS, *WHEEL_FUNCTIONS, *ASSEMBLER_FUNCTIONS,
     *INTEGRITY_FUNCTIONS, *GYRO_BIAS_FUNCTIONS, *MONITOR_FUNCTIONS, *CORRECTION_FUNCTIONS, *BASELINE_FUNCTIONS,
-    speed_at_lean, accel_long_variance, pipeline_restart, clock_stepped_back,
-    _bias_filter_step, sample_step, frame_step,
+    speed_at_lean, accel_long_variance, pipeline_restart, forget_last_time, clock_stepped_back,
+    _bias_filter_step, sample_step, assemble_checked, frame_step,
 )))

@@ -33,12 +33,8 @@ PATHS = [pytest.param(run_log_batch, id="python"), pytest.param(run_log_kernel, 
 def replay_both(config, log, strict: bool = False, channel: str | None = None, batch_path=run_log_batch):
     """(CSV, stats, decoder counters, pipeline counters, pipeline stats, resets, error, final filter states):
     streaming, batch (``batch_path``: run_log_batch or run_log_kernel)."""
-    if batch_path is run_log_kernel:
-        if numba_missing_reason():
-            pytest.skip(numba_missing_reason())
-        if config.e2e:
-            pytest.skip("the compiled kernel runs no E2E checks (they read the frames' bytes in Python): "
-                        "configs with inputs.e2e take the Python batch path (test_e2e_configs_take_the_python_path)")
+    if batch_path is run_log_kernel and numba_missing_reason():
+        pytest.skip(numba_missing_reason())
     out = []
     for run in (streaming_results, batch_path):
         pipeline = AttitudePipeline(config)
@@ -178,28 +174,19 @@ def test_faults_ride_at_full_length(tmp_path, config_name, batch_path):
     assert batch == streaming and streaming[0].count("\n") > 20000
 
 
-def test_e2e_configs_take_the_python_path(tmp_path, monkeypatch, capsys):
-    """The compiled kernel runs no E2E checks: auto takes the Python batch path for such a config, and
-    ``--engine numba`` is refused with one line (exit 69), as it is without numba."""
+def test_engine_numba_without_numba_is_one_line_exit_69(tmp_path, monkeypatch, capsys):
+    """``--engine numba`` where numba cannot be imported: refused with one line (exit 69); auto takes Python."""
     import motoekf.offline.batch_replay as batch_replay
 
-    config = load_config(REPO_ROOT / "config" / "mm710_abs.yaml")
-    log = tmp_path / "mm.log"
-    write_candump_for_config(simulate("urban", duration_s=4.0, seed=2), log, config)
-    monkeypatch.setattr(batch_replay, "KERNEL_MIN_BYTES_COLD", 0)  # large enough, if the kernel could run
-    pipeline = AttitudePipeline(config)
-    assert batch_replay.choose_engine(pipeline, log, "auto") == "python"
-    with pytest.raises(batch_replay.EngineError, match="E2E"):
-        batch_replay.choose_engine(pipeline, log, "numba")
-    args = ["replay", str(log), "-c", str(REPO_ROOT / "config" / "mm710_abs.yaml"), "--out", str(tmp_path / "o.csv")]
-    assert main([*args, "--engine", "numba"]) == 69
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--engine numba" in err[0] and "E2E" in err[0], err
+    log = tmp_path / "c.log"
+    write_candump(simulate("urban", duration_s=4.0, seed=2), log)
     monkeypatch.setattr(batch_replay, "numba_missing_reason", lambda: "numba is not installed (test)")
-    assert batch_replay.choose_engine(AttitudePipeline(load_config(REPO_ROOT / "config" / "motoekf.yaml")), log,
-                                      "auto") == "python"
+    monkeypatch.setattr(batch_replay, "KERNEL_MIN_BYTES_COLD", 0)  # large enough, if the kernel could run
+    assert batch_replay.choose_engine(log, "auto") == "python"
     assert main(["replay", str(log), "--out", str(tmp_path / "p.csv"), "--engine", "numba"]) == 69
-    assert "numba is not installed (test)" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--engine numba: numba is not installed (test)" in err[0], err
+    assert main(["replay", "-", "--out", str(tmp_path / "q.csv"), "--engine", "numba"]) == 64  # stdin: frame by frame
 
 
 @pytest.mark.numba
@@ -232,12 +219,37 @@ def test_replay_engines_write_the_same_csv(tmp_path, monkeypatch):
     # KERNEL_MIN_BYTES_CACHED (lowered here to this log's size)
     cache = tmp_path / "cache"
     monkeypatch.setenv("MOTOEKF_CACHE_DIR", str(cache))
-    pipeline = AttitudePipeline(load_config(REPO_ROOT / "config" / "motoekf.yaml"))
     monkeypatch.setattr(batch_replay, "KERNEL_MIN_BYTES_CACHED", log.stat().st_size)
-    assert batch_replay.choose_engine(pipeline, log) == "python"
+    assert batch_replay.choose_engine(log) == "python"
     out = tmp_path / "fresh.csv"
     subprocess.run([sys.executable, "-m", "motoekf", "replay", str(log), "--out", str(out), "--engine", "numba"],
                    check=True, capture_output=True)
     assert out.read_text() == csv["python"]
     assert any(cache.rglob("*.nbi"))
-    assert batch_replay.choose_engine(pipeline, log) == "numba"
+    assert batch_replay.choose_engine(log) == "numba"
+
+
+@pytest.mark.parametrize("batch_path", PATHS)
+@pytest.mark.parametrize("config_name", ["motoekf.yaml", "mm710_abs.yaml"])
+def test_host_clock_stepped_back_mid_ride(tmp_path, config_name, batch_path):
+    """The host clock stepped back 5 s (twice) in a faults ride: the pipeline restarts (and with it the E2E
+    checks' history) at the same frames on every path; the same CSV, counters and state."""
+    import re
+
+    config = load_config(REPO_ROOT / "config" / config_name)
+    ride = simulate("faults", duration_s=60.0, seed=3)
+    log, stepped = tmp_path / "f.log", tmp_path / "s.log"
+    if config_name == "motoekf.yaml":
+        write_candump(ride, log)
+    else:
+        write_candump_for_config(ride, log, config)
+    lines = log.read_text().splitlines()
+    out = []
+    for i, line in enumerate(lines):
+        m = re.match(r"\((\d+\.\d+)\)(.*)", line)
+        back = 5.0 * (i >= len(lines) // 3) + 5.0 * (i >= 2 * len(lines) // 3)
+        out.append(f"({float(m.group(1)) - back:.6f}){m.group(2)}")
+    stepped.write_text("\n".join(out) + "\n")
+    streaming, batch = replay_both(config, stepped, batch_path=batch_path)
+    assert streaming[4]["clock_steps"] == 2 and streaming[0].count("\n") > 5000
+    assert batch == streaming

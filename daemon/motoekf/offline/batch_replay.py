@@ -1,11 +1,11 @@
 """Replay's batch path: a candump log parsed and decoded in numpy blocks, then the one pipeline.
 
-``motoekf replay`` (offline/replay.py, one dispatch point) sends a candump log through
-``read_candump_blocks`` (bus/candump_bulk.py) and ``BulkDecoder`` (bus/bulk_decoder.py), and the
-decoded values of each frame, in file order, into ``AttitudePipeline.process_decoded``: the same
-E2E checks, sample assembly, wheel speed and estimators as the live service. Other logs, standard
-input and ``--frames-out`` take the streaming path (``read_log`` + ``AttitudePipeline.process``),
-which is the reference: both give the same results, counters and CSV
+``motoekf replay`` (offline/replay.py, one dispatch point) sends a log file through ``log_blocks``
+(candump text parsed in bulk, bus/candump_bulk.py; python-can's formats gathered into blocks) and
+``BulkDecoder`` (bus/bulk_decoder.py), then the decoded values of each frame, in file order,
+through the pipeline's step: the same E2E checks, sample assembly, wheel speed and estimators as
+the live service. Standard input and ``--frames-out`` take the streaming path (``read_log`` +
+``AttitudePipeline.process``), which is the reference: all give the same results, counters and CSV
 (tests/offline/test_batch_replay.py).
 
 Two engines step the decoded frames (``choose_engine``; ``motoekf replay --engine``):
@@ -14,12 +14,12 @@ Two engines step the decoded frames (``choose_engine``; ``motoekf replay --engin
   pipeline's step functions (attitude_pipeline_step.py) as Python, as the live service does;
 - numba (``run_log_kernel``, the ``fast`` extra): the same functions compiled into one kernel
   that steps a whole block of frames on the pipeline's state vectors (copied into arrays and back
-  after each block, so the pipeline's counters and state are as after the Python engine). It runs
-  no E2E checks (they read each frame's bytes, in Python): configs with ``inputs.e2e`` take the
-  Python engine. Compiling the kernel takes about 16 s; numba's on-disk cache keeps it
-  (jit_compiler.kernel_cache_dir), after which it loads in about 2 s. ``auto`` takes it
-  where that pays: logs of KERNEL_MIN_BYTES_CACHED with the kernel in the cache, or of
-  KERNEL_MIN_BYTES_COLD without.
+  after each block, so the pipeline's counters and state are as after the Python engine). The
+  E2E checks (``inputs.e2e``) read each frame's bytes: they run in Python before each block
+  (``_e2e_codes``, after the same clock checks), the kernel gets their verdicts. Compiling the
+  kernel takes about 16 s; numba's on-disk cache keeps it (jit_compiler.kernel_cache_dir), after
+  which it loads in about 2 s. ``auto`` takes it where that pays: logs of KERNEL_MIN_BYTES_CACHED
+  with the kernel in the cache, or of KERNEL_MIN_BYTES_COLD without.
 """
 
 from __future__ import annotations
@@ -33,10 +33,14 @@ import numpy as np
 from .. import attitude_pipeline_step as step
 from ..attitude_pipeline import MAX_ABS_TIMESTAMP_S, AttitudePipeline, AttitudeResult, result_of
 from ..attitude_pipeline_step import (
+    E2E_DROPPED,
+    E2E_LOST,
     P_BAD_TIMESTAMPS,
     RECORD_SIZE,
     RESULT_SIZE,
     X_PIPE,
+    clock_stepped_back,
+    forget_last_time,
 )
 from ..bus.bulk_decoder import BulkDecoder
 from ..bus.can_log import CANDUMP_SUFFIXES, PYTHON_CAN_SUFFIXES, STDIN, LogStats, read_log
@@ -76,11 +80,11 @@ def _kernel_factory(njit: Callable[..., Any], prange: Callable[..., Any]) -> Cal
     """The replay kernel: attitude_pipeline_step.frame_step over a block of decoded frames."""
     frame_step = jit_functions(njit, step.KERNEL_FUNCTIONS)["frame_step"]
 
-    def replay_block(st, prm, table, rows, t, values, out, q, rec):  # pragma: no cover - compiled
+    def replay_block(st, prm, table, rows, t, values, codes, out, q, rec):  # pragma: no cover - compiled
         n = 0
         for i in range(t.shape[0]):
             r = rows[i]
-            if r >= 0 and frame_step(st, prm, table[r], t[i], values[i], q, out[n], rec):
+            if r >= 0 and frame_step(st, prm, table[r], t[i], values[i], q, out[n], rec, codes[i]):
                 n += 1
         return n
 
@@ -104,16 +108,15 @@ class EngineError(ValueError):
     """``--engine numba`` asked for where the compiled kernel cannot run (the message says why)."""
 
 
-def choose_engine(pipeline: AttitudePipeline, path: str | Path, engine: str = "auto") -> str:
-    """"numba" (``run_log_kernel``) or "python" (``run_log_batch``) for a candump log.
+def choose_engine(path: str | Path, engine: str = "auto") -> str:
+    """"numba" (``run_log_kernel``) or "python" (``run_log_batch``) for a log file (``batch_readable``).
 
-    auto: numba when it is installed, the config has no E2E checks (they read the frames' bytes, in
-    Python) and the log is large enough to pay for loading the kernel (KERNEL_MIN_BYTES_*).
+    auto: numba when it is installed and the log is large enough to pay for loading the kernel
+    (KERNEL_MIN_BYTES_*).
     """
     if engine == "python":
         return "python"
-    why_not = numba_missing_reason() or (
-        "the config has E2E checks (inputs.e2e), which the compiled kernel does not run" if pipeline.e2e else "")
+    why_not = numba_missing_reason()
     if engine == "numba":
         if why_not:
             raise EngineError(f"--engine numba: {why_not}")
@@ -131,6 +134,26 @@ def choose_engine(pipeline: AttitudePipeline, path: str | Path, engine: str = "a
     return "python"
 
 
+def _e2e_codes(pipeline: AttitudePipeline, block: FrameBlock, rows: np.ndarray, clock: list[float]) -> np.ndarray:
+    """The E2E verdict (attitude_pipeline_step's E2E_* bits) of each frame the kernel steps, in frame order, as
+    the pipeline's frame entry works it out (after the same clock check, on ``clock``: a copy of the pipeline's
+    state vector, carried from block to block, for its newest frame time)."""
+    e2e = pipeline.e2e
+    assert e2e is not None
+    check, sample_ok, trigger = e2e.check, e2e.sample_ok, pipeline.assembler.trigger_id
+    codes = np.zeros(len(block), dtype=np.int64)
+    t, arb = block.t.tolist(), block.arb.tolist()
+    for i in np.flatnonzero(rows >= 0).tolist():
+        if clock_stepped_back(clock, t[i]):  # the kernel restarts the pipeline here: the E2E history goes too
+            e2e.reset()
+            forget_last_time(clock)
+        code = 0 if check(arb[i], block.data(i)) else E2E_DROPPED
+        if arb[i] == trigger and not sample_ok():
+            code |= E2E_LOST
+        codes[i] = code
+    return codes
+
+
 def run_log_kernel(pipeline: AttitudePipeline, path: str | Path, stats: LogStats | None = None,
                    ids: frozenset[int] | None = None, strict: bool = False, channel: str | None = None
                    ) -> Iterator[AttitudeResult]:
@@ -139,8 +162,8 @@ def run_log_kernel(pipeline: AttitudePipeline, path: str | Path, stats: LogStats
     The pipeline's state vectors are copied into arrays for the kernel and back after every block.
     """
     kernel = replay_kernel()
-    if kernel is None or pipeline.e2e is not None:
-        raise EngineError(f"the compiled kernel cannot run here: {numba_missing_reason() or 'E2E checks'}")
+    if kernel is None:
+        raise EngineError(f"the compiled kernel cannot run: {numba_missing_reason()}")
     bulk = BulkDecoder(pipeline.decoder)
     frame_ids, table = pipeline.assembler.action_ids, pipeline.assembler.action_rows
     order = np.argsort(np.array(frame_ids, dtype=np.int64))
@@ -152,6 +175,7 @@ def run_log_kernel(pipeline: AttitudePipeline, path: str | Path, stats: LogStats
     prm = tuple(np.array(v, dtype=float) for v in pipeline.constant_vectors)
     q = np.zeros(SAMPLE_SIZE)
     rec = np.zeros(RECORD_SIZE)
+    clock = list(pipeline.state_vectors[X_PIPE]) if pipeline.e2e is not None else None
     try:
         for block in _timed_blocks(pipeline, log_blocks(path, stats, ids, strict, channel)):
             st[X_PIPE][P_BAD_TIMESTAMPS] = pipeline.stats.bad_timestamps  # _timed_blocks counts in the list
@@ -159,8 +183,9 @@ def run_log_kernel(pipeline: AttitudePipeline, path: str | Path, stats: LogStats
             arb = block.arb.astype(np.int64)
             pos = np.minimum(np.searchsorted(sorted_ids, arb), len(sorted_ids) - 1)
             rows = np.where(decoded & (sorted_ids[pos] == arb), order[pos], -1)
+            codes = np.zeros(len(block), dtype=np.int64) if clock is None else _e2e_codes(pipeline, block, rows, clock)
             out = np.empty((len(block), RESULT_SIZE))
-            n = kernel(st, prm, table, rows, block.t, values, out, q, rec)
+            n = kernel(st, prm, table, rows, block.t, values, codes, out, q, rec)
             for v, a in zip(lists, st, strict=True):
                 v[:] = a.tolist()
             yield from map(result_of, out[:n].tolist())

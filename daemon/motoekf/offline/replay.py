@@ -357,13 +357,13 @@ def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str 
         results = frame_results()
         if recorder is None and batch_readable(log):
             try:
-                kernel = choose_engine(pipeline, log, engine) == "numba"
+                kernel = choose_engine(log, engine) == "numba"
             except EngineError as exc:
                 raise ReplayError(str(exc), EX_UNAVAILABLE) from None
             results = (run_log_kernel if kernel else run_log_batch)(pipeline, log, stats, ids, strict, channel)
         elif engine == "numba":
-            raise ReplayError("--engine numba: only candump text logs without --frames-out take the compiled "
-                              "kernel", EX_USAGE)
+            raise ReplayError("--engine numba: standard input and --frames-out are replayed frame by frame, "
+                              "without the compiled kernel", EX_USAGE)
         for r in results:
             steps += 1
             rows.append(format_row(r))
@@ -418,8 +418,8 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the log's frames with the attitude and diagnostics frames merged in "
                              f"(by extension: {', '.join(FRAME_SUFFIXES)})")
     parser.add_argument("--engine", choices=ENGINES, default="auto",
-                        help="how candump logs are stepped: numba = the pipeline's step compiled (the fast extra; "
-                             "no E2E checks), python = the same step in Python; auto = numba where it pays "
+                        help="how log files are stepped: numba = the pipeline's step compiled (the fast extra), "
+                             "python = the same step in Python; auto = numba where it pays "
                              "(a log of 10 MB or more with the kernel in its cache, 70 MB to compile it). "
                              "The same CSV either way")
     parser.add_argument("--strict", action="store_true",
