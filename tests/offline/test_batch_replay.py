@@ -31,8 +31,8 @@ PATHS = [pytest.param(run_log_batch, id="python"), pytest.param(run_log_kernel, 
 
 
 def replay_both(config, log, strict: bool = False, channel: str | None = None, batch_path=run_log_batch):
-    """(CSV, stats, decoder counters, pipeline counters, pipeline stats, resets, error, final filter states):
-    streaming, batch (``batch_path``: run_log_batch or run_log_kernel)."""
+    """(CSV, stats, decoder counters, pipeline counters, pipeline stats, resets, error, final state vectors, every
+    result's repr): streaming, batch (``batch_path``: run_log_batch or run_log_kernel)."""
     if batch_path is run_log_kernel and numba_missing_reason():
         pytest.skip(numba_missing_reason())
     out = []
@@ -41,13 +41,16 @@ def replay_both(config, log, strict: bool = False, channel: str | None = None, b
         stats = LogStats()
         csv = io.StringIO()
         error = None
+        results = []
         try:
-            write_results(run(pipeline, log, stats, frozenset(config.input_ids), strict, channel), csv)
+            write_results((results.append(r) or r for r in run(pipeline, log, stats, frozenset(config.input_ids),
+                                                                  strict, channel)), csv)
         except (LogFormatError, LogError) as exc:
             error = (type(exc).__name__, str(exc), getattr(exc, "exit_code", None))
         out.append((csv.getvalue(), dataclasses.asdict(stats), dataclasses.asdict(pipeline.decoder.counters),
                     pipeline.counters(), pipeline.stats.as_dict(), pipeline.resets, error,
-                    [[repr(float(x)) for x in v] for v in pipeline.state_vectors]))  # NaN == NaN, bit for bit
+                    [[repr(float(x)) for x in v] for v in pipeline.state_vectors],  # NaN == NaN, bit for bit
+                    [repr(r) for r in results]))  # every field of every result, bit for bit (the CSV rounds)
     return out
 
 
@@ -182,7 +185,7 @@ def test_engine_numba_without_numba_is_one_line_exit_69(tmp_path, monkeypatch, c
     write_candump(simulate("urban", duration_s=4.0, seed=2), log)
     monkeypatch.setattr(batch_replay, "numba_missing_reason", lambda: "numba is not installed (test)")
     monkeypatch.setattr(batch_replay, "KERNEL_MIN_BYTES_COLD", 0)  # large enough, if the kernel could run
-    assert batch_replay.choose_engine(log, "auto") == "python"
+    assert batch_replay.choose_engine(log, "auto") == ("python", "")
     assert main(["replay", str(log), "--out", str(tmp_path / "p.csv"), "--engine", "numba"]) == 69
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--engine numba: numba is not installed (test)" in err[0], err
@@ -220,13 +223,13 @@ def test_replay_engines_write_the_same_csv(tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     monkeypatch.setenv("MOTOEKF_CACHE_DIR", str(cache))
     monkeypatch.setattr(batch_replay, "KERNEL_MIN_BYTES_CACHED", log.stat().st_size)
-    assert batch_replay.choose_engine(log) == "python"
+    assert batch_replay.choose_engine(log) == ("python", "")
     out = tmp_path / "fresh.csv"
     subprocess.run([sys.executable, "-m", "motoekf", "replay", str(log), "--out", str(out), "--engine", "numba"],
                    check=True, capture_output=True)
     assert out.read_text() == csv["python"]
     assert any(cache.rglob("*.nbi"))
-    assert batch_replay.choose_engine(log) == "numba"
+    assert batch_replay.choose_engine(log) == ("numba", "")
 
 
 @pytest.mark.parametrize("batch_path", PATHS)
@@ -253,3 +256,35 @@ def test_host_clock_stepped_back_mid_ride(tmp_path, config_name, batch_path):
     streaming, batch = replay_both(config, stepped, batch_path=batch_path)
     assert streaming[4]["clock_steps"] == 2 and streaming[0].count("\n") > 5000
     assert batch == streaming
+
+
+@pytest.mark.numba
+def test_a_kernel_that_fails_to_build_is_one_line(tmp_path, monkeypatch, capsys):
+    """numba failing to compile the kernel: ``--engine numba`` exits 70 with one line, auto replays in Python
+    and says so in one line; never a traceback."""
+    import motoekf.offline.batch_replay as batch_replay
+
+    if numba_missing_reason():
+        pytest.skip(numba_missing_reason())
+
+    def broken_factory(njit, prange):
+        def replay_block(*args):  # pragma: no cover - compiled (and failing to)
+            return undefined_name  # noqa: F821 - numba refuses an untyped global
+
+        return replay_block
+
+    monkeypatch.setattr(batch_replay, "_kernel_factory", broken_factory)
+    monkeypatch.setattr(batch_replay, "replay_kernel",
+                        lambda: batch_replay.compile_kernel("broken_replay_block", broken_factory))
+    monkeypatch.setattr(batch_replay, "_built", [])
+    monkeypatch.setattr(batch_replay, "KERNEL_MIN_BYTES_CACHED", 0)
+    monkeypatch.setattr(batch_replay, "KERNEL_MIN_BYTES_COLD", 0)
+    log = tmp_path / "c.log"
+    write_candump(simulate("urban", duration_s=4.0, seed=2), log)
+    assert main(["replay", str(log), "--out", str(tmp_path / "n.csv"), "--engine", "numba"]) == 70
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "failed to build" in err[0] and "TypingError" in err[0], err
+    assert main(["replay", str(log), "--out", str(tmp_path / "a.csv")]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith("replayed in Python"), err
+    assert (tmp_path / "a.csv").read_text().count("\n") > 300

@@ -288,15 +288,12 @@ class SampleAssembler:
         fw, fp, rw, rp, vs, vp = self._vectors
         if not assembler_add(self.a, self.ap, self.rows[frame_id], fw, fp, rw, rp, vs, vp, t, values, self.out):
             return None
-        return self._sample(t)
+        return sample_of(self.out)
 
     def sample(self, t: float) -> Sample:
         """The sample at host time t (s) from the latest values (normally at the trigger frame)."""
         fw, fp, rw, rp, vs, vp = self._vectors
         assembler_sample(self.a, self.ap, fw, fp, rw, rp, vs, vp, t, self.out)
-        return self._sample(t)
-
-    def _sample(self, t: float) -> Sample:
         return sample_of(self.out)
 
 

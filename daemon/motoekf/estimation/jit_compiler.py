@@ -6,9 +6,10 @@ JIT anyway). The bank kernels compile once per process (about a second, bench/be
 prints it, small against any tuning). Replay's kernel is larger (the whole pipeline step): it
 is kept in numba's on-disk cache (``cache_sources``), in ``kernel_cache_dir()``: the directory
 ``MOTOEKF_CACHE_DIR`` names, else ``$XDG_CACHE_HOME/motoekf`` or ``~/.cache/motoekf``; a
-sub-directory per numba version and per content of the kernel's source files (numba itself
-checks only the file of each function it caches, not the files of the functions it calls). A
-directory that cannot be written means no cache, never an error. Without numba,
+sub-directory per numba version and per content of the kernel's packages' files (numba itself
+checks only the file of each function it caches, not the files of the functions it calls nor
+those of the constants it froze in). A directory that cannot be written, or no home directory,
+means no cache, never an error. Without numba,
 ``compile_kernel`` returns None and callers run the same source as Python.
 
 Why numba (measured on the 2-core development machine under load, bank kernel at M = 400, one
@@ -49,24 +50,48 @@ def numba_missing_reason() -> str:
     return _missing[0]
 
 
-def kernel_cache_dir() -> Path:
-    """Where compiled kernels are kept on disk (MOTOEKF_CACHE_DIR, else the user's cache directory)."""
+def kernel_cache_dir() -> Path | None:
+    """Where compiled kernels are kept on disk (MOTOEKF_CACHE_DIR, else the user's cache directory); None
+    when there is no such place (no home directory)."""
     explicit = os.environ.get("MOTOEKF_CACHE_DIR")
     if explicit:
         return Path(explicit)
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    base = os.environ.get("XDG_CACHE_HOME")
+    if not base:
+        home = os.path.expanduser("~")
+        if home.startswith("~"):  # no HOME and no passwd entry: not the current directory
+            return None
+        base = os.path.join(home, ".cache")
     return Path(base) / "motoekf"
 
 
-def _cache_subdir(sources: Sequence[Callable[..., Any]], version: str) -> Path | None:
-    """A writable cache directory for kernels built from these functions' files, or None."""
+def _package_files(sources: Sequence[Callable[..., Any]]) -> list[Path]:
+    """Every .py file of the top-level packages the functions come from: numba freezes the globals a kernel
+    reads (constants of modules that define no kernel function, such as the status bits) into its code."""
+    roots = set()
+    for f in sources:
+        d = Path(f.__code__.co_filename).resolve().parent
+        while (d.parent / "__init__.py").exists():
+            d = d.parent
+        roots.add(d)
+    return sorted(p for root in roots for p in root.rglob("*.py"))
+
+
+def _cache_subdir(sources: Sequence[Callable[..., Any]], version: str, create: bool = True) -> Path | None:
+    """The cache directory for kernels built from these functions (keyed by numba's version and the content
+    of their packages' files): None where it cannot be written (or, without ``create``, does not exist)."""
+    base = kernel_cache_dir()
+    if base is None:
+        return None
     digest = hashlib.sha256(version.encode())
-    for path in sorted({f.__code__.co_filename for f in sources}):
+    for path in _package_files(sources):
         try:
-            digest.update(path.encode() + Path(path).read_bytes())
+            digest.update(str(path).encode() + b"\0" + path.read_bytes())
         except OSError:
             return None  # a source that cannot be read: nothing to key the cache by
-    directory = kernel_cache_dir() / f"numba-{version}-{digest.hexdigest()[:16]}"
+    directory = base / f"numba-{version}-{digest.hexdigest()[:16]}"
+    if not create:
+        return directory if directory.is_dir() else None
     try:
         directory.mkdir(parents=True, exist_ok=True)
         probe = directory / f".probe-{os.getpid()}"
@@ -84,7 +109,7 @@ def kernel_in_cache(name: str, factory: Callable[..., Any], cache_sources: Seque
         return False
     import numba
 
-    directory = _cache_subdir((*cache_sources, factory), numba.__version__)
+    directory = _cache_subdir((*cache_sources, factory), numba.__version__, create=False)
     return directory is not None and any(directory.rglob(f"*{name}*.nbi"))
 
 

@@ -25,8 +25,10 @@ edge time that goes backwards (mod 2^32 >= 2^31), a count change without an
 edge-time change or vice versa, or a jump faster than ``max_speed_mps`` is
 treated as an encoder reset: the wheel's history restarts from that frame (V is
 nan until the next edge, 0 after ``standstill_s`` without one) and
-``EncoderWheel.resets`` is incremented. Non-finite or non-integer input frames
-are ignored.
+``EncoderWheel.resets`` is incremented. Frames with a non-finite count or edge time
+are ignored; fractional values are truncated toward zero, as ``int()`` does, then wrapped
+(values of 2^53 and beyond, which only a 64-bit raw signal near its top can carry, are
+wrapped as the float64 they decode to).
 
 dV/dt (`VehicleSpeed`) is the derivative state of a 2nd-order Butterworth
 low-pass (default 8 Hz) of the selected V, discretised exactly for the actual
@@ -972,4 +974,5 @@ def accel_long_variance(vdot: float, vdot_wheel: float) -> float:
     As good as the tyre's slip allows (DVDT_SLIP of it), and unknown (DVDT_AT_CLIP_STD) at the clip
     of the wheel-speed derivative (a locked or spinning wheel, a coarse speed signal).
     """
-    return (DVDT_SLIP * vdot) ** 2 + (DVDT_AT_CLIP_STD**2 if abs(vdot_wheel) >= DVDT_CLIP_MPS2 else 0.0)
+    d = DVDT_SLIP * vdot  # squared by multiplying: x ** 2 is C's pow() in Python but x * x compiled (1 ulp apart)
+    return d * d + (DVDT_AT_CLIP_STD * DVDT_AT_CLIP_STD if abs(vdot_wheel) >= DVDT_CLIP_MPS2 else 0.0)

@@ -105,33 +105,63 @@ KERNEL_MIN_BYTES_COLD = 70_000_000
 
 
 class EngineError(ValueError):
-    """``--engine numba`` asked for where the compiled kernel cannot run (the message says why)."""
+    """``--engine numba`` asked for where the compiled kernel cannot run (the message says why, in one line)."""
+
+    def __init__(self, message: str, exit_code: int = 69) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code  # 69 unavailable (no numba), 70 internal (it failed to build)
 
 
-def choose_engine(path: str | Path, engine: str = "auto") -> str:
-    """"numba" (``run_log_kernel``) or "python" (``run_log_batch``) for a log file (``batch_readable``).
+_built: list[str] = []
+
+
+def kernel_failure() -> str:
+    """'' once the compiled kernel runs in this process (compiled, or loaded from the cache, on empty input),
+    else why not in one line."""
+    if not _built:
+        try:
+            kernel = replay_kernel()
+            if kernel is None:
+                _built.append(numba_missing_reason())
+            else:
+                e = np.zeros(0)
+                kernel(tuple(e for _ in range(step.STATE_VECTORS)), tuple(e for _ in range(step.STATE_VECTORS)),
+                       np.zeros((0, 1)), np.zeros(0, np.int64), e, np.zeros((0, 1)), np.zeros(0, np.int64),
+                       np.zeros((0, RESULT_SIZE)), np.zeros(SAMPLE_SIZE), np.zeros(RECORD_SIZE))
+                _built.append("")
+        except Exception as exc:  # noqa: BLE001 - numba's errors are many; any means no kernel
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            _built.append(f"the compiled kernel failed to build ({type(exc).__name__}: {first})")
+    return _built[0]
+
+
+def choose_engine(path: str | Path, engine: str = "auto") -> tuple[str, str]:
+    """("numba" (``run_log_kernel``) or "python" (``run_log_batch``), a note or '') for a log file.
 
     auto: numba when it is installed and the log is large enough to pay for loading the kernel
-    (KERNEL_MIN_BYTES_*).
+    (KERNEL_MIN_BYTES_*); the note says why it did not when the kernel failed to build. numba:
+    EngineError (exit 69 without numba, 70 when the kernel fails to build).
     """
     if engine == "python":
-        return "python"
-    why_not = numba_missing_reason()
+        return "python", ""
     if engine == "numba":
-        if why_not:
-            raise EngineError(f"--engine numba: {why_not}")
-        return "numba"
-    if why_not:
-        return "python"
+        if numba_missing_reason():
+            raise EngineError(f"--engine numba: {numba_missing_reason()}")
+        if kernel_failure():
+            raise EngineError(f"--engine numba: {kernel_failure()}", 70)
+        return "numba", ""
+    if numba_missing_reason():
+        return "python", ""
     try:
         size = Path(path).stat().st_size
     except OSError:
-        return "python"  # the reader reports it
-    if size >= KERNEL_MIN_BYTES_COLD:
-        return "numba"
-    if size >= KERNEL_MIN_BYTES_CACHED and kernel_in_cache("replay_block", _kernel_factory, step.KERNEL_FUNCTIONS):
-        return "numba"
-    return "python"
+        return "python", ""  # the reader reports it
+    cached = size >= KERNEL_MIN_BYTES_COLD or kernel_in_cache("replay_block", _kernel_factory, step.KERNEL_FUNCTIONS)
+    if size < KERNEL_MIN_BYTES_CACHED or not cached:
+        return "python", ""
+    if kernel_failure():
+        return "python", f"{kernel_failure()}: replayed in Python"
+    return "numba", ""
 
 
 def _e2e_codes(pipeline: AttitudePipeline, block: FrameBlock, rows: np.ndarray, clock: list[float]) -> np.ndarray:
@@ -161,9 +191,9 @@ def run_log_kernel(pipeline: AttitudePipeline, path: str | Path, stats: LogStats
 
     The pipeline's state vectors are copied into arrays for the kernel and back after every block.
     """
+    if kernel_failure():
+        raise EngineError(kernel_failure(), 69 if numba_missing_reason() else 70)
     kernel = replay_kernel()
-    if kernel is None:
-        raise EngineError(f"the compiled kernel cannot run: {numba_missing_reason()}")
     bulk = BulkDecoder(pipeline.decoder)
     frame_ids, table = pipeline.assembler.action_ids, pipeline.assembler.action_rows
     order = np.argsort(np.array(frame_ids, dtype=np.int64))

@@ -357,9 +357,12 @@ def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str 
         results = frame_results()
         if recorder is None and batch_readable(log):
             try:
-                kernel = choose_engine(log, engine) == "numba"
+                chosen, note = choose_engine(log, engine)
             except EngineError as exc:
-                raise ReplayError(str(exc), EX_UNAVAILABLE) from None
+                raise ReplayError(str(exc), exc.exit_code) from None
+            if note:
+                print(f"motoekf: {note}", file=sys.stderr)
+            kernel = chosen == "numba"
             results = (run_log_kernel if kernel else run_log_batch)(pipeline, log, stats, ids, strict, channel)
         elif engine == "numba":
             raise ReplayError("--engine numba: standard input and --frames-out are replayed frame by frame, "
