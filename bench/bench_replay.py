@@ -10,8 +10,8 @@ decode + AttitudePipeline.process_decoded) and, with numba (the fast extra), (d)
 with the pipeline's step compiled (``run_log_kernel``, what ``motoekf replay`` takes then; the
 kernel compiled or loaded from its cache once before, that time printed apart); checks that
 (b), (c) and (d) wrote the same CSV and prints the ratios. Then the peak RSS of ``motoekf replay
---truth`` on a 5-minute and a --minutes log, each in its own process (ru_maxrss of the child):
-flat, replay streams.
+--truth`` on a 5-minute and a --minutes log, each in its own process (ru_maxrss of the child), on
+each engine: flat, replay streams (numba and its loaded kernel add about 130 MB).
 """
 
 from __future__ import annotations
@@ -132,10 +132,13 @@ def main() -> None:
             for p in paths[1:]:
                 print(f"ratio {p} / streaming : {med[p] / med['streaming']:.2f}  (median of {args.repeats})")
         short, short_truth, _ = make_log(Path(tmp), 5.0)
-        for minutes, lg, tr in ((5.0, short, short_truth), (args.minutes, log, truth)):
-            argv = [sys.executable, "-m", "motoekf", "replay", str(lg), "--out", os.devnull, "--truth", str(tr)]
-            rss = statistics.median(peak_rss_mb(argv) for _ in range(args.repeats))
-            print(f"peak RSS, replay --truth of {minutes:4g} min: {rss:6.1f} MB  (median of {args.repeats})")
+        for engine in ("python",) + (() if numba_missing_reason() else ("numba",)):
+            for minutes, lg, tr in ((5.0, short, short_truth), (args.minutes, log, truth)):
+                argv = [sys.executable, "-m", "motoekf", "replay", str(lg), "--out", os.devnull, "--truth", str(tr),
+                        "--engine", engine]
+                rss = statistics.median(peak_rss_mb(argv) for _ in range(args.repeats))
+                print(f"peak RSS, replay --truth --engine {engine:6s} of {minutes:4g} min: {rss:6.1f} MB  "
+                      f"(median of {args.repeats})")
 
 
 if __name__ == "__main__":
