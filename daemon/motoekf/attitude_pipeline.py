@@ -233,6 +233,15 @@ class AttitudePipeline:
         self._rec = [0.0] * RECORD_SIZE  # what the filters were given
         self._bind()
 
+    # the objects whose vectors the step functions run on: assigning one (adopt_state, a test) rebinds them
+    _BOUND = frozenset({"assembler", "ekf", "bias_ekf", "monitor", "corrections", "integrity", "baseline",
+                        "gyro_bias"})
+
+    def __setattr__(self, name: str, value: object) -> None:
+        object.__setattr__(self, name, value)
+        if name in self._BOUND and "state_vectors" in self.__dict__:
+            self._bind()
+
     def _bind(self) -> None:
         """The state and constant vectors of the objects, as attitude_pipeline_step's functions take them."""
         a, v = self.assembler, self.assembler.vehicle_speed
@@ -273,9 +282,8 @@ class AttitudePipeline:
                         for i in PIPE_FIELDS[a]:
                             self._ps[i] = old._ps[i]
                     else:
-                        setattr(self, a, getattr(old, a))
+                        setattr(self, a, getattr(old, a))  # rebinds the state vectors
                 taken.extend(attributes)
-        self._bind()
         return taken
 
     def restart(self) -> None:

@@ -288,3 +288,23 @@ def test_reload_with_new_gyro_bias_settings_keeps_anchoring(config, tmp_path_fac
     taken = new.adopt_state(old)
     assert "bias_ekf" in taken and "gyro_bias" not in taken and "_anchored" not in taken
     assert new._anchored == new.gyro_bias.updates == 0
+
+
+def test_an_object_assigned_to_the_pipeline_is_the_one_stepped(config, tmp_path_factory):
+    """The pipeline's step runs on its objects' state vectors: assigning an object (as adopt_state does on a
+    reload) rebinds them, so the new object is the one that moves, and the old one stands still."""
+    from motoekf.estimation.attitude_bias_ekf import AttitudeBiasEKF
+
+    log, _ = _ride(tmp_path_factory, "urban", 60.0, "urban_reload")
+    frames = list(read_log(log))
+    p = AttitudePipeline(config)
+    half = len(frames) // 2
+    for f in frames[:half]:
+        p.process(*f)
+    old, new = p.bias_ekf, AttitudeBiasEKF(config.bias_ekf, gravity=config.gravity)
+    before = list(old.s)
+    p.bias_ekf = new
+    assert p.state_vectors[2] is new.s and p.constant_vectors[2] is new.prm
+    results = [r for f in frames[half:] if (r := p.process(*f)) is not None]
+    assert old.s == before and new.start_time is not None
+    assert results[-1].roll == new.roll
