@@ -16,13 +16,14 @@ Why numba (measured on the 2-core development machine under load, bank kernel at
 thread, per member-step, scalar AttitudeEKF loop in the same run = 1x):
 
 | compiler              | installed            | import  | compile            | speed        | same source |
-| numba 0.68 + llvmlite | 212 MB               | 0.15 s  | 2-4.5 s at run     | 75 ns, 38x   | yes         |
+| numba 0.68 + llvmlite | 212 MB               | 0.15 s  | 2-4.5 s at run     | 75 ns, 38x * | yes         |
 | mypyc (mypy 2.4)      | 68 MB at build, .so  | 1 ms    | 37 s, C compiler   | 215 ns, 13x  | yes, typed  |
 | Cython 3.3, plain .py | 17 MB at build, .so  | 1 ms    | 66 s, C compiler   | 3.4 us, 0.8x | yes         |
 | numpy (the old bank)  | 0 (a dependency)     | -       | -                  | 310 ns, 9x   | no: rewrite |
 | plain Python          | 0                    | -       | -                  | 1-2x         | yes         |
 
-Cython is fast only with C types (a second dialect of the step); mypyc and Cython need a C
+(* the kernel as it was compared; since, inlined, in blocks of members and with fused multiply-adds: 59 ns,
+51x.) Cython is fast only with C types (a second dialect of the step); mypyc and Cython need a C
 compiler wherever the package is installed (or a wheel per platform); numba ships wheels.
 """
 
@@ -114,14 +115,17 @@ def kernel_in_cache(name: str, factory: Callable[..., Any], cache_sources: Seque
 
 
 def compile_kernel(name: str, factory: Callable[..., Callable[..., Any]], parallel: bool = False,
-                   cache_sources: Sequence[Callable[..., Any]] = ()) -> Callable[..., Any] | None:
+                   cache_sources: Sequence[Callable[..., Any]] = (),
+                   fastmath: bool | frozenset[str] = False) -> Callable[..., Any] | None:
     """``factory(njit, prange)`` compiled with numba (cached per process), or None without numba.
 
-    The factory gets numba's ``njit`` (to compile the plain step functions it closes over) and
-    ``prange`` (numba's parallel range, or ``range`` when ``parallel`` is False) and returns the
-    plain-Python kernel, which is then compiled with ``njit(parallel=parallel)``. ``cache_sources``:
-    every function the kernel runs (and the factory); given, the compiled code is also kept on disk
-    (module docstring), keyed by the content of their files.
+    The factory gets numba's ``njit`` (``njit(func, **options)``: to compile the plain step functions
+    it closes over, options such as ``inline="always"`` passed on to numba) and ``prange`` (numba's
+    parallel range, or ``range`` when ``parallel`` is False) and returns the plain-Python kernel,
+    which is then compiled with ``njit(parallel=parallel, fastmath=fastmath)`` (numba's fastmath
+    flags, for the kernel and the functions inlined into it). ``cache_sources``: every function the
+    kernel runs (and the factory); given, the compiled code is also kept on disk (module docstring),
+    keyed by the content of their files.
     """
     if name in _compiled:
         return _compiled[name]
@@ -141,10 +145,12 @@ def compile_kernel(name: str, factory: Callable[..., Callable[..., Any]], parall
             numba.config.CACHE_DIR = str(directory)  # read when a cached function is first compiled
             cache = True
 
-    def njit(func: Callable[..., Any]) -> Callable[..., Any]:
-        return numba.njit(cache=cache)(func)
+    def njit(func: Callable[..., Any], **options: Any) -> Callable[..., Any]:
+        return numba.njit(cache=cache, **options)(func)
 
-    kernel = numba.njit(cache=cache, parallel=parallel)(factory(njit, numba.prange if parallel else range))
+    flags = fastmath if isinstance(fastmath, bool) else set(fastmath)  # numba takes a bool or a set
+    plain = factory(njit, numba.prange if parallel else range)
+    kernel = numba.njit(cache=cache, parallel=parallel, fastmath=flags)(plain)
     _compiled[name] = kernel
     return kernel
 
