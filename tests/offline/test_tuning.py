@@ -16,7 +16,7 @@ from motoekf.attitude_pipeline import AttitudePipeline
 from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
 from motoekf.estimation.attitude_ekf import AttitudeEKF, EkfParams
-from motoekf.estimation.attitude_ekf_bank import AttitudeEKFBank
+from motoekf.estimation.attitude_ekf_bank import MEMBER_BLOCK, AttitudeEKFBank
 from motoekf.estimation.jit_compiler import numba_missing_reason
 from motoekf.estimation.wheel_speed import speed_at_lean
 from motoekf.offline.progress_bar import ProgressBar
@@ -86,7 +86,8 @@ KERNELS = [
 @pytest.mark.parametrize("compiled", KERNELS)
 def test_bank_equals_scalar_filter_per_member(ride, compiled):
     """Every member's roll and pitch equal a scalar AttitudeEKF with its parameters (<= 1e-12 rad),
-    with the kernel run as Python and compiled by numba."""
+    with the kernel run as Python and compiled by numba; 35 members (the six parameter sets repeated):
+    two whole blocks of the kernel's MEMBER_BLOCK and part of a third."""
     n = len(ride.t)
     t = ride.t.copy()
     t[3000:] += 0.4  # a gap > max_gap_s: re-initialisation
@@ -100,24 +101,26 @@ def test_bank_equals_scalar_filter_per_member(ride, compiled):
     kq = np.array([1.0, 0.1, 3.0, 10.0, 1.0, 0.5])
     kr = np.array([1.0, 10.0, 0.3, 0.1, 1.0, 2.0])
     base = EkfParams(initial_roll=0.05, max_abs_roll=math.radians(60.0))
-    bank = AttitudeEKFBank(q, r, kq, kr, params=base, compiled=compiled)
+    m = 2 * MEMBER_BLOCK + 3
+    bank = AttitudeEKFBank(*(np.resize(p, m) for p in (q, r, kq, kr)), params=base, compiled=compiled)
     assert bank.compiled == compiled
-    rec = np.empty((n, 2, len(q)))
+    rec = np.empty((n, 2, m))
 
     def keep(start, stop, states, accepted):
         rec[start:stop] = states
 
     crown = np.where(np.arange(n) < 2000, 0.2, 0.0)  # lean correction of V in the first half
     accepted = bank.run(t, gyro, ride.accel_meas, ride.speed, ride.accel, measure, crown=crown, on_chunk=keep)
-    for j in range(len(q)):
-        params = EkfParams(q=q[j], r=r[j], kq=kq[j], kr=kr[j], initial_roll=0.05, max_abs_roll=math.radians(60.0))
+    for k in range(len(q)):
+        params = EkfParams(q=q[k], r=r[k], kq=kq[k], kr=kr[k], initial_roll=0.05, max_abs_roll=math.radians(60.0))
         x, ok, f = _scalar_trajectory(params, t, gyro, ride.accel_meas, ride.speed, ride.accel, measure, crown=crown)
-        assert np.max(np.abs(x - rec[:, :, j])) <= 1e-12
         assert np.array_equal(ok, accepted)
         assert (f.resets, f.rejected) == (bank.resets, bank.rejected) == (1, 2)
-        assert abs(f.nis - bank.nis[j]) <= 1e-9 * max(1.0, abs(f.nis))
-        assert np.allclose(f.P, [[bank.p11[j], bank.p12[j]], [bank.p12[j], bank.p22[j]]], rtol=1e-12, atol=1e-18)
-    assert bank.x.shape == (len(q), 2)
+        for j in range(k, m, len(q)):
+            assert np.max(np.abs(x - rec[:, :, j])) <= 1e-12
+            assert abs(f.nis - bank.nis[j]) <= 1e-9 * max(1.0, abs(f.nis))
+            assert np.allclose(f.P, [[bank.p11[j], bank.p12[j]], [bank.p12[j], bank.p22[j]]], rtol=1e-12, atol=1e-18)
+    assert bank.x.shape == (m, 2)
 
 
 @pytest.mark.parametrize("compiled", KERNELS)

@@ -7,9 +7,9 @@ Euler-forward prediction with the previous sample's gyro, information-form updat
 re-initialisation after a gap > ``max_gap_s``, predict-only samples, rejected samples), after the
 pipeline's lean correction of V.
 
-With numba (the ``motoekf[fast]`` extra) the kernel is compiled, members in parallel (prange);
-without it the same source runs as Python, one member after the other (slower: about the scalar
-filter's cost per member-step).
+With numba (the ``motoekf[fast]`` extra) the kernel is compiled, blocks of members in parallel (prange),
+with fused multiply-adds (``BANK_FASTMATH``: results within a few ulp of the scalar filter's);
+without it the same source runs as Python (slower: about the scalar filter's cost per member-step).
 
 Shapes: ``q, r, kq, kr`` (M,); state ``x`` (M, 2) = [roll, pitch] in rad; covariance as three
 arrays ``p11, p12, p22`` (M,) in rad^2.
@@ -31,19 +31,31 @@ from .wheel_speed import speed_at_lean
 ChunkCallback = Callable[[int, int, np.ndarray, np.ndarray], None]
 
 
+MEMBER_BLOCK = 16  # members advanced together, sample by sample (module docstring of make_bank_kernel)
+# numba's fastmath flags for the compiled bank: only ``contract`` (a * b + c as one fused multiply-add,
+# rounded once): the members then differ from the scalar filter by a few ulp (P by <= 5e-14 relative
+# over 6000 samples, measured), never by NaN/inf handling, which the step's checks rely on
+BANK_FASTMATH = frozenset({"contract"})
+
+
 def make_bank_kernel(filter_step: Callable[..., Any], reinitialise: Callable[..., Any], lean: Callable[..., Any],
-                     prange: Callable[..., Any]) -> Callable[..., None]:
+                     prange: Callable[..., Any], block: int = MEMBER_BLOCK) -> Callable[..., None]:
     """The bank kernel over ``filter_step`` and ``reinitialise`` (the scalar filter's whole step and its
     re-initialisation, attitude_ekf_step.py) and ``lean`` (the pipeline's V, dV/dt at lean,
     wheel_speed.speed_at_lean); plain or compiled.
 
     ``bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown, restart, prm, lean_rate,
-    state, out, accepted)`` advances every member j (``prange``) through samples i0..i1-1: per
-    sample a re-initialisation where ``restart`` (the pipeline restarted before it: its clock stepped
-    back), the pipeline's V, dV/dt lean correction by ``crown`` with the member's state before the
-    step, then ``filter_step(state[j], prm[j], ...)`` (the state and constant layouts S_*, K_* of
+    state, out, accepted)`` advances every member j through samples i0..i1-1, in blocks of ``block``
+    members (``prange`` over the blocks), each block sample by sample: per sample and member a
+    re-initialisation where ``restart`` (the pipeline restarted before it: its clock stepped back),
+    the pipeline's V, dV/dt lean correction by ``crown`` with the member's state before the step,
+    then ``filter_step(state[j], prm[j], ...)`` (the state and constant layouts S_*, K_* of
     attitude_ekf_step.py), writing roll and pitch to ``out[j][0][i - i0]``, ``out[j][1][i - i0]``;
     member 0 writes ``accepted[i]``. ``lean_rate``: the lean-rate term on (True) or off.
+    Members in the inner loop: one member's steps are one long chain of dependent operations (each
+    step starts from the last one's state), the next member's step is independent of it, so the
+    processor overlaps them (compiled: about 10 % faster per member-step than member by member,
+    bench/bench_tune.py).
     Indexing is ``a[i][k]`` throughout so the same source runs on numpy arrays (compiled) and on
     nested Python lists (plain Python, much faster there than numpy element access).
     """
@@ -51,35 +63,38 @@ def make_bank_kernel(filter_step: Callable[..., Any], reinitialise: Callable[...
 
     def bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown, restart,  # noqa: PLR0913
                    prm, lean_rate, state, out, accepted):
-        for j in prange(len(prm)):
-            s, pj = state[j], prm[j]
-            roll_out, pitch_out = out[j][0], out[j][1]
+        m = len(prm)
+        for b in prange((m + block - 1) // block):
+            j0 = b * block
+            j1 = min(m, j0 + block)
             for i in range(i0, i1):
-                ok = False
-                if restart[i]:
-                    reinitialise(s, pj)
-                if feed[i]:
-                    g, a = gyro[i], accel[i]
-                    meas = measure[i]
-                    v, vd = speed[i], accel_long[i]
-                    cr = crown[i]
-                    if meas and cr != 0.0:  # the pipeline's V, dV/dt at lean, with the state before this step
-                        v, vd = lean(s[phi_i], s[theta_i], (g[0], g[1], g[2]), v, vd, cr, lean_rate)
-                    ok = filter_step(s, pj, t[i], g[0], g[1], g[2], a[0], a[1], a[2], v, vd, meas)
-                if j == 0:
-                    accepted[i] = ok
-                roll_out[i - i0] = s[phi_i]
-                pitch_out[i - i0] = s[theta_i]
+                fed, meas, cr = feed[i], measure[i], crown[i]
+                g, a = gyro[i], accel[i]
+                for j in range(j0, j1):
+                    s, pj = state[j], prm[j]
+                    ok = False
+                    if restart[i]:
+                        reinitialise(s, pj)
+                    if fed:
+                        v, vd = speed[i], accel_long[i]
+                        if meas and cr != 0.0:  # the pipeline's V, dV/dt at lean, with the state before this step
+                            v, vd = lean(s[phi_i], s[theta_i], (g[0], g[1], g[2]), v, vd, cr, lean_rate)
+                        ok = filter_step(s, pj, t[i], g[0], g[1], g[2], a[0], a[1], a[2], v, vd, meas)
+                    if j == 0:
+                        accepted[i] = ok
+                    out[j][0][i - i0] = s[phi_i]
+                    out[j][1][i - i0] = s[theta_i]
 
     return bank_chunk
 
 
 def _compiled_kernel() -> Callable[..., None] | None:
     def factory(njit: Callable[..., Any], prange: Callable[..., Any]) -> Callable[..., None]:
-        compiled = jit_functions(njit, step.KERNEL_FUNCTIONS)
+        # the step inlined into the kernel (numba's own inlining, before LLVM's): about 10 % faster
+        compiled = jit_functions(lambda f: njit(f, inline="always"), step.KERNEL_FUNCTIONS)
         return make_bank_kernel(compiled["filter_step"], compiled["reinitialise_state"], njit(speed_at_lean), prange)
 
-    return compile_kernel("attitude_ekf_bank", factory, parallel=True)
+    return compile_kernel("attitude_ekf_bank", factory, parallel=True, fastmath=BANK_FASTMATH)
 
 
 _python_kernel = make_bank_kernel(step.filter_step, step.reinitialise_state, speed_at_lean, range)
