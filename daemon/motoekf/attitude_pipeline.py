@@ -324,13 +324,16 @@ class AttitudePipeline:
         A frame whose t is not finite or beyond +-MAX_ABS_TIMESTAMP_S is counted
         (BadTimestamps) and dropped before anything else looks at it.
         """
+        values = self._decode(t, frame_id, data, is_extended)
+        return None if values is None else self.process_decoded(t, frame_id, values, data)
+
+    def _decode(self, t: float, frame_id: int, data: bytes, is_extended: bool) -> Sequence[float] | None:
+        """The frame's decoded values, or None: not an input frame, not decodable (counted by the decoder), or
+        a receive time that is no time (counted in BadTimestamps)."""
         if not -MAX_ABS_TIMESTAMP_S <= t <= MAX_ABS_TIMESTAMP_S:  # also False for NaN
             self._ps[P_BAD_TIMESTAMPS] += 1.0
             return None
-        values = self.decoder.decode(frame_id, data, is_extended)
-        if values is None:
-            return None
-        return self.process_decoded(t, frame_id, values, data)
+        return self.decoder.decode(frame_id, data, is_extended)
 
     def process_decoded(self, t: float, frame_id: int, values: Sequence[float], data: bytes = b""
                         ) -> AttitudeResult | None:
@@ -367,10 +370,7 @@ class AttitudePipeline:
         ``input_lost``: an IMU frame of this sample was dropped by the E2E checks (or its
         group disagrees): the sample must not be used (``step`` marks it InputRejected).
         """
-        if not -MAX_ABS_TIMESTAMP_S <= t <= MAX_ABS_TIMESTAMP_S:  # also False for NaN
-            self._ps[P_BAD_TIMESTAMPS] += 1.0
-            return None
-        values = self.decoder.decode(frame_id, data, is_extended)
+        values = self._decode(t, frame_id, data, is_extended)
         if values is None:
             return None
         lost = self._assemble_checked(t, frame_id, values, data)
