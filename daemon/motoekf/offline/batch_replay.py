@@ -227,7 +227,7 @@ def run_log_kernel(pipeline: AttitudePipeline, path: str | Path, stats: LogStats
 def run_log_batch(pipeline: AttitudePipeline, path: str | Path, stats: LogStats | None = None,
                   ids: frozenset[int] | None = None, strict: bool = False, channel: str | None = None
                   ) -> Iterator[AttitudeResult]:
-    """Results of a candump log through the pipeline, parsed and decoded in blocks (in Python)."""
+    """Results of a log file through the pipeline, read and decoded in blocks, stepped in Python."""
     bulk = BulkDecoder(pipeline.decoder)
     process = pipeline.process_decoded
     e2e = pipeline.e2e is not None
@@ -251,7 +251,7 @@ def run_log_batch(pipeline: AttitudePipeline, path: str | Path, stats: LogStats 
 def decoded_frames(pipeline: AttitudePipeline, path: str | Path, stats: LogStats | None = None,
                    keep_data: frozenset[int] = frozenset()) -> Iterator[tuple[float, int, bytes | None, Any]]:
     """(t, frame ID, data if the ID is in ``keep_data`` else None, ``decoder.decode``'s values or None) for every
-    frame of a log, in order: the batch path for candump logs, else read_log + decode."""
+    frame of a log, in order: read and decoded in blocks for log files, else (standard input) read_log + decode."""
     decoder = pipeline.decoder
     if not batch_readable(path):
         decode = decoder.decode
