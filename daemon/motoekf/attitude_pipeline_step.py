@@ -2,8 +2,9 @@
 
 ``sample_step`` is what ``AttitudePipeline.step`` does with one sample: the standstill gyro
 bias, the input checks, both filters, the frequency-separation baseline, both monitors and the
-status bits. ``frame_step`` is one decoded frame without E2E checks: the host-clock check, the
-sample assembly and, on the trigger frame, ``sample_step``. Their state is a tuple ``st`` of
+status bits. ``frame_step`` is one decoded frame: the host-clock check, the sample assembly
+with the frame's E2E verdict (the E2E checks read the frame's bytes: they run in Python, before)
+and, on the trigger frame, ``sample_step``. Their state is a tuple ``st`` of
 flat float vectors and their constants a tuple ``prm`` (the X_* indices below), each the state or
 constants of one of the pipeline's objects (the objects hold them): Python lists in the live
 pipeline, which runs these functions as ordinary Python, and float64 arrays in replay's compiled
