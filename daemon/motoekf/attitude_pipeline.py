@@ -114,19 +114,10 @@ from .estimation.correction_monitor import CorrectionMonitor
 from .estimation.frequency_separation import FrequencySeparationRoll
 from .estimation.gyro_bias import StandstillGyroBias
 from .estimation.innovation_monitor import InnovationMonitor
+from .estimation.state_slot import StateSlot
 
 # a receive time beyond this (s, either sign; 1e10 s is the year 2286 as a Unix time) is no time at all
 MAX_ABS_TIMESTAMP_S = 1e10
-
-
-def _counter(index: int, doc: str) -> property:
-    """An int view of the pipeline state's field ``index`` (settable: the batch path counts bad timestamps)."""
-    def get(self: PipelineStats) -> int:
-        return int(self._ps[index])
-
-    def put(self: PipelineStats, value: int) -> None:
-        self._ps[index] = float(value)
-    return property(get, put, doc=doc)
 
 
 class PipelineStats:
@@ -137,11 +128,11 @@ class PipelineStats:
     def __init__(self, ps: list[float]) -> None:
         self._ps = ps
 
-    samples = _counter(P_SAMPLES, "samples stepped")
-    rejected_samples = _counter(P_REJECTED_SAMPLES, "samples the input checks or a filter refused")
-    stale_events = _counter(P_STALE_EVENTS, "IMU or speed turned stale")
-    clock_steps = _counter(P_CLOCK_STEPS, "host clock stepped backwards: estimator state restarted")
-    bad_timestamps = _counter(P_BAD_TIMESTAMPS, "frames dropped for a non-finite or absurd receive time")
+    samples = StateSlot(P_SAMPLES, int, "_ps")  # samples stepped
+    rejected_samples = StateSlot(P_REJECTED_SAMPLES, int, "_ps")  # samples the input checks or a filter refused
+    stale_events = StateSlot(P_STALE_EVENTS, int, "_ps")  # IMU or speed turned stale
+    clock_steps = StateSlot(P_CLOCK_STEPS, int, "_ps")  # host clock stepped backwards: estimator state restarted
+    bad_timestamps = StateSlot(P_BAD_TIMESTAMPS, int, "_ps")  # frames dropped for a non-finite or absurd time
 
     def as_dict(self) -> dict[str, int]:
         """The counters by name."""
