@@ -29,11 +29,10 @@ from pathlib import Path
 import can
 
 from motoekf.attitude_pipeline import AttitudePipeline
-from motoekf.attitude_pipeline_step import KERNEL_FUNCTIONS
 from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, load_config
-from motoekf.estimation.jit_compiler import kernel_in_cache, numba_missing_reason
-from motoekf.offline.batch_replay import _kernel_factory, run_log_batch, run_log_kernel
+from motoekf.estimation.jit_compiler import numba_missing_reason
+from motoekf.offline.batch_replay import replay_kernel_cached, run_log_batch, run_log_kernel
 from motoekf.offline.replay import run_frames, write_results
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
@@ -103,7 +102,7 @@ def main() -> None:
             else:
                 warm = Path(tmp) / "warm.log"
                 write_candump(simulate("circuit", duration_s=2.0, seed=1), warm)
-                cached = kernel_in_cache("replay_block", _kernel_factory, KERNEL_FUNCTIONS)
+                cached = replay_kernel_cached()
                 t0 = time.perf_counter()
                 time_replay(warm, config, "kernel")
                 print(f"replay kernel {'loaded from its cache' if cached else 'compiled'} in "

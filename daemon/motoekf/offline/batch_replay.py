@@ -96,6 +96,11 @@ def replay_kernel() -> Callable[..., Any] | None:
     return compile_kernel("replay_block", _kernel_factory, cache_sources=step.KERNEL_FUNCTIONS)
 
 
+def replay_kernel_cached() -> bool:
+    """True when ``replay_kernel`` would load from numba's on-disk cache instead of compiling."""
+    return kernel_in_cache("replay_block", _kernel_factory, step.KERNEL_FUNCTIONS)
+
+
 ENGINES = ("auto", "numba", "python")
 # below these sizes of candump text (about 1.4 MB a minute at 100 Hz), loading the kernel from the cache
 # (~2 s with numba's import), or compiling it (~16 s), costs more than it saves (0.23 s per MB: 0.30 s
@@ -156,7 +161,7 @@ def choose_engine(path: str | Path, engine: str = "auto") -> tuple[str, str]:
         size = Path(path).stat().st_size
     except OSError:
         return "python", ""  # the reader reports it
-    cached = size >= KERNEL_MIN_BYTES_COLD or kernel_in_cache("replay_block", _kernel_factory, step.KERNEL_FUNCTIONS)
+    cached = size >= KERNEL_MIN_BYTES_COLD or replay_kernel_cached()
     if size < KERNEL_MIN_BYTES_CACHED or not cached:
         return "python", ""
     if kernel_failure():
