@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .state_slot import StateSlot
+from .state_slot import ConstantsSlot, StateSlot
 
 # the flat state s
 S_SUM_ROLL, S_SUM_PITCH = 0, 1  # leaky sums of the roll and pitch corrections, rad
@@ -125,19 +125,13 @@ class CorrectionMonitor:
     degraded_until = StateSlot(S_DEGRADED_UNTIL)  # s
     alarms = StateSlot(S_ALARMS, int)  # times the output turned degraded
 
+    params = ConstantsSlot(corrections_parameters)  # setting them rewrites prm in place
+
     def __init__(self, params: CorrectionParams | None = None) -> None:
         self.s = corrections_initial_state()
         self.prm = [0.0] * PRM_SIZE
         self.params = params or CorrectionParams()
 
-    @property
-    def params(self) -> CorrectionParams:
-        return self._params
-
-    @params.setter
-    def params(self, params: CorrectionParams) -> None:
-        self._params = params
-        self.prm[:] = corrections_parameters(params)  # in place: whoever holds the vector sees the new constants
 
     @property
     def sums(self) -> list[float]:

@@ -30,7 +30,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .state_slot import StateSlot
+from .state_slot import ConstantsSlot, StateSlot
 
 # the flat state s
 S_FAST = 0  # 3 slots: the innovations low-passed over tau_s (m/s^2, body x, y, z)
@@ -150,19 +150,13 @@ class InnovationMonitor:
     open_roll = StateSlot(S_OPEN_ROLL, bool)  # let the roll-rate bias move fast
     open_pitch = StateSlot(S_OPEN_PITCH, bool)  # let the pitch-rate bias move fast
 
+    params = ConstantsSlot(monitor_parameters)  # setting them rewrites prm in place
+
     def __init__(self, params: MonitorParams | None = None) -> None:
         self.s = monitor_initial_state()
         self.prm = [0.0] * PRM_SIZE
         self.params = params or MonitorParams()
 
-    @property
-    def params(self) -> MonitorParams:
-        return self._params
-
-    @params.setter
-    def params(self, params: MonitorParams) -> None:
-        self._params = params
-        self.prm[:] = monitor_parameters(params)  # in place: whoever holds the vector sees the new constants
 
     def reset(self) -> None:
         """Forget the averages and the hold; the alarm count is kept."""

@@ -31,7 +31,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .state_slot import StateSlot
+from .state_slot import ConstantsSlot, StateSlot
 
 # verdicts of check_imu
 OK = 0
@@ -194,19 +194,13 @@ class InputIntegrity:
     out_of_range = StateSlot(S_OUT_OF_RANGE, int)
     speed_jumps = StateSlot(S_SPEED_JUMPS, int)
 
+    params = ConstantsSlot(integrity_parameters)  # setting them rewrites prm in place
+
     def __init__(self, params: IntegrityParams | None = None) -> None:
         self.s = integrity_initial_state()
         self.prm = [0.0] * PRM_SIZE
         self.params = params or IntegrityParams()
 
-    @property
-    def params(self) -> IntegrityParams:
-        return self._params
-
-    @params.setter
-    def params(self, params: IntegrityParams) -> None:
-        self._params = params
-        self.prm[:] = integrity_parameters(params)  # in place: whoever holds the vector sees the new constants
 
     def reset(self) -> None:
         """Forget every sample seen; the counters are kept."""

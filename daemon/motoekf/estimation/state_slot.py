@@ -10,6 +10,7 @@ and writes it back as a float.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 
@@ -28,3 +29,21 @@ class StateSlot:
 
     def __set__(self, obj: Any, value: Any) -> None:
         getattr(obj, self.vector)[self.index] = float(value)
+
+
+class ConstantsSlot:
+    """Descriptor for a holder's parameters (a dataclass): setting them rewrites ``obj.prm`` in place from
+    ``build(params)``, so whoever holds the vector (the pipeline's bound tuples, a kernel) sees the new
+    constants."""
+
+    __slots__ = ("build",)
+
+    def __init__(self, build: Callable[[Any], list[float]]) -> None:
+        self.build = build
+
+    def __get__(self, obj: Any, owner: type | None = None) -> Any:
+        return self if obj is None else obj._params
+
+    def __set__(self, obj: Any, params: Any) -> None:
+        obj._params = params
+        obj.prm[:] = self.build(params)
