@@ -78,6 +78,16 @@ class BulkDecoder:
             c.decoded += int(ok_rows.size)
             yield ok_rows, [col[good] for col in columns]
 
+    def _one_by_one(self, block: FrameBlock, done: np.ndarray) -> Iterator[tuple[int, tuple[Any, ...] | None]]:
+        """(row, ``FrameDecoder.decode``'s values or None) for every row not ``done``: everything the vectorised
+        pass left, one by one through the reference decoder (counts and error texts)."""
+        rest = np.flatnonzero(~done).tolist()
+        if rest:
+            decode = self.decoder.decode
+            arb_l, ext_l = block.arb.tolist(), block.ext.tolist()
+            for r in rest:
+                yield r, decode(arb_l[r], block.data(r), ext_l[r])
+
     def decode_block(self, block: FrameBlock) -> list[tuple[Any, ...] | None]:
         """Decoded values (or None) for each row of ``block``, in row order."""
         n = len(block)
@@ -87,13 +97,8 @@ class BulkDecoder:
             done[ok_rows] = True
             for r, values in zip(ok_rows.tolist(), zip(*(col.tolist() for col in columns), strict=True), strict=True):
                 out[r] = values
-        # everything else, one by one through the reference decoder (counts and error texts)
-        rest = np.flatnonzero(~done)
-        if rest.size:
-            decode = self.decoder.decode
-            arb_l, ext_l = block.arb.tolist(), block.ext.tolist()
-            for r in rest.tolist():
-                out[r] = decode(arb_l[r], block.data(r), ext_l[r])
+        for r, v in self._one_by_one(block, done):
+            out[r] = v
         return out
 
     def decode_block_array(self, block: FrameBlock, width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -109,13 +114,8 @@ class BulkDecoder:
             decoded[ok_rows] = True
             for k, col in enumerate(columns):
                 values[ok_rows, k] = col
-        rest = np.flatnonzero(~decoded)
-        if rest.size:
-            decode = self.decoder.decode
-            arb_l, ext_l = block.arb.tolist(), block.ext.tolist()
-            for r in rest.tolist():
-                v = decode(arb_l[r], block.data(r), ext_l[r])
-                if v is not None:
-                    decoded[r] = True
-                    values[r, :len(v)] = v
+        for r, v in self._one_by_one(block, decoded):
+            if v is not None:
+                decoded[r] = True
+                values[r, :len(v)] = v
         return decoded, values
