@@ -55,7 +55,7 @@ def test_unknown_scenario_raises():
         simulate("moon")
     with pytest.raises(ValueError):
         simulate("circuit", 5.0, not_an_option=1)
-    assert SCENARIOS == ("circuit", "banked", "slalom", "urban", "mountain", "faults")
+    assert SCENARIOS == ("circuit", "banked", "slalom", "urban", "mountain", "race", "faults")
 
 
 def test_deterministic_for_a_seed(tmp_path: Path):

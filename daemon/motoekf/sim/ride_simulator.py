@@ -12,9 +12,11 @@ lean from the steady-turn balance of a tyre of finite width plus a 2nd-order rol
 position of the IMU on the tank; the accelerations are differentiated numerically from the
 IMU position at 1 kHz. They therefore contain what eq. (6) neglects: sideslip (lateral
 translation), heave, lever-arm (omega_dot x r, omega x omega x r), tyre-width offset, grade
-and bank. Then the sensor chain: causal 2nd-order 7 Hz Butterworth, 100 Hz sampling, noise,
-bias and engine vibration; 48-tooth wheel encoders with wrapping counters and edge times;
-two optical telemeters (paper eq. 1). Optionally, faults of a real installation
+and bank. Then the sensor chain: optional scale-factor and cross-axis misalignment errors
+(a sensor matrix on the true signals), engine vibration, causal 2nd-order 7 Hz Butterworth,
+sampling at fs_out (100 Hz by default; 50, 200 ...), noise, constant bias, optional gyro bias
+random walk and thermal ramp, optional output quantisation; 48-tooth wheel encoders with
+wrapping counters and edge times; two optical telemeters (paper eq. 1). Optionally, faults of a real installation
 (ride_faults.py: frozen IMU, bias steps, spikes, lost frames, timestamp jitter, encoder resets,
 lost wheels), each marked in the truth CSV's ``fault`` column.
 """
@@ -36,21 +38,30 @@ from ..config.source_files import UnreadableFile
 from .ride_faults import FAULT_NAMES, FaultPlan, apply_faults, parse_faults, plan_faults
 from .ride_tracks import TRACKS, Track
 
-SCENARIOS: tuple[str, ...] = ("circuit", "banked", "slalom", "urban", "mountain", "faults")
+SCENARIOS: tuple[str, ...] = ("circuit", "banked", "slalom", "urban", "mountain", "race", "faults")
 DEFAULT_DURATION_S = {"circuit": 150.0, "banked": 150.0, "slalom": 60.0, "urban": 180.0, "mountain": 180.0,
-                      "faults": 240.0}
+                      "race": 120.0, "faults": 240.0}
 # the `faults` scenario: the circuit with every fault once (ride_faults.py)
 _SCENARIO_TRACK = {"faults": "circuit"}
 _SCENARIO_FAULTS = {"faults": tuple(FAULT_NAMES)}
 G = 9.80665
 FS_SIM = 1000.0  # internal simulation rate, Hz
-FS_OUT = 100.0  # ECU sampling rate, Hz
+FS_OUT = 100.0  # default ECU sampling rate, Hz (SimOptions.fs_out)
 _DEC = int(FS_SIM / FS_OUT)
 _TWO_PI = 2.0 * math.pi
-# per 10 ms cycle: frame order and nominal transport latency (us) after the sample instant
+# per 10 ms cycle: frame order and nominal transport latency (us) after the sample instant; at
+# rates above 100 Hz latencies and jitter are scaled by 100 / fs_out, so a cycle's frames stay in
+# order within the cycle
 FRAME_ORDER = ("WHEEL_FRONT", "WHEEL_REAR", "OPTICAL_TELEMETER", "IMU_GYRO", "IMU_ACCEL")
 _LATENCY_US = (200, 400, 600, 800, 1000)
 _JITTER_MAX_US = 90
+_IMU_ERROR_STREAM = 0x5E50  # np.random.default_rng([seed, this]): the optional IMU errors' draws
+# `--imu automotive`: a realistic automotive MEMS IMU error set (SimOptions fields)
+IMU_PRESETS: dict[str, dict[str, float]] = {
+    "automotive": {"gyro_scale_error": 0.01, "accel_scale_error": 0.01, "gyro_misalignment_deg": 0.5,
+                   "accel_misalignment_deg": 0.5, "gyro_bias_walk_dps": 0.003, "accel_lsb": 0.01,
+                   "gyro_lsb_dps": 0.01},
+}
 
 
 @dataclass
@@ -92,15 +103,29 @@ class SimOptions:
     accel_bias: tuple[float, float] = (0.05, 0.1)
     vibration_accel: float = 2.0  # m/s^2 engine vibration amplitude at speed (before the low-pass)
     start_still_s: float = 2.0  # standstill at the start, s
+    # --- optional sensor errors and rates (the defaults leave a ride exactly as before) ---
+    vibration_gyro_dps: float = 0.5  # deg/s engine vibration amplitude on the gyro x axis (before the low-pass)
+    engine_idle_hz: float = 20.0  # engine vibration frequency at standstill, Hz
+    engine_hz_per_mps: float = 1.5  # engine vibration frequency rise per m/s of speed, Hz
+    gyro_scale_error: float = 0.0  # gyro scale-factor error bound (0.01 = 1 %): each axis +-[0.5, 1] x bound
+    accel_scale_error: float = 0.0  # accelerometer scale-factor error bound, as gyro_scale_error
+    gyro_misalignment_deg: float = 0.0  # gyro cross-axis bound, deg: 6 off-diagonals +-[0.5, 1] x bound
+    accel_misalignment_deg: float = 0.0  # accelerometer cross-axis misalignment bound, deg
+    gyro_bias_walk_dps: float = 0.0  # gyro bias random walk, deg/s/sqrt(s) per axis (on top of the bias)
+    gyro_bias_ramp_dps: tuple[float, float, float] = (0.0, 0.0, 0.0)  # thermal drift per axis at ramp end, deg/s
+    gyro_bias_ramp_s: tuple[float, float] = (0.0, 60.0)  # ramp start and end time, s (0 before, held after)
+    accel_lsb: float = 0.0  # accelerometer output quantisation step, m/s^2 (0: none; applied last)
+    gyro_lsb_dps: float = 0.0  # gyro output quantisation step, deg/s (0: none; applied last)
+    fs_out: float = 100.0  # ECU sampling rate, Hz: 1000 / fs_out must be an integer (50, 100, 200 ...)
 
 
 @dataclass
 class SimulatedRide:
-    """A simulated ride sampled at 100 Hz. Angles rad, body axes x fwd / y left / z up."""
+    """A simulated ride sampled at fs_out (100 Hz by default). Angles rad, body axes x fwd / y left / z up."""
 
     scenario: str
     seed: int
-    t: np.ndarray  # s, sample instants (100 Hz) from 0.0
+    t: np.ndarray  # s, sample instants (fs_out) from 0.0
     roll: np.ndarray  # rad, true Euler ZXY roll (gravity-referenced)
     pitch: np.ndarray  # rad, true Euler ZXY pitch (nose down > 0)
     yaw: np.ndarray  # rad, true Euler ZXY yaw, wrapped to [-pi, pi)
@@ -120,8 +145,12 @@ class SimulatedRide:
     yaw_rate: np.ndarray = field(default_factory=lambda: np.zeros(0))  # rad/s, true psi_dot
     bank: np.ndarray = field(default_factory=lambda: np.zeros(0))  # rad, road bank under the bike
     grade: np.ndarray = field(default_factory=lambda: np.zeros(0))  # dz/ds of the road
-    gyro_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))  # rad/s
+    gyro_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))  # rad/s, the constant part
     accel_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m/s^2
+    gyro_drift: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) rad/s, bias walk + ramp
+    #                                                                       (empty: none)
+    gyro_matrix: np.ndarray = field(default_factory=lambda: np.eye(3))  # measured = M @ true (scale, misalignment)
+    accel_matrix: np.ndarray = field(default_factory=lambda: np.eye(3))
     front_wheel_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # wheel rate x nominal radius
     rear_wheel_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (what an ABS unit reports)
     options: dict = field(default_factory=dict)
@@ -265,7 +294,9 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
     """Simulate a ride of duration_s seconds (default per scenario) with seed; see SimOptions.
 
     faults: names from ride_faults.FAULT_NAMES (a comma list, or 'all'); the `faults`
-    scenario has them all. Without faults the ride is exactly the same as before.
+    scenario has them all. Without faults the ride is exactly the same as before. The optional
+    sensor errors of SimOptions draw from their own generator (seed, _IMU_ERROR_STREAM), so with
+    them off a ride is bit for bit the same as without them. Faults need fs_out = 100 Hz.
     """
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known scenarios: {', '.join(SCENARIOS)}")
@@ -274,6 +305,10 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
         opt = SimOptions(**options)
     except TypeError as exc:
         raise ValueError(f"bad simulator option: {exc}") from None
+    dec = check_options(opt)
+    if fault_names and dec != _DEC:
+        raise ValueError(f"faults are simulated at {FS_OUT:g} Hz only (fs_out = {opt.fs_out:g} Hz); "
+                         f"ride the faults at fs_out = {FS_OUT:g}")
     duration = DEFAULT_DURATION_S[scenario] if duration_s is None else float(duration_s)
     if not (duration > 0 and math.isfinite(duration)):
         raise ValueError("duration_s must be positive")
@@ -291,8 +326,8 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
     t_arr = np.concatenate([[0.0], np.cumsum(dtn)]) + np.concatenate([[0.0], np.cumsum(dwell[:-1])])
     t_dep = t_arr + dwell
     a_seg = (v_grid[1:] ** 2 - v_grid[:-1] ** 2) / (2.0 * np.diff(s_grid))  # constant per interval
-    n_out = int(round(duration * FS_OUT)) + 1
-    n = (n_out - 1) * _DEC + 1
+    n_out = int(round(duration * opt.fs_out)) + 1
+    n = (n_out - 1) * dec + 1
     t = np.arange(n) * dt
     # pad so that the zero-phase smoothing has data on both ends; v(t) exact within intervals
     pad = 1000
@@ -377,22 +412,27 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
         dists.append((base + np.einsum("ni,ni->n", nrm, p)) / n_dot_zb)
     del r_body
 
-    # --- decimate to 100 Hz -----------------------------------------------------------------
-    idx = np.arange(n_out) * _DEC
+    # --- decimate to fs_out (100 Hz) ---------------------------------------------------------
+    idx = np.arange(n_out) * dec
     out_t = idx * dt
     gyro_true, accel_true = omega[idx], f_body[idx]
 
     # --- IMU sensor chain --------------------------------------------------------------------
-    gyro_1k, acc_1k = omega, f_body
+    # the sensors' own errors first: measured = (I + diag(scale) + misalignment) @ true
+    err_rng = np.random.default_rng([seed, _IMU_ERROR_STREAM])
+    gyro_m = _sensor_matrix(err_rng, opt.gyro_scale_error, opt.gyro_misalignment_deg)
+    accel_m = _sensor_matrix(err_rng, opt.accel_scale_error, opt.accel_misalignment_deg)
+    gyro_1k = omega @ gyro_m.T if np.any(gyro_m != np.eye(3)) else omega
+    acc_1k = f_body @ accel_m.T if np.any(accel_m != np.eye(3)) else f_body
     gyro_bias = np.zeros(3)
     accel_bias = np.zeros(3)
     if opt.noise:
-        f_eng = 20.0 + 1.5 * speed
+        f_eng = opt.engine_idle_hz + opt.engine_hz_per_mps * speed
         ph = np.cumsum(_TWO_PI * f_eng * dt)
         amp = opt.vibration_accel * (0.25 + 0.75 * np.tanh(speed / 20.0))
         vib = np.stack([0.5 * np.sin(ph + 0.3), 0.3 * np.sin(2 * ph + 1.1), np.sin(ph)], axis=1) * amp[:, None]
-        acc_1k = f_body + vib
-        gyro_1k = omega + math.radians(0.5) * np.stack(
+        acc_1k = acc_1k + vib
+        gyro_1k = gyro_1k + math.radians(opt.vibration_gyro_dps) * np.stack(
             [np.sin(ph + 2.0), 0.5 * np.sin(ph), 0.3 * np.sin(2 * ph)], axis=1)
     if opt.lowpass:
         both = _causal_filter(np.concatenate([gyro_1k, acc_1k], axis=1), opt.lowpass_hz, 1 / math.sqrt(2))
@@ -410,6 +450,9 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
         accel_meas += accel_bias + opt.accel_noise * rng.standard_normal((n_out, 3))
         dist_left += opt.telemeter_noise_m * rng.standard_normal(n_out)
         dist_right += opt.telemeter_noise_m * rng.standard_normal(n_out)
+    gyro_drift = _gyro_drift(err_rng, opt, out_t)
+    if gyro_drift.size:
+        gyro += gyro_drift
 
     plan = plan_faults(fault_names, seed, speed[idx], phi[idx]) if fault_names else FaultPlan()
 
@@ -450,10 +493,67 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
         dist_left=dist_left, dist_right=dist_right, gyro_true=gyro_true, accel_true=accel_true,
         yaw_rate=dpsi[idx], bank=bank[idx], grade=grade[idx], gyro_bias=gyro_bias, accel_bias=accel_bias,
         front_wheel_mps=wheel_mps[0], rear_wheel_mps=wheel_mps[1], options=asdict(opt),
-        fault=np.zeros(n_out, np.uint32))
+        fault=np.zeros(n_out, np.uint32), gyro_drift=gyro_drift, gyro_matrix=gyro_m, accel_matrix=accel_m)
     if plan.events:
         apply_faults(ride, plan)
+    if opt.gyro_lsb_dps > 0:  # quantisation of the sensor output, last (after the faults too)
+        lsb = math.radians(opt.gyro_lsb_dps)
+        ride.gyro = np.round(ride.gyro / lsb) * lsb
+    if opt.accel_lsb > 0:
+        ride.accel_meas = np.round(ride.accel_meas / opt.accel_lsb) * opt.accel_lsb
     return ride
+
+
+def check_options(opt: SimOptions) -> int:
+    """The decimation 1000 Hz / fs_out of valid options; ValueError saying what is wrong."""
+    fs = opt.fs_out
+    dec = FS_SIM / fs if isinstance(fs, (int, float)) and math.isfinite(fs) and 0 < fs <= FS_SIM else 0.0
+    if dec < 1 or abs(dec - round(dec)) > 1e-9:
+        raise ValueError(f"fs_out must divide {FS_SIM:g} Hz into an integer decimation (e.g. 50, 100, 200), "
+                         f"not {fs!r}")
+    for name in ("gyro_scale_error", "accel_scale_error", "gyro_misalignment_deg", "accel_misalignment_deg",
+                 "gyro_bias_walk_dps", "accel_lsb", "gyro_lsb_dps"):
+        value = getattr(opt, name)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be a number >= 0, not {value!r}")
+    if len(opt.gyro_bias_ramp_dps) != 3 or len(opt.gyro_bias_ramp_s) != 2:
+        raise ValueError("gyro_bias_ramp_dps takes 3 values (x, y, z) and gyro_bias_ramp_s 2 (start, end)")
+    t0, t1 = opt.gyro_bias_ramp_s
+    if any(opt.gyro_bias_ramp_dps) and not (math.isfinite(t0) and math.isfinite(t1) and t1 > t0):
+        raise ValueError(f"gyro_bias_ramp_s must be (start, end) with end > start, not {opt.gyro_bias_ramp_s!r}")
+    return int(round(dec))
+
+
+def _sensor_matrix(err_rng: np.random.Generator, scale_bound: float, misalignment_deg: float) -> np.ndarray:
+    """I + diag(scale) + off-diagonal misalignment (rad), each entry +-[0.5, 1] x its bound.
+
+    The draws are made whatever the bounds (the same unit pattern scaled), so an option set's
+    matrix does not depend on which other errors are on.
+    """
+    mag = err_rng.uniform(0.5, 1.0, (3, 3)) * err_rng.choice([-1.0, 1.0], (3, 3))
+    m = np.eye(3)
+    if scale_bound:
+        m += scale_bound * np.diag(np.diag(mag))
+    if misalignment_deg:
+        m += math.radians(misalignment_deg) * (mag - np.diag(np.diag(mag)))
+    return m
+
+
+def _gyro_drift(err_rng: np.random.Generator, opt: SimOptions, t: np.ndarray) -> np.ndarray:
+    """(N, 3) rad/s gyro bias random walk + thermal ramp at the output samples t; (0, 3) if off."""
+    drift = np.zeros((len(t), 3))
+    on = False
+    if opt.gyro_bias_walk_dps > 0:
+        step = math.radians(opt.gyro_bias_walk_dps) * math.sqrt(t[1] - t[0] if len(t) > 1 else 0.0)
+        walk = np.cumsum(step * err_rng.standard_normal((len(t), 3)), axis=0)
+        drift += walk - walk[0]  # from 0 at t = 0
+        on = True
+    if any(opt.gyro_bias_ramp_dps):
+        t0, t1 = opt.gyro_bias_ramp_s
+        frac = np.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+        drift += np.radians(np.asarray(opt.gyro_bias_ramp_dps, float))[None, :] * frac[:, None]
+        on = True
+    return drift if on else np.zeros((0, 3))
 
 
 def _encoder(ang: np.ndarray, t: np.ndarray, idx: np.ndarray, opt: SimOptions, c0: int):
@@ -486,11 +586,23 @@ def _frame_times_us(ride: SimulatedRide, t0: float, faulted: bool = True) -> np.
     rng = np.random.default_rng([ride.seed, 0x5CA1AB1E])
     k = len(ride.t)
     base = int(round(t0 * 1e6)) + np.round(ride.t * 1e6).astype(np.int64)
-    jitter = rng.integers(0, _JITTER_MAX_US, size=(k, len(FRAME_ORDER)))
-    times = base[:, None] + np.asarray(_LATENCY_US, np.int64)[None, :] + jitter
+    latency, jitter_max = _cycle_latencies(ride)
+    jitter = rng.integers(0, jitter_max, size=(k, len(FRAME_ORDER)))
+    times = base[:, None] + latency[None, :] + jitter
     if faulted and ride.frame_delay_us.size:
         times = times + ride.frame_delay_us
     return times
+
+
+def _cycle_latencies(ride: SimulatedRide) -> tuple[np.ndarray, int]:
+    """Per-frame nominal latencies (us, FRAME_ORDER) and the jitter bound of the ride's rate: those
+    of 100 Hz, scaled by 100 / fs_out above 100 Hz so that a cycle's frames stay in order within it."""
+    fs = float(ride.options.get("fs_out", FS_OUT)) if ride.options else FS_OUT
+    if fs <= FS_OUT:
+        return np.asarray(_LATENCY_US, np.int64), _JITTER_MAX_US
+    scale = FS_OUT / fs
+    latency = np.round(np.asarray(_LATENCY_US, float) * scale).astype(np.int64)
+    return latency, max(1, int(_JITTER_MAX_US * scale))
 
 
 def _write_lines(path: str | Path, cols: list[list[str]], times: np.ndarray, lost: np.ndarray | None) -> int:
@@ -717,6 +829,14 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ride duration in s (default per scenario; the track loops)")
     parser.add_argument("--seed", type=int, default=1, metavar="N", help="random seed (default 1)")
     add_faults_argument(parser)
+    parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE", dest="option",
+                        help="set a simulator option (SimOptions field, SI units; repeatable), e.g. "
+                             "gyro_scale_error=0.01 or imu_pos=0.3,0,0.9; applied after --imu and --rate")
+    parser.add_argument("--rate", type=float, default=None, metavar="HZ",
+                        help=f"ECU sampling rate, Hz (option fs_out; default {FS_OUT:g}; 1000/HZ an integer)")
+    parser.add_argument("--imu", choices=sorted(IMU_PRESETS), default=None,
+                        help="an IMU error preset (automotive: 1 %% scale, 0.5 deg misalignment, "
+                             "0.003 deg/s/sqrt(s) bias walk, 0.01 m/s^2 / 0.01 deg/s LSB)")
     parser.add_argument("--out", default="ride.log", metavar="LOG", help="candump -L log to write")
     parser.add_argument("--truth", default=None, metavar="CSV",
                         help="truth CSV to write (default: LOG with .truth.csv)")
@@ -733,14 +853,90 @@ def add_faults_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def check_ride_arguments(args: argparse.Namespace) -> str | None:
-    """A one-line usage error for --duration / --faults, or None."""
+    """A one-line usage error for --duration / --faults / --option / --rate / --imu, or None."""
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         return f"--duration must be a positive number of seconds, not {args.duration:g}"
     try:
-        parse_faults(args.faults)
+        names = parse_faults(args.faults)
     except ValueError as exc:
         return f"--faults: {exc}"
+    try:
+        options = ride_options(args)
+        dec = check_options(SimOptions(**options))
+    except ValueError as exc:
+        return f"{exc}"
+    scenario = getattr(args, "scenario", None)
+    if dec != _DEC and (names or scenario in _SCENARIO_FAULTS):
+        return f"faults are simulated at {FS_OUT:g} Hz only: leave out --faults (and the faults scenario) " \
+               f"at {options.get('fs_out'):g} Hz"
     return None
+
+
+def parse_option(text: str) -> tuple[str, object]:
+    """`NAME=VALUE` for a SimOptions field: (name, value of the field's type); ValueError (one line,
+    listing the valid names) otherwise. Numbers as int/float, booleans as true/false/1/0/yes/no,
+    tuples as comma lists of numbers of the field's length."""
+    import dataclasses
+
+    defaults = {f.name: f.default for f in dataclasses.fields(SimOptions)}
+    name, sep, raw = text.partition("=")
+    name, raw = name.strip(), raw.strip()
+    if not sep or name not in defaults:
+        what = f"unknown option {name!r}" if sep else f"{text!r} is not NAME=VALUE"
+        return _option_error(f"{what}; valid names: {', '.join(defaults)}")
+    default = defaults[name]
+    try:
+        if isinstance(default, bool):
+            words = {"true": True, "1": True, "yes": True, "on": True,
+                     "false": False, "0": False, "no": False, "off": False}
+            if raw.lower() not in words:
+                raise ValueError
+            value: object = words[raw.lower()]
+        elif isinstance(default, int):
+            value = int(raw)
+        elif isinstance(default, float):
+            value = float(raw)
+            if not math.isfinite(value):
+                raise ValueError
+        else:  # a tuple of numbers
+            items = [float(x) for x in raw.split(",")]
+            if len(items) != len(default) or not all(math.isfinite(x) for x in items):
+                raise ValueError
+            value = tuple(items)
+    except ValueError:
+        kind = ("true/false" if isinstance(default, bool) else "an integer" if isinstance(default, int)
+                else "a number" if isinstance(default, float) else f"{len(default)} comma-separated numbers")
+        return _option_error(f"{name} takes {kind}, not {raw!r}")
+    return name, value
+
+
+def _option_error(message: str):
+    raise ValueError(f"--option: {message}")
+
+
+def ride_options(args: argparse.Namespace) -> dict[str, object]:
+    """SimOptions keywords from --imu (preset), then --rate (fs_out), then each --option; ValueError."""
+    options: dict[str, object] = {}
+    imu = getattr(args, "imu", None)
+    if imu is not None:
+        if imu not in IMU_PRESETS:
+            raise ValueError(f"--imu: unknown preset {imu!r}; known: {', '.join(IMU_PRESETS)}")
+        options.update(IMU_PRESETS[imu])
+    rate = getattr(args, "rate", None)
+    if rate is not None:
+        options["fs_out"] = float(rate)
+        try:
+            check_options(SimOptions(fs_out=float(rate)))
+        except ValueError as exc:
+            raise ValueError(f"--rate: {exc}") from None
+    for text in getattr(args, "option", None) or ():
+        name, value = parse_option(text)
+        options[name] = value
+    try:
+        check_options(SimOptions(**options))
+    except ValueError as exc:
+        raise ValueError(f"--option: {exc}") from None
+    return options
 
 
 def check_simulator_dbc(dbc_path: str | Path) -> str | None:
@@ -789,7 +985,7 @@ def simulate_command(args: argparse.Namespace) -> int:
         if problem:
             print(f"motoekf: --dbc {problem}", file=sys.stderr)
             return EX_CONFIG
-    ride = simulate(args.scenario, args.duration, args.seed, faults=args.faults)
+    ride = simulate(args.scenario, args.duration, args.seed, faults=args.faults, **ride_options(args))
     out = Path(args.out)
     truth = Path(args.truth) if args.truth else out.with_suffix(".truth.csv")
     if config is not None:

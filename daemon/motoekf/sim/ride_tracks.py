@@ -228,4 +228,49 @@ def mountain() -> Track:
     return b.build("mountain", grade, stops=stops, v_top=25.0, a_lat_max=4.5, a_acc_max=3.0, a_brk_max=5.0)
 
 
-TRACKS = {"circuit": circuit, "banked": banked, "slalom": slalom, "urban": urban, "mountain": mountain}
+def race() -> Track:
+    """Misano-like race circuit (~4.2 km, 16 corners, clockwise) at race pace: a 560 m main
+    straight to ~70 m/s, hard braking (11 m/s^2) into hairpins, fast sweepers, lean up to ~58 deg
+    (the lean balance adds the tyre-width term to atan(a_lat / g), so a_lat_max is below the
+    thin-tyre 16 m/s^2). Flat but for a gentle 2 % rise and fall on the back of the lap.
+    """
+    b = _Builder()
+    b.straight(560)  # main straight (start from rest at s = 0)
+    b.corner(40, 80, left=False, l_in=25, l_out=15)  # T1, hard braking from top speed
+    b.corner(35, 70, left=True, l_in=15, l_out=25)  # T2, the chicane's left
+    b.straight(110)
+    b.corner(55, 80, left=False, l_in=30, l_out=30)  # T3
+    b.straight(180)
+    b.corner(16, 140, left=False, l_in=15, l_out=15)  # T4, slow hairpin
+    b.straight(170)
+    b.corner(70, 60, left=True, l_in=35, l_out=35)  # T5
+    b.straight(80)
+    b.corner(30, 90, left=False, l_in=20, l_out=20)  # T6
+    b.straight(260)
+    b.corner(90, 45, left=True, l_in=35, l_out=35)  # T7, fast kink
+    b.straight(130)
+    b.corner(25, 140, left=True, l_in=20, l_out=20)  # T8, hairpin
+    b.straight(100)
+    b.corner(45, 60, left=False, l_in=25, l_out=25)  # T9
+    b.straight(130)
+    b.corner(180, 60, left=False, l_in=60, l_out=60)  # T10, fast sweeper
+    b.straight(230)
+    b.corner(300, 35, left=False, l_in=60, l_out=60)  # T11, flat-out kink
+    b.straight(160)
+    b.corner(22, 100, left=True, l_in=20, l_out=20)  # T12
+    b.straight(90)
+    b.corner(60, 60, left=False, l_in=30, l_out=30)  # T13
+    b.straight(100)
+    b.corner(20, 120, left=False, l_in=20, l_out=20)  # T14, hairpin
+    b.straight(120)
+    b.corner(50, 70, left=True, l_in=25, l_out=25)  # T15
+    b.corner(40, 70, left=False, l_in=25, l_out=25)  # T16, onto the main straight
+    b.straight(160)
+    length = b.s[-1]
+    grade = [(0.0, 0.0), (1900.0, 0.0), (1960.0, 0.02), (2200.0, 0.02), (2260.0, -0.02), (2500.0, -0.02),
+             (2560.0, 0.0), (length, 0.0)]
+    return b.build("race", grade, v_top=90.0, a_lat_max=12.8, a_acc_max=9.0, a_brk_max=11.0)
+
+
+TRACKS = {"circuit": circuit, "banked": banked, "slalom": slalom, "urban": urban, "mountain": mountain,
+          "race": race}
