@@ -7,7 +7,7 @@ with the step added to the IMU_GYRO frames, and compared with its truth: the lar
 off, and the valid share.
 
     python bench/bench_bias_steps.py [--scenario circuit] [--seeds 11 3] [--times 25 40 55]
-        [--axes GyroX GyroY GyroZ] [--steps 2 -2 3 5 -5] [--duration 90] [--jobs 2]
+        [--axes GyroX GyroY GyroZ] [--steps 2 -2 3 5 -5] [--duration 90] [--jobs 2] [--config YAML]
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import multiprocessing as mp
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -27,7 +28,7 @@ from motoekf.config import DEFAULT_CONFIG, load_config
 from motoekf.offline.accuracy import load_csv_columns, match_times
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
-_CONFIG = load_config(DEFAULT_CONFIG)
+_CONFIG = load_config(os.environ.get("MOTOEKF_BENCH_CONFIG", DEFAULT_CONFIG))  # --config sets it for the workers
 
 
 def _ride(folder: Path, scenario: str, seed: int, duration: float) -> tuple[Path, Path]:
@@ -81,7 +82,12 @@ def main() -> int:
     ap.add_argument("--steps", type=float, nargs="+", default=[2.0, -2.0, 3.0, 5.0, -5.0], help="deg/s")
     ap.add_argument("--duration", type=float, default=90.0)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--config", help="a motoekf config to replay with (default: the packaged default)")
     args = ap.parse_args()
+    if args.config:  # the workers read the config at import (fork or spawn alike)
+        os.environ["MOTOEKF_BENCH_CONFIG"] = os.path.abspath(args.config)
+        global _CONFIG
+        _CONFIG = load_config(args.config)
     with tempfile.TemporaryDirectory() as folder:
         for seed in args.seeds:
             _ride(Path(folder), args.scenario, seed, args.duration)

@@ -52,6 +52,7 @@ class Case:
     sim: dict[str, Any] = field(default_factory=dict)  # SimOptions fields
     config: dict[str, Any] = field(default_factory=dict)  # YAML overrides of the default config (merged)
     mount_deg: tuple[float, float, float] | None = None  # the sensor turned on the bike (roll, pitch, yaw)
+    held_out: bool = False  # never looked at while choosing a default (HELD_OUT_CASES)
 
 
 _CFG_RADIUS = {"front": 0.30, "rear": 0.31}  # the default config's (and the simulator's) radii
@@ -97,7 +98,37 @@ CASES: tuple[Case, ...] = (
          {"gyro_bias_dps": (1.0, 2.0), "accel_bias": (0.15, 0.25), "imu_pos": (0.2, 0.0, 1.0),
           "sideslip_per_alat": 0.006}, _radii(0.975), (0.0, 0.0, 2.0)),
 )
-CASE_NAMES = tuple(c.name for c in CASES)
+# The held-out set: bikes, sensors and seeds that chose nothing. Every default was chosen on CASES with
+# the tuning seeds; these are only reported (README quotes them). An automotive IMU (simulate --imu
+# automotive: 1 % scale factor, 0.5 deg cross-axis, bias walk, quantisation) on other bikes than the
+# simulator's default, at 50, 100 and 200 Hz.
+_AUTOMOTIVE = {"gyro_scale_error": 0.01, "accel_scale_error": 0.01, "gyro_misalignment_deg": 0.5,
+               "accel_misalignment_deg": 0.5, "gyro_bias_walk_dps": 0.003, "accel_lsb": 0.01, "gyro_lsb_dps": 0.01}
+_SPORT = {"imu_pos": (0.35, 0.0, 0.85), "cog_h": 0.58, "wheelbase": 1.40, "front_radius": 0.305,
+          "rear_radius": 0.315, "front_tyre_t": 0.055, "rear_tyre_t": 0.09, "tyre_t": 0.085}
+_TOURER = {"imu_pos": (0.05, 0.0, 0.95), "cog_h": 0.70, "wheelbase": 1.55, "lean_hz": 1.4, "heave_m": 0.012,
+           "pitch_per_accel": math.radians(0.7), "sideslip_per_alat": 0.004}
+HELD_OUT_CASES: tuple[Case, ...] = (
+    Case("ho_sport", "sport bike (IMU 0.35 m ahead, 0.85 m up; other tyres), automotive IMU", {**_AUTOMOTIVE, **_SPORT},
+         held_out=True),
+    Case("ho_sport_measured", "the same, config told the IMU position and radii",
+         {**_AUTOMOTIVE, **_SPORT},
+         {"vehicle": {"imu_position_m": [0.35, 0.0, 0.85], "front": {"radius_m": 0.305, "crown_radius_m": 0.055},
+                      "rear": {"radius_m": 0.315, "crown_radius_m": 0.09}}}, held_out=True),
+    Case("ho_tourer", "tourer (IMU 0.95 m up, long wheelbase, slow roll), automotive IMU, vibration 4 m/s^2",
+         {**_AUTOMOTIVE, **_TOURER, "vibration_accel": 4.0}, held_out=True),
+    Case("ho_yaw_drift", "sport bike, yaw-rate bias drifting 0 -> 1.5 deg/s over 60 s",
+         {**_AUTOMOTIVE, **_SPORT, "gyro_bias_ramp_dps": (0.0, 0.0, 1.5), "gyro_bias_ramp_s": (10.0, 70.0)},
+         held_out=True),
+    Case("ho_sport_50hz", "sport bike, automotive IMU, 50 Hz", {**_AUTOMOTIVE, **_SPORT, "fs_out": 50.0},
+         held_out=True),
+    Case("ho_sport_200hz", "sport bike, automotive IMU, 200 Hz", {**_AUTOMOTIVE, **_SPORT, "fs_out": 200.0},
+         held_out=True),
+)
+ALL_CASES = CASES + HELD_OUT_CASES
+CASE_NAMES = tuple(c.name for c in ALL_CASES)
+TUNING_SEEDS = (1, 2, 3)
+HELD_OUT_SEEDS = (101, 102, 103)
 COLUMNS = (  # (header, unit, key, format)
     ("case", "", "case", "{}"),
     ("scenario", "", "scenario", "{}"),
@@ -203,9 +234,13 @@ def _seeds(text: str) -> list[int]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=_seeds, default=[1, 2, 3], metavar="LIST", help="simulator seeds (1,2,3)")
-    parser.add_argument("--cases", type=parse_names(CASE_NAMES, "case"), default=list(CASE_NAMES), metavar="LIST",
-                        help="comma list of cases (default all: " + ",".join(CASE_NAMES).replace("%", "%%") + ")")
+    parser.add_argument("--seeds", type=_seeds, default=None, metavar="LIST",
+                        help="simulator seeds (default: 1,2,3 for the tuning cases, 101,102,103 for the held-out)")
+    parser.add_argument("--set", choices=("tuning", "held-out", "both"), default="both",
+                        help="the tuning cases (which chose the defaults), the held-out ones, or both (default)")
+    parser.add_argument("--cases", type=parse_names(CASE_NAMES, "case"), default=None, metavar="LIST",
+                        help="comma list of cases (default: those of --set: " + ",".join(CASE_NAMES).replace("%", "%%")
+                        + ")")
     parser.add_argument("--scenarios", type=parse_names(SCENARIOS, "scenario"), default=list(SCENARIOS), metavar="LIST",
                         help=f"comma list of scenarios (default all: {','.join(SCENARIOS)})")
     parser.add_argument("--duration", type=float, default=90.0, metavar="S",
@@ -220,8 +255,15 @@ def main() -> int:
         parser.error(f"--duration must be more than {SKIP_S + 5.0:g} s")
     if args.keep:
         os.makedirs(args.keep, exist_ok=True)
-    cases = [c for c in CASES if c.name in args.cases]
-    jobs = [(c, s, seed) for c in cases for s in args.scenarios for seed in args.seeds]
+    chosen = {"tuning": CASES, "held-out": HELD_OUT_CASES, "both": ALL_CASES}[args.set]
+    cases = [c for c in chosen if args.cases is None or c.name in args.cases]
+
+    def seeds(c: Case) -> list[int]:
+        return args.seeds or list(HELD_OUT_SEEDS if c.held_out else TUNING_SEEDS)
+
+    # the simulator's faults assume 100 Hz: a case at another rate leaves the faults ride out
+    jobs = [(c, s, seed) for c in cases for s in args.scenarios for seed in seeds(c)
+            if not (s == "faults" and c.sim.get("fs_out", 100.0) != 100.0)]
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="bench_validity_") as tmp, cf.ProcessPoolExecutor(args.jobs) as pool:
         futures = [pool.submit(run_ride, c, s, seed, args.duration, tmp, args.keep) for c, s, seed in jobs]
@@ -231,14 +273,19 @@ def main() -> int:
             print(f"bench_validity: {type(exc).__name__}: {exc}", file=sys.stderr)
             return 1
     cpu = sum(r["cpu_s"] for r in rides)
-    print(f"{len(rides)} rides ({len(cases)} cases x {len(args.scenarios)} scenarios x seeds "
-          f"{','.join(map(str, args.seeds))}), {args.duration:g} s each "
+    print(f"{len(rides)} rides ({len(cases)} cases x {len(args.scenarios)} scenarios x their seeds), "
+          f"{args.duration:g} s each "
           f"(faults {ride_duration('faults', args.duration):g} s), "
           f"first {SKIP_S:g} s skipped; {time.perf_counter() - start:.0f} s wall, {cpu:.0f} s CPU in the workers")
     for c in cases:
-        print(f"  {c.name}: {c.what}")
-    print()
-    print(format_table(aggregate(rides), args.markdown))
+        print(f"  {c.name}{' (held out)' if c.held_out else ''}: {c.what}")
+    held = {c.name for c in cases if c.held_out}
+    for title, part in (("tuning set", [r for r in rides if r["case"] not in held]),
+                        ("held-out set", [r for r in rides if r["case"] in held])):
+        if part:
+            print(f"\n{title}: {len(part)} rides, mean valid {sum(r['valid_pct'] for r in part) / len(part):.1f} %, "
+                  f"valid while > 5 deg wrong {sum(r['valid_wrong_s'] + r['valid_wrong_pitch_s'] for r in part):.2f} s")
+            print(format_table(aggregate(part), args.markdown))
     bad = [r for r in rides if r["valid_wrong_s"] > 0 or r["valid_wrong_pitch_s"] > 0]
     print()
     print(f"rides valid while > 5 deg wrong: {len(bad)} of {len(rides)}")

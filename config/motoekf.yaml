@@ -71,6 +71,42 @@ estimator:
   gyro_bias_motion_s: 0.1       # ... at rest while the rates low-passed this long stay < 3 deg/s (0: each sample)
   initial_gyro_bias_dps: [0.0, 0.0, 0.0]  # body axes, until the first standstill
 
+# The IMU as its datasheet gives it (defaults: a typical automotive MEMS IMU, Bosch MM7.10 / SMI230
+# class). The default filter's noise levels and validity tests derive from these, per unit time:
+# gyro noise -> roll/pitch process noise; bias drift -> the pitch- and yaw-rate bias walks; turn-on bias
+# -> the biases' initial std; scale factor and cross-axis -> rate-proportional process noise and an
+# accelerometer term in R; accel bias -> the std floor; bandwidth -> the delay compensated in the output.
+imu_spec:
+  gyro_noise_density_dps_per_rt_hz: 0.05
+  gyro_bias_drift_dps_per_rt_s: 0.003
+  gyro_turn_on_bias_dps: 1.0
+  gyro_scale_error_pct: 1.0
+  gyro_misalignment_deg: 0.5
+  accel_bias_mps2: 0.1
+  accel_scale_error_pct: 1.0
+  accel_misalignment_deg: 0.5
+  bandwidth_hz: 7.0               # the sensor's own 2nd-order low-pass: group delay sqrt(2)/(2 pi f) = 32 ms
+
+# estimator.model: extended (default) drives the outputs; paper is the paper's filter, as published.
+# estimator.extended (the default filter's model errors; each also settable):
+#   model_error_mps2: [1.0, 2.0, 1.0]   # misfit of eq. (6) per axis x, y, z (tyre slip, sideslip, heave)
+#   model_error_time_s: 0.01            # its correlation time: R per sample = model_error^2 * max(1, this / Ts)
+#   rate_error_time_s: 1.0              # how long a gyro scale/cross-axis error acts unseen (a roll-in)
+#   rate_derivative_tau_s: 0.02         # low-pass of the rates' derivative for the lever arm
+#   roll_bias_walk_dps_per_rt_s: 0.02   # the roll-rate bias also takes the roll axis' model error
+#   max_valid_std_deg: 2.0
+# estimator.validity (what Valid needs besides fresh, checked inputs):
+#   correction_sigmas: 3.0              # sustained corrections beyond 3 sigma of the filter's own std ...
+#   correction_floor_deg: 3.0           # ... and at least this
+#   correction_window_s: 2.0
+#   correction_hold_s: 15.0
+#   innovation_window_s: 0.5            # low-passed innovations beyond these limits degrade the output
+#   innovation_limit_x_mps2: 1.0
+#   innovation_limit_y_mps2: 0.45
+#   innovation_limit_z_mps2: 1.2
+#   innovation_hold_s: 2.0
+#   sensor_sigmas: 0.0                  # widen those limits by N sigma of imu_spec's systematic misfit
+
 baseline:
   crossover_hz: 0.02            # frequency-separation baseline; 0.02 Hz was its best on the simulated rides
 

@@ -132,6 +132,7 @@ class ReferenceBiasEKF:
         self.gated_now = (False, False, False)
         self.nis = 0.0
         self.start_time: float | None = None  # time of the last initialisation from the measurements
+        self._wdot = np.zeros(3)  # the rates' derivative, low-passed (rad/s^2)
         self._open_roll_until = self._open_pitch_until = -math.inf
 
     def reinitialise(self) -> None:
@@ -195,18 +196,26 @@ class ReferenceBiasEKF:
         x[0] = min(lim, max(-lim, phi + (ct * wx + st * wz) * ts))
         lim = p.max_abs_pitch
         x[1] = min(lim, max(-lim, theta + (tp * st * wx + wy - tp * ct * wz) * ts))
-        q_ang = p.gyro_noise**2 * ts
+        # the gyro's scale-factor and cross-axis errors: E w with E's diagonal ~ scale, off-diagonal ~ cross,
+        # as white noise over rate_error_time_s, through eq. (5)'s rows T (d(roll, pitch)/dt = T w)
+        w2 = np.array([wx, wy, wz]) ** 2
+        cross = np.full((3, 3), p.gyro_cross_axis**2)
+        np.fill_diagonal(cross, p.gyro_scale_error**2)
+        rate_var = np.diag(cross @ w2) * p.rate_error_time_s
+        t_rows = np.array([[ct, 0.0, st], [tp * st, 1.0, -tp * ct]])
+        q_att = t_rows @ rate_var @ t_rows.T
+        q_ang = p.gyro_noise**2
         q_bx = (p.bias_open_walk if t < self._open_roll_until else p.roll_bias_walk) ** 2 * ts
         q_by = (p.bias_open_walk if t < self._open_pitch_until else p.bias_walk) ** 2 * ts
         self.P = f @ self.P @ f.T
-        self.P[0, 0] += q_ang
-        self.P[1, 1] += q_ang
+        self.P[0, 0] += (q_ang + q_att[0, 0]) * ts
+        self.P[1, 1] += (q_ang + q_att[1, 1]) * ts
         self.P[2, 2] += q_bx
         self.P[3, 3] += q_by
-        self.P[4, 4] += p.bias_walk**2 * ts
+        self.P[4, 4] += p.yaw_bias_walk**2 * ts
 
     def update(self, t: float, w: Sequence[float], wdot: Sequence[float], accel: Sequence[float],
-               v: float, vdot: float, vdot_var: float = 0.0) -> None:
+               v: float, vdot: float, vdot_var: float = 0.0, ts: float = 0.01) -> None:
         """A posteriori step: this sample's specific force (m/s^2), raw rates, V (m/s), dV/dt (m/s^2).
 
         ``vdot_var`` ((m/s^2)^2): the uncertainty of dV/dt, which enters a_x as cos(theta) dV/dt and a_z
@@ -216,7 +225,13 @@ class ReferenceBiasEKF:
         x = self.x
         phi_prior, theta_prior = float(x[0]), float(x[1])
         ct, st = math.cos(x[1]), math.sin(x[1])
-        r_axes = (self._r[0] + ct * ct * vdot_var, self._r[1], self._r[2] + st * st * vdot_var)
+        per_sample = max(1.0, p.model_error_time_s / ts)
+        a2 = np.array(accel, float) ** 2
+        cross = np.full((3, 3), p.accel_cross_axis**2)
+        np.fill_diagonal(cross, p.accel_scale_error**2)
+        ra = cross @ a2
+        r_axes = (self._r[0] * per_sample + ra[0] + ct * ct * vdot_var, self._r[1] * per_sample + ra[1],
+                  self._r[2] * per_sample + ra[2] + st * st * vdot_var)
         wc = (w[0] - x[2], w[1] - x[3], w[2] - x[4])
         lever = lever_arm_accel(wc, wdot, p.imu_position_m)
         y, h = measurement_model(x[0], x[1], wc, v, vdot, self.gravity)
@@ -298,10 +313,12 @@ class ReferenceBiasEKF:
             self._initialise(t, wc, accel, speed, accel_long, measure)
         else:
             self.predict(self._prev_w, w, ts, t)  # type: ignore[arg-type]
+            # the rates' derivative: backward difference, first-order low-pass over wdot_tau_s
+            a = ts / (self.params.wdot_tau_s + ts)
+            raw = (np.array(w) - np.array(self._prev_w)) / ts
+            self._wdot = self._wdot + a * (raw - self._wdot)
             if measure:
-                wdot = ((w[0] - self._prev_w[0]) / ts, (w[1] - self._prev_w[1]) / ts,  # type: ignore[index]
-                        (w[2] - self._prev_w[2]) / ts)  # type: ignore[index]
-                self.update(t, w, wdot, accel, speed, accel_long, accel_long_var)
+                self.update(t, w, tuple(self._wdot), accel, speed, accel_long, accel_long_var, ts)
         self._prev_t = t
         self._prev_w = w
         # the output: roll and pitch predicted over the IMU's delay with this sample's rates

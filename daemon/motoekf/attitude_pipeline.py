@@ -148,7 +148,7 @@ class PipelineStats:
 STATE_OBJECTS: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
     (("ekf",), ("ekf", "gravity")),
     (("bias_ekf", "monitor", "corrections", "integrity", "_settled_start", "_corrected_start"),
-     ("bias_ekf", "gravity")),
+     ("bias_ekf", "monitor", "corrections", "gravity")),
     (("baseline",), ("baseline_crossover_hz", "gravity", "ekf")),
     # _anchored counts gyro_bias.updates: it goes where gyro_bias goes
     (("gyro_bias", "_anchored"),
@@ -205,8 +205,8 @@ class AttitudePipeline:
         # offline: called with each step's inputs of the paper's filter (t, gyro less the standstill bias,
         # accel, wheel V and dV/dt, crown ratio, measure), for the bank of ``motoekf tune``
         self.paper_ekf_inputs: Callable[..., None] | None = None
-        self.monitor = InnovationMonitor()
-        self.corrections = CorrectionMonitor()
+        self.monitor = InnovationMonitor(config.monitor)
+        self.corrections = CorrectionMonitor(config.corrections)
         self.integrity = input_integrity.InputIntegrity()
         self.baseline = FrequencySeparationRoll(
             config.baseline_crossover_hz, gravity=config.gravity, max_gap_s=config.ekf.max_gap_s

@@ -56,6 +56,8 @@ from .estimation.attitude_bias_ekf_step import (
     A_OPEN_ROLL,
     A_OUT_PITCH,
     A_OUT_ROLL,
+    A_Q_PITCH,
+    A_Q_ROLL,
     A_RESETS,
     A_START,
     K_ANCHOR_VAR,
@@ -105,7 +107,7 @@ from .estimation.innovation_monitor import K_HOLD as MON_HOLD
 from .estimation.innovation_monitor import KERNEL_FUNCTIONS as MONITOR_FUNCTIONS
 from .estimation.innovation_monitor import S_OPEN_PITCH as MON_OPEN_PITCH
 from .estimation.innovation_monitor import S_OPEN_ROLL as MON_OPEN_ROLL
-from .estimation.innovation_monitor import monitor_degraded, monitor_reset, monitor_update
+from .estimation.innovation_monitor import monitor_degraded, monitor_reset, monitor_update, sensor_misfit
 from .estimation.input_integrity import FROZEN, OK, SKIP, integrity_check_imu, integrity_reset, integrity_speed_ok
 from .estimation.input_integrity import KERNEL_FUNCTIONS as INTEGRITY_FUNCTIONS
 from .estimation.wheel_speed import KERNEL_FUNCTIONS as WHEEL_FUNCTIONS
@@ -227,8 +229,9 @@ def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: floa
             CHECK_GATED_Z if gated & 4 else 0)
         mon, mon_prm = st[X_MONITOR], prm[X_MONITOR]
         roll_rate = euler_rates(b_s[0], b_s[1], gx - b_s[2], gy - b_s[3], gz - b_s[4])[0]
+        sx, sy, sz = sensor_misfit(mon_prm, ax, ay, az, gx - b_s[2], gy - b_s[3], gz - b_s[4], v)
         monitor_update(mon, mon_prm, t, b_aux[A_E0], b_aux[A_E1], b_aux[A_E2], (gated & 1) != 0, (gated & 2) != 0,
-                       (gated & 4) != 0, v, roll_rate, prm[X_PIPE][C_GRAVITY], math.sqrt(vdot_var))
+                       (gated & 4) != 0, v, roll_rate, prm[X_PIPE][C_GRAVITY], math.sqrt(vdot_var), sx, sy, sz)
         until = t + mon_prm[MON_HOLD]  # the monitor lets the bias states follow a step for its hold time
         if mon[MON_OPEN_ROLL] != 0.0:
             b_aux[A_OPEN_ROLL] = max(b_aux[A_OPEN_ROLL], until)
@@ -239,7 +242,9 @@ def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: floa
         if start != ps[P_CORRECTED_START]:  # a new start: the old filter's corrections are not this one's
             corrections_restart(cor)
             ps[P_CORRECTED_START] = start
-        corrections_update(cor, prm[X_CORRECTIONS], t, b_aux[A_CORR_ROLL], b_aux[A_CORR_PITCH], t - start)
+        floor2 = b_prm[K_FLOOR2]
+        corrections_update(cor, prm[X_CORRECTIONS], t, b_aux[A_CORR_ROLL], b_aux[A_CORR_PITCH], t - start,
+                           b_s[P00] + floor2, b_s[P11] + floor2, b_aux[A_Q_ROLL], b_aux[A_Q_PITCH])
     return checks
 
 

@@ -18,7 +18,7 @@ from motoekf.attitude_pipeline import AttitudePipeline
 from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, load_config
 from motoekf.estimation import attitude_bias_ekf_step as step
-from motoekf.estimation.attitude_bias_ekf import AttitudeBiasEKF, measurement_model
+from motoekf.estimation.attitude_bias_ekf import AttitudeBiasEKF, BiasEkfParams, measurement_model, parameter_vector
 from motoekf.estimation.wheel_speed import accel_long_variance, speed_at_lean
 from motoekf.sim.ride_simulator import simulate, write_candump
 
@@ -102,13 +102,17 @@ def test_block_prediction_equals_f_p_ft():
         p = a @ a.T * 1e-3
         x = [rng.uniform(-1, 1), rng.uniform(-0.5, 0.5), *rng.normal(scale=0.01, size=3)]
         w, ts = rng.normal(size=3), 0.01
-        ekf = ReferenceBiasEKF()
+        q = BiasEkfParams(gyro_scale_error=0.02, gyro_cross_axis=0.01, rate_error_time_s=0.7,
+                          yaw_bias_walk=math.radians(0.05))
+        ekf = ReferenceBiasEKF(q)
         ekf.x, ekf.P = np.array(x, float), p.copy()
         ekf.predict(w, w, ts, 0.0)
         s = x + list(p[np.triu_indices(5)])
-        q = ekf.params
-        step.predict_step(s, *w, ts, q.gyro_noise**2 * ts, q.roll_bias_walk**2 * ts, q.bias_walk**2 * ts,
-                          q.bias_walk**2 * ts, q.max_abs_roll, q.max_abs_pitch)
+        prm = parameter_vector(q)
+        q_roll, q_pitch = step.attitude_process_noise(x[0], x[1], *(w - np.array(x[2:])), ts, prm[step.K_Q_ANG],
+                                                      prm[step.K_Q_GYRO_SCALE], prm[step.K_Q_GYRO_CROSS])
+        step.predict_step(s, *w, ts, q_roll, q_pitch, q.roll_bias_walk**2 * ts, q.bias_walk**2 * ts,
+                          q.yaw_bias_walk**2 * ts, q.max_abs_roll, q.max_abs_pitch)
         np.testing.assert_allclose(s[:5], ekf.x, rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(s[5:], ekf.P[np.triu_indices(5)], rtol=1e-11, atol=1e-16)
 

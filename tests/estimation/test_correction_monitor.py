@@ -1,4 +1,4 @@
-"""The correction monitor (estimation/correction_monitor.py): leaky sums, settle time, hold."""
+"""The correction monitor (estimation/correction_monitor.py): leaky sums in units of the filter's sigma."""
 
 from __future__ import annotations
 
@@ -8,17 +8,20 @@ import pytest
 
 from motoekf.estimation.correction_monitor import CorrectionMonitor, CorrectionParams
 
+VAR = math.radians(1.5) ** 2  # a reported roll/pitch variance whose 3 sigma is above the 3 deg floor, rad^2
+LIMIT = CorrectionParams().sigmas * math.sqrt(VAR)  # the default limit with no process noise
 
-def _feed(mon, rate_roll, rate_pitch, t0, t1, start=0.0, dt=0.01):
+
+def _feed(mon, rate_roll, rate_pitch, t0, t1, start=0.0, dt=0.01, var=VAR, q=0.0):
     t = t0
     while t < t1:
-        mon.update(t, rate_roll * dt, rate_pitch * dt, t - start)
+        mon.update(t, rate_roll * dt, rate_pitch * dt, t - start, var, var, q * dt, q * dt)
         t += dt
     return t
 
 
 def test_a_sustained_correction_rate_reads_rate_times_tau():
-    mon = CorrectionMonitor(CorrectionParams(limits=(math.inf, math.inf)))
+    mon = CorrectionMonitor(CorrectionParams(sigmas=100.0))
     _feed(mon, 0.01, -0.02, 0.0, 30.0)
     assert mon.sums[0] == pytest.approx(0.01 * 2.0, rel=0.01)
     assert mon.sums[1] == pytest.approx(-0.02 * 2.0, rel=0.01)
@@ -27,7 +30,7 @@ def test_a_sustained_correction_rate_reads_rate_times_tau():
 
 def test_beyond_the_limit_degraded_for_the_hold_then_not():
     mon = CorrectionMonitor()
-    rate = 1.5 * mon.params.limits[0] / mon.params.tau_s  # settles at 1.5 x the limit
+    rate = 1.5 * LIMIT / mon.params.tau_s  # settles at 1.5 x the limit
     t = _feed(mon, rate, 0.0, 0.0, 20.0, start=-10.0)
     assert mon.degraded(t) and mon.alarms == 1
     t = _feed(mon, 0.0, 0.0, t, t + 5.0, start=-10.0)  # the sum decays under the limit at once, the hold stays
@@ -36,21 +39,44 @@ def test_beyond_the_limit_degraded_for_the_hold_then_not():
     assert mon.alarms == 1
 
 
+def test_the_limit_grows_with_the_filter_s_own_uncertainty():
+    """The same corrections: an alarm for a filter that claims 0.75 deg, none for one whose prediction added
+    the noise those corrections undo (rate-proportional gyro noise in a corner), nor for a larger variance."""
+    rate = 1.5 * LIMIT / 2.0
+    sure = CorrectionMonitor()
+    _feed(sure, rate, 0.0, 0.0, 20.0, start=-10.0)
+    assert sure.alarms == 1
+    noisy = CorrectionMonitor()  # q tau = (1.5 LIMIT)^2: the limit sigmas sqrt(VAR + q tau) is above the sum
+    _feed(noisy, rate, 0.0, 0.0, 20.0, start=-10.0, q=(1.5 * LIMIT) ** 2 / 2.0)
+    assert noisy.alarms == 0
+    unsure = CorrectionMonitor()
+    _feed(unsure, rate, 0.0, 0.0, 20.0, start=-10.0, var=4.0 * VAR)
+    assert unsure.alarms == 0
+
+
+def test_the_limit_is_never_below_its_floor():
+    sure = CorrectionMonitor()  # 0.3 deg of sigma: 3 sigma is 0.9 deg, the floor 3 deg holds
+    _feed(sure, 0.8 * sure.params.floor / 2.0, 0.0, 0.0, 20.0, start=-10.0, var=math.radians(0.3) ** 2)
+    assert sure.alarms == 0
+    _feed(sure, 1.5 * sure.params.floor / 2.0, 0.0, 20.0, 40.0, start=-10.0, var=math.radians(0.3) ** 2)
+    assert sure.alarms == 1
+
+
 def test_pitch_alone_degrades_too_and_noise_does_not():
     mon = CorrectionMonitor()
-    t = _feed(mon, 0.0, -1.5 * mon.params.limits[1] / mon.params.tau_s, 0.0, 20.0, start=-10.0)
+    t = _feed(mon, 0.0, -1.5 * LIMIT / mon.params.tau_s, 0.0, 20.0, start=-10.0)
     assert mon.degraded(t)
     quiet = CorrectionMonitor()
     t, sign = 0.0, 1.0
     while t < 60.0:  # corrections that alternate (the filter's ordinary work) sum to nothing
-        quiet.update(t, sign * 0.002, -sign * 0.002, 100.0)
+        quiet.update(t, sign * 0.002, -sign * 0.002, 100.0, VAR, VAR)
         sign, t = -sign, t + 0.01
     assert quiet.alarms == 0
 
 
 def test_convergence_after_an_initialisation_is_no_alarm():
     mon = CorrectionMonitor()
-    rate = 3.0 * mon.params.limits[0] / mon.params.tau_s
+    rate = 3.0 * LIMIT / mon.params.tau_s
     _feed(mon, rate, 0.0, 0.0, mon.params.settle_s - 0.1, start=0.0)
     assert mon.alarms == 0
     mon.reset()
@@ -59,8 +85,8 @@ def test_convergence_after_an_initialisation_is_no_alarm():
 
 def test_quiet_once_the_sums_are_back_within_a_fraction_of_the_limits():
     mon = CorrectionMonitor()
-    limit, tau = mon.params.limits[0], mon.params.tau_s
-    t = _feed(mon, 0.8 * limit / tau, 0.0, 0.0, 10.0, start=0.0)  # 80 % of the limit: no alarm, not quiet
+    tau = mon.params.tau_s
+    t = _feed(mon, 0.8 * LIMIT / tau, 0.0, 0.0, 10.0, start=0.0)  # 80 % of the limit: no alarm, not quiet
     assert not mon.quiet and mon.alarms == 0
     _feed(mon, 0.0, 0.0, t, t + 3.0 * tau, start=0.0)
     assert mon.quiet

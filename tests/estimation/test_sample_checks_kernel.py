@@ -111,8 +111,9 @@ def _monitor_ops(rng: random.Random) -> list[tuple]:
         left -= 1
         e = tuple(_odd(rng, o + rng.gauss(0.0, 0.3), 0.003) for o in offset)
         gated = tuple(rng.random() < 0.05 for _ in range(3))
+        sensor = tuple(abs(rng.gauss(0.0, 0.1)) for _ in range(3))
         ops.append(("update", t, e, gated, rng.uniform(0.0, 40.0), rng.gauss(0.0, 0.3), 9.80665,
-                    abs(rng.gauss(0.0, 0.5))))
+                    abs(rng.gauss(0.0, 0.5)), sensor))
         if rng.random() < 0.002:
             ops.append(("reset",))
         ops.append(("degraded", t + rng.choice((0.0, 1.0, 3.0))))
@@ -130,7 +131,8 @@ def _corrections_ops(rng: random.Random) -> list[tuple]:
         d_roll = rate * 0.01 + rng.gauss(0.0, 1e-3)
         if rng.random() < 0.001:
             d_roll, restart_in = rng.choice((math.nan, math.inf)), rng.randint(1, 50)  # NaN sums until a restart
-        ops.append(("update", t, d_roll, rng.gauss(0.0, 1e-3), _odd(rng, since, 0.002)))
+        var, q = _odd(rng, rng.uniform(1e-5, 1e-3), 0.002), rng.choice((0.0, rng.uniform(0.0, 1e-5)))
+        ops.append(("update", t, d_roll, rng.gauss(0.0, 1e-3), _odd(rng, since, 0.002), var, var * 1.3, q, q))
         restart_in -= 1
         r = rng.random()
         if r < 0.0005 or restart_in == 0:
@@ -167,7 +169,8 @@ CASES = {
         "update": ("gyro_bias_step", True, lambda t, g, st: (t, *g, st)),
         "reset": ("gyro_bias_reset", False, lambda: ())}),
     "monitor": (im.InnovationMonitor, (), _monitor_ops, {
-        "update": ("monitor_update", True, lambda t, e, g, *rest: (t, *e, *g, *rest)),
+        "update": ("monitor_update", True, lambda t, e, g, v, rr, grav, ls, sensor: (t, *e, *g, v, rr, grav, ls,
+                                                                                      *sensor)),
         "degraded": ("monitor_degraded", False, lambda t: (t,)),
         "reset": ("monitor_reset", False, lambda: ())}),
     "corrections": (cm.CorrectionMonitor, (), _corrections_ops, {

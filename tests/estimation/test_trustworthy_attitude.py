@@ -269,7 +269,7 @@ def test_yaw_rate_bias_step_is_not_valid_while_wrong(config, circuit):
     assert not (valid & (np.abs(roll) > 5.0)).any()  # measured: max 2.7 deg while valid
     # without the correction monitor the same ride is valid while 10-14 deg off (measured 6.0 s)
     p = AttitudePipeline(config)
-    p.corrections.params = dataclasses.replace(p.corrections.params, limits=(math.inf, math.inf))
+    p.corrections.params = dataclasses.replace(p.corrections.params, sigmas=math.inf)
     res = [r for f in frames if (r := p.process(*f)) is not None]
     t, roll, _, status, _ = _errors(res, truth)
     assert ((status & VALID > 0) & (np.abs(roll) > 5.0)).sum() > 100

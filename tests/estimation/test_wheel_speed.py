@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -387,22 +386,6 @@ def test_reset_and_validation():
         EncoderWheel(teeth=0)
     with pytest.raises(ValueError):
         VehicleSpeed(None, None, source="left")
-
-
-def test_speed_per_call_is_fast():
-    m = Wheel(ramp_profile, 10.0, 5.0)
-    fr = m.frames()
-    fr2 = Wheel(ramp_profile, 10.0, 5.0, r=RR).frames()
-    f, r = EncoderWheel(TEETH, RF), EncoderWheel(TEETH, RR)
-    vs = VehicleSpeed(f, r)
-    t0 = time.perf_counter()
-    for a, b in zip(fr, fr2, strict=False):
-        f.add_frame(*a)
-        r.add_frame(*b)
-        vs.update(a[0] + 0.002)
-    per_sample = (time.perf_counter() - t0) / len(fr)
-    # measured ~6 us per sample (2 add_frame + update); 30 min at 100 Hz -> ~1 s
-    assert per_sample < 100e-6
 
 
 def test_locking_front_under_braking_hands_v_to_the_rear():

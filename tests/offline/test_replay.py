@@ -174,3 +174,23 @@ def test_strict_replay_stops_at_the_first_malformed_line(tmp_path, capsys):
     assert main(["replay", str(log), "--out", str(out), "--strict"]) == 65
     assert f"{log}:51" in capsys.readouterr().err
     assert len(out.read_text().splitlines()) < 20  # stopped there, did not replay the rest
+
+
+@pytest.mark.parametrize("rate_hz", [50.0, 100.0, 200.0])
+def test_valid_while_wrong_seconds_count_each_sample_s_interval(tmp_path, rate_hz):
+    """A sample flagged valid while 6 deg wrong counts for the interval it stands for, at any rate (it was
+    always 0.01 s a sample)."""
+    from motoekf.attitude_pipeline import VALID
+    from motoekf.offline.replay import TruthComparison
+
+    dt = 1.0 / rate_hz
+    n = int(round(2.0 * rate_hz))
+    truth = tmp_path / "truth.csv"
+    truth.write_text("t,roll_deg,pitch_deg\n" + "".join(f"{k * dt:.6f},0.0,0.0\n" for k in range(n)))
+    comparison = TruthComparison(truth)
+    for k in range(n):
+        wrong = rate_hz / 2 <= k < rate_hz  # half a second, from 0.5 s to 1 s
+        comparison.add(k * dt, 6.0 if wrong else 0.0, 6.0 if wrong else 0.0, 0.0, 0.0, 0.0, VALID, 1.0)
+    result = comparison.result()
+    assert result["valid_wrong_s"] == pytest.approx(0.5, abs=1e-9)
+    assert result["valid_wrong_pitch_s"] == pytest.approx(0.5, abs=1e-9)

@@ -25,7 +25,9 @@ import yaml
 from ..estimation.attitude_bias_ekf import BiasEkfParams
 from ..estimation.attitude_ekf import PRESETS, STANDARD_GRAVITY, EkfParams
 from ..estimation.attitude_result import STATUS_BITS
+from ..estimation.correction_monitor import CorrectionParams
 from ..estimation.frequency_separation import DEFAULT_CROSSOVER_HZ
+from ..estimation.innovation_monitor import MonitorParams
 from .e2e_settings import E2eSettings, read_e2e
 from .echoed_values import short, short_key
 from .source_files import (
@@ -175,6 +177,9 @@ class Config:
     ekf: EkfParams
     model: str  # the estimator that drives the outputs: "extended" (default) or "paper"
     bias_ekf: BiasEkfParams
+    monitor: MonitorParams  # estimator.validity: the innovation monitor (and imu_spec's systematic errors)
+    corrections: CorrectionParams  # estimator.validity: the correction monitor
+    imu_spec: dict[str, float]  # imu_spec, as given (datasheet units)
     max_valid_std: float  # rad: a larger roll or pitch standard deviation is not valid
     lean_rate_term: bool  # dV/dt at lean includes V d(k)/dt of the lean-dependent rolling radius
     gravity: float
@@ -297,8 +302,8 @@ def _kind_name(kind: Any) -> str:
 
 
 _KNOWN_TOP = {
-    "bus", "dbc", "inputs", "imu_mounting", "imu_misalignment_deg", "trigger", "stale_after_s", "outputs", "estimator",
-    "baseline", "vehicle",
+    "bus", "dbc", "inputs", "imu_mounting", "imu_misalignment_deg", "imu_spec", "trigger", "stale_after_s", "outputs",
+    "estimator", "baseline", "vehicle",
 }
 
 
@@ -384,7 +389,7 @@ def _refuse_unknown_keys(rd: _Reader) -> None:
         for key, value in node.items():
             walk(value, f"{prefix}.{short_key(key)}")
 
-    for section in ("bus", "imu_mounting", "imu_misalignment_deg", "stale_after_s", "outputs", "estimator",
+    for section in ("bus", "imu_mounting", "imu_misalignment_deg", "imu_spec", "stale_after_s", "outputs", "estimator",
                     "baseline", "vehicle"):
         if section in rd.data:
             if not isinstance(rd.data[section], dict):
@@ -740,6 +745,69 @@ def _estimator(rd: _Reader, f: dict[str, Any]) -> None:
 
 MODELS = ("extended", "paper")
 
+# imu_spec: the IMU as its datasheet describes it, key -> (default, lo, hi, meaning). The defaults are those of a
+# typical automotive MEMS IMU (Bosch MM7.10 / SMI230 class: gyro noise 0.01-0.05 deg/s/sqrt(Hz), offset drift
+# over temperature +-1 deg/s, scale factor +-1 to 3 %, cross-axis 0.5-1 deg; the conservative end where a
+# datasheet gives a range). Every noise level of the default filter and its validity tests derives from these
+# (README: "The sensor, described once"); estimator.extended.* still overrides a derived value.
+IMU_SPEC: dict[str, tuple[float, float, float, str]] = {
+    "gyro_noise_density_dps_per_rt_hz": (0.05, 1e-4, 10.0, "gyro white noise (angle random walk)"),
+    "gyro_bias_drift_dps_per_rt_s": (0.003, 1e-6, 10.0,
+                                     "in-run bias drift as a random walk (0.003: 0.2 deg/s within an hour)"),
+    "gyro_turn_on_bias_dps": (1.0, 1e-3, 30.0, "turn-on bias (1 sigma), before the first standstill"),
+    "gyro_scale_error_pct": (1.0, 0.0, 20.0, "scale-factor error (1 sigma)"),
+    "gyro_misalignment_deg": (0.5, 0.0, 10.0, "cross-axis misalignment (1 sigma)"),
+    "accel_bias_mps2": (0.1, 0.0, 5.0, "bias left after calibration (1 sigma): the filter cannot see it"),
+    "accel_scale_error_pct": (1.0, 0.0, 20.0, "scale-factor error (1 sigma)"),
+    "accel_misalignment_deg": (0.5, 0.0, 10.0, "cross-axis misalignment (1 sigma)"),
+    "bandwidth_hz": (7.0, 0.5, 1000.0, "the sensor's own low-pass (2nd-order Butterworth): its group delay"),
+}
+
+
+def _imu_spec(rd: _Reader, f: dict[str, Any]) -> None:
+    """imu_spec: the IMU's datasheet values (IMU_SPEC), SI inside (rad, rad/s, fractions, Hz)."""
+    spec = {key: rd.number("imu_spec." + key, d, allow_zero=lo == 0.0, lo=lo, hi=hi)
+            for key, (d, lo, hi, _) in IMU_SPEC.items()}
+    f["imu_spec"] = spec
+
+
+def imu_delay_s(bandwidth_hz: float) -> float:
+    """Group delay (s) at low frequency of a 2nd-order Butterworth low-pass of that cut-off: sqrt(2) / (2 pi f)."""
+    return math.sqrt(2.0) / (2.0 * math.pi * bandwidth_hz)
+
+
+def _validity(rd: _Reader, f: dict[str, Any], spec: dict[str, float]) -> None:
+    """estimator.validity: the innovation and correction monitors' tests (MonitorParams, CorrectionParams)."""
+    key = "estimator.validity."
+    m, c = MonitorParams(), CorrectionParams()
+    lims = m.limits
+    limits = tuple(rd.number(key + f"innovation_limit_{a}_mps2", v, lo=0.01, hi=20.0)
+                   for a, v in zip("xyz", lims, strict=True))
+    f["monitor"] = MonitorParams(
+        tau_s=rd.number(key + "innovation_window_s", m.tau_s, lo=0.01, hi=60.0),
+        limits=limits,  # type: ignore[arg-type]
+        open_tau_s=rd.number(key + "bias_step_window_s", m.open_tau_s, lo=0.01, hi=60.0),
+        open_limits=(rd.number(key + "bias_step_limit_x_mps2", m.open_limits[0], lo=0.01, hi=20.0),
+                     rd.number(key + "bias_step_limit_y_mps2", m.open_limits[1], lo=0.01, hi=20.0)),
+        hold_s=rd.number(key + "innovation_hold_s", m.hold_s, allow_zero=True, hi=600.0),
+        degrade_limit=rd.number(key + "lateral_drift_limit_mps2", m.degrade_limit, lo=0.01, hi=20.0),
+        baseline_tau_s=rd.number(key + "lateral_level_window_s", m.baseline_tau_s, lo=0.1, hi=3600.0),
+        slip_gain=rd.number(key + "sideslip_rad_per_mps2", m.slip_gain, allow_zero=True, hi=0.1),
+        sensor_sigmas=rd.number(key + "sensor_sigmas", m.sensor_sigmas, allow_zero=True, hi=20.0),
+        gyro_scale_error=spec["gyro_scale_error_pct"] / 100.0,
+        gyro_cross_axis=math.radians(spec["gyro_misalignment_deg"]),
+        accel_scale_error=spec["accel_scale_error_pct"] / 100.0,
+        accel_cross_axis=math.radians(spec["accel_misalignment_deg"]),
+    )
+    f["corrections"] = CorrectionParams(
+        tau_s=rd.number(key + "correction_window_s", c.tau_s, lo=0.05, hi=600.0),
+        sigmas=rd.number(key + "correction_sigmas", c.sigmas, lo=0.5, hi=100.0),
+        hold_s=rd.number(key + "correction_hold_s", c.hold_s, allow_zero=True, hi=600.0),
+        settle_s=rd.number(key + "correction_settle_s", c.settle_s, allow_zero=True, hi=600.0),
+        quiet_fraction=rd.number(key + "correction_quiet_fraction", c.quiet_fraction, lo=0.01, hi=1.0),
+        floor=math.radians(rd.number(key + "correction_floor_deg", math.degrees(c.floor), allow_zero=True, hi=90.0)),
+    )
+
 
 def _estimator_model(rd: _Reader, f: dict[str, Any]) -> None:
     """estimator.model and estimator.extended: the default filter (attitude_bias_ekf) and its noise levels."""
@@ -762,22 +830,43 @@ def _estimator_model(rd: _Reader, f: dict[str, Any]) -> None:
             raise rd.fail(key, f"must be three numbers in [{lo:g}, {hi:g}], got {short(value)}")
         return tuple(float(v) for v in value)  # type: ignore[return-value]
 
+    spec = f["imu_spec"]
+    drift = spec["gyro_bias_drift_dps_per_rt_s"]
+    min_s = rd.number("estimator.gyro_bias_min_s", 0.5)
     f["bias_ekf"] = BiasEkfParams(
-        gyro_noise=deg(rd.number(ext + "gyro_noise_dps_per_rt_s", math.degrees(d.gyro_noise), lo=1e-4, hi=10.0)),
+        gyro_noise=deg(rd.number(ext + "gyro_noise_dps_per_rt_s", spec["gyro_noise_density_dps_per_rt_hz"],
+                                 lo=1e-4, hi=10.0)),
+        # the roll-rate bias state also takes the roll axis' model error (the sideslip rate of a roll-in): its
+        # walk is the filter's, not the sensor's (chosen on the tuning set, bench_bias_steps)
         roll_bias_walk=deg(rd.number(ext + "roll_bias_walk_dps_per_rt_s", math.degrees(d.roll_bias_walk),
                                      lo=1e-6, hi=10.0)),
-        bias_walk=deg(rd.number(ext + "bias_walk_dps_per_rt_s", math.degrees(d.bias_walk), lo=1e-6, hi=10.0)),
+        bias_walk=deg(rd.number(ext + "bias_walk_dps_per_rt_s", drift, lo=1e-6, hi=10.0)),
+        yaw_bias_walk=deg(rd.number(ext + "yaw_bias_walk_dps_per_rt_s", drift, lo=1e-6, hi=10.0)),
         bias_open_walk=deg(rd.number(ext + "bias_open_walk_dps_per_rt_s", math.degrees(d.bias_open_walk),
                                      lo=1e-6, hi=10.0)),
-        accel_noise=triple(ext + "accel_noise_mps2", d.accel_noise, 0.01, 50.0),
-        accel_bias_std=rd.number(ext + "accel_bias_std_mps2", d.accel_bias_std, allow_zero=True, hi=5.0),
-        output_lead_s=rd.number(ext + "imu_delay_s", d.output_lead_s, allow_zero=True, hi=0.2),
+        # the misfit of eq. (6) per body axis (sideslip on y, heave and suspension on z, tyre slip on x);
+        # accel_noise_mps2, its former name, is still read
+        accel_noise=triple(ext + "model_error_mps2", triple(ext + "accel_noise_mps2", d.accel_noise, 0.01, 50.0),
+                           0.01, 50.0),
+        accel_bias_std=rd.number(ext + "accel_bias_std_mps2", spec["accel_bias_mps2"], allow_zero=True, hi=5.0),
+        output_lead_s=rd.number(ext + "imu_delay_s", imu_delay_s(spec["bandwidth_hz"]), allow_zero=True, hi=0.2),
+        initial_bias_std=deg(spec["gyro_turn_on_bias_dps"]),
+        # a standstill's mean of white gyro noise over (at least) gyro_bias_min_s
+        standstill_bias_std=deg(spec["gyro_noise_density_dps_per_rt_hz"] / math.sqrt(min_s)),
+        gyro_scale_error=spec["gyro_scale_error_pct"] / 100.0,
+        gyro_cross_axis=deg(spec["gyro_misalignment_deg"]),
+        accel_scale_error=spec["accel_scale_error_pct"] / 100.0,
+        accel_cross_axis=deg(spec["accel_misalignment_deg"]),
+        rate_error_time_s=rd.number(ext + "rate_error_time_s", d.rate_error_time_s, allow_zero=True, hi=60.0),
+        wdot_tau_s=rd.number(ext + "rate_derivative_tau_s", 0.02, allow_zero=True, hi=1.0),
+        model_error_time_s=rd.number(ext + "model_error_time_s", d.model_error_time_s, allow_zero=True, hi=10.0),
         imu_position_m=triple("vehicle.imu_position_m", d.imu_position_m, -3.0, 3.0),
         gate_sigma=rd.number(ext + "gate_sigma", d.gate_sigma, lo=2.0, hi=100.0),
         max_gap_s=rd.number("estimator.max_gap_s", 0.1, lo=1e-4, hi=3600.0),
         max_abs_roll=deg(rd.number("estimator.max_abs_roll_deg", 80.0, lo=1.0, hi=89.0)),
     )
     f["max_valid_std"] = deg(rd.number(ext + "max_valid_std_deg", 2.0, lo=0.1, hi=30.0))
+    _validity(rd, f, spec)
     f["lean_rate_term"] = rd.get("estimator.lean_rate_term", True, bool)
     # 2 s, not 1: a filter re-initialised mid-corner still has a high gain after 1 s, and the model error of a
     # roll transient then pulls it 5-7 deg off while valid (bench_validity, faults ride: 4 of 75 rides, 0
@@ -814,6 +903,6 @@ def _plain_settings(rd: _Reader, f: dict[str, Any]) -> None:
 # The section readers in the order they run, which is the order in which a file with several
 # errors reports them (the first one found). A new section: one function, added here.
 _SECTIONS: tuple[Callable[[_Reader, dict[str, Any]], None], ...] = (
-    _bus, _dbc, _inputs, _imu_mounting, _trigger, _outputs, _estimator, _estimator_model, _vehicle,
+    _bus, _dbc, _inputs, _imu_mounting, _trigger, _outputs, _estimator, _imu_spec, _estimator_model, _vehicle,
     _plain_settings,
 )

@@ -49,7 +49,7 @@ class BiasEkfParams:
 
     gyro_noise: float = math.radians(0.05)  # roll/pitch random walk, rad/sqrt(s)
     roll_bias_walk: float = math.radians(0.02)  # roll-rate bias random walk, rad/s/sqrt(s)
-    bias_walk: float = math.radians(0.003)  # pitch- and yaw-rate bias random walk, rad/s/sqrt(s)
+    bias_walk: float = math.radians(0.003)  # pitch-rate bias random walk, rad/s/sqrt(s)
     bias_open_walk: float = math.radians(0.3)  # roll/pitch-rate bias walk while the monitor opened it
     accel_noise: tuple[float, float, float] = (1.0, 2.0, 1.0)  # m/s^2, error of eq. (6) per body axis
     accel_bias_std: float = 0.1  # m/s^2, accelerometer bias the filter cannot see (std floor = this / g)
@@ -64,6 +64,15 @@ class BiasEkfParams:
     max_gap_s: float = 0.1  # s, a longer interval re-initialises from the measurements
     max_abs_roll: float = math.radians(80.0)
     max_abs_pitch: float = math.radians(45.0)
+    # the sensor's systematic errors (imu_spec in the config; 0: none) and how the model's errors are counted
+    yaw_bias_walk: float = math.radians(0.003)  # yaw-rate bias random walk, rad/s/sqrt(s)
+    gyro_scale_error: float = 0.0  # gyro scale-factor error (1 sigma, fraction)
+    gyro_cross_axis: float = 0.0  # gyro cross-axis misalignment (1 sigma, rad)
+    accel_scale_error: float = 0.0  # accelerometer scale-factor error (1 sigma, fraction)
+    accel_cross_axis: float = 0.0  # accelerometer cross-axis misalignment (1 sigma, rad)
+    rate_error_time_s: float = 0.0  # s, how long a rate error acts before the accelerometers see it (0: off)
+    wdot_tau_s: float = 0.0  # s, low-pass of the rates' derivative for the lever arm (0: the raw difference)
+    model_error_time_s: float = 0.01  # s, correlation time of eq. (6)'s misfit: R per sample grows below it
 
     def __post_init__(self) -> None:
         limits = {
@@ -71,7 +80,9 @@ class BiasEkfParams:
             "bias_open_walk": (1e-8, 1.0), "accel_bias_std": (0.0, 5.0), "initial_roll_std": (1e-4, 1.0),
             "initial_pitch_std": (1e-4, 1.0), "initial_bias_std": (1e-5, 0.5), "standstill_bias_std": (1e-5, 0.5),
             "output_lead_s": (0.0, 0.2), "gate_sigma": (2.0, 100.0), "gate_hold_s": (0.0, 10.0),
-            "max_gap_s": (1e-4, 3600.0),
+            "max_gap_s": (1e-4, 3600.0), "yaw_bias_walk": (1e-8, 1.0), "gyro_scale_error": (0.0, 0.2),
+            "gyro_cross_axis": (0.0, 0.2), "accel_scale_error": (0.0, 0.2), "accel_cross_axis": (0.0, 0.2),
+            "rate_error_time_s": (0.0, 60.0), "wdot_tau_s": (0.0, 1.0), "model_error_time_s": (0.0, 10.0),
         }
         for key, (lo, hi) in limits.items():
             value = getattr(self, key)
@@ -128,6 +139,11 @@ def parameter_vector(params: BiasEkfParams, gravity: float = STANDARD_GRAVITY) -
     prm[step.K_Q_ANG], prm[step.K_Q_BX], prm[step.K_Q_B] = p.gyro_noise**2, p.roll_bias_walk**2, p.bias_walk**2
     prm[step.K_Q_OPEN], prm[step.K_LEAD] = p.bias_open_walk**2, p.output_lead_s
     prm[step.K_ANCHOR_VAR], prm[step.K_FLOOR2] = p.standstill_bias_std**2, (p.accel_bias_std / gravity) ** 2
+    prm[step.K_BY_WALK], prm[step.K_BZ_WALK] = p.bias_walk**2, p.yaw_bias_walk**2
+    prm[step.K_Q_GYRO_SCALE] = p.gyro_scale_error**2 * p.rate_error_time_s
+    prm[step.K_Q_GYRO_CROSS] = p.gyro_cross_axis**2 * p.rate_error_time_s
+    prm[step.K_R_ACCEL_SCALE], prm[step.K_R_ACCEL_CROSS] = p.accel_scale_error**2, p.accel_cross_axis**2
+    prm[step.K_WDOT_TAU], prm[step.K_MODEL_TIME] = p.wdot_tau_s, p.model_error_time_s
     return [float(v) for v in prm]
 
 

@@ -42,12 +42,21 @@ NAN = math.nan
 # aux: time state, counters and the last outputs
 (A_HAS_PREV, A_PREV_T, A_PWX, A_PWY, A_PWZ, A_START, A_OPEN_ROLL, A_OPEN_PITCH, A_GATE_X, A_GATE_Y, A_GATE_Z,
  A_RESETS, A_REJECTED, A_GATED_X, A_GATED_Y, A_GATED_Z, A_E0, A_E1, A_E2, A_NIS, A_GATED_NOW, A_OUT_ROLL,
- A_OUT_PITCH, A_CORR_ROLL, A_CORR_PITCH) = range(25)
-AUX_SIZE = 25
+ A_OUT_PITCH, A_CORR_ROLL, A_CORR_PITCH, A_DWX, A_DWY, A_DWZ, A_Q_ROLL, A_Q_PITCH) = range(30)
+AUX_SIZE = 30  # A_DW*: the body rates' derivative, low-passed over prm[K_WDOT_TAU] (rad/s^2); A_Q_*: the process
+# noise (rad^2) the last prediction added to roll and pitch
 # prm: the constants of one filter
 (K_GRAV, K_R0, K_R1, K_R2, K_RX, K_RY, K_RZ, K_GATE2, K_GATE_HOLD, K_ROLL_VAR0, K_PITCH_VAR0, K_MAX_ROLL,
- K_MAX_PITCH, K_MAX_GAP, K_Q_ANG, K_Q_BX, K_Q_B, K_Q_OPEN, K_LEAD, K_ANCHOR_VAR, K_FLOOR2) = range(21)
-PRM_SIZE = 21
+ K_MAX_PITCH, K_MAX_GAP, K_Q_ANG, K_Q_BX, K_Q_B, K_Q_OPEN, K_LEAD, K_ANCHOR_VAR, K_FLOOR2,
+ K_Q_GYRO_SCALE, K_Q_GYRO_CROSS, K_R_ACCEL_SCALE, K_R_ACCEL_CROSS, K_WDOT_TAU, K_MODEL_TIME, K_BY_WALK,
+ K_BZ_WALK) = range(29)
+PRM_SIZE = 29
+# K_Q_GYRO_SCALE, K_Q_GYRO_CROSS: the gyro's scale-factor and cross-axis errors as rate-proportional noise,
+#   sigma^2 * correlation time (s): each body rate w_i adds (scale * w_i^2 + cross * (w_j^2 + w_k^2)) * ts
+#   to its axis' error, mapped onto roll and pitch by eq. (5)
+# K_R_ACCEL_SCALE, K_R_ACCEL_CROSS: the accelerometer's, sigma^2 (1): R_i += scale a_i^2 + cross (a_j^2 + a_k^2)
+# K_MODEL_TIME (s): how long eq. (6)'s misfit stays correlated; R per sample is K_R * max(1, K_MODEL_TIME / ts)
+# K_Q_BX, K_BY_WALK, K_BZ_WALK: the bias random walks (rad/s)^2 per s per axis (K_Q_B: kept for the bank)
 
 
 def clamp(value: float, limit: float) -> float:
@@ -96,12 +105,12 @@ def lever_arm_accel(wx: float, wy: float, wz: float, ax: float, ay: float, az: f
     )
 
 
-def predict_step(s, wx: float, wy: float, wz: float, ts: float, q_ang: float, q_bx: float, q_by: float,
-                 q_bz: float, max_roll: float, max_pitch: float) -> None:
+def predict_step(s, wx: float, wy: float, wz: float, ts: float, q_roll: float, q_pitch: float, q_bx: float,
+                 q_by: float, q_bz: float, max_roll: float, max_pitch: float) -> None:
     """A priori step of ``s`` over ts (s) with the raw body rates w (rad/s) over the interval.
 
     Euler forward of eq. (9) (corrected eq. 5) on w - bias, roll and pitch clamped to
-    +-max_roll, +-max_pitch; P = F P F^T + diag(q_ang, q_ang, q_bx, q_by, q_bz) with the
+    +-max_roll, +-max_pitch; P = F P F^T + diag(q_roll, q_pitch, q_bx, q_by, q_bz) with the
     first-order transition F = I + Fc ts.
     """
     phi, theta = s[0], s[1]
@@ -134,14 +143,41 @@ def predict_step(s, wx: float, wy: float, wz: float, ts: float, q_ang: float, q_
     m10 = a10 * p00 + a11 * p01 + b12 * p02 + b13 * p03 + b14 * p04
     m11 = a10 * p01 + a11 * p11 + b12 * p12 + b13 * p13 + b14 * p14
     # P_aa' = M A^T + N B^T
-    s[5] = m00 + m01 * a01 + n00 * b02 + n02 * b04 + q_ang
+    s[5] = m00 + m01 * a01 + n00 * b02 + n02 * b04 + q_roll
     s[6] = m00 * a10 + m01 * a11 + n00 * b12 + n01 * b13 + n02 * b14
-    s[10] = m10 * a10 + m11 * a11 + n10 * b12 + n11 * b13 + n12 * b14 + q_ang
+    s[10] = m10 * a10 + m11 * a11 + n10 * b12 + n11 * b13 + n12 * b14 + q_pitch
     s[7], s[8], s[9] = n00, n01, n02
     s[11], s[12], s[13] = n10, n11, n12
     s[14] = p22 + q_bx
     s[17] = p33 + q_by
     s[19] = p44 + q_bz
+
+
+def attitude_process_noise(phi: float, theta: float, wx: float, wy: float, wz: float, ts: float, q_ang: float,
+                           q_scale: float, q_cross: float) -> tuple[float, float]:
+    """Process noise (rad^2) of roll and pitch over ts (s) with the bias-corrected body rates w (rad/s).
+
+    The gyro's white noise (q_ang, rad^2/s) plus its scale-factor and cross-axis errors as
+    rate-proportional noise: axis i's rate error has the variance per second
+    q_scale w_i^2 + q_cross (w_j^2 + w_k^2), mapped onto the roll and pitch rates by eq. (5)
+    (corrected first row): roll rate = c_theta w_x + s_theta w_z, pitch rate =
+    t_phi s_theta w_x + w_y - t_phi c_theta w_z.
+    """
+    xx, yy, zz = wx * wx, wy * wy, wz * wz
+    vx = q_scale * xx + q_cross * (yy + zz)
+    vy = q_scale * yy + q_cross * (xx + zz)
+    vz = q_scale * zz + q_cross * (xx + yy)
+    st, ct = math.sin(theta), math.cos(theta)
+    tp = math.tan(phi)
+    roll = ct * ct * vx + st * st * vz
+    pitch = tp * tp * (st * st * vx + ct * ct * vz) + vy
+    return (q_ang + roll) * ts, (q_ang + pitch) * ts
+
+
+def accel_error_variance(ax: float, ay: float, az: float, scale: float, cross: float) -> tuple[float, float, float]:
+    """The accelerometer's scale-factor and cross-axis errors (sigma^2, 1) at specific force a (m/s^2): (m/s^2)^2."""
+    xx, yy, zz = ax * ax, ay * ay, az * az
+    return scale * xx + cross * (yy + zz), scale * yy + cross * (xx + zz), scale * zz + cross * (xx + yy)
 
 
 def innovation_variance(s, h0: float, h1: float, h2: float, h3: float, h4: float, r: float) -> float:
@@ -303,7 +339,18 @@ def reset_aux(s, aux) -> None:
     aux[A_GATE_X] = aux[A_GATE_Y] = aux[A_GATE_Z] = INF
     aux[A_E0] = aux[A_E1] = aux[A_E2] = aux[A_NIS] = aux[A_GATED_NOW] = 0.0
     aux[A_CORR_ROLL] = aux[A_CORR_PITCH] = 0.0
+    aux[A_DWX] = aux[A_DWY] = aux[A_DWZ] = aux[A_Q_ROLL] = aux[A_Q_PITCH] = 0.0
     aux[A_OUT_ROLL], aux[A_OUT_PITCH] = s[0], s[1]
+
+
+def rate_derivative(aux, gx: float, gy: float, gz: float, ts: float, tau: float) -> tuple[float, float, float]:
+    """The body rates' derivative (rad/s^2): the backward difference of the raw rates over ts (s), low-passed
+    over tau (s) in aux[A_DW*] (a first-order filter: the difference alone is mostly the gyro's noise)."""
+    a = ts / (tau + ts)
+    aux[A_DWX] += a * ((gx - aux[A_PWX]) / ts - aux[A_DWX])
+    aux[A_DWY] += a * ((gy - aux[A_PWY]) / ts - aux[A_DWY])
+    aux[A_DWZ] += a * ((gz - aux[A_PWZ]) / ts - aux[A_DWZ])
+    return aux[A_DWX], aux[A_DWY], aux[A_DWZ]
 
 
 def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: float, ay: float, az: float,
@@ -325,7 +372,7 @@ def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: floa
         aux[A_REJECTED] += 1.0
         return False
     max_roll, max_pitch = prm[K_MAX_ROLL], prm[K_MAX_PITCH]
-    aux[A_CORR_ROLL] = aux[A_CORR_PITCH] = 0.0
+    aux[A_CORR_ROLL] = aux[A_CORR_PITCH] = aux[A_Q_ROLL] = aux[A_Q_PITCH] = 0.0
     if ts == 0.0:
         if has_prev:  # a gap: start afresh from the measurements
             aux[A_RESETS] += 1.0
@@ -336,18 +383,24 @@ def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: floa
         initialise_step(s, phi, theta, prm[K_ROLL_VAR0], prm[K_PITCH_VAR0])
         aux[A_START] = t
     else:
-        pwx, pwy, pwz = aux[A_PWX], aux[A_PWY], aux[A_PWZ]
+        wx, wy, wz = 0.5 * (aux[A_PWX] + gx), 0.5 * (aux[A_PWY] + gy), 0.5 * (aux[A_PWZ] + gz)
         q_open = prm[K_Q_OPEN] * ts
         q_bx = q_open if t < aux[A_OPEN_ROLL] else prm[K_Q_BX] * ts
-        q_by = q_open if t < aux[A_OPEN_PITCH] else prm[K_Q_B] * ts
-        predict_step(s, 0.5 * (pwx + gx), 0.5 * (pwy + gy), 0.5 * (pwz + gz), ts, prm[K_Q_ANG] * ts, q_bx, q_by,
-                     prm[K_Q_B] * ts, max_roll, max_pitch)
+        q_by = q_open if t < aux[A_OPEN_PITCH] else prm[K_BY_WALK] * ts
+        q_roll, q_pitch = attitude_process_noise(s[0], s[1], wx - s[2], wy - s[3], wz - s[4], ts, prm[K_Q_ANG],
+                                                 prm[K_Q_GYRO_SCALE], prm[K_Q_GYRO_CROSS])
+        predict_step(s, wx, wy, wz, ts, q_roll, q_pitch, q_bx, q_by, prm[K_BZ_WALK] * ts, max_roll, max_pitch)
+        aux[A_Q_ROLL], aux[A_Q_PITCH] = q_roll, q_pitch
+        dwx, dwy, dwz = rate_derivative(aux, gx, gy, gz, ts, prm[K_WDOT_TAU])
         if measure:
             phi_prior, theta_prior = s[0], s[1]
+            per_sample = max(1.0, prm[K_MODEL_TIME] / ts)  # a misfit correlated over K_MODEL_TIME counts once
+            ra0, ra1, ra2 = accel_error_variance(ax, ay, az, prm[K_R_ACCEL_SCALE], prm[K_R_ACCEL_CROSS])
             e0, e1, e2, nis, gated = update_step(
-                s, aux, t, gx, gy, gz, (gx - pwx) / ts, (gy - pwy) / ts, (gz - pwz) / ts, ax, ay, az, v, vdot,
-                vdot_var, prm[K_GRAV], prm[K_R0], prm[K_R1], prm[K_R2], prm[K_RX], prm[K_RY], prm[K_RZ],
-                prm[K_GATE2], prm[K_GATE_HOLD], prm[K_ROLL_VAR0], prm[K_PITCH_VAR0], max_roll, max_pitch)
+                s, aux, t, gx, gy, gz, dwx, dwy, dwz, ax, ay, az, v, vdot, vdot_var, prm[K_GRAV],
+                prm[K_R0] * per_sample + ra0, prm[K_R1] * per_sample + ra1, prm[K_R2] * per_sample + ra2,
+                prm[K_RX], prm[K_RY], prm[K_RZ], prm[K_GATE2], prm[K_GATE_HOLD], prm[K_ROLL_VAR0],
+                prm[K_PITCH_VAR0], max_roll, max_pitch)
             aux[A_E0], aux[A_E1], aux[A_E2], aux[A_NIS], aux[A_GATED_NOW] = e0, e1, e2, nis, float(gated)
             aux[A_CORR_ROLL], aux[A_CORR_PITCH] = s[0] - phi_prior, s[1] - theta_prior
             if gated:
@@ -361,5 +414,6 @@ def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: floa
 
 # every function of the step, for ``jit_compiler.jit_functions`` (the compiled copies call one another)
 KERNEL_FUNCTIONS = (euler_rates, sample_interval, clamp, measurement, lever_arm_accel, predict_step,
-                    innovation_variance, scalar_update, update_step, anchor_step, initialise_step, solve_attitude,
-                    output_step, reset_aux, filter_step)
+                    attitude_process_noise, accel_error_variance, rate_derivative, innovation_variance,
+                    scalar_update, update_step, anchor_step, initialise_step, solve_attitude, output_step, reset_aux,
+                    filter_step)

@@ -40,12 +40,14 @@ S_SLIP, S_SLIP_SLOW, S_BASE, S_LONG = range(6, 10)  # roll-in allowance over tau
 S_HAS_PREV_T, S_PREV_T = 10, 11  # time (s) of the previous update
 S_DEGRADED_UNTIL, S_OPEN_ROLL, S_OPEN_PITCH = range(12, 15)  # s; 1.0/0.0
 S_ALARMS = 15  # times the output turned degraded (kept by a reset)
-STATE_SIZE = 16
+S_SENSOR = 16  # 3 slots: the sensor's declared systematic misfit (1 sigma, m/s^2, body x, y, z) over tau_s
+STATE_SIZE = 19
 # the constants prm
 K_TAU_S, K_LIMIT_X, K_LIMIT_Y, K_LIMIT_Z = range(4)  # s, m/s^2
 K_OPEN_TAU_S, K_OPEN_LIMIT_X, K_OPEN_LIMIT_Y, K_HOLD = range(4, 8)  # s, m/s^2, m/s^2, s
 K_DEGRADE_LIMIT, K_BASELINE_TAU_S, K_SLIP_GAIN = range(8, 11)  # m/s^2, s, rad per m/s^2
-PRM_SIZE = 11
+K_SENSOR_SIGMAS, K_GYRO_SCALE2, K_GYRO_CROSS2, K_ACCEL_SCALE2, K_ACCEL_CROSS2 = range(11, 16)  # 1; sigma^2 (1)
+PRM_SIZE = 16
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,17 @@ class MonitorParams:
     degrade_limit: float = 0.2  # m/s^2: the 1 s lateral misfit beyond this plus the roll-in allowance degrades
     baseline_tau_s: float = 30.0  # s: the lateral misfit's long-run level (an accelerometer bias) is no alarm
     slip_gain: float = 0.006  # rad of sideslip per m/s^2 of lateral acceleration: allowance on the y limit
+    # the IMU's declared scale-factor and cross-axis errors (imu_spec; 1 sigma, fraction and rad) make a
+    # misfit of eq. (6) that grows with the specific force and with psi_dot V; the limits grow by
+    # sensor_sigmas times its std (sensor_misfit), so a sensor within its datasheet is no alarm. Off (0) by
+    # default: on the tuning set (bench_bias_steps) 1 sigma of it let roll-rate bias steps pass valid for
+    # 2.7 s against 0.7 s without, and the correction test in sigma units already removed the false alarms
+    # the sensor's errors caused on race circuits
+    sensor_sigmas: float = 0.0
+    gyro_scale_error: float = 0.0
+    gyro_cross_axis: float = 0.0
+    accel_scale_error: float = 0.0
+    accel_cross_axis: float = 0.0
 
 
 def monitor_parameters(params: MonitorParams) -> list[float]:
@@ -65,7 +78,9 @@ def monitor_parameters(params: MonitorParams) -> list[float]:
     return [float(params.tau_s), float(params.limits[0]), float(params.limits[1]), float(params.limits[2]),
             float(params.open_tau_s), float(params.open_limits[0]), float(params.open_limits[1]),
             float(params.hold_s), float(params.degrade_limit), float(params.baseline_tau_s),
-            float(params.slip_gain)]
+            float(params.slip_gain), float(params.sensor_sigmas), float(params.gyro_scale_error) ** 2,
+            float(params.gyro_cross_axis) ** 2, float(params.accel_scale_error) ** 2,
+            float(params.accel_cross_axis) ** 2]
 
 
 def monitor_reset(s) -> None:
@@ -74,6 +89,7 @@ def monitor_reset(s) -> None:
         s[S_FAST + i] = 0.0
         s[S_SLOW + i] = 0.0
     s[S_SLIP], s[S_SLIP_SLOW], s[S_BASE], s[S_LONG] = 0.0, 0.0, 0.0, 0.0
+    s[S_SENSOR], s[S_SENSOR + 1], s[S_SENSOR + 2] = 0.0, 0.0, 0.0
     s[S_HAS_PREV_T], s[S_PREV_T] = 0.0, 0.0
     s[S_DEGRADED_UNTIL], s[S_OPEN_ROLL], s[S_OPEN_PITCH] = -math.inf, 0.0, 0.0
 
@@ -100,10 +116,25 @@ def monitor_axis(s, i: int, e: float, a_fast: float, a_slow: float, limit: float
     return abs(fast) > limit
 
 
+def sensor_misfit(prm, ax: float, ay: float, az: float, wx: float, wy: float, wz: float,
+                  speed: float) -> tuple[float, float, float]:
+    """The misfit (1 sigma, m/s^2, body x, y, z) that the IMU's declared scale-factor and cross-axis errors put
+    into eq. (6) at specific force a (m/s^2), body rates w (rad/s) and V (m/s): the accelerometer's own, and
+    the gyro's through the centripetal term (psi_dot V: yaw rate on y, roll rate through sin(theta))."""
+    gs, gc, acs, acc = prm[K_GYRO_SCALE2], prm[K_GYRO_CROSS2], prm[K_ACCEL_SCALE2], prm[K_ACCEL_CROSS2]
+    xx, yy, zz = ax * ax, ay * ay, az * az
+    yaw_rate_var = gs * wz * wz + gc * (wx * wx + wy * wy)
+    v2 = speed * speed
+    return (math.sqrt(acs * xx + acc * (yy + zz)), math.sqrt(acs * yy + acc * (xx + zz) + v2 * yaw_rate_var),
+            math.sqrt(acs * zz + acc * (xx + yy)))
+
+
 def monitor_update(s, prm, t: float, e0: float, e1: float, e2: float, gated_x: bool, gated_y: bool,
-                   gated_z: bool, speed: float, roll_rate: float, gravity: float, accel_long_std: float) -> None:
+                   gated_z: bool, speed: float, roll_rate: float, gravity: float, accel_long_std: float,
+                   sensor_x: float, sensor_y: float, sensor_z: float) -> None:
     """One filter update at time t (s): innovation e (m/s^2), gated axes, V (m/s), roll rate (rad/s), gravity
-    (m/s^2) and the uncertainty of dV/dt (m/s^2, std) the filter was given."""
+    (m/s^2), the uncertainty of dV/dt (m/s^2, std) the filter was given and the sensor's misfit
+    (``sensor_misfit``, m/s^2)."""
     dt = t - s[S_PREV_T] if s[S_HAS_PREV_T] != 0.0 else 0.0
     s[S_HAS_PREV_T], s[S_PREV_T] = 1.0, t
     dt = dt if dt > 0.0 else 0.0  # as max(0.0, dt): NaN counts as 0
@@ -115,19 +146,23 @@ def monitor_update(s, prm, t: float, e0: float, e1: float, e2: float, gated_x: b
     s[S_SLIP] += a_fast * (slip - s[S_SLIP])
     s[S_SLIP_SLOW] += a_slow * (slip - s[S_SLIP_SLOW])  # the same allowance, low-passed like the slow averages
     s[S_LONG] += a_fast * (accel_long_std - s[S_LONG])
+    k = prm[K_SENSOR_SIGMAS]
+    s[S_SENSOR] += a_fast * (k * sensor_x - s[S_SENSOR])
+    s[S_SENSOR + 1] += a_fast * (k * sensor_y - s[S_SENSOR + 1])
+    s[S_SENSOR + 2] += a_fast * (k * sensor_z - s[S_SENSOR + 2])
     alarm = False
-    if not gated_x and monitor_axis(s, 0, e0, a_fast, a_slow, prm[K_LIMIT_X] + s[S_LONG]):
+    if not gated_x and monitor_axis(s, 0, e0, a_fast, a_slow, prm[K_LIMIT_X] + s[S_LONG] + s[S_SENSOR]):
         alarm = True
-    if not gated_y and monitor_axis(s, 1, e1, a_fast, a_slow, prm[K_LIMIT_Y] + s[S_SLIP]):
+    if not gated_y and monitor_axis(s, 1, e1, a_fast, a_slow, prm[K_LIMIT_Y] + s[S_SLIP] + s[S_SENSOR + 1]):
         alarm = True
-    if not gated_z and monitor_axis(s, 2, e2, a_fast, a_slow, prm[K_LIMIT_Z]):
+    if not gated_z and monitor_axis(s, 2, e2, a_fast, a_slow, prm[K_LIMIT_Z] + s[S_SENSOR + 2]):
         alarm = True
     s[S_OPEN_PITCH] = 1.0 if abs(s[S_SLOW]) > prm[K_OPEN_LIMIT_X] else 0.0
     s[S_OPEN_ROLL] = 1.0 if abs(s[S_SLOW + 1]) > prm[K_OPEN_LIMIT_Y] else 0.0
     if not gated_y and not monitor_degraded(s, t):  # learn the long-run level only from trusted stretches
         a_base = dt / prm[K_BASELINE_TAU_S]
         s[S_BASE] += (a_base if a_base < 1.0 else 1.0) * (e1 - s[S_BASE])
-    if abs(s[S_SLOW + 1] - s[S_BASE]) > prm[K_DEGRADE_LIMIT] + s[S_SLIP_SLOW]:
+    if abs(s[S_SLOW + 1] - s[S_BASE]) > prm[K_DEGRADE_LIMIT] + s[S_SLIP_SLOW] + s[S_SENSOR + 1]:
         alarm = True  # a roll-rate bias moving outside a roll-in: roll itself is moving
     if alarm:
         if not monitor_degraded(s, t):
@@ -136,7 +171,7 @@ def monitor_update(s, prm, t: float, e0: float, e1: float, e2: float, gated_x: b
 
 
 # every function of the monitor, for jit_compiler.jit_functions
-KERNEL_FUNCTIONS = (monitor_reset, monitor_degraded, monitor_axis, monitor_update)
+KERNEL_FUNCTIONS = (monitor_reset, monitor_degraded, monitor_axis, sensor_misfit, monitor_update)
 
 
 class InnovationMonitor:
@@ -167,11 +202,13 @@ class InnovationMonitor:
         return t < self.s[S_DEGRADED_UNTIL]
 
     def update(self, t: float, innovation: Sequence[float], gated: Sequence[bool], speed: float = 0.0,
-               roll_rate: float = 0.0, gravity: float = 9.80665, accel_long_std: float = 0.0) -> None:
-        """One filter update at time t (s): innovation (m/s^2), gated axes, V (m/s), roll rate (rad/s), and the
-        uncertainty of dV/dt (m/s^2, std) the filter was given."""
+               roll_rate: float = 0.0, gravity: float = 9.80665, accel_long_std: float = 0.0,
+               sensor: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+        """One filter update at time t (s): innovation (m/s^2), gated axes, V (m/s), roll rate (rad/s), the
+        uncertainty of dV/dt (m/s^2, std) the filter was given and the sensor's misfit (m/s^2, sensor_misfit)."""
         monitor_update(self.s, self.prm, t, innovation[0], innovation[1], innovation[2], bool(gated[0]),
-                       bool(gated[1]), bool(gated[2]), speed, roll_rate, gravity, accel_long_std)
+                       bool(gated[1]), bool(gated[2]), speed, roll_rate, gravity, accel_long_std, sensor[0],
+                       sensor[1], sensor[2])
 
     @property
     def level(self) -> tuple[float, float, float]:

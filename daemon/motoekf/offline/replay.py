@@ -98,6 +98,7 @@ class TruthComparison:
     """
 
     WRONG_DEG = 5.0  # an output flagged valid but further than this from the truth is valid while wrong
+    MAX_INTERVAL_S = 0.1  # a sample stands for the time since the one before, at most this (a gap is no time)
 
     def __init__(self, truth_path: str | Path, skip_s: float = 0.0, sample_s: float = 0.01,
                  model: str = "extended") -> None:
@@ -111,14 +112,18 @@ class TruthComparison:
         self._start: float | None = None
         self.sums = {k: AccuracySums() for k in ("output_roll", "output_pitch", "paper_roll", "paper_pitch",
                                                   "baseline_roll")}
-        self.n = self.valid = self.valid_wrong = self.valid_wrong_pitch = self.within_3sigma = 0
+        self.n = self.valid = self.within_3sigma = 0
+        self.valid_wrong_s = self.valid_wrong_pitch_s = 0.0  # each sample counts for its interval (any rate)
         self.max_valid_error = self.max_valid_pitch_error = 0.0
+        self._prev_t: float | None = None
 
     def add(self, t: float, roll_deg: float, pitch_deg: float, baseline_roll_deg: float,
             paper_roll_deg: float = math.nan, paper_pitch_deg: float = math.nan, status: int = 0,
             roll_std_deg: float = math.nan) -> None:
         if self._start is None:
             self._start = t
+        dt = self.sample_s if self._prev_t is None else min(max(t - self._prev_t, 0.0), self.MAX_INTERVAL_S)
+        self._prev_t = t
         if t < self._start + self.skip_s:
             return
         ref = self.matcher.match(t)
@@ -135,12 +140,12 @@ class TruthComparison:
         if status & VALID:
             err = abs(roll_deg - roll_ref)
             self.valid += 1
-            self.valid_wrong += err > self.WRONG_DEG
+            self.valid_wrong_s += dt if err > self.WRONG_DEG else 0.0
             self.within_3sigma += err <= 3.0 * roll_std_deg
             if err > self.max_valid_error:
                 self.max_valid_error = err
             err = abs(pitch_deg - pitch_ref)
-            self.valid_wrong_pitch += err > self.WRONG_DEG
+            self.valid_wrong_pitch_s += dt if err > self.WRONG_DEG else 0.0
             if err > self.max_valid_pitch_error:
                 self.max_valid_pitch_error = err
 
@@ -155,9 +160,9 @@ class TruthComparison:
         out: dict[str, Any] = {k: v.result() for k, v in self.sums.items()}
         out["model"] = self.model
         out["valid_pct"] = 100.0 * self.valid / max(self.n, 1)
-        out["valid_wrong_s"] = self.valid_wrong * self.sample_s
+        out["valid_wrong_s"] = self.valid_wrong_s
         out["max_valid_error_deg"] = self.max_valid_error
-        out["valid_wrong_pitch_s"] = self.valid_wrong_pitch * self.sample_s
+        out["valid_wrong_pitch_s"] = self.valid_wrong_pitch_s
         out["max_valid_pitch_error_deg"] = self.max_valid_pitch_error
         out["within_3sigma_pct"] = 100.0 * self.within_3sigma / max(self.valid, 1)
         return out
