@@ -370,7 +370,9 @@ def test_imu_delay_comes_from_the_imu_filter(tmp_path):
         write_truth_csv(ride, truth)
         lags.append(estimate_imu_delay([extract_run(RunSpec(log, truth))], [log]))
     none, f7, f35 = lags
-    assert none.on_edge and none.lag_s == 0.0 and none.rmse_at_lag == none.rmse_at_0
+    # no IMU filter: no lag to speak of (measured 1.8 ms: the 20 ms low-pass of the lever arm's rate derivative;
+    # 0 with the raw difference)
+    assert none.lag_s < 0.005 and none.rmse_at_lag <= none.rmse_at_0
     assert not f7.on_edge and not f35.on_edge
     assert 1.5 < f35.lag_s / f7.lag_s < 2.5  # measured 54.2 / 29.9 ms = 1.8 (group delay ~ 1 / cut-off)
 
