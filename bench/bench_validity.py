@@ -34,10 +34,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from bench_accuracy import format_table as accuracy_table  # the same table layout (bench/ is on sys.path)
 from bench_accuracy import parse_names
+from motoekf.attitude_pipeline import CONVERGING, DEGRADED, IMU_STALE, INPUT_REJECTED, SPEED_STALE
 from motoekf.config import DEFAULT_CONFIG, load_config
 from motoekf.offline.replay import replay_log
 from motoekf.sim.ride_simulator import SCENARIOS, simulate, write_candump, write_candump_for_config, write_truth_csv
@@ -98,6 +100,17 @@ CASES: tuple[Case, ...] = (
          {"gyro_bias_dps": (1.0, 2.0), "accel_bias": (0.15, 0.25), "imu_pos": (0.2, 0.0, 1.0),
           "sideslip_per_alat": 0.006}, _radii(0.975), (0.0, 0.0, 2.0)),
 )
+# The tuning set's own sensor cases (the default bike): the held-out set has other bikes and seeds
+_AUTOMOTIVE_TUNING = {"gyro_scale_error": 0.01, "accel_scale_error": 0.01, "gyro_misalignment_deg": 0.5,
+                      "accel_misalignment_deg": 0.5, "gyro_bias_walk_dps": 0.003}
+CASES = CASES + (
+    Case("automotive", "scale factor 1 %, cross-axis 0.5 deg, bias walk 0.003 deg/s/sqrt(s)", _AUTOMOTIVE_TUNING),
+    Case("yaw_drift", "automotive IMU, yaw-rate bias 0 -> 1.5 deg/s from 20 to 80 s",
+         {**_AUTOMOTIVE_TUNING, "gyro_bias_ramp_dps": (0.0, 0.0, 1.5), "gyro_bias_ramp_s": (20.0, 80.0)}),
+    Case("roll_drift", "automotive IMU, roll- and pitch-rate bias 0 -> -1 / 0.8 deg/s from 20 to 80 s",
+         {**_AUTOMOTIVE_TUNING, "gyro_bias_ramp_dps": (-1.0, 0.8, 0.0), "gyro_bias_ramp_s": (20.0, 80.0)}),
+)
+
 # The held-out set: bikes, sensors and seeds that chose nothing. Every default was chosen on CASES with
 # the tuning seeds; these are only reported (README quotes them). An automotive IMU (simulate --imu
 # automotive: 1 % scale factor, 0.5 deg cross-axis, bias walk, quantisation) on other bikes than the
@@ -139,11 +152,17 @@ COLUMNS = (  # (header, unit, key, format)
     ("valid, pitch>5", "s", "valid_wrong_pitch_s", "{:.2f}"),
     ("max roll valid", "deg", "max_valid_error_deg", "{:.2f}"),
     ("max pitch valid", "deg", "max_valid_pitch_error_deg", "{:.2f}"),
+    ("converging", "%", "conv_pct", "{:.1f}"),
+    ("degraded: monitors", "%", "monitor_pct", "{:.1f}"),
+    ("degraded: std", "%", "std_gate_pct", "{:.1f}"),
+    ("stale", "%", "stale_pct", "{:.1f}"),
+    ("rejected", "%", "rejected_pct", "{:.1f}"),
     ("paper roll RMSE", "deg", "paper_roll_rmse", "{:.2f}"),
     ("paper pitch RMSE", "deg", "paper_pitch_rmse", "{:.2f}"),
     ("paper roll max", "deg", "paper_roll_max", "{:.2f}"),
 )
-_MEAN = ("roll_rmse", "pitch_rmse", "valid_pct", "paper_roll_rmse", "paper_pitch_rmse")
+_MEAN = ("roll_rmse", "pitch_rmse", "valid_pct", "paper_roll_rmse", "paper_pitch_rmse", "conv_pct", "monitor_pct",
+         "std_gate_pct", "stale_pct", "rejected_pct")
 _SUM = ("valid_wrong_s", "valid_wrong_pitch_s")
 _MAX = ("max_valid_error_deg", "max_valid_pitch_error_deg", "paper_roll_max")
 
@@ -156,8 +175,12 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 
 
 def write_config(path: Path, overrides: dict[str, Any]) -> Path:
-    """The default config with overrides merged in, as a YAML file at path (its DBC is the packaged one)."""
+    """The base config (the default, or --base-config's overrides on it) with overrides merged in, as a YAML file
+    at path (its DBC is the packaged one)."""
     base = yaml.safe_load(Path(DEFAULT_CONFIG).read_text())
+    extra = os.environ.get("MOTOEKF_BENCH_BASE")  # --base-config, for the workers
+    if extra:
+        base = _merge(base, yaml.safe_load(Path(extra).read_text()) or {})
     path.write_text(yaml.safe_dump(_merge(base, overrides), sort_keys=False))
     return path
 
@@ -182,16 +205,16 @@ def run_ride(case: Case, scenario: str, seed: int, duration: float, tmp: str, ke
         write_candump(ride, log)
     write_truth_csv(ride, truth)
     config = load_config(write_config(Path(tmp) / f"{stem}.yaml", case.config))
+    out = io.StringIO()
+    summary = replay_log(str(log), config, out, "-", str(truth), SKIP_S)
     if keep:
-        with open(work / f"{stem}.estimate.csv", "w") as out:
-            summary = replay_log(str(log), config, out, out.name, str(truth), SKIP_S)
+        (work / f"{stem}.estimate.csv").write_text(out.getvalue())
     else:
-        summary = replay_log(str(log), config, io.StringIO(), "-", str(truth), SKIP_S)
         log.unlink()
         truth.unlink()
     acc = summary.accuracy
     assert acc is not None
-    return {
+    return {**not_valid_causes(out.getvalue(), math.degrees(config.max_valid_std)),
         "case": case.name, "scenario": scenario, "seed": seed,
         "roll_rmse": acc["output_roll"].rmse_deg, "pitch_rmse": acc["output_pitch"].rmse_deg,
         "valid_pct": acc["valid_pct"], "valid_wrong_s": acc["valid_wrong_s"],
@@ -200,6 +223,25 @@ def run_ride(case: Case, scenario: str, seed: int, duration: float, tmp: str, ke
         "paper_roll_rmse": acc["paper_roll"].rmse_deg, "paper_pitch_rmse": acc["paper_pitch"].rmse_deg,
         "paper_roll_max": acc["paper_roll"].max_abs_deg, "cpu_s": time.process_time() - start,
     }
+
+
+_CAUSES = (("conv_pct", CONVERGING), ("stale_pct", IMU_STALE | SPEED_STALE), ("rejected_pct", INPUT_REJECTED))
+
+
+def not_valid_causes(csv_text: str, max_std_deg: float) -> dict[str, float]:
+    """Why samples were not valid (after SKIP_S), % of all samples: converging, stale, rejected, the std gate
+    (DEGRADED with a std above max_std_deg) and the monitors (DEGRADED otherwise). A sample may have several."""
+    rows = [line.split(",") for line in csv_text.splitlines()[1:]]
+    t = np.array([float(r[0]) for r in rows])
+    keep = t - t[0] >= SKIP_S if len(t) else np.zeros(0, bool)
+    status = np.array([int(r[7]) for r in rows])[keep]
+    std = np.maximum(np.array([float(r[3]) for r in rows]), np.array([float(r[4]) for r in rows]))[keep]
+    n = max(len(status), 1)
+    out = {key: 100.0 * float(np.count_nonzero(status & bits)) / n for key, bits in _CAUSES}
+    degraded = (status & DEGRADED) != 0
+    out["std_gate_pct"] = 100.0 * float(np.count_nonzero(degraded & (std > max_std_deg))) / n
+    out["monitor_pct"] = 100.0 * float(np.count_nonzero(degraded & ~(std > max_std_deg))) / n
+    return out
 
 
 def aggregate(rides: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -248,7 +290,11 @@ def main() -> int:
     parser.add_argument("--jobs", "-j", type=int, default=2, metavar="N", help="rides at once (processes)")
     parser.add_argument("--markdown", action="store_true", help="print the table as Markdown")
     parser.add_argument("--keep", metavar="DIR", help="keep each ride's log, truth and estimate CSV in DIR")
+    parser.add_argument("--base-config", metavar="YAML",
+                        help="settings merged into the default config for every case (to compare a candidate)")
     args = parser.parse_args()
+    if args.base_config:
+        os.environ["MOTOEKF_BENCH_BASE"] = os.path.abspath(args.base_config)
     if args.jobs < 1:
         parser.error("--jobs must be at least 1")
     if not (math.isfinite(args.duration) and args.duration > SKIP_S + 5.0):

@@ -230,6 +230,11 @@ class ReferenceBiasEKF:
         cross = np.full((3, 3), p.accel_cross_axis**2)
         np.fill_diagonal(cross, p.accel_scale_error**2)
         ra = cross @ a2
+        # the lever arm's error for an IMU position known to imu_position_std_m on each axis: d -> M d with
+        # M = [w_dot]x + [w]x [w]x, so its variance per axis is std^2 times the squared row sums of M
+        wc_ = np.array([w[0] - x[2], w[1] - x[3], w[2] - x[4]])
+        m = _skew(np.array(wdot)) + _skew(wc_) @ _skew(wc_)
+        ra = ra + p.imu_position_std_m**2 * (m * m).sum(axis=1)
         r_axes = (self._r[0] * per_sample + ra[0] + ct * ct * vdot_var, self._r[1] * per_sample + ra[1],
                   self._r[2] * per_sample + ra[2] + st * st * vdot_var)
         wc = (w[0] - x[2], w[1] - x[3], w[2] - x[4])
@@ -332,6 +337,11 @@ class ReferenceBiasEKF:
         """Euler rates (rad/s) of the current estimate with the bias-corrected raw gyro."""
         x = self.x
         return euler_rates(x[0], x[1], gyro[0] - x[2], gyro[1] - x[3], gyro[2] - x[4])
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """[v]x: the matrix of v x (.)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _inverse_spd(a: np.ndarray) -> np.ndarray:

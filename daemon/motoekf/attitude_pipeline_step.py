@@ -47,6 +47,9 @@ from .estimation import attitude_ekf_step as paper_step_module
 from .estimation.attitude_bias_ekf_step import (
     A_CORR_PITCH,
     A_CORR_ROLL,
+    A_DWX,
+    A_DWY,
+    A_DWZ,
     A_E0,
     A_E1,
     A_E2,
@@ -58,13 +61,18 @@ from .estimation.attitude_bias_ekf_step import (
     A_OUT_ROLL,
     A_Q_PITCH,
     A_Q_ROLL,
+    A_RATE_ERR_PITCH,
+    A_RATE_ERR_ROLL,
     A_RESETS,
     A_START,
     K_ANCHOR_VAR,
     K_FLOOR2,
+    K_GRAV,
+    K_R_LEVER,
     P00,
     P11,
     anchor_step,
+    lever_arm_variance,
     reset_aux,
 )
 from .estimation.attitude_bias_ekf_step import filter_step as bias_filter_step
@@ -107,7 +115,13 @@ from .estimation.innovation_monitor import K_HOLD as MON_HOLD
 from .estimation.innovation_monitor import KERNEL_FUNCTIONS as MONITOR_FUNCTIONS
 from .estimation.innovation_monitor import S_OPEN_PITCH as MON_OPEN_PITCH
 from .estimation.innovation_monitor import S_OPEN_ROLL as MON_OPEN_ROLL
-from .estimation.innovation_monitor import monitor_degraded, monitor_reset, monitor_update, sensor_misfit
+from .estimation.innovation_monitor import (
+    monitor_allowance,
+    monitor_degraded,
+    monitor_reset,
+    monitor_update,
+    sensor_misfit,
+)
 from .estimation.input_integrity import FROZEN, OK, SKIP, integrity_check_imu, integrity_reset, integrity_speed_ok
 from .estimation.input_integrity import KERNEL_FUNCTIONS as INTEGRITY_FUNCTIONS
 from .estimation.wheel_speed import KERNEL_FUNCTIONS as WHEEL_FUNCTIONS
@@ -229,7 +243,11 @@ def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: floa
             CHECK_GATED_Z if gated & 4 else 0)
         mon, mon_prm = st[X_MONITOR], prm[X_MONITOR]
         roll_rate = euler_rates(b_s[0], b_s[1], gx - b_s[2], gy - b_s[3], gz - b_s[4])[0]
-        sx, sy, sz = sensor_misfit(mon_prm, ax, ay, az, gx - b_s[2], gy - b_s[3], gz - b_s[4], v)
+        wcx, wcy, wcz = gx - b_s[2], gy - b_s[3], gz - b_s[4]
+        lx, ly, lz = lever_arm_variance(wcx, wcy, wcz, b_aux[A_DWX], b_aux[A_DWY], b_aux[A_DWZ], b_prm[K_R_LEVER])
+        sx, sy, sz = monitor_allowance(mon_prm, ax, ay, az, wcx, wcy, wcz, v, math.sqrt(lx), math.sqrt(ly),
+                                       math.sqrt(lz))
+        mx, my, _ = sensor_misfit(mon_prm, ax, ay, az, wcx, wcy, wcz, v)
         monitor_update(mon, mon_prm, t, b_aux[A_E0], b_aux[A_E1], b_aux[A_E2], (gated & 1) != 0, (gated & 2) != 0,
                        (gated & 4) != 0, v, roll_rate, prm[X_PIPE][C_GRAVITY], math.sqrt(vdot_var), sx, sy, sz)
         until = t + mon_prm[MON_HOLD]  # the monitor lets the bias states follow a step for its hold time
@@ -244,7 +262,9 @@ def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: floa
             ps[P_CORRECTED_START] = start
         floor2 = b_prm[K_FLOOR2]
         corrections_update(cor, prm[X_CORRECTIONS], t, b_aux[A_CORR_ROLL], b_aux[A_CORR_PITCH], t - start,
-                           b_s[P00] + floor2, b_s[P11] + floor2, b_aux[A_Q_ROLL], b_aux[A_Q_PITCH])
+                           b_s[P00] + floor2, b_s[P11] + floor2, b_aux[A_Q_ROLL], b_aux[A_Q_PITCH],
+                           b_aux[A_RATE_ERR_ROLL], b_aux[A_RATE_ERR_PITCH], my / b_prm[K_GRAV],
+                           mx / b_prm[K_GRAV])
     return checks
 
 

@@ -131,8 +131,10 @@ def _corrections_ops(rng: random.Random) -> list[tuple]:
         d_roll = rate * 0.01 + rng.gauss(0.0, 1e-3)
         if rng.random() < 0.001:
             d_roll, restart_in = rng.choice((math.nan, math.inf)), rng.randint(1, 50)  # NaN sums until a restart
-        var, q = _odd(rng, rng.uniform(1e-5, 1e-3), 0.002), rng.choice((0.0, rng.uniform(0.0, 1e-5)))
-        ops.append(("update", t, d_roll, rng.gauss(0.0, 1e-3), _odd(rng, since, 0.002), var, var * 1.3, q, q))
+        var, q = _odd(rng, rng.uniform(1e-5, 4e-4), 0.002), rng.choice((0.0, rng.uniform(0.0, 1e-5)))
+        drift = rng.choice((0.0, 0.0, 0.0, abs(rng.gauss(0.0, 0.005))))
+        ops.append(("update", t, d_roll, rng.gauss(0.0, 1e-3), _odd(rng, since, 0.002), var, var * 1.3, q, q, drift,
+                    drift * 0.5, drift * 0.3, drift * 0.2))
         restart_in -= 1
         r = rng.random()
         if r < 0.0005 or restart_in == 0:
@@ -169,8 +171,8 @@ CASES = {
         "update": ("gyro_bias_step", True, lambda t, g, st: (t, *g, st)),
         "reset": ("gyro_bias_reset", False, lambda: ())}),
     "monitor": (im.InnovationMonitor, (), _monitor_ops, {
-        "update": ("monitor_update", True, lambda t, e, g, v, rr, grav, ls, sensor: (t, *e, *g, v, rr, grav, ls,
-                                                                                      *sensor)),
+        "update": ("monitor_update", True, lambda t, e, g, v, rr, grav, ls, allow: (t, *e, *g, v, rr, grav, ls,
+                                                                                     *allow)),
         "degraded": ("monitor_degraded", False, lambda t: (t,)),
         "reset": ("monitor_reset", False, lambda: ())}),
     "corrections": (cm.CorrectionMonitor, (), _corrections_ops, {
@@ -270,7 +272,9 @@ def test_innovation_monitor_compiled_equals_python(compiled, seed):
 @pytest.mark.parametrize("seed", [1, 2])
 def test_correction_monitor_compiled_equals_python(compiled, seed):
     holder, results = _replay(compiled, "corrections", seed)
-    assert holder.alarms > 3  # 8 and 10 alarms with seeds 1 and 2 when written
+    assert holder.alarms >= 1  # 13 and 1 alarms with seeds 1 and 2 (a 15 s hold covers most of seed 2's)
+    verdicts = {r for name, r, _ in results if name == "degraded"}
+    assert verdicts == {True, False}
     quiet = [s[cm.S_QUIET] for name, _, s in results if name == "update"]
     assert 1.0 in quiet and 0.0 in quiet
 

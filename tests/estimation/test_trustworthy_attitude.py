@@ -265,7 +265,8 @@ def test_yaw_rate_bias_step_is_not_valid_while_wrong(config, circuit):
     _, res = _replay(config, frames)
     t, roll, _, status, _ = _errors(res, truth)
     valid = status & VALID > 0
-    assert np.abs(roll[t > 45]).max() > 10.0  # the phantom lean is there (measured 14 deg)
+    assert np.abs(roll[t > 45]).max() > 8.0  # the phantom lean is there (measured 9.6 deg; 14 before the yaw-rate
+    # bias walk went from 0.003 to 0.02 deg/s/sqrt(s))
     assert not (valid & (np.abs(roll) > 5.0)).any()  # measured: max 2.7 deg while valid
     # without the correction monitor the same ride is valid while 10-14 deg off (measured 6.0 s)
     p = AttitudePipeline(config)

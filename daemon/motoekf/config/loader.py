@@ -794,6 +794,7 @@ def _validity(rd: _Reader, f: dict[str, Any], spec: dict[str, float]) -> None:
         baseline_tau_s=rd.number(key + "lateral_level_window_s", m.baseline_tau_s, lo=0.1, hi=3600.0),
         slip_gain=rd.number(key + "sideslip_rad_per_mps2", m.slip_gain, allow_zero=True, hi=0.1),
         sensor_sigmas=rd.number(key + "sensor_sigmas", m.sensor_sigmas, allow_zero=True, hi=20.0),
+        lever_sigmas=rd.number(key + "lever_arm_sigmas", m.lever_sigmas, allow_zero=True, hi=20.0),
         gyro_scale_error=spec["gyro_scale_error_pct"] / 100.0,
         gyro_cross_axis=math.radians(spec["gyro_misalignment_deg"]),
         accel_scale_error=spec["accel_scale_error_pct"] / 100.0,
@@ -841,7 +842,11 @@ def _estimator_model(rd: _Reader, f: dict[str, Any]) -> None:
         roll_bias_walk=deg(rd.number(ext + "roll_bias_walk_dps_per_rt_s", math.degrees(d.roll_bias_walk),
                                      lo=1e-6, hi=10.0)),
         bias_walk=deg(rd.number(ext + "bias_walk_dps_per_rt_s", drift, lo=1e-6, hi=10.0)),
-        yaw_bias_walk=deg(rd.number(ext + "yaw_bias_walk_dps_per_rt_s", drift, lo=1e-6, hi=10.0)),
+        # the yaw-rate bias is not observable on a straight (V(t) linear in time leaves eq. (6) degenerate), so its
+        # uncertainty must grow there as fast as a real drift can go: a thermal ramp of 1.5 deg/s in 60 s was
+        # valid while 5 deg wrong for 6.6 s on the tuning set with the sensor's 0.003, 0 s with 0.02 (yaw-rate
+        # bias steps alike, 41 s either way: bench_bias_steps)
+        yaw_bias_walk=deg(rd.number(ext + "yaw_bias_walk_dps_per_rt_s", max(drift, 0.02), lo=1e-6, hi=10.0)),
         bias_open_walk=deg(rd.number(ext + "bias_open_walk_dps_per_rt_s", math.degrees(d.bias_open_walk),
                                      lo=1e-6, hi=10.0)),
         # the misfit of eq. (6) per body axis (sideslip on y, heave and suspension on z, tyre slip on x);
@@ -860,6 +865,7 @@ def _estimator_model(rd: _Reader, f: dict[str, Any]) -> None:
         rate_error_time_s=rd.number(ext + "rate_error_time_s", d.rate_error_time_s, allow_zero=True, hi=60.0),
         wdot_tau_s=rd.number(ext + "rate_derivative_tau_s", 0.02, allow_zero=True, hi=1.0),
         model_error_time_s=rd.number(ext + "model_error_time_s", d.model_error_time_s, allow_zero=True, hi=10.0),
+        imu_position_std_m=rd.number("vehicle.imu_position_std_m", 0.2, allow_zero=True, hi=3.0),
         imu_position_m=triple("vehicle.imu_position_m", d.imu_position_m, -3.0, 3.0),
         gate_sigma=rd.number(ext + "gate_sigma", d.gate_sigma, lo=2.0, hi=100.0),
         max_gap_s=rd.number("estimator.max_gap_s", 0.1, lo=1e-4, hi=3600.0),

@@ -73,6 +73,7 @@ class BiasEkfParams:
     rate_error_time_s: float = 0.0  # s, how long a rate error acts before the accelerometers see it (0: off)
     wdot_tau_s: float = 0.0  # s, low-pass of the rates' derivative for the lever arm (0: the raw difference)
     model_error_time_s: float = 0.01  # s, correlation time of eq. (6)'s misfit: R per sample grows below it
+    imu_position_std_m: float = 0.0  # m, how well imu_position_m is known (per axis): its lever-arm error in R
 
     def __post_init__(self) -> None:
         limits = {
@@ -83,6 +84,7 @@ class BiasEkfParams:
             "max_gap_s": (1e-4, 3600.0), "yaw_bias_walk": (1e-8, 1.0), "gyro_scale_error": (0.0, 0.2),
             "gyro_cross_axis": (0.0, 0.2), "accel_scale_error": (0.0, 0.2), "accel_cross_axis": (0.0, 0.2),
             "rate_error_time_s": (0.0, 60.0), "wdot_tau_s": (0.0, 1.0), "model_error_time_s": (0.0, 10.0),
+            "imu_position_std_m": (0.0, 3.0),
         }
         for key, (lo, hi) in limits.items():
             value = getattr(self, key)
@@ -144,6 +146,8 @@ def parameter_vector(params: BiasEkfParams, gravity: float = STANDARD_GRAVITY) -
     prm[step.K_Q_GYRO_CROSS] = p.gyro_cross_axis**2 * p.rate_error_time_s
     prm[step.K_R_ACCEL_SCALE], prm[step.K_R_ACCEL_CROSS] = p.accel_scale_error**2, p.accel_cross_axis**2
     prm[step.K_WDOT_TAU], prm[step.K_MODEL_TIME] = p.wdot_tau_s, p.model_error_time_s
+    prm[step.K_R_LEVER] = p.imu_position_std_m**2
+    prm[step.K_GYRO_SCALE2], prm[step.K_GYRO_CROSS2] = p.gyro_scale_error**2, p.gyro_cross_axis**2
     return [float(v) for v in prm]
 
 

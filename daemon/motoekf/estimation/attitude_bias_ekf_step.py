@@ -42,15 +42,21 @@ NAN = math.nan
 # aux: time state, counters and the last outputs
 (A_HAS_PREV, A_PREV_T, A_PWX, A_PWY, A_PWZ, A_START, A_OPEN_ROLL, A_OPEN_PITCH, A_GATE_X, A_GATE_Y, A_GATE_Z,
  A_RESETS, A_REJECTED, A_GATED_X, A_GATED_Y, A_GATED_Z, A_E0, A_E1, A_E2, A_NIS, A_GATED_NOW, A_OUT_ROLL,
- A_OUT_PITCH, A_CORR_ROLL, A_CORR_PITCH, A_DWX, A_DWY, A_DWZ, A_Q_ROLL, A_Q_PITCH) = range(30)
-AUX_SIZE = 30  # A_DW*: the body rates' derivative, low-passed over prm[K_WDOT_TAU] (rad/s^2); A_Q_*: the process
-# noise (rad^2) the last prediction added to roll and pitch
+ A_OUT_PITCH, A_CORR_ROLL, A_CORR_PITCH, A_DWX, A_DWY, A_DWZ, A_Q_ROLL, A_Q_PITCH, A_RATE_ERR_ROLL,
+ A_RATE_ERR_PITCH) = range(32)
+AUX_SIZE = 32
+# A_DW*: the body rates' derivative, low-passed over prm[K_WDOT_TAU] (rad/s^2); A_Q_*: the process noise (rad^2)
+# the last prediction added to roll and pitch; A_RATE_ERR_*: the std (rad/s) of the roll and pitch rate errors
+# the gyro's scale-factor and cross-axis errors make at this sample's rates
 # prm: the constants of one filter
 (K_GRAV, K_R0, K_R1, K_R2, K_RX, K_RY, K_RZ, K_GATE2, K_GATE_HOLD, K_ROLL_VAR0, K_PITCH_VAR0, K_MAX_ROLL,
  K_MAX_PITCH, K_MAX_GAP, K_Q_ANG, K_Q_BX, K_Q_B, K_Q_OPEN, K_LEAD, K_ANCHOR_VAR, K_FLOOR2,
  K_Q_GYRO_SCALE, K_Q_GYRO_CROSS, K_R_ACCEL_SCALE, K_R_ACCEL_CROSS, K_WDOT_TAU, K_MODEL_TIME, K_BY_WALK,
- K_BZ_WALK) = range(29)
-PRM_SIZE = 29
+ K_BZ_WALK, K_R_LEVER, K_GYRO_SCALE2, K_GYRO_CROSS2) = range(32)
+PRM_SIZE = 32
+# K_GYRO_SCALE2, K_GYRO_CROSS2: the gyro's scale-factor and cross-axis errors, sigma^2 (1): the rate error they
+#   make (aux A_RATE_ERR_*, for the correction monitor)
+# K_R_LEVER: the variance (m^2, per axis) of the configured IMU position: R_i += its lever-arm error's variance
 # K_Q_GYRO_SCALE, K_Q_GYRO_CROSS: the gyro's scale-factor and cross-axis errors as rate-proportional noise,
 #   sigma^2 * correlation time (s): each body rate w_i adds (scale * w_i^2 + cross * (w_j^2 + w_k^2)) * ts
 #   to its axis' error, mapped onto roll and pitch by eq. (5)
@@ -153,6 +159,20 @@ def predict_step(s, wx: float, wy: float, wz: float, ts: float, q_roll: float, q
     s[19] = p44 + q_bz
 
 
+def rate_error_variance(phi: float, theta: float, wx: float, wy: float, wz: float, scale: float,
+                        cross: float) -> tuple[float, float]:
+    """Variance ((rad/s)^2) of the roll and pitch rate errors that gyro scale-factor and cross-axis errors
+    (sigma^2 scale, cross) make at body rates w (rad/s): axis i's rate error has the variance
+    scale w_i^2 + cross (w_j^2 + w_k^2), mapped by eq. (5) (corrected first row)."""
+    xx, yy, zz = wx * wx, wy * wy, wz * wz
+    vx = scale * xx + cross * (yy + zz)
+    vy = scale * yy + cross * (xx + zz)
+    vz = scale * zz + cross * (xx + yy)
+    st, ct = math.sin(theta), math.cos(theta)
+    tp = math.tan(phi)
+    return ct * ct * vx + st * st * vz, tp * tp * (st * st * vx + ct * ct * vz) + vy
+
+
 def attitude_process_noise(phi: float, theta: float, wx: float, wy: float, wz: float, ts: float, q_ang: float,
                            q_scale: float, q_cross: float) -> tuple[float, float]:
     """Process noise (rad^2) of roll and pitch over ts (s) with the bias-corrected body rates w (rad/s).
@@ -163,14 +183,7 @@ def attitude_process_noise(phi: float, theta: float, wx: float, wy: float, wz: f
     (corrected first row): roll rate = c_theta w_x + s_theta w_z, pitch rate =
     t_phi s_theta w_x + w_y - t_phi c_theta w_z.
     """
-    xx, yy, zz = wx * wx, wy * wy, wz * wz
-    vx = q_scale * xx + q_cross * (yy + zz)
-    vy = q_scale * yy + q_cross * (xx + zz)
-    vz = q_scale * zz + q_cross * (xx + yy)
-    st, ct = math.sin(theta), math.cos(theta)
-    tp = math.tan(phi)
-    roll = ct * ct * vx + st * st * vz
-    pitch = tp * tp * (st * st * vx + ct * ct * vz) + vy
+    roll, pitch = rate_error_variance(phi, theta, wx, wy, wz, q_scale, q_cross)
     return (q_ang + roll) * ts, (q_ang + pitch) * ts
 
 
@@ -178,6 +191,19 @@ def accel_error_variance(ax: float, ay: float, az: float, scale: float, cross: f
     """The accelerometer's scale-factor and cross-axis errors (sigma^2, 1) at specific force a (m/s^2): (m/s^2)^2."""
     xx, yy, zz = ax * ax, ay * ay, az * az
     return scale * xx + cross * (yy + zz), scale * yy + cross * (xx + zz), scale * zz + cross * (xx + yy)
+
+
+def lever_arm_variance(wx: float, wy: float, wz: float, ax: float, ay: float, az: float,
+                       var_r: float) -> tuple[float, float, float]:
+    """Variance (m^2/s^4) per body axis of the lever-arm term w_dot x d + w x (w x d) for a position error d
+    (m) of variance var_r on each axis, independent: var_r times the squared row sums of
+    M = [w_dot]x + [w]x [w]x (w in rad/s, w_dot = a in rad/s^2)."""
+    xx, yy, zz = wx * wx, wy * wy, wz * wz
+    m00, m11, m22 = -(yy + zz), -(xx + zz), -(xx + yy)
+    m01, m02, m12 = wx * wy - az, wx * wz + ay, wy * wz - ax
+    m10, m20, m21 = wx * wy + az, wx * wz - ay, wy * wz + ax
+    return (var_r * (m00 * m00 + m01 * m01 + m02 * m02), var_r * (m10 * m10 + m11 * m11 + m12 * m12),
+            var_r * (m20 * m20 + m21 * m21 + m22 * m22))
 
 
 def innovation_variance(s, h0: float, h1: float, h2: float, h3: float, h4: float, r: float) -> float:
@@ -340,6 +366,7 @@ def reset_aux(s, aux) -> None:
     aux[A_E0] = aux[A_E1] = aux[A_E2] = aux[A_NIS] = aux[A_GATED_NOW] = 0.0
     aux[A_CORR_ROLL] = aux[A_CORR_PITCH] = 0.0
     aux[A_DWX] = aux[A_DWY] = aux[A_DWZ] = aux[A_Q_ROLL] = aux[A_Q_PITCH] = 0.0
+    aux[A_RATE_ERR_ROLL] = aux[A_RATE_ERR_PITCH] = 0.0
     aux[A_OUT_ROLL], aux[A_OUT_PITCH] = s[0], s[1]
 
 
@@ -373,6 +400,7 @@ def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: floa
         return False
     max_roll, max_pitch = prm[K_MAX_ROLL], prm[K_MAX_PITCH]
     aux[A_CORR_ROLL] = aux[A_CORR_PITCH] = aux[A_Q_ROLL] = aux[A_Q_PITCH] = 0.0
+    aux[A_RATE_ERR_ROLL] = aux[A_RATE_ERR_PITCH] = 0.0
     if ts == 0.0:
         if has_prev:  # a gap: start afresh from the measurements
             aux[A_RESETS] += 1.0
@@ -391,11 +419,16 @@ def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: floa
                                                  prm[K_Q_GYRO_SCALE], prm[K_Q_GYRO_CROSS])
         predict_step(s, wx, wy, wz, ts, q_roll, q_pitch, q_bx, q_by, prm[K_BZ_WALK] * ts, max_roll, max_pitch)
         aux[A_Q_ROLL], aux[A_Q_PITCH] = q_roll, q_pitch
+        v_roll, v_pitch = rate_error_variance(s[0], s[1], wx - s[2], wy - s[3], wz - s[4], prm[K_GYRO_SCALE2],
+                                              prm[K_GYRO_CROSS2])
+        aux[A_RATE_ERR_ROLL], aux[A_RATE_ERR_PITCH] = math.sqrt(v_roll), math.sqrt(v_pitch)
         dwx, dwy, dwz = rate_derivative(aux, gx, gy, gz, ts, prm[K_WDOT_TAU])
         if measure:
             phi_prior, theta_prior = s[0], s[1]
             per_sample = max(1.0, prm[K_MODEL_TIME] / ts)  # a misfit correlated over K_MODEL_TIME counts once
             ra0, ra1, ra2 = accel_error_variance(ax, ay, az, prm[K_R_ACCEL_SCALE], prm[K_R_ACCEL_CROSS])
+            rl0, rl1, rl2 = lever_arm_variance(gx - s[2], gy - s[3], gz - s[4], dwx, dwy, dwz, prm[K_R_LEVER])
+            ra0, ra1, ra2 = ra0 + rl0, ra1 + rl1, ra2 + rl2
             e0, e1, e2, nis, gated = update_step(
                 s, aux, t, gx, gy, gz, dwx, dwy, dwz, ax, ay, az, v, vdot, vdot_var, prm[K_GRAV],
                 prm[K_R0] * per_sample + ra0, prm[K_R1] * per_sample + ra1, prm[K_R2] * per_sample + ra2,
@@ -414,6 +447,6 @@ def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: floa
 
 # every function of the step, for ``jit_compiler.jit_functions`` (the compiled copies call one another)
 KERNEL_FUNCTIONS = (euler_rates, sample_interval, clamp, measurement, lever_arm_accel, predict_step,
-                    attitude_process_noise, accel_error_variance, rate_derivative, innovation_variance,
-                    scalar_update, update_step, anchor_step, initialise_step, solve_attitude, output_step, reset_aux,
-                    filter_step)
+                    rate_error_variance, attitude_process_noise, accel_error_variance, lever_arm_variance,
+                    rate_derivative, innovation_variance, scalar_update, update_step, anchor_step, initialise_step,
+                    solve_attitude, output_step, reset_aux, filter_step)

@@ -37,7 +37,9 @@ S_QUIET = 2  # 1.0 when the sums are within quiet_fraction of the limits, else 0
 S_HAS_PREV_T, S_PREV_T = 3, 4  # time (s) of the previous update since the last restart
 S_DEGRADED_UNTIL, S_ALARMS = 5, 6  # s; times the output turned degraded (kept by a reset)
 S_Q_ROLL, S_Q_PITCH = 7, 8  # leaky sums of the process noise the filter added to roll and pitch, rad^2
-STATE_SIZE = 9
+S_DRIFT_ROLL, S_DRIFT_PITCH = 9, 10  # leaky sums of the gyro's systematic rate error (1 sigma) times dt, rad
+S_MISFIT_ROLL, S_MISFIT_PITCH = 11, 12  # the accelerometer side's systematic misfit now, as roll and pitch (rad)
+STATE_SIZE = 13
 # the constants prm
 K_TAU_S, K_SIGMAS, K_HOLD, K_SETTLE_S, K_QUIET_FRACTION, K_FLOOR = range(6)  # s, 1, s, s, 1, rad
 PRM_SIZE = 6
@@ -73,6 +75,8 @@ def corrections_restart(s) -> None:
     s[S_SUM_ROLL], s[S_SUM_PITCH], s[S_QUIET] = 0.0, 0.0, 1.0
     s[S_HAS_PREV_T], s[S_PREV_T] = 0.0, 0.0
     s[S_Q_ROLL], s[S_Q_PITCH] = 0.0, 0.0
+    s[S_DRIFT_ROLL], s[S_DRIFT_PITCH] = 0.0, 0.0
+    s[S_MISFIT_ROLL], s[S_MISFIT_PITCH] = 0.0, 0.0
 
 
 def corrections_reset(s) -> None:
@@ -97,7 +101,10 @@ def corrections_limits(s, prm, var_roll: float, var_pitch: float) -> tuple[float
     """The limits (rad) of the sums: prm[K_SIGMAS] times the std of what they may hold in a consistent filter
     with roll and pitch variances var_roll, var_pitch (rad^2, the reported ones), at least prm[K_FLOOR]."""
     k = prm[K_SIGMAS]
-    v_roll, v_pitch = var_roll + s[S_Q_ROLL], var_pitch + s[S_Q_PITCH]
+    d_roll, d_pitch = s[S_DRIFT_ROLL], s[S_DRIFT_PITCH]  # systematic: the amplitudes add over the window
+    m_roll, m_pitch = s[S_MISFIT_ROLL], s[S_MISFIT_PITCH]
+    v_roll = var_roll + s[S_Q_ROLL] + d_roll * d_roll + m_roll * m_roll
+    v_pitch = var_pitch + s[S_Q_PITCH] + d_pitch * d_pitch + m_pitch * m_pitch
     v_roll = v_roll if v_roll > 0.0 else 0.0  # NaN or below 0 (never from the filter): no allowance at all
     v_pitch = v_pitch if v_pitch > 0.0 else 0.0
     floor = prm[K_FLOOR]
@@ -105,10 +112,15 @@ def corrections_limits(s, prm, var_roll: float, var_pitch: float) -> tuple[float
 
 
 def corrections_update(s, prm, t: float, d_roll: float, d_pitch: float, since_start: float, var_roll: float,
-                       var_pitch: float, q_roll: float, q_pitch: float) -> None:
+                       var_pitch: float, q_roll: float, q_pitch: float, rate_err_roll: float,
+                       rate_err_pitch: float, misfit_roll: float, misfit_pitch: float) -> None:
     """One update at time t (s) that moved roll and pitch by d_roll, d_pitch (rad), since_start (s)
     after the filter's last initialisation; var_*: the filter's roll and pitch variances (rad^2) after it,
-    q_*: the process noise (rad^2) its prediction added."""
+    q_*: the process noise (rad^2) its prediction added, rate_err_*: the std (rad/s) of the roll and pitch rate
+    error the gyro's declared scale-factor and cross-axis errors make now (a systematic error: summed as an
+    amplitude over the window, what the accelerometers must take out again), misfit_*: what the
+    accelerometer's declared errors (and the gyro's through psi_dot V) put into eq. (6) now, as roll and pitch
+    (rad, 1 sigma: the innovation monitor's sensor_misfit over g), which the filter corrects towards."""
     tau = prm[K_TAU_S]
     dt = 0.0
     if s[S_HAS_PREV_T] != 0.0:
@@ -121,6 +133,9 @@ def corrections_update(s, prm, t: float, d_roll: float, d_pitch: float, since_st
     s[S_SUM_PITCH] += d_pitch - leak * s[S_SUM_PITCH]
     s[S_Q_ROLL] += q_roll - leak * s[S_Q_ROLL]
     s[S_Q_PITCH] += q_pitch - leak * s[S_Q_PITCH]
+    s[S_DRIFT_ROLL] += rate_err_roll * dt - leak * s[S_DRIFT_ROLL]
+    s[S_DRIFT_PITCH] += rate_err_pitch * dt - leak * s[S_DRIFT_PITCH]
+    s[S_MISFIT_ROLL], s[S_MISFIT_PITCH] = misfit_roll, misfit_pitch
     limit_roll, limit_pitch = corrections_limits(s, prm, var_roll, var_pitch)
     q = prm[K_QUIET_FRACTION]
     quiet = abs(s[S_SUM_ROLL]) <= q * limit_roll and abs(s[S_SUM_PITCH]) <= q * limit_pitch
@@ -174,7 +189,10 @@ class CorrectionMonitor:
         return t < self.s[S_DEGRADED_UNTIL]
 
     def update(self, t: float, d_roll: float, d_pitch: float, since_start: float, var_roll: float,
-               var_pitch: float, q_roll: float = 0.0, q_pitch: float = 0.0) -> None:
+               var_pitch: float, q_roll: float = 0.0, q_pitch: float = 0.0, rate_err_roll: float = 0.0,
+               rate_err_pitch: float = 0.0, misfit_roll: float = 0.0, misfit_pitch: float = 0.0) -> None:
         """One update at time t (s) that moved roll and pitch by d_roll, d_pitch (rad), since_start (s)
-        after the filter's last initialisation; the filter's variances (rad^2) and its process noise (rad^2)."""
-        corrections_update(self.s, self.prm, t, d_roll, d_pitch, since_start, var_roll, var_pitch, q_roll, q_pitch)
+        after the filter's last initialisation; the filter's variances (rad^2), its process noise (rad^2) and
+        the gyro's systematic rate error (rad/s, 1 sigma)."""
+        corrections_update(self.s, self.prm, t, d_roll, d_pitch, since_start, var_roll, var_pitch, q_roll, q_pitch,
+                           rate_err_roll, rate_err_pitch, misfit_roll, misfit_pitch)

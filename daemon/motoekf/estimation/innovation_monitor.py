@@ -40,14 +40,15 @@ S_SLIP, S_SLIP_SLOW, S_BASE, S_LONG = range(6, 10)  # roll-in allowance over tau
 S_HAS_PREV_T, S_PREV_T = 10, 11  # time (s) of the previous update
 S_DEGRADED_UNTIL, S_OPEN_ROLL, S_OPEN_PITCH = range(12, 15)  # s; 1.0/0.0
 S_ALARMS = 15  # times the output turned degraded (kept by a reset)
-S_SENSOR = 16  # 3 slots: the sensor's declared systematic misfit (1 sigma, m/s^2, body x, y, z) over tau_s
+S_SENSOR = 16  # 3 slots: the allowance for the sensor's and the lever arm's misfit (m/s^2, x, y, z) over tau_s
 STATE_SIZE = 19
 # the constants prm
 K_TAU_S, K_LIMIT_X, K_LIMIT_Y, K_LIMIT_Z = range(4)  # s, m/s^2
 K_OPEN_TAU_S, K_OPEN_LIMIT_X, K_OPEN_LIMIT_Y, K_HOLD = range(4, 8)  # s, m/s^2, m/s^2, s
 K_DEGRADE_LIMIT, K_BASELINE_TAU_S, K_SLIP_GAIN = range(8, 11)  # m/s^2, s, rad per m/s^2
 K_SENSOR_SIGMAS, K_GYRO_SCALE2, K_GYRO_CROSS2, K_ACCEL_SCALE2, K_ACCEL_CROSS2 = range(11, 16)  # 1; sigma^2 (1)
-PRM_SIZE = 16
+K_LEVER_SIGMAS = 16  # 1: the allowance for the lever arm's uncertainty, in its sigmas
+PRM_SIZE = 17
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,9 @@ class MonitorParams:
     # 2.7 s against 0.7 s without, and the correction test in sigma units already removed the false alarms
     # the sensor's errors caused on race circuits
     sensor_sigmas: float = 0.0
+    # the configured IMU position's uncertainty (vehicle.imu_position_std_m) puts a misfit into every roll or
+    # pitch transient (w_dot x d): the limits grow by lever_sigmas times its std
+    lever_sigmas: float = 3.0
     gyro_scale_error: float = 0.0
     gyro_cross_axis: float = 0.0
     accel_scale_error: float = 0.0
@@ -80,7 +84,7 @@ def monitor_parameters(params: MonitorParams) -> list[float]:
             float(params.hold_s), float(params.degrade_limit), float(params.baseline_tau_s),
             float(params.slip_gain), float(params.sensor_sigmas), float(params.gyro_scale_error) ** 2,
             float(params.gyro_cross_axis) ** 2, float(params.accel_scale_error) ** 2,
-            float(params.accel_cross_axis) ** 2]
+            float(params.accel_cross_axis) ** 2, float(params.lever_sigmas)]
 
 
 def monitor_reset(s) -> None:
@@ -129,12 +133,21 @@ def sensor_misfit(prm, ax: float, ay: float, az: float, wx: float, wy: float, wz
             math.sqrt(acs * zz + acc * (xx + yy)))
 
 
+def monitor_allowance(prm, ax: float, ay: float, az: float, wx: float, wy: float, wz: float, speed: float,
+                      lever_x: float, lever_y: float, lever_z: float) -> tuple[float, float, float]:
+    """What the limits grow by (m/s^2, body x, y, z): sensor_sigmas times ``sensor_misfit`` plus lever_sigmas
+    times the lever arm's misfit std (lever_*, m/s^2) at this sample."""
+    sx, sy, sz = sensor_misfit(prm, ax, ay, az, wx, wy, wz, speed)
+    k, kl = prm[K_SENSOR_SIGMAS], prm[K_LEVER_SIGMAS]
+    return k * sx + kl * lever_x, k * sy + kl * lever_y, k * sz + kl * lever_z
+
+
 def monitor_update(s, prm, t: float, e0: float, e1: float, e2: float, gated_x: bool, gated_y: bool,
                    gated_z: bool, speed: float, roll_rate: float, gravity: float, accel_long_std: float,
-                   sensor_x: float, sensor_y: float, sensor_z: float) -> None:
+                   allow_x: float, allow_y: float, allow_z: float) -> None:
     """One filter update at time t (s): innovation e (m/s^2), gated axes, V (m/s), roll rate (rad/s), gravity
-    (m/s^2), the uncertainty of dV/dt (m/s^2, std) the filter was given and the sensor's misfit
-    (``sensor_misfit``, m/s^2)."""
+    (m/s^2), the uncertainty of dV/dt (m/s^2, std) the filter was given and the allowance for the sensor's and
+    the lever arm's misfit (``monitor_allowance``, m/s^2)."""
     dt = t - s[S_PREV_T] if s[S_HAS_PREV_T] != 0.0 else 0.0
     s[S_HAS_PREV_T], s[S_PREV_T] = 1.0, t
     dt = dt if dt > 0.0 else 0.0  # as max(0.0, dt): NaN counts as 0
@@ -146,10 +159,9 @@ def monitor_update(s, prm, t: float, e0: float, e1: float, e2: float, gated_x: b
     s[S_SLIP] += a_fast * (slip - s[S_SLIP])
     s[S_SLIP_SLOW] += a_slow * (slip - s[S_SLIP_SLOW])  # the same allowance, low-passed like the slow averages
     s[S_LONG] += a_fast * (accel_long_std - s[S_LONG])
-    k = prm[K_SENSOR_SIGMAS]
-    s[S_SENSOR] += a_fast * (k * sensor_x - s[S_SENSOR])
-    s[S_SENSOR + 1] += a_fast * (k * sensor_y - s[S_SENSOR + 1])
-    s[S_SENSOR + 2] += a_fast * (k * sensor_z - s[S_SENSOR + 2])
+    s[S_SENSOR] += a_fast * (allow_x - s[S_SENSOR])
+    s[S_SENSOR + 1] += a_fast * (allow_y - s[S_SENSOR + 1])
+    s[S_SENSOR + 2] += a_fast * (allow_z - s[S_SENSOR + 2])
     alarm = False
     if not gated_x and monitor_axis(s, 0, e0, a_fast, a_slow, prm[K_LIMIT_X] + s[S_LONG] + s[S_SENSOR]):
         alarm = True
@@ -162,7 +174,7 @@ def monitor_update(s, prm, t: float, e0: float, e1: float, e2: float, gated_x: b
     if not gated_y and not monitor_degraded(s, t):  # learn the long-run level only from trusted stretches
         a_base = dt / prm[K_BASELINE_TAU_S]
         s[S_BASE] += (a_base if a_base < 1.0 else 1.0) * (e1 - s[S_BASE])
-    if abs(s[S_SLOW + 1] - s[S_BASE]) > prm[K_DEGRADE_LIMIT] + s[S_SLIP_SLOW] + s[S_SENSOR + 1]:
+    if abs(s[S_SLOW + 1] - s[S_BASE]) > prm[K_DEGRADE_LIMIT] + s[S_SLIP_SLOW]:
         alarm = True  # a roll-rate bias moving outside a roll-in: roll itself is moving
     if alarm:
         if not monitor_degraded(s, t):
@@ -171,7 +183,8 @@ def monitor_update(s, prm, t: float, e0: float, e1: float, e2: float, gated_x: b
 
 
 # every function of the monitor, for jit_compiler.jit_functions
-KERNEL_FUNCTIONS = (monitor_reset, monitor_degraded, monitor_axis, sensor_misfit, monitor_update)
+KERNEL_FUNCTIONS = (monitor_reset, monitor_degraded, monitor_axis, sensor_misfit, monitor_allowance,
+                    monitor_update)
 
 
 class InnovationMonitor:
@@ -203,12 +216,13 @@ class InnovationMonitor:
 
     def update(self, t: float, innovation: Sequence[float], gated: Sequence[bool], speed: float = 0.0,
                roll_rate: float = 0.0, gravity: float = 9.80665, accel_long_std: float = 0.0,
-               sensor: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+               allowance: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
         """One filter update at time t (s): innovation (m/s^2), gated axes, V (m/s), roll rate (rad/s), the
-        uncertainty of dV/dt (m/s^2, std) the filter was given and the sensor's misfit (m/s^2, sensor_misfit)."""
+        uncertainty of dV/dt (m/s^2, std) the filter was given and the limits' allowance (m/s^2,
+        monitor_allowance)."""
         monitor_update(self.s, self.prm, t, innovation[0], innovation[1], innovation[2], bool(gated[0]),
-                       bool(gated[1]), bool(gated[2]), speed, roll_rate, gravity, accel_long_std, sensor[0],
-                       sensor[1], sensor[2])
+                       bool(gated[1]), bool(gated[2]), speed, roll_rate, gravity, accel_long_std, allowance[0],
+                       allowance[1], allowance[2])
 
     @property
     def level(self) -> tuple[float, float, float]:
