@@ -127,7 +127,7 @@ def test_cli_extended_end_to_end(tmp_path, capsys):
     snippet = (out / "tune.yaml").read_text()
     assert snippet in captured.out
     ext = yaml.safe_load(snippet)["estimator"]["extended"]
-    assert set(ext) == {"gyro_noise_dps_per_rt_s", "accel_noise_mps2", "roll_bias_walk_dps_per_rt_s",
+    assert set(ext) == {"gyro_noise_dps_per_rt_s", "model_error_mps2", "roll_bias_walk_dps_per_rt_s",
                         "bias_walk_dps_per_rt_s", "imu_delay_s"}
     assert any(math.isclose(ext["gyro_noise_dps_per_rt_s"], g, rel_tol=1e-5) for g in (0.01, 0.05, 0.25))
     # the best is no worse than the configured filter (the configured point lies on the stage-1 grid)
@@ -136,6 +136,13 @@ def test_cli_extended_end_to_end(tmp_path, capsys):
     assert math.sqrt(best) <= configured + 1e-3
     lines = (out / "tune_results.csv").read_text().splitlines()
     assert len(lines) == 1 + 9 + 6
+    # the pick and the configured values through the whole pipeline: accuracy, valid share, honesty
+    table = captured.out.split("through the whole pipeline")[1].splitlines()
+    rows = {line.split()[0]: line.split() for line in table[2:4]}
+    assert set(rows) == {"configured", "pick"}
+    for row in rows.values():
+        rmse, valid, within = (float(v.rstrip("°%")) for v in row[1:4])
+        assert 0.0 < rmse < 2.0 and 50.0 < valid <= 100.0 and 90.0 <= within <= 100.0
     # the snippet pastes into the config format, and the filter takes those values
     data = yaml.safe_load(Path(DEFAULT_CONFIG).read_text())
     data["estimator"].setdefault("extended", {}).update(ext)
@@ -144,10 +151,21 @@ def test_cli_extended_end_to_end(tmp_path, capsys):
     cfg_path.write_text(yaml.safe_dump(data))
     tuned = load_config(cfg_path).bias_ekf
     assert math.isclose(math.degrees(tuned.gyro_noise), ext["gyro_noise_dps_per_rt_s"], rel_tol=1e-12)
-    assert tuned.accel_noise == tuple(ext["accel_noise_mps2"])
+    assert tuned.accel_noise == tuple(ext["model_error_mps2"])
     if importlib.util.find_spec("matplotlib") is not None:
         for name in ("tune_noise.png", "tune_bias_walk.png"):
             assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_pick_check_warns_when_the_pick_is_less_available_or_less_honest():
+    from motoekf.offline.bias_tuning import PickCheck, format_pick_checks
+
+    configured = PickCheck("configured", 0.9, 95.0, 99.5, 0.0)
+    assert "note:" not in format_pick_checks([configured, PickCheck("pick", 0.8, 94.0, 99.0, 0.0)])
+    for pick in (PickCheck("pick", 0.7, 60.0, 99.0, 0.0), PickCheck("pick", 0.7, 95.0, 80.0, 0.0),
+                 PickCheck("pick", 0.7, 95.0, 99.0, 0.5)):
+        assert "note: the pick is more accurate but less available or less honest" in format_pick_checks(
+            [configured, pick])
 
 
 def test_configured_member_follows_a_pipeline_restart(tmp_path):

@@ -5,8 +5,10 @@ The same two-stage search as the paper's tuning (offline/tuning.py), for the def
 
 Stage 1: a log grid over the roll/pitch random walk ``gyro_noise`` (deg/sqrt(s)) and a scale k of
 the accelerometer model error (R = k^2 diag(accel_noise^2)), the analogues of q and r.
-Stage 2: at the stage-1 optimum, a log grid over the roll-rate bias walk and the pitch/yaw-rate
-bias walk (deg/s/sqrt(s)).
+Stage 2: at the stage-1 optimum, a log grid over the roll-rate bias walk and the pitch-rate
+bias walk (deg/s/sqrt(s)); the yaw-rate one stays configured (it is unobservable on straights).
+Then the pick and the configured values are replayed through the whole pipeline (``check_pick``):
+roll RMSE, valid share, errors within 3 sigma and seconds valid while wrong, for each.
 Objective: the mean over runs of the roll MSE in deg^2 (``--pitch``: + pitch MSE) over the samples
 the filter accepted, ``--skip`` seconds after the run's first sample, where the reference is finite
 (the reference of offline/tuning.py: a truth CSV or the optical telemeters).
@@ -206,9 +208,9 @@ def format_bias_snippet(result: BiasTuneResult, skip_s: float, imu_delay_s: floa
         "estimator:\n"
         "  extended:\n"
         f"    gyro_noise_dps_per_rt_s: {num(result.gyro_noise_dps)}  # roll/pitch random walk\n"
-        f"    accel_noise_mps2: [{accel}]  # eq. (6) model error x, y, z\n"
+        f"    model_error_mps2: [{accel}]  # eq. (6) model error x, y, z\n"
         f"    roll_bias_walk_dps_per_rt_s: {num(result.roll_bias_walk_dps)}\n"
-        f"    bias_walk_dps_per_rt_s: {num(result.bias_walk_dps)}  # pitch- and yaw-rate bias\n"
+        f"    bias_walk_dps_per_rt_s: {num(result.bias_walk_dps)}  # pitch-rate bias\n"
     )
     if imu_delay_s is not None:
         text += f"    imu_delay_s: {imu_delay_s:.3f}  # s, best-fit lag of the default filter\n"
@@ -237,3 +239,80 @@ def compiler_note() -> str:
     """'' with numba, else the note tune prints (the bank runs as Python)."""
     why = numba_missing_reason()
     return f"note: the filter bank runs as plain Python, one member after the other (much slower): {why}" if why else ""
+
+
+@dataclass(frozen=True)
+class PickCheck:
+    """What a set of parameters gives through the whole pipeline (monitors and Valid included) on the runs."""
+
+    label: str
+    roll_rmse_deg: float  # over every sample with a reference, skip_s after each run's start
+    valid_pct: float  # share of those samples flagged valid
+    within_3sigma_pct: float  # share of the valid ones with |roll error| <= 3 RollStd
+    valid_wrong_s: float  # seconds flagged valid while |roll error| > 5 deg
+
+
+def check_pick(specs: Sequence[Any], runs: Sequence[RunData], config: Any, label: str, params: BiasEkfParams,
+               skip_s: float) -> PickCheck:
+    """Replay every run's log through a pipeline whose default filter has ``params`` (the rest of ``config``
+    as it is) and score what a user gets: accuracy, honesty of the std and availability.
+
+    The runs' references line up with the pipeline's results one to one (``tuning.extract_run`` built them
+    from the same pass over the same frames)."""
+    from ..attitude_pipeline import MAX_ABS_TIMESTAMP_S, VALID, AttitudePipeline
+    from .batch_replay import decoded_frames
+
+    sq = n = valid = within = 0
+    wrong_s = 0.0
+    for spec, run in zip(specs, runs, strict=True):
+        pipeline = AttitudePipeline(dataclasses.replace(config, bias_ekf=params))
+        keep = frozenset(pipeline.decoder.frame_ids) if pipeline.e2e is not None else frozenset()
+        k, prev_t = 0, math.nan
+        for t, arb, data, values in decoded_frames(pipeline, spec.log, None, keep):
+            if values is None or not -MAX_ABS_TIMESTAMP_S <= t <= MAX_ABS_TIMESTAMP_S:
+                continue
+            r = pipeline.process_decoded(t, arb, values, data or b"")
+            if r is None:
+                continue
+            if k >= run.n:
+                break
+            ref, i = run.ref_roll[k], k
+            k += 1
+            dt = min(max(r.t - prev_t, 0.0), 0.1) if prev_t == prev_t else 0.0
+            prev_t = r.t
+            if not (math.isfinite(ref) and run.t[i] >= run.t[0] + skip_s):
+                continue
+            err = abs(r.roll - ref) * _DEG
+            sq += err * err
+            n += 1
+            if r.status & VALID:
+                valid += 1
+                within += err <= 3.0 * r.roll_std * _DEG
+                wrong_s += dt if err > 5.0 else 0.0
+    if n == 0:
+        raise ValueError("no sample with a reference to check the pick on")
+    return PickCheck(label, math.sqrt(sq / n), 100.0 * valid / n, 100.0 * within / max(valid, 1), wrong_s)
+
+
+def pick_params(result: BiasTuneResult, base: BiasEkfParams) -> BiasEkfParams:
+    """The parameters of a tuning result (the configured ones with its four values)."""
+    return dataclasses.replace(base, gyro_noise=math.radians(result.gyro_noise_dps),
+                               accel_noise=tuple(result.accel_scale * a for a in base.accel_noise),
+                               roll_bias_walk=math.radians(result.roll_bias_walk_dps),
+                               bias_walk=math.radians(result.bias_walk_dps))
+
+
+def format_pick_checks(checks: Sequence[PickCheck]) -> str:
+    """The table of check_pick's results, and a warning when the pick trades availability or honesty."""
+    lines = ["through the whole pipeline (monitors and Valid included):",
+             f"  {'':12s} {'roll RMSE':>10s} {'valid':>8s} {'in 3 sigma':>11s} {'valid, err>5':>13s}"]
+    for c in checks:
+        lines.append(f"  {c.label:12s} {c.roll_rmse_deg:9.3f}° {c.valid_pct:7.1f}% {c.within_3sigma_pct:10.1f}% "
+                     f"{c.valid_wrong_s:11.2f} s")
+    if len(checks) == 2:
+        configured, pick = checks
+        if pick.valid_pct < configured.valid_pct - 5.0 or pick.within_3sigma_pct < 95.0 or (
+                pick.valid_wrong_s > configured.valid_wrong_s):
+            lines.append("  note: the pick is more accurate but less available or less honest than the configured "
+                         "values (valid share, errors within 3 sigma, valid while wrong): weigh it before using it")
+    return "\n".join(lines)

@@ -687,7 +687,7 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="MIN:MAX:N", help="extended, stage 1: roll/pitch random walk, deg/sqrt(s) "
                                                   "(default 0.005:0.5:11)")
     parser.add_argument("--accel-scale-grid", type=_grid_arg("--accel-scale-grid"), default=(0.25, 4.0, 9),
-                        metavar="MIN:MAX:N", help="extended, stage 1: scale of estimator.extended.accel_noise_mps2 "
+                        metavar="MIN:MAX:N", help="extended, stage 1: scale of estimator.extended.model_error_mps2 "
                                                   "(default 0.25:4:9)")
     parser.add_argument("--roll-bias-walk-grid", type=_grid_arg("--roll-bias-walk-grid"), default=(0.002, 0.2, 9),
                         metavar="MIN:MAX:N", help="extended, stage 2: roll-rate bias walk, deg/s/sqrt(s) "
@@ -858,7 +858,15 @@ def _tune_extended(args: argparse.Namespace, specs: Sequence[RunSpec], runs: lis
                    t_start: float, grids: list[np.ndarray]) -> int:
     """``motoekf tune --model extended`` after the runs are read with the default filter's inputs
     (offline/bias_tuning.py)."""
-    from .bias_tuning import extract_bias_run, format_bias_snippet, tune_bias_ekf, write_bias_results_csv
+    from .bias_tuning import (
+        check_pick,
+        extract_bias_run,
+        format_bias_snippet,
+        format_pick_checks,
+        pick_params,
+        tune_bias_ekf,
+        write_bias_results_csv,
+    )
 
     err = sys.stderr
     try:
@@ -885,6 +893,12 @@ def _tune_extended(args: argparse.Namespace, specs: Sequence[RunSpec], runs: lis
     print(f"\nstage 2 (bias walks, deg/s/sqrt(s)) at gyro_noise {result.gyro_noise_dps:.4g}, "
           f"accel_scale {result.accel_scale:.4g}:")
     print(format_top_table(result.stage2, args.top))
+    try:  # what the user gets from the pick, not only its MSE: availability and an honest std too
+        checks = [check_pick(specs, runs, config, label, params, args.skip) for label, params in
+                  (("configured", config.bias_ekf), ("pick", pick_params(result, config.bias_ekf)))]
+        print("\n" + format_pick_checks(checks))
+    except (OSError, ValueError) as exc:
+        print(f"motoekf tune: the pick could not be checked through the pipeline: {exc}", file=err)
     print(f"\n{snippet}", end="")
     _edge_notes(("gyro_noise", "accel_scale", "roll_bias_walk", "bias_walk"),
                 (result.gyro_noise_dps, result.accel_scale, result.roll_bias_walk_dps, result.bias_walk_dps), grids,
