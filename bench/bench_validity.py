@@ -152,6 +152,7 @@ COLUMNS = (  # (header, unit, key, format)
     ("valid, pitch>5", "s", "valid_wrong_pitch_s", "{:.2f}"),
     ("max roll valid", "deg", "max_valid_error_deg", "{:.2f}"),
     ("max pitch valid", "deg", "max_valid_pitch_error_deg", "{:.2f}"),
+    ("in 3 sigma", "%", "within_3sigma_pct", "{:.1f}"),
     ("converging", "%", "conv_pct", "{:.1f}"),
     ("degraded: monitors", "%", "monitor_pct", "{:.1f}"),
     ("degraded: std", "%", "std_gate_pct", "{:.1f}"),
@@ -161,7 +162,8 @@ COLUMNS = (  # (header, unit, key, format)
     ("paper pitch RMSE", "deg", "paper_pitch_rmse", "{:.2f}"),
     ("paper roll max", "deg", "paper_roll_max", "{:.2f}"),
 )
-_MEAN = ("roll_rmse", "pitch_rmse", "valid_pct", "paper_roll_rmse", "paper_pitch_rmse", "conv_pct", "monitor_pct",
+_MEAN = ("roll_rmse", "pitch_rmse", "valid_pct", "within_3sigma_pct", "paper_roll_rmse", "paper_pitch_rmse", "conv_pct",
+         "monitor_pct",
          "std_gate_pct", "stale_pct", "rejected_pct")
 _SUM = ("valid_wrong_s", "valid_wrong_pitch_s")
 _MAX = ("max_valid_error_deg", "max_valid_pitch_error_deg", "paper_roll_max")
@@ -219,7 +221,7 @@ def run_ride(case: Case, scenario: str, seed: int, duration: float, tmp: str, ke
         "roll_rmse": acc["output_roll"].rmse_deg, "pitch_rmse": acc["output_pitch"].rmse_deg,
         "valid_pct": acc["valid_pct"], "valid_wrong_s": acc["valid_wrong_s"],
         "valid_wrong_pitch_s": acc["valid_wrong_pitch_s"], "max_valid_error_deg": acc["max_valid_error_deg"],
-        "max_valid_pitch_error_deg": acc["max_valid_pitch_error_deg"],
+        "max_valid_pitch_error_deg": acc["max_valid_pitch_error_deg"], "within_3sigma_pct": acc["within_3sigma_pct"],
         "paper_roll_rmse": acc["paper_roll"].rmse_deg, "paper_pitch_rmse": acc["paper_pitch"].rmse_deg,
         "paper_roll_max": acc["paper_roll"].max_abs_deg, "cpu_s": time.process_time() - start,
     }

@@ -94,6 +94,7 @@ imu_spec:
 #   rate_error_time_s: 1.0              # how long a gyro scale/cross-axis error acts unseen (a roll-in)
 #   rate_derivative_tau_s: 0.02         # low-pass of the rates' derivative for the lever arm
 #   roll_bias_walk_dps_per_rt_s: 0.02   # the roll-rate bias also takes the roll axis' model error
+#   yaw_bias_walk_dps_per_rt_s: 0.02    # unobservable on straights: must follow a thermal drift there
 #   max_valid_std_deg: 2.0
 # estimator.validity (what Valid needs besides fresh, checked inputs):
 #   correction_sigmas: 3.0              # sustained corrections beyond 3 sigma of the filter's own std ...
@@ -105,7 +106,8 @@ imu_spec:
 #   innovation_limit_y_mps2: 0.45
 #   innovation_limit_z_mps2: 1.2
 #   innovation_hold_s: 2.0
-#   sensor_sigmas: 0.0                  # widen those limits by N sigma of imu_spec's systematic misfit
+#   lever_arm_sigmas: 3.0               # widen those limits by N sigma of the lever arm's misfit
+#   sensor_sigmas: 0.0                  # ... and of imu_spec's systematic misfit
 
 baseline:
   crossover_hz: 0.02            # frequency-separation baseline; 0.02 Hz was its best on the simulated rides
@@ -116,6 +118,8 @@ vehicle:
   # rolling radius at lean is radius_m - crown_radius_m * (1 - cos(roll)) (0 switches it off)
   front: {teeth: 48, radius_m: 0.30, crown_radius_m: 0.06}
   rear: {teeth: 48, radius_m: 0.31, crown_radius_m: 0.08}
+  # imu_position_m: [0.0, 0.0, 0.7]   # the IMU from the reference point on the ground (body x fwd, y left, z up)
+  imu_position_std_m: 0.2       # how well that is known (per axis): a tape measure gives 0.05
   standstill_s: 0.5             # no tooth edge for this long -> V = 0
   disagree_rel: 0.20            # flag |Vf - Vr| > max(disagree_abs_mps, disagree_rel * V)
   disagree_abs_mps: 1.5

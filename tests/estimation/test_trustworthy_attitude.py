@@ -230,8 +230,9 @@ def test_cantools_loads_degraded_bit(config):
 def test_paper_mode_reproduces_the_replay_before_the_default_filter(tmp_path):
     """estimator.model: paper with estimator.lean_rate_term: false (and estimator.gyro_bias_motion_s: 0, the
     standstill test of then) gives, byte for byte, the replay CSV
-    that motoekf wrote before the default filter and the input checks existed (reference made with the
-    previous release on `motoekf simulate --scenario circuit --duration 12 --seed 3`)."""
+    that motoekf wrote before the default filter and the input checks existed (reference made with 9d29fd3 on
+    `motoekf simulate --scenario circuit --duration 12 --seed 3`; re-made with 9d29fd3 on 2026-12-21: the
+    same bytes)."""
     import gzip
 
     from motoekf.cli import main

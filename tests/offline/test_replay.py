@@ -40,19 +40,18 @@ def joined(est_path, truth_path, skip_s=5.0):
     return {k: v[:n][keep] for k, v in e.items()}, {k: v[:n][keep] for k, v in t.items()}
 
 
-# Measured on seed 11 (2026-12-13), first 5 s left out:
-#   circuit: EKF roll RMSE 0.92 deg (max 4.1), pitch RMSE 0.76 (max 2.1); baseline roll RMSE 2.34
-#   banked:  EKF roll RMSE 0.80 (max 2.7), pitch 0.51 (max 1.3); baseline 1.85
-#   urban:   EKF roll RMSE 0.44 (max 2.3), pitch 0.41 (max 1.0); baseline 0.46
-#   slalom:  EKF roll RMSE 1.41 (max 3.7), pitch 0.55 (max 1.2); baseline 0.91 -- the baseline wins here:
-#            the fast roll reversals put the lever-arm and sideslip terms the paper's model neglects
-#            into a_y, and the 7 Hz sensor filter delays the accelerometers the EKF leans on.
-# Bounds are ~1.4x the measured values; the EKF must beat the baseline where it did when measured.
-BOUNDS = {  # roll RMSE, roll max, pitch RMSE, must beat the baseline
-    "circuit": (1.3, 6.0, 1.1, True),
-    "banked": (1.15, 4.0, 0.75, True),
-    "urban": (0.65, 3.3, 0.6, True),
-    "slalom": (2.0, 5.2, 0.8, False),
+# Measured on seed 11 (2026-12-21, default durations), first 5 s left out, default filter (roll_deg) and the
+# paper's (paper_roll_deg, exactly as published):
+#   circuit: default roll RMSE 0.51 deg (max 2.4), pitch 0.63; paper roll 0.98 (max 4.2), pitch 0.66; baseline 2.33
+#   banked:  default 0.72 (max 1.9), pitch 0.63; paper 0.74 (max 2.6), pitch 0.42; baseline 1.80
+#   urban:   default 0.40 (max 0.8), pitch 0.46; paper 0.44 (max 2.3), pitch 0.41; baseline 0.47
+#   slalom:  default 0.64 (max 1.4), pitch 0.33; paper 1.43 (max 3.7), pitch 0.63; baseline 0.91
+# Bounds are ~1.4x the measured values (a 2x regression fails); the default filter must beat the baseline.
+BOUNDS = {  # default roll RMSE, roll max, pitch RMSE; the paper's roll RMSE, pitch RMSE
+    "circuit": (0.72, 3.3, 0.88, 1.37, 0.92),
+    "banked": (1.0, 2.7, 0.88, 1.04, 0.59),
+    "urban": (0.56, 1.1, 0.64, 0.62, 0.58),
+    "slalom": (0.9, 1.95, 0.46, 2.0, 0.88),
 }
 
 
@@ -63,12 +62,15 @@ def test_ekf_accuracy_on_simulated_rides(rides, scenario):
     roll = accuracy(e["roll_deg"], t["roll_deg"])
     pitch = accuracy(e["pitch_deg"], t["pitch_deg"])
     base = accuracy(e["baseline_roll_deg"], t["roll_deg"])
-    rmse_max, max_max, pitch_max, beats = BOUNDS[scenario]
+    rmse_max, max_max, pitch_max, paper_roll_max, paper_pitch_max = BOUNDS[scenario]
     assert roll.rmse_deg < rmse_max, roll
     assert roll.max_abs_deg < max_max, roll
     assert pitch.rmse_deg < pitch_max, pitch
-    if beats:
-        assert roll.rmse_deg < base.rmse_deg, (roll, base)
+    assert roll.rmse_deg < base.rmse_deg, (roll, base)
+    paper_roll = accuracy(e["paper_roll_deg"], t["roll_deg"])
+    paper_pitch = accuracy(e["paper_pitch_deg"], t["pitch_deg"])
+    assert paper_roll.rmse_deg < paper_roll_max, paper_roll
+    assert paper_pitch.rmse_deg < paper_pitch_max, paper_pitch
 
 
 def test_speed_follows_the_truth_through_both_counter_wraps(rides):

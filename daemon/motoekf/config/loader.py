@@ -180,6 +180,7 @@ class Config:
     monitor: MonitorParams  # estimator.validity: the innovation monitor (and imu_spec's systematic errors)
     corrections: CorrectionParams  # estimator.validity: the correction monitor
     imu_spec: dict[str, float]  # imu_spec, as given (datasheet units)
+    sideslip: float  # vehicle.sideslip_rad_per_mps2: rad of sideslip per m/s^2 of lateral acceleration
     max_valid_std: float  # rad: a larger roll or pitch standard deviation is not valid
     lean_rate_term: bool  # dV/dt at lean includes V d(k)/dt of the lean-dependent rolling radius
     gravity: float
@@ -792,7 +793,7 @@ def _validity(rd: _Reader, f: dict[str, Any], spec: dict[str, float]) -> None:
         hold_s=rd.number(key + "innovation_hold_s", m.hold_s, allow_zero=True, hi=600.0),
         degrade_limit=rd.number(key + "lateral_drift_limit_mps2", m.degrade_limit, lo=0.01, hi=20.0),
         baseline_tau_s=rd.number(key + "lateral_level_window_s", m.baseline_tau_s, lo=0.1, hi=3600.0),
-        slip_gain=rd.number(key + "sideslip_rad_per_mps2", m.slip_gain, allow_zero=True, hi=0.1),
+        slip_gain=f["sideslip"],
         sensor_sigmas=rd.number(key + "sensor_sigmas", m.sensor_sigmas, allow_zero=True, hi=20.0),
         lever_sigmas=rd.number(key + "lever_arm_sigmas", m.lever_sigmas, allow_zero=True, hi=20.0),
         gyro_scale_error=spec["gyro_scale_error_pct"] / 100.0,
@@ -833,6 +834,10 @@ def _estimator_model(rd: _Reader, f: dict[str, Any]) -> None:
 
     spec = f["imu_spec"]
     drift = spec["gyro_bias_drift_dps_per_rt_s"]
+    # the tyres' sideslip per lateral acceleration (the paper's largest neglected term): its rate widens the
+    # innovation monitor's lateral limit (a forward-force term in R on x, sideslip * a_lat^2, was tried: no
+    # change on the tuning set's race rides, bench/RESULTS.md)
+    f["sideslip"] = rd.number("vehicle.sideslip_rad_per_mps2", MonitorParams().slip_gain, allow_zero=True, hi=0.1)
     min_s = rd.number("estimator.gyro_bias_min_s", 0.5)
     f["bias_ekf"] = BiasEkfParams(
         gyro_noise=deg(rd.number(ext + "gyro_noise_dps_per_rt_s", spec["gyro_noise_density_dps_per_rt_hz"],
