@@ -67,7 +67,6 @@ from .estimation.attitude_bias_ekf_step import (
     A_START,
     K_ANCHOR_VAR,
     K_FLOOR2,
-    K_GRAV,
     K_R_LEVER,
     P00,
     P11,
@@ -120,7 +119,6 @@ from .estimation.innovation_monitor import (
     monitor_degraded,
     monitor_reset,
     monitor_update,
-    sensor_misfit,
 )
 from .estimation.input_integrity import FROZEN, OK, SKIP, integrity_check_imu, integrity_reset, integrity_speed_ok
 from .estimation.input_integrity import KERNEL_FUNCTIONS as INTEGRITY_FUNCTIONS
@@ -247,7 +245,6 @@ def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: floa
         lx, ly, lz = lever_arm_variance(wcx, wcy, wcz, b_aux[A_DWX], b_aux[A_DWY], b_aux[A_DWZ], b_prm[K_R_LEVER])
         sx, sy, sz = monitor_allowance(mon_prm, ax, ay, az, wcx, wcy, wcz, v, math.sqrt(lx), math.sqrt(ly),
                                        math.sqrt(lz))
-        mx, my, _ = sensor_misfit(mon_prm, ax, ay, az, wcx, wcy, wcz, v)
         monitor_update(mon, mon_prm, t, b_aux[A_E0], b_aux[A_E1], b_aux[A_E2], (gated & 1) != 0, (gated & 2) != 0,
                        (gated & 4) != 0, v, roll_rate, prm[X_PIPE][C_GRAVITY], math.sqrt(vdot_var), sx, sy, sz)
         until = t + mon_prm[MON_HOLD]  # the monitor lets the bias states follow a step for its hold time
@@ -263,8 +260,7 @@ def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: floa
         floor2 = b_prm[K_FLOOR2]
         corrections_update(cor, prm[X_CORRECTIONS], t, b_aux[A_CORR_ROLL], b_aux[A_CORR_PITCH], t - start,
                            b_s[P00] + floor2, b_s[P11] + floor2, b_aux[A_Q_ROLL], b_aux[A_Q_PITCH],
-                           b_aux[A_RATE_ERR_ROLL], b_aux[A_RATE_ERR_PITCH], my / b_prm[K_GRAV],
-                           mx / b_prm[K_GRAV])
+                           b_aux[A_RATE_ERR_ROLL], b_aux[A_RATE_ERR_PITCH])
     return checks
 
 

@@ -134,7 +134,7 @@ def _corrections_ops(rng: random.Random) -> list[tuple]:
         var, q = _odd(rng, rng.uniform(1e-5, 4e-4), 0.002), rng.choice((0.0, rng.uniform(0.0, 1e-5)))
         drift = rng.choice((0.0, 0.0, 0.0, abs(rng.gauss(0.0, 0.005))))
         ops.append(("update", t, d_roll, rng.gauss(0.0, 1e-3), _odd(rng, since, 0.002), var, var * 1.3, q, q, drift,
-                    drift * 0.5, drift * 0.3, drift * 0.2))
+                    drift * 0.5))
         restart_in -= 1
         r = rng.random()
         if r < 0.0005 or restart_in == 0:

@@ -9,7 +9,9 @@ direction for seconds: the innovations stay small all the while (the filter keep
 innovation monitor does not see it, and the state it settles in can be wrong and consistent.
 
 This monitor sums each axis' corrections with a leak of ``tau_s`` (a sustained correction rate
-c rad/s reads c tau_s); beyond ``limits`` the output is degraded for ``hold_s``, long enough for
+c rad/s reads c tau_s); beyond its limit (``corrections_limits``: ``sigmas`` times the std of what a
+consistent filter may correct over the window, at least ``floor``) the output is degraded for ``hold_s``,
+long enough for
 the bias states to be re-learned in corners, or for a wrong steady state to show again in the
 next one. The first ``settle_s`` after an initialisation, when large corrections are the
 filter converging, do not count; ``quiet`` says whether the sums are back within
@@ -38,8 +40,7 @@ S_HAS_PREV_T, S_PREV_T = 3, 4  # time (s) of the previous update since the last 
 S_DEGRADED_UNTIL, S_ALARMS = 5, 6  # s; times the output turned degraded (kept by a reset)
 S_Q_ROLL, S_Q_PITCH = 7, 8  # leaky sums of the process noise the filter added to roll and pitch, rad^2
 S_DRIFT_ROLL, S_DRIFT_PITCH = 9, 10  # leaky sums of the gyro's systematic rate error (1 sigma) times dt, rad
-S_MISFIT_ROLL, S_MISFIT_PITCH = 11, 12  # the accelerometer side's systematic misfit now, as roll and pitch (rad)
-STATE_SIZE = 13
+STATE_SIZE = 11
 # the constants prm
 K_TAU_S, K_SIGMAS, K_HOLD, K_SETTLE_S, K_QUIET_FRACTION, K_FLOOR = range(6)  # s, 1, s, s, 1, rad
 PRM_SIZE = 6
@@ -76,7 +77,6 @@ def corrections_restart(s) -> None:
     s[S_HAS_PREV_T], s[S_PREV_T] = 0.0, 0.0
     s[S_Q_ROLL], s[S_Q_PITCH] = 0.0, 0.0
     s[S_DRIFT_ROLL], s[S_DRIFT_PITCH] = 0.0, 0.0
-    s[S_MISFIT_ROLL], s[S_MISFIT_PITCH] = 0.0, 0.0
 
 
 def corrections_reset(s) -> None:
@@ -102,9 +102,8 @@ def corrections_limits(s, prm, var_roll: float, var_pitch: float) -> tuple[float
     with roll and pitch variances var_roll, var_pitch (rad^2, the reported ones), at least prm[K_FLOOR]."""
     k = prm[K_SIGMAS]
     d_roll, d_pitch = s[S_DRIFT_ROLL], s[S_DRIFT_PITCH]  # systematic: the amplitudes add over the window
-    m_roll, m_pitch = s[S_MISFIT_ROLL], s[S_MISFIT_PITCH]
-    v_roll = var_roll + s[S_Q_ROLL] + d_roll * d_roll + m_roll * m_roll
-    v_pitch = var_pitch + s[S_Q_PITCH] + d_pitch * d_pitch + m_pitch * m_pitch
+    v_roll = var_roll + s[S_Q_ROLL] + d_roll * d_roll
+    v_pitch = var_pitch + s[S_Q_PITCH] + d_pitch * d_pitch
     v_roll = v_roll if v_roll > 0.0 else 0.0  # NaN or below 0 (never from the filter): no allowance at all
     v_pitch = v_pitch if v_pitch > 0.0 else 0.0
     floor = prm[K_FLOOR]
@@ -113,14 +112,15 @@ def corrections_limits(s, prm, var_roll: float, var_pitch: float) -> tuple[float
 
 def corrections_update(s, prm, t: float, d_roll: float, d_pitch: float, since_start: float, var_roll: float,
                        var_pitch: float, q_roll: float, q_pitch: float, rate_err_roll: float,
-                       rate_err_pitch: float, misfit_roll: float, misfit_pitch: float) -> None:
+                       rate_err_pitch: float) -> None:
     """One update at time t (s) that moved roll and pitch by d_roll, d_pitch (rad), since_start (s)
     after the filter's last initialisation; var_*: the filter's roll and pitch variances (rad^2) after it,
     q_*: the process noise (rad^2) its prediction added, rate_err_*: the std (rad/s) of the roll and pitch rate
     error the gyro's declared scale-factor and cross-axis errors make now (a systematic error: summed as an
-    amplitude over the window, what the accelerometers must take out again), misfit_*: what the
-    accelerometer's declared errors (and the gyro's through psi_dot V) put into eq. (6) now, as roll and pitch
-    (rad, 1 sigma: the innovation monitor's sensor_misfit over g), which the filter corrects towards."""
+    amplitude over the window, what the accelerometers must take out again).
+
+    (An allowance for the accelerometer side's declared misfit as an angle was tried: race valid 85 -> 92 % on
+    the tuning set, but a nominal race ride (seed 11) valid for 0.35 s while 5.7 deg off: left out.)"""
     tau = prm[K_TAU_S]
     dt = 0.0
     if s[S_HAS_PREV_T] != 0.0:
@@ -135,7 +135,6 @@ def corrections_update(s, prm, t: float, d_roll: float, d_pitch: float, since_st
     s[S_Q_PITCH] += q_pitch - leak * s[S_Q_PITCH]
     s[S_DRIFT_ROLL] += rate_err_roll * dt - leak * s[S_DRIFT_ROLL]
     s[S_DRIFT_PITCH] += rate_err_pitch * dt - leak * s[S_DRIFT_PITCH]
-    s[S_MISFIT_ROLL], s[S_MISFIT_PITCH] = misfit_roll, misfit_pitch
     limit_roll, limit_pitch = corrections_limits(s, prm, var_roll, var_pitch)
     q = prm[K_QUIET_FRACTION]
     quiet = abs(s[S_SUM_ROLL]) <= q * limit_roll and abs(s[S_SUM_PITCH]) <= q * limit_pitch
@@ -190,9 +189,9 @@ class CorrectionMonitor:
 
     def update(self, t: float, d_roll: float, d_pitch: float, since_start: float, var_roll: float,
                var_pitch: float, q_roll: float = 0.0, q_pitch: float = 0.0, rate_err_roll: float = 0.0,
-               rate_err_pitch: float = 0.0, misfit_roll: float = 0.0, misfit_pitch: float = 0.0) -> None:
+               rate_err_pitch: float = 0.0) -> None:
         """One update at time t (s) that moved roll and pitch by d_roll, d_pitch (rad), since_start (s)
         after the filter's last initialisation; the filter's variances (rad^2), its process noise (rad^2) and
         the gyro's systematic rate error (rad/s, 1 sigma)."""
         corrections_update(self.s, self.prm, t, d_roll, d_pitch, since_start, var_roll, var_pitch, q_roll, q_pitch,
-                           rate_err_roll, rate_err_pitch, misfit_roll, misfit_pitch)
+                           rate_err_roll, rate_err_pitch)
