@@ -242,3 +242,13 @@ def test_check_config_of_several_files(tmp_path, capsys):
     assert len(lines) == 2 and lines[0].startswith(f"motoekf: {bad1}: dbc: file not found")
     assert lines[1].startswith(f"motoekf: {bad2}: not valid YAML")
     assert main(["check-config", str(DEFAULT_CONFIG), str(good)]) == 0
+    out = capsys.readouterr().out
+    # the filter that drives the outputs first, with its parameters; the paper's beside it
+    assert out.count("  drives the outputs: extended: gyro noise 0.05 deg/sqrt(s)") == 2
+    assert out.count("  beside it: paper: q=1e-06 r=375") == 2
+    paper = tmp_path / "paper.yaml"
+    paper.write_text(DEFAULT_CONFIG.read_text().replace("  preset: experimental", "  preset: experimental\n"
+                                                        "  model: paper", 1).replace(
+        "dbc: motoekf.dbc", f"dbc: {REPO_ROOT / 'dbc' / 'motoekf.dbc'}", 1))
+    assert main(["check-config", str(paper)]) == 0
+    assert "  drives the outputs: paper: q=1e-06" in capsys.readouterr().out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from .loader import DEFAULT_CONFIG, EX_CONFIG, Config, ConfigError, load_config
@@ -29,7 +30,7 @@ def check_config_command(args: argparse.Namespace) -> int:
 
 
 def print_summary(c: Config) -> None:
-    """What a good config resolves to, in four lines."""
+    """What a good config resolves to: the bus, the inputs, the outputs and the filter that drives them first."""
     wheels = ", ".join(
         f"{name}: {'speed ' + w.speed.message + '.' + w.speed.signal if w.speed else f'{w.teeth} teeth'}"
         for name, w in c.wheels.items() if w is not None
@@ -37,5 +38,13 @@ def print_summary(c: Config) -> None:
     print(f"{c.path}: OK")
     print(f"  bus {c.interface} {c.channel}; DBC {', '.join(map(str, c.dbc_paths))}")
     print(f"  inputs 0x{', 0x'.join(f'{i:X}' for i in c.input_ids)}; trigger {c.trigger}; wheels {wheels}")
-    print(f"  EKF q={c.ekf.q:g} r={c.ekf.r:g} Kq={c.ekf.kq:g} Kr={c.ekf.kr:g}; outputs {c.attitude_message}, "
-          + ", ".join(c.diagnostics_messages))
+    print(f"  outputs {c.attitude_message}, " + ", ".join(c.diagnostics_messages))
+    b, d = c.bias_ekf, math.degrees
+    extended = (f"extended: gyro noise {d(b.gyro_noise):g} deg/sqrt(s), bias walks {d(b.roll_bias_walk):g} / "
+                f"{d(b.bias_walk):g} / {d(b.yaw_bias_walk):g} deg/s/sqrt(s), model error "
+                f"{'/'.join(f'{v:g}' for v in b.accel_noise)} m/s^2, IMU delay {1000 * b.output_lead_s:.1f} ms, "
+                f"IMU at {'/'.join(f'{v:g}' for v in b.imu_position_m)} +- {b.imu_position_std_m:g} m")
+    paper = f"paper: q={c.ekf.q:g} r={c.ekf.r:g} Kq={c.ekf.kq:g} Kr={c.ekf.kr:g}"
+    first, second = (extended, paper) if c.model == "extended" else (paper, extended)
+    print(f"  drives the outputs: {first}")
+    print(f"  beside it: {second}")
