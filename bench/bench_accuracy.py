@@ -1,6 +1,6 @@
 """Accuracy of every estimator on every simulated scenario: one table (a report, not a test).
 
-    python bench/bench_accuracy.py [--seed 11] [--scenarios circuit,faults] [--jobs 2] [--markdown]
+    python bench/bench_accuracy.py [--seed 11] [--scenarios circuit,faults] [--jobs 2] [--markdown] [--rate 200]
 
 Each scenario of ``motoekf simulate`` (default durations) is simulated into a temp dir and replayed
 through the real pipeline (``motoekf replay LOG --truth TRUTH --skip 5 --out CSV``, subprocesses,
@@ -73,11 +73,12 @@ def _motoekf(*args: str) -> None:
         raise RuntimeError(f"motoekf {' '.join(args)}: exit {p.returncode}: {p.stderr.strip()}")
 
 
-def run_scenario(name: str, seed: int, tmp: Path) -> Scenario:
-    """Simulate one scenario (default duration) and replay it; the estimate and truth columns."""
+def run_scenario(name: str, seed: int, tmp: Path, rate_hz: float = 100.0) -> Scenario:
+    """Simulate one scenario (default duration, sampled at rate_hz) and replay it; the estimate and truth columns."""
     start = time.perf_counter()
     log, truth, out = tmp / f"{name}.log", tmp / f"{name}.truth.csv", tmp / f"{name}.estimate.csv"
-    _motoekf("simulate", "--scenario", name, "--seed", str(seed), "--out", str(log), "--truth", str(truth))
+    _motoekf("simulate", "--scenario", name, "--seed", str(seed), "--rate", f"{rate_hz:g}", "--out", str(log),
+             "--truth", str(truth))
     _motoekf("replay", str(log), "--truth", str(truth), "--skip", str(SKIP_S), "--out", str(out))
     estimate = load_csv_columns(out, ("t", "roll_deg", "pitch_deg", "roll_std_deg", "status", "baseline_roll_deg",
                                       "paper_roll_deg", "paper_pitch_deg"))
@@ -185,20 +186,26 @@ def main() -> int:
     parser.add_argument("--jobs", "-j", type=int, default=2, metavar="N",
                         help="scenarios at once, each in its own processes (default %(default)s)")
     parser.add_argument("--markdown", action="store_true", help="print the table as Markdown")
+    parser.add_argument("--rate", type=float, default=100.0, metavar="HZ",
+                        help="the IMU's sample rate (simulate --rate: 50, 100, 200; default %(default)g); the "
+                             "faults ride is left out at other rates than 100 Hz (its faults assume 100 Hz)")
     args = parser.parse_args()
     if args.jobs < 1:
         parser.error("--jobs must be at least 1")
+    if args.rate != 100.0:
+        args.scenarios = [s for s in args.scenarios if s != "faults"]
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="bench_accuracy_") as tmp, \
             cf.ThreadPoolExecutor(max_workers=args.jobs) as pool:  # threads wait on the subprocesses
-        futures = [pool.submit(run_scenario, name, args.seed, Path(tmp)) for name in args.scenarios]
+        futures = [pool.submit(run_scenario, name, args.seed, Path(tmp), args.rate) for name in args.scenarios]
         try:
             scenarios = [f.result() for f in futures]
         except RuntimeError as exc:
             print(f"bench_accuracy: {exc}", file=sys.stderr)
             return 1
     rows = [row for s in scenarios for row in scenario_rows(s)]
-    print(f"seed {args.seed}, default durations, first {SKIP_S:g} s skipped; lag > 0: the estimate lags the truth; "
+    print(f"seed {args.seed}, {args.rate:g} Hz, default durations, first {SKIP_S:g} s skipped; lag > 0: the estimate "
+          "lags the truth; "
           f"{time.perf_counter() - start:.0f} s ({', '.join(f'{s.name} {s.seconds:.0f} s' for s in scenarios)})")
     print()
     print(format_table(rows, args.markdown))
