@@ -68,8 +68,9 @@ def attitude_signals(decoded, name="MOTOEKF_ATTITUDE"):
     return [d.signals for d in decoded if d.name == name]
 
 
-def wait_frames_received(dump: Candump, db, service: Service, expected: int, timeout: float = 240.0) -> dict:
-    """Wait for a diagnostics frame counting at least `expected` received frames; returns it."""
+def wait_frames_received(dump: Candump, db, service: Service, expected: int, timeout: float = 360.0) -> dict:
+    """Wait for a diagnostics frame counting at least `expected` received frames; returns it. (360 s: in the
+    emulated VM the MM7.10 replay once took longer than 240 s, and passed on the rerun.)"""
     def enough():
         diags = diag_frames(db, dump.frames())
         return diags[-1] if diags and diags[-1]["FramesReceived"] >= expected else None
