@@ -109,8 +109,10 @@ def test_block_prediction_equals_f_p_ft():
         ekf.predict(w, w, ts, 0.0)
         s = x + list(p[np.triu_indices(5)])
         prm = parameter_vector(q)
-        q_roll, q_pitch = step.attitude_process_noise(x[0], x[1], *(w - np.array(x[2:])), ts, prm[step.K_Q_ANG],
-                                                      prm[step.K_Q_GYRO_SCALE], prm[step.K_Q_GYRO_CROSS])
+        v_roll, v_pitch = step.rate_error_variance(x[0], x[1], *(w - np.array(x[2:])), prm[step.K_GYRO_SCALE2],
+                                                   prm[step.K_GYRO_CROSS2])
+        q_roll = (prm[step.K_Q_ANG] + prm[step.K_RATE_ERROR_TIME] * v_roll) * ts
+        q_pitch = (prm[step.K_Q_ANG] + prm[step.K_RATE_ERROR_TIME] * v_pitch) * ts
         step.predict_step(s, *w, ts, q_roll, q_pitch, q.roll_bias_walk**2 * ts, q.bias_walk**2 * ts,
                           q.yaw_bias_walk**2 * ts, q.max_abs_roll, q.max_abs_pitch)
         np.testing.assert_allclose(s[:5], ekf.x, rtol=1e-13, atol=1e-15)

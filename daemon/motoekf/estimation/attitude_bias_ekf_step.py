@@ -51,18 +51,16 @@ AUX_SIZE = 32
 # prm: the constants of one filter
 (K_GRAV, K_R0, K_R1, K_R2, K_RX, K_RY, K_RZ, K_GATE2, K_GATE_HOLD, K_ROLL_VAR0, K_PITCH_VAR0, K_MAX_ROLL,
  K_MAX_PITCH, K_MAX_GAP, K_Q_ANG, K_Q_BX, K_Q_B, K_Q_OPEN, K_LEAD, K_ANCHOR_VAR, K_FLOOR2,
- K_Q_GYRO_SCALE, K_Q_GYRO_CROSS, K_R_ACCEL_SCALE, K_R_ACCEL_CROSS, K_WDOT_TAU, K_MODEL_TIME, K_BY_WALK,
- K_BZ_WALK, K_R_LEVER, K_GYRO_SCALE2, K_GYRO_CROSS2) = range(32)
-PRM_SIZE = 32
-# K_GYRO_SCALE2, K_GYRO_CROSS2: the gyro's scale-factor and cross-axis errors, sigma^2 (1): the rate error they
-#   make (aux A_RATE_ERR_*, for the correction monitor)
+ K_RATE_ERROR_TIME, K_R_ACCEL_SCALE, K_R_ACCEL_CROSS, K_WDOT_TAU, K_MODEL_TIME, K_BZ_WALK, K_R_LEVER,
+ K_GYRO_SCALE2, K_GYRO_CROSS2) = range(30)
+PRM_SIZE = 30
+# K_Q_BX, K_Q_B, K_BZ_WALK: the roll-, pitch- and yaw-rate bias random walks, (rad/s)^2 per s
+# K_GYRO_SCALE2, K_GYRO_CROSS2: the gyro's scale-factor and cross-axis errors, sigma^2 (1): the roll and pitch
+#   rate errors they make (rate_error_variance; aux A_RATE_ERR_*, for the correction monitor)
+# K_RATE_ERROR_TIME (s): those rate errors also as process noise, white over this time (0: not)
 # K_R_LEVER: the variance (m^2, per axis) of the configured IMU position: R_i += its lever-arm error's variance
-# K_Q_GYRO_SCALE, K_Q_GYRO_CROSS: the gyro's scale-factor and cross-axis errors as rate-proportional noise,
-#   sigma^2 * correlation time (s): each body rate w_i adds (scale * w_i^2 + cross * (w_j^2 + w_k^2)) * ts
-#   to its axis' error, mapped onto roll and pitch by eq. (5)
 # K_R_ACCEL_SCALE, K_R_ACCEL_CROSS: the accelerometer's, sigma^2 (1): R_i += scale a_i^2 + cross (a_j^2 + a_k^2)
 # K_MODEL_TIME (s): how long eq. (6)'s misfit stays correlated; R per sample is K_R * max(1, K_MODEL_TIME / ts)
-# K_Q_BX, K_BY_WALK, K_BZ_WALK: the bias random walks (rad/s)^2 per s per axis (K_Q_B: kept for the bank)
 
 
 def clamp(value: float, limit: float) -> float:
@@ -171,20 +169,6 @@ def rate_error_variance(phi: float, theta: float, wx: float, wy: float, wz: floa
     st, ct = math.sin(theta), math.cos(theta)
     tp = math.tan(phi)
     return ct * ct * vx + st * st * vz, tp * tp * (st * st * vx + ct * ct * vz) + vy
-
-
-def attitude_process_noise(phi: float, theta: float, wx: float, wy: float, wz: float, ts: float, q_ang: float,
-                           q_scale: float, q_cross: float) -> tuple[float, float]:
-    """Process noise (rad^2) of roll and pitch over ts (s) with the bias-corrected body rates w (rad/s).
-
-    The gyro's white noise (q_ang, rad^2/s) plus its scale-factor and cross-axis errors as
-    rate-proportional noise: axis i's rate error has the variance per second
-    q_scale w_i^2 + q_cross (w_j^2 + w_k^2), mapped onto the roll and pitch rates by eq. (5)
-    (corrected first row): roll rate = c_theta w_x + s_theta w_z, pitch rate =
-    t_phi s_theta w_x + w_y - t_phi c_theta w_z.
-    """
-    roll, pitch = rate_error_variance(phi, theta, wx, wy, wz, q_scale, q_cross)
-    return (q_ang + roll) * ts, (q_ang + pitch) * ts
 
 
 def accel_error_variance(ax: float, ay: float, az: float, scale: float, cross: float) -> tuple[float, float, float]:
@@ -414,13 +398,14 @@ def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: floa
         wx, wy, wz = 0.5 * (aux[A_PWX] + gx), 0.5 * (aux[A_PWY] + gy), 0.5 * (aux[A_PWZ] + gz)
         q_open = prm[K_Q_OPEN] * ts
         q_bx = q_open if t < aux[A_OPEN_ROLL] else prm[K_Q_BX] * ts
-        q_by = q_open if t < aux[A_OPEN_PITCH] else prm[K_BY_WALK] * ts
-        q_roll, q_pitch = attitude_process_noise(s[0], s[1], wx - s[2], wy - s[3], wz - s[4], ts, prm[K_Q_ANG],
-                                                 prm[K_Q_GYRO_SCALE], prm[K_Q_GYRO_CROSS])
-        predict_step(s, wx, wy, wz, ts, q_roll, q_pitch, q_bx, q_by, prm[K_BZ_WALK] * ts, max_roll, max_pitch)
-        aux[A_Q_ROLL], aux[A_Q_PITCH] = q_roll, q_pitch
+        q_by = q_open if t < aux[A_OPEN_PITCH] else prm[K_Q_B] * ts
+        # the gyro's white noise, plus its scale-factor and cross-axis rate errors as noise over K_RATE_ERROR_TIME
         v_roll, v_pitch = rate_error_variance(s[0], s[1], wx - s[2], wy - s[3], wz - s[4], prm[K_GYRO_SCALE2],
                                               prm[K_GYRO_CROSS2])
+        q_roll = (prm[K_Q_ANG] + prm[K_RATE_ERROR_TIME] * v_roll) * ts
+        q_pitch = (prm[K_Q_ANG] + prm[K_RATE_ERROR_TIME] * v_pitch) * ts
+        predict_step(s, wx, wy, wz, ts, q_roll, q_pitch, q_bx, q_by, prm[K_BZ_WALK] * ts, max_roll, max_pitch)
+        aux[A_Q_ROLL], aux[A_Q_PITCH] = q_roll, q_pitch
         aux[A_RATE_ERR_ROLL], aux[A_RATE_ERR_PITCH] = math.sqrt(v_roll), math.sqrt(v_pitch)
         dwx, dwy, dwz = rate_derivative(aux, gx, gy, gz, ts, prm[K_WDOT_TAU])
         if measure:
@@ -447,6 +432,6 @@ def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: floa
 
 # every function of the step, for ``jit_compiler.jit_functions`` (the compiled copies call one another)
 KERNEL_FUNCTIONS = (euler_rates, sample_interval, clamp, measurement, lever_arm_accel, predict_step,
-                    rate_error_variance, attitude_process_noise, accel_error_variance, lever_arm_variance,
+                    rate_error_variance, accel_error_variance, lever_arm_variance,
                     rate_derivative, innovation_variance, scalar_update, update_step, anchor_step, initialise_step,
                     solve_attitude, output_step, reset_aux, filter_step)

@@ -137,8 +137,10 @@ def monitor_allowance(prm, ax: float, ay: float, az: float, wx: float, wy: float
                       lever_x: float, lever_y: float, lever_z: float) -> tuple[float, float, float]:
     """What the limits grow by (m/s^2, body x, y, z): sensor_sigmas times ``sensor_misfit`` plus lever_sigmas
     times the lever arm's misfit std (lever_*, m/s^2) at this sample."""
-    sx, sy, sz = sensor_misfit(prm, ax, ay, az, wx, wy, wz, speed)
     k, kl = prm[K_SENSOR_SIGMAS], prm[K_LEVER_SIGMAS]
+    if k == 0.0:  # the default: no sensor allowance, nothing to compute on the live path
+        return kl * lever_x, kl * lever_y, kl * lever_z
+    sx, sy, sz = sensor_misfit(prm, ax, ay, az, wx, wy, wz, speed)
     return k * sx + kl * lever_x, k * sy + kl * lever_y, k * sz + kl * lever_z
 
 
