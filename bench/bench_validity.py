@@ -233,11 +233,17 @@ _CAUSES = (("conv_pct", CONVERGING), ("stale_pct", IMU_STALE | SPEED_STALE), ("r
 def not_valid_causes(csv_text: str, max_std_deg: float) -> dict[str, float]:
     """Why samples were not valid (after SKIP_S), % of all samples: converging, stale, rejected, the std gate
     (DEGRADED with a std above max_std_deg) and the monitors (DEGRADED otherwise). A sample may have several."""
-    rows = [line.split(",") for line in csv_text.splitlines()[1:]]
-    t = np.array([float(r[0]) for r in rows])
+    lines = csv_text.splitlines()
+    col = {name: i for i, name in enumerate(lines[0].split(","))}  # replay's CSV columns, by name
+    rows = [line.split(",") for line in lines[1:]]
+
+    def column(name: str) -> np.ndarray:
+        return np.array([float(r[col[name]]) for r in rows])
+
+    t = column("t")
     keep = t - t[0] >= SKIP_S if len(t) else np.zeros(0, bool)
-    status = np.array([int(r[7]) for r in rows])[keep]
-    std = np.maximum(np.array([float(r[3]) for r in rows]), np.array([float(r[4]) for r in rows]))[keep]
+    status = column("status").astype(np.int64)[keep]
+    std = np.maximum(column("roll_std_deg"), column("pitch_std_deg"))[keep]
     n = max(len(status), 1)
     out = {key: 100.0 * float(np.count_nonzero(status & bits)) / n for key, bits in _CAUSES}
     degraded = (status & DEGRADED) != 0

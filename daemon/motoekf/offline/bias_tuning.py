@@ -259,8 +259,8 @@ def check_pick(specs: Sequence[Any], runs: Sequence[RunData], config: Any, label
 
     The runs' references line up with the pipeline's results one to one (``tuning.extract_run`` built them
     from the same pass over the same frames)."""
-    from ..attitude_pipeline import MAX_ABS_TIMESTAMP_S, VALID, AttitudePipeline
-    from .batch_replay import decoded_frames
+    from ..attitude_pipeline import VALID, AttitudePipeline
+    from .tuning import pipeline_results
 
     sq = n = valid = within = 0
     wrong_s = 0.0
@@ -268,10 +268,7 @@ def check_pick(specs: Sequence[Any], runs: Sequence[RunData], config: Any, label
         pipeline = AttitudePipeline(dataclasses.replace(config, bias_ekf=params))
         keep = frozenset(pipeline.decoder.frame_ids) if pipeline.e2e is not None else frozenset()
         k, prev_t = 0, math.nan
-        for t, arb, data, values in decoded_frames(pipeline, spec.log, None, keep):
-            if values is None or not -MAX_ABS_TIMESTAMP_S <= t <= MAX_ABS_TIMESTAMP_S:
-                continue
-            r = pipeline.process_decoded(t, arb, values, data or b"")
+        for _, _, _, r in pipeline_results(pipeline, spec.log, None, keep):
             if r is None:
                 continue
             if k >= run.n:

@@ -31,7 +31,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -150,6 +150,21 @@ def _signal_spec(db: Any, text: str, what: str) -> tuple[int, str, float]:
     return msg.frame_id, sig_name, _LENGTH_UNITS[unit]
 
 
+def pipeline_results(pipeline: Any, log: str | Path, stats: LogStats | None = None,
+                     keep: frozenset[int] = frozenset()) -> Iterator[tuple[float, int, bytes | None, Any]]:
+    """Every frame of a log as (t, frame ID, its data if the ID is in ``keep`` else None, the pipeline's
+    AttitudeResult or None), the pipeline stepped as ``AttitudePipeline.assemble`` would (frames that decode to
+    nothing or carry no usable time are not given to it)."""
+    from ..attitude_pipeline import MAX_ABS_TIMESTAMP_S
+
+    process = pipeline.process_decoded
+    for t, arb, data, values in decoded_frames(pipeline, log, stats, keep):
+        result = None
+        if values is not None and -MAX_ABS_TIMESTAMP_S <= t <= MAX_ABS_TIMESTAMP_S:
+            result = process(t, arb, values, data or b"")
+        yield t, arb, data, result
+
+
 def extract_run(
     spec: RunSpec,
     config_path: str | Path = DEFAULT_CONFIG,
@@ -161,7 +176,7 @@ def extract_run(
     """One log through the pipeline (``AttitudePipeline.paper_ekf_inputs`` records what its paper filter got,
     after the E2E and input checks) and the run's reference roll at each sample; ``record_bias``: the
     default filter's inputs too, from the same pass (``bias_rows``, for ``bias_tuning.extract_bias_run``)."""
-    from ..attitude_pipeline import MAX_ABS_TIMESTAMP_S, AttitudePipeline
+    from ..attitude_pipeline import AttitudePipeline
     from .bias_tuning import record_bias_ekf_inputs
 
     config = load_config(config_path)
@@ -174,7 +189,6 @@ def extract_run(
         fed[0] = (t, *gyro, *accel, v_wheel, vdot_wheel, ratio if measure else 0.0, True, measure)
 
     pipeline.paper_ekf_inputs = record
-    process = pipeline.process_decoded
     want_tel = spec.truth is None
     tel_msgs: dict[int, Any] = {}
     if want_tel:
@@ -189,7 +203,7 @@ def extract_run(
     clock_steps = 0
     tel: list[tuple[float, float]] = []
     stats = LogStats()
-    for t, arb, data, values in decoded_frames(pipeline, spec.log, stats, keep):
+    for _, arb, data, result in pipeline_results(pipeline, spec.log, stats, keep):
         if data is not None and arb in tel_msgs:
             try:
                 tel_values = tel_msgs[arb].decode(data, decode_choices=False)
@@ -199,9 +213,6 @@ def extract_run(
                 d_latest["l"] = float(tel_values[left[1]]) * left[2]
             if arb == right[0] and right[1] in tel_values:
                 d_latest["r"] = float(tel_values[right[1]]) * right[2]
-        if values is None or not -MAX_ABS_TIMESTAMP_S <= t <= MAX_ABS_TIMESTAMP_S:  # as AttitudePipeline.assemble
-            continue
-        result = process(t, arb, values, data or b"")
         if result is None:
             continue
         row, fed[0] = fed[0], None
