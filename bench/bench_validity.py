@@ -138,7 +138,35 @@ HELD_OUT_CASES: tuple[Case, ...] = (
     Case("ho_sport_200hz", "sport bike, automotive IMU, 200 Hz", {**_AUTOMOTIVE, **_SPORT, "fs_out": 200.0},
          held_out=True),
 )
-ALL_CASES = CASES + HELD_OUT_CASES
+# A second held-out set, fixed on 2026-12-21 before any default of that day was chosen (the first one had
+# been looked at while choosing the previous defaults): other bikes, a worse IMU, other seeds. Report only.
+_WORSE_IMU = {"gyro_scale_error": 0.015, "accel_scale_error": 0.015, "gyro_misalignment_deg": 0.8,
+              "accel_misalignment_deg": 0.8, "gyro_bias_walk_dps": 0.004, "accel_lsb": 0.02, "gyro_lsb_dps": 0.02,
+              "vibration_accel": 3.5, "vibration_gyro_dps": 1.0, "gyro_bias_dps": (0.3, 0.8)}
+_NAKED = {"imu_pos": (0.10, 0.0, 0.75), "cog_h": 0.56, "wheelbase": 1.44, "lean_hz": 2.6, "lean_zeta": 0.65,
+          "front_radius": 0.298, "rear_radius": 0.318, "front_tyre_t": 0.058, "rear_tyre_t": 0.095, "tyre_t": 0.085}
+_ADVENTURE = {"imu_pos": (0.0, 0.0, 1.0), "cog_h": 0.72, "wheelbase": 1.58, "lean_hz": 1.6, "heave_m": 0.018,
+              "pitch_per_accel": math.radians(1.0), "sideslip_per_alat": 0.005, "front_radius": 0.32,
+              "rear_radius": 0.33, "front_tyre_t": 0.065, "rear_tyre_t": 0.09, "tyre_t": 0.08}
+FRESH_CASES: tuple[Case, ...] = (
+    Case("h2_naked", "naked bike (IMU 0.1 m ahead, 0.75 m up), worse IMU (1.5 %, 0.8 deg, 3.5 m/s^2 vibration)",
+         {**_WORSE_IMU, **_NAKED}, held_out=True),
+    Case("h2_naked_lp5", "the same with the ECU's low-pass at 5 Hz (config: 7 Hz)",
+         {**_WORSE_IMU, **_NAKED, "lowpass_hz": 5.0}, held_out=True),
+    Case("h2_naked_drift", "the same, yaw-rate bias 0 -> 1.5 deg/s and roll-rate 0 -> -0.8 deg/s over 60 s",
+         {**_WORSE_IMU, **_NAKED, "gyro_bias_ramp_dps": (-0.8, 0.0, 1.5), "gyro_bias_ramp_s": (5.0, 65.0)},
+         held_out=True),
+    Case("h2_adventure", "adventure bike (IMU 1.0 m up, tyres 6.5 % larger, soft), config not told",
+         {**_WORSE_IMU, **_ADVENTURE}, held_out=True),
+    Case("h2_adventure_measured", "the same, config told the IMU position and the radii",
+         {**_WORSE_IMU, **_ADVENTURE},
+         {"vehicle": {"imu_position_m": [0.0, 0.0, 1.0], "front": {"radius_m": 0.32, "crown_radius_m": 0.065},
+                      "rear": {"radius_m": 0.33, "crown_radius_m": 0.09}}}, held_out=True),
+    Case("h2_naked_200hz", "naked bike, worse IMU, 200 Hz", {**_WORSE_IMU, **_NAKED, "fs_out": 200.0},
+         held_out=True),
+)
+FRESH_SEEDS = (201, 202, 203)
+ALL_CASES = CASES + HELD_OUT_CASES + FRESH_CASES
 CASE_NAMES = tuple(c.name for c in ALL_CASES)
 TUNING_SEEDS = (1, 2, 3)
 HELD_OUT_SEEDS = (101, 102, 103)
@@ -285,9 +313,11 @@ def _seeds(text: str) -> list[int]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=_seeds, default=None, metavar="LIST",
-                        help="simulator seeds (default: 1,2,3 for the tuning cases, 101,102,103 for the held-out)")
-    parser.add_argument("--set", choices=("tuning", "held-out", "both"), default="both",
-                        help="the tuning cases (which chose the defaults), the held-out ones, or both (default)")
+                        help="simulator seeds (default: 1,2,3 for the tuning cases, 101,102,103 for the held-out, "
+                        "201,202,203 for the fresh set)")
+    parser.add_argument("--set", choices=("tuning", "held-out", "fresh", "both"), default="both",
+                        help="the tuning cases (which chose the defaults), the held-out ones, the second held-out set "
+                        "(fresh: fixed before the 2026-12-21 choices), or tuning and held-out (both, default)")
     parser.add_argument("--cases", type=parse_names(CASE_NAMES, "case"), default=None, metavar="LIST",
                         help="comma list of cases (default: those of --set: " + ",".join(CASE_NAMES).replace("%", "%%")
                         + ")")
@@ -309,11 +339,14 @@ def main() -> int:
         parser.error(f"--duration must be more than {SKIP_S + 5.0:g} s")
     if args.keep:
         os.makedirs(args.keep, exist_ok=True)
-    chosen = {"tuning": CASES, "held-out": HELD_OUT_CASES, "both": ALL_CASES}[args.set]
+    chosen = {"tuning": CASES, "held-out": HELD_OUT_CASES, "fresh": FRESH_CASES,
+              "both": CASES + HELD_OUT_CASES}[args.set]
     cases = [c for c in chosen if args.cases is None or c.name in args.cases]
 
     def seeds(c: Case) -> list[int]:
-        return args.seeds or list(HELD_OUT_SEEDS if c.held_out else TUNING_SEEDS)
+        if args.seeds:
+            return args.seeds
+        return list(FRESH_SEEDS if c in FRESH_CASES else HELD_OUT_SEEDS if c.held_out else TUNING_SEEDS)
 
     # the simulator's faults assume 100 Hz: a case at another rate leaves the faults ride out
     jobs = [(c, s, seed) for c in cases for s in args.scenarios for seed in seeds(c)
