@@ -38,6 +38,15 @@ def test_wheel_contains_the_dbcs_and_example_configs(wheel):
         assert not any("tests/" in n or n.split("/")[0] in ("dbc", "config", "systemd") for n in names)
 
 
+def test_wheel_carries_the_license(wheel):
+    # setuptools puts LICENSE into the wheel's metadata by default (dist-info/LICENSE, or
+    # dist-info/licenses/LICENSE from setuptools 77 on)
+    with zipfile.ZipFile(wheel) as z:
+        (member,) = [n for n in z.namelist() if ".dist-info/" in n and n.endswith("/LICENSE")]
+        assert z.read(member) == (REPO_ROOT / "LICENSE").read_bytes()
+        assert "License: MIT" in z.read(f"{member.split('.dist-info/')[0]}.dist-info/METADATA").decode()
+
+
 def test_installed_wheel_works_outside_the_checkout(wheel, tmp_path):
     site = tmp_path / "site"
     with zipfile.ZipFile(wheel) as z:
