@@ -1,8 +1,8 @@
 """The live service over a real SocketCAN bus (vcan0), between separate processes.
 
-Marked ``vcan``: run them with ``bash .ci/vcan-tests`` (inside ../shared/vcan-vm where the kernel has no
-vcan). Elsewhere they skip, naming what is missing. The VM is 20-50x slower than real hardware: nothing
-here asserts a timing; durations are printed (``-rA`` / ``-s``) and only generous bounds are asserted.
+Marked ``vcan``: run them with ``bash .ci/vcan-tests`` (inside a VM where the kernel has no vcan:
+docs/vcan-vm.md). Elsewhere they skip, naming what is missing. The VM is 20-50x slower than real hardware:
+nothing here asserts a timing; durations are printed (``-rA`` / ``-s``) and only generous bounds are asserted.
 """
 
 from __future__ import annotations

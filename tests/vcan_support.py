@@ -1,6 +1,6 @@
 """Helpers of the vcan tests (tests/test_vcan.py): processes talking over a real SocketCAN bus.
 
-Nothing here measures speed: the tests run inside a software-emulated VM (../shared/vcan-vm) that is
+Nothing here measures speed: the tests run inside a software-emulated VM (docs/vcan-vm.md) that is
 20-50 times slower than the host, so every wait is a generous timeout and every duration is only printed.
 """
 

@@ -1,7 +1,7 @@
 """motoekf's default attitude filter: the paper's model, plus gyro bias states, lever arm and delay.
 
 Where the paper's two-state EKF (``attitude_ekf.py``, kept exactly as published) cannot get
-there, this filter goes further, with the same frames, signs and units (ERRATA.md):
+there, this filter goes further, with the same frames, signs and units (docs/errata.md):
 
 - State x = [roll phi, pitch theta, bias_x, bias_y, bias_z] (rad, rad/s). The gyro biases are
   random walks; roll- and pitch-rate biases are observable through gravity, the yaw-rate bias

@@ -3,7 +3,7 @@
 State x = [roll phi, pitch theta] (rad). Inputs u = [wx, wy, wz, g, dV/dt, V]
 (rad/s, m/s^2, m/s^2, m/s). Outputs y = [ax, ay, az] (specific force, m/s^2).
 Body frame x forward, y left, z up; Euler ZXY; roll positive with the right side
-down, pitch positive nose down (see ../shared/paper/ERRATA.md).
+down, pitch positive nose down (see docs/paper-notes.md, docs/errata.md).
 
 f is eq. (9) with the corrected first row of eq. (5):
     phi_dot   = cos(theta) wx + sin(theta) wz

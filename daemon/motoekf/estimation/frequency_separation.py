@@ -1,6 +1,6 @@
 """Frequency-separation roll baseline (Boniolo, Savaresi & Tanelli 2009), reconstructed.
 
-The comparison method of the paper's Fig. 8, as ERRATA.md reconstructs it: the
+The comparison method of the paper's Fig. 8, as docs/errata.md reconstructs it: the
 high-frequency roll comes from integrating the body roll rate, the low-frequency
 roll from the kinematic steady-turn relation sin(phi_lf) = -V wz / g, and the two
 are blended by first-order complementary filters with one crossover frequency:

@@ -1,4 +1,4 @@
-"""Accuracy of an estimate against a reference: RMSE, maximum error and ESR (ERRATA.md).
+"""Accuracy of an estimate against a reference: RMSE, maximum error and ESR (docs/errata.md).
 
 ESR = sum((phi - phi_hat)^2) / sum(phi^2), in percent. Angles in degrees here.
 Accumulated as sums (``AccuracySums``), so a replay of any length compares against its truth

@@ -1,6 +1,6 @@
 """Motorcycle ride simulator with ground truth (the project has no bike).
 
-Frames and signs as in the paper (ERRATA.md): inertial X, Y horizontal, Z up; body x forward,
+Frames and signs as in the paper (docs/errata.md): inertial X, Y horizontal, Z up; body x forward,
 y left, z up; R = Rz(psi) Rx(phi) Ry(theta) body -> inertial (Euler ZXY); roll phi > 0 with
 the right side down, pitch theta > 0 nose down; the accelerometer reads the specific force
 R^T (a_inertial + [0, 0, g]).
