@@ -43,8 +43,12 @@ KERNEL_MODULE = textwrap.dedent('''
 
 
     if __name__ == "__main__":
+        import sys
+
         kernel = compile_kernel("tiny_sum", factory, cache_sources=(double,))
         print(kernel(np.arange(4.0)))
+        if sys.argv[1:] == ["--hits"]:  # how often the kernel itself came from the cache
+            print(sum(kernel.stats.cache_hits.values()))
 ''')
 
 
@@ -55,9 +59,9 @@ def run_kernel(tmp_path):
     (tmp_path / "tiny_kernel.py").write_text(KERNEL_MODULE)
     env = {**os.environ, "MOTOEKF_CACHE_DIR": str(tmp_path / "cache")}
 
-    def run() -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, str(tmp_path / "tiny_kernel.py")], capture_output=True, text=True,
-                              env=env, timeout=300)
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, str(tmp_path / "tiny_kernel.py"), *args], capture_output=True,
+                              text=True, env=env, timeout=300)
 
     return run
 
@@ -89,3 +93,15 @@ def test_a_truncated_cache_file_is_discarded_too(tmp_path, run_kernel):
     again = run_kernel()
     assert again.returncode == 0 and again.stdout.strip() == "12.0", again.stderr
     assert len(again.stderr.splitlines()) <= 1  # (a truncated index may read as a stale one: no line then)
+
+
+def test_a_kernel_closing_over_a_compiled_function_loads_from_the_cache(tmp_path, run_kernel):
+    """The kernel closes over a compiled helper, as the replay kernel over ``frame_step``: numba keys a closure's
+    cache entry by its cells pickled, and a compiled function pickles with a uuid new in every process, so each
+    process compiled the kernel again (about 1 s for replay's) and added an entry to the cache."""
+    first = run_kernel("--hits")
+    assert first.returncode == 0 and first.stdout.split() == ["12.0", "0"], (first.stdout, first.stderr)
+    files = cache_files(tmp_path)
+    second = run_kernel("--hits")
+    assert second.returncode == 0 and second.stdout.split() == ["12.0", "1"], (second.stdout, second.stderr)
+    assert cache_files(tmp_path) == files  # nothing new written

@@ -152,7 +152,7 @@ def compile_kernel(name: str, factory: Callable[..., Callable[..., Any]], parall
     flags = fastmath if isinstance(fastmath, bool) else set(fastmath)  # numba takes a bool or a set
     plain = factory(njit, numba.prange if parallel else range)
     kernel = numba.njit(cache=directory is not None, parallel=parallel, fastmath=flags)(plain)
-    _compiled[name] = _read_or_rebuild(kernel, unreadable)
+    _compiled[name] = _read_or_rebuild(_stable_closure_key(kernel), unreadable)
     return _compiled[name]
 
 
@@ -175,6 +175,27 @@ def _discard_once(name: str, directory: Path | None) -> Callable[[BaseException]
               f"({type(exc).__name__}): discarded, compiling it again", file=sys.stderr, flush=True)
 
     return discard
+
+
+def _stable_closure_key(dispatcher: Any) -> Any:
+    """A numba dispatcher whose on-disk cache finds a kernel that closes over compiled functions again in the next
+    process. numba keys a closure's cache entry by its cells pickled, and a pickled dispatcher carries a uuid new
+    in every process: the replay kernel, closing over ``frame_step``, missed every time (each replay recompiled
+    it, about 1 s, and added 0.3 MB to the cache). A compiled function in a cell counts by its name here (the
+    cache directory is keyed by its source already, ``_cache_subdir``); other cells as numba pickles them."""
+    cache = getattr(dispatcher, "_cache", None)
+    closure = dispatcher.py_func.__closure__
+    if not closure or not hasattr(cache, "_index_key"):  # (numba's internals moved: it behaves as numba does)
+        return dispatcher
+    from numba.core.serialize import dumps
+
+    cells = [c.cell_contents for c in closure]
+    names = [f"{f.py_func.__module__}.{f.py_func.__qualname__}" if hasattr(f, "py_func") else None for f in cells]
+    cell_bytes = dumps(tuple(n if n is not None else c for n, c in zip(names, cells, strict=True)))
+    code_hash = hashlib.sha256(dispatcher.py_func.__code__.co_code).hexdigest()
+    cell_hash = hashlib.sha256(cell_bytes).hexdigest()
+    cache._index_key = lambda sig, codegen: (sig, codegen.magic_tuple(), (code_hash, cell_hash))
+    return dispatcher
 
 
 def _read_or_rebuild(dispatcher: Any, unreadable: Callable[[BaseException], None]) -> Any:
