@@ -14,8 +14,11 @@ inputs:
   accel_x: MM7_TX2.AX
   accel_y: MM7_TX1.AY
   accel_z: MM7_TX3.AZ
-  front_wheel: {speed: ABS_WHEEL_SPEED.FrontWheelSpeed}
-  rear_wheel: {speed: ABS_WHEEL_SPEED.RearWheelSpeed}
+  # speed_kind: wheel_rotation (the default: the wheel's rate times a nominal radius, as ABS units send it;
+  # scaled for the rolling radius at lean by vehicle.<wheel>.crown_radius_m) or ground (a unit that sends the
+  # speed over the ground already, corrected for lean: taken as it is)
+  front_wheel: {speed: ABS_WHEEL_SPEED.FrontWheelSpeed, speed_kind: wheel_rotation}
+  rear_wheel: {speed: ABS_WHEEL_SPEED.RearWheelSpeed, speed_kind: wheel_rotation}
   # End-to-end protection of the IMU frames (README "E2E protection"): the three frames of one
   # sample carry the same 4-bit message counter (group imu) and a status nibble per signal, whose
   # bits 0-2 say "IMU not available", "signal failure", "initialisation in progress": 0 and 8 are

@@ -187,10 +187,11 @@ def pipe_parameters(config: Config) -> list[float]:
     pp[C_SETTLE] = config.settle_s
     pp[C_RESETTLE] = min(config.settle_s, config.resettle_s)
     pp[C_GRAVITY] = config.gravity
-    # rolling radius shrinks with lean: V_true = V_wheel * (1 - crown/radius * (1 - cos(roll)))
+    # rolling radius shrinks with lean: V_true = V_wheel * (1 - crown/radius * (1 - cos(roll))); a ground
+    # speed (speed_kind: ground) is taken as it is
     for index, name in ((C_CROWN_FRONT, "front"), (C_CROWN_REAR, "rear")):
         w = config.wheels.get(name)
-        pp[index] = w.crown_radius_m / w.radius_m if w else 0.0
+        pp[index] = w.crown_radius_m / w.radius_m if w and w.lean_corrected else 0.0
     return pp
 
 

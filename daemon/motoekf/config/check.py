@@ -32,7 +32,7 @@ def check_config_command(args: argparse.Namespace) -> int:
 def print_summary(c: Config) -> None:
     """What a good config resolves to: the bus, the inputs, the outputs and the filter that drives them first."""
     wheels = ", ".join(
-        f"{name}: {'speed ' + w.speed.message + '.' + w.speed.signal if w.speed else f'{w.teeth} teeth'}"
+        f"{name}: {f'speed {w.speed.message}.{w.speed.signal} ({w.speed_kind})' if w.speed else f'{w.teeth} teeth'}"
         for name, w in c.wheels.items() if w is not None
     )
     print(f"{c.path}: OK" + (f" ({len(c.warnings)} warning(s))" if c.warnings else ""))

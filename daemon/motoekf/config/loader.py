@@ -60,6 +60,7 @@ MAX_INT_CHARS = 1000  # longer integer literals are refused before Python's int(
 # bench/bench_footprint.py --check-config); a 1 MiB list took 23 s and 442 MB before
 MAX_YAML_NODES = 20_000
 
+SPEED_KINDS = ("wheel_rotation", "ground")  # inputs.<wheel>_wheel.speed_kind
 IMU_INPUTS = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
 WHEELS = ("front", "rear")
 
@@ -166,6 +167,14 @@ class WheelInput:
     teeth: int
     radius_m: float
     crown_radius_m: float  # tyre cross-section (crown) radius: rolling radius shrinks with lean
+    # a speed signal's kind: "wheel_rotation" (the wheel's rate times a nominal radius, as ABS units send it:
+    # reads high at lean, corrected by the crown radius) or "ground" (already the speed over the ground)
+    speed_kind: str = "wheel_rotation"
+
+    @property
+    def lean_corrected(self) -> bool:
+        """Whether V from this wheel is scaled for the rolling radius at lean (not for a ground speed)."""
+        return self.speed is None or self.speed_kind == "wheel_rotation"
 
 
 @dataclass(frozen=True)
@@ -746,13 +755,20 @@ def _wheel(rd: _Reader, f: dict[str, Any], wheel: str, node: Any) -> WheelInput 
         return None
     if not isinstance(node, dict):
         raise rd.fail(key, "must be a mapping with tooth_count and edge_time, or speed")
-    unknown = set(node) - {"tooth_count", "edge_time", "speed"}
+    unknown = set(node) - {"tooth_count", "edge_time", "speed", "speed_kind"}
     if unknown:
-        raise rd.fail(key, f"unknown key {short(sorted(map(str, unknown))[0])} (known: tooth_count, edge_time, speed)")
+        raise rd.fail(key, f"unknown key {short(sorted(map(str, unknown))[0])} "
+                      "(known: tooth_count, edge_time, speed, speed_kind)")
     if "speed" in node:
         if "tooth_count" in node or "edge_time" in node:
             raise rd.fail(key, "give either speed or tooth_count + edge_time, not both")
-        return WheelInput(None, None, _signal(rd, f, f"{key}.speed", "speed", node["speed"]), teeth, radius, crown)
+        kind = rd.get(f"{key}.speed_kind", "wheel_rotation", str)
+        if kind not in SPEED_KINDS:
+            raise rd.fail(f"{key}.speed_kind", f"must be one of {', '.join(SPEED_KINDS)}, got {short(kind)}")
+        return WheelInput(None, None, _signal(rd, f, f"{key}.speed", "speed", node["speed"]), teeth, radius, crown,
+                          kind)
+    if "speed_kind" in node:
+        raise rd.fail(f"{key}.speed_kind", "applies to a speed signal only (tooth counts are the wheel's rotation)")
     for part in ("tooth_count", "edge_time"):
         if part not in node:
             raise rd.fail(f"{key}.{part}", "is required (or give speed instead)")

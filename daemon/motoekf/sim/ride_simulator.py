@@ -731,6 +731,14 @@ def _messages_by_frame_id(config) -> dict:
     return {m.frame_id: m for m in map(config.db.get_message_by_name, names)}
 
 
+def ground_speed_ratio(ride: SimulatedRide, wheel: str) -> np.ndarray:
+    """The ground speed over what the wheel's rate times its nominal radius gives (1): the rolling radius at
+    the lean relative to the road over the upright one (the simulator's tyre of ``<wheel>_tyre_t`` profile)."""
+    opt = ride.options
+    radius, profile = opt[f"{wheel}_radius"], opt[f"{wheel}_tyre_t"]
+    return 1.0 - profile / radius * (1.0 - np.cos(ride.roll_road))
+
+
 def write_candump_for_config(ride: SimulatedRide, path: str | Path, config, channel: str = "can0",
                              t0: float = 1_700_000_000.0) -> int:
     """Write the ride in the bus layout of any motoekf config (its DBC and input mapping).
@@ -762,6 +770,8 @@ def write_candump_for_config(ride: SimulatedRide, path: str | Path, config, chan
         col = FRAME_ORDER.index("WHEEL_FRONT" if name == "front" else "WHEEL_REAR")
         if spec.speed is not None:
             wheel_mps = ride.front_wheel_mps if name == "front" else ride.rear_wheel_mps
+            if not spec.lean_corrected:  # a unit that sends the ground speed: its wheel rate x the radius at lean
+                wheel_mps = wheel_mps * ground_speed_ratio(ride, name)
             per_message.setdefault(spec.speed.frame_id, {})[spec.speed.signal] = wheel_mps / spec.speed.factor
             sources.setdefault(spec.speed.frame_id, set()).add(col)
         else:
