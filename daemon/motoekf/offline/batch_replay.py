@@ -80,8 +80,12 @@ def _timed_blocks(pipeline: AttitudePipeline, blocks: Iterator[FrameBlock]) -> I
 
 
 def _kernel_factory(njit: Callable[..., Any], prange: Callable[..., Any]) -> Callable[..., Any]:
-    """The replay kernel: attitude_pipeline_step.frame_step over a block of decoded frames."""
-    frame_step = jit_functions(njit, step.KERNEL_FUNCTIONS)["frame_step"]
+    """The replay kernel: attitude_pipeline_step.frame_step over a block of decoded frames.
+
+    The step's functions run only inside the kernel: numba builds them no CPython and no C wrapper (it
+    would for each, and the first compile took about 20 % longer: 44 s against 36 s, same run)."""
+    frame_step = jit_functions(lambda f: njit(f, no_cpython_wrapper=True, no_cfunc_wrapper=True),
+                               step.KERNEL_FUNCTIONS)["frame_step"]
 
     def replay_block(st, prm, table, rows, t, values, codes, out, q, rec):  # pragma: no cover - compiled
         n = 0
