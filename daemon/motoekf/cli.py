@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import importlib
 import io
 import os
 import sys
@@ -24,46 +25,51 @@ class ArgumentParser(argparse.ArgumentParser):
         self.exit(EX_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> ArgumentParser:
-    from .config.check import add_check_config_arguments, check_config_command
-    from .config.examples import add_config_example_arguments, config_example_command
-    from .offline.calibration import add_calibrate_arguments, calibrate_command
-    from .offline.replay import add_replay_arguments, replay_command
-    from .offline.report import add_report_arguments, report_command
-    from .offline.tuning import add_tune_arguments, tune_command
-    from .service.live_service import add_run_arguments, run_command
-    from .service.systemd_unit import add_unit_arguments, unit_command
-    from .sim.demo import add_demo_arguments, demo_command
-    from .sim.ride_simulator import add_simulate_arguments, simulate_command
+# name, help, and where its arguments and its function are (module, add-arguments function, command function):
+# a command's module is imported only when it runs (or for --help), so `motoekf replay` does not import the
+# simulator, the tuner, the live service and the report (about 0.2 s)
+COMMANDS = (
+    ("simulate", "simulate a ride: candump log + truth CSV",
+     ".sim.ride_simulator", "add_simulate_arguments", "simulate_command"),
+    ("replay", "run a recorded log through the estimator", ".offline.replay", "add_replay_arguments", "replay_command"),
+    ("report", "a self-contained HTML page of a ride: plots, status, counters, accuracy (motoekf[plot])",
+     ".offline.report", "add_report_arguments", "report_command"),
+    ("run", "the live service: CAN in, roll and pitch out",
+     ".service.live_service", "add_run_arguments", "run_command"),
+    ("check-config", "validate config files and their DBCs (exit 78 if any is bad)",
+     ".config.check", "add_check_config_arguments", "check_config_command"),
+    ("config-example", "print a packaged example config (a starting file that works as is)",
+     ".config.examples", "add_config_example_arguments", "config_example_command"),
+    ("demo", "no hardware: simulated ride -> virtual bus -> live service -> accuracy",
+     ".sim.demo", "add_demo_arguments", "demo_command"),
+    ("tune", "noise levels from recorded runs: the paper's q, r, Kq, Kr (section 4), or the default filter's",
+     ".offline.tuning", "add_tune_arguments", "tune_command"),
+    ("calibrate", "IMU misalignment (roll, pitch, yaw) from a ride: a config snippet",
+     ".offline.calibration", "add_calibrate_arguments", "calibrate_command"),
+    ("unit", "print the systemd unit (motoekf@.service) for this installation, or its drop-in",
+     ".service.systemd_unit", "add_unit_arguments", "unit_command"),
+)
 
+
+def build_parser(command: str | None = None) -> ArgumentParser:
+    """The parser of every command, or with only ``command``'s arguments (and module) loaded: the others are
+    listed with their help but take no arguments."""
     parser = ArgumentParser(prog="motoekf", description="Motorcycle roll and pitch EKF on CAN.")
     parser.add_argument("--version", action="version", version=f"motoekf {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    commands = (
-        ("simulate", "simulate a ride: candump log + truth CSV", add_simulate_arguments, simulate_command),
-        ("replay", "run a recorded log through the estimator", add_replay_arguments, replay_command),
-        ("report", "a self-contained HTML page of a ride: plots, status, counters, accuracy (motoekf[plot])",
-         add_report_arguments, report_command),
-        ("run", "the live service: CAN in, roll and pitch out", add_run_arguments, run_command),
-        ("check-config", "validate config files and their DBCs (exit 78 if any is bad)",
-         add_check_config_arguments, check_config_command),
-        ("config-example", "print a packaged example config (a starting file that works as is)",
-         add_config_example_arguments, config_example_command),
-        ("demo", "no hardware: simulated ride -> virtual bus -> live service -> accuracy", add_demo_arguments,
-         demo_command),
-        ("tune", "noise levels from recorded runs: the paper's q, r, Kq, Kr (section 4), or the default filter's",
-         add_tune_arguments, tune_command),
-        ("calibrate", "IMU misalignment (roll, pitch, yaw) from a ride: a config snippet", add_calibrate_arguments,
-         calibrate_command),
-        ("unit", "print the systemd unit (motoekf@.service) for this installation, or its drop-in",
-         add_unit_arguments, unit_command),
-    )
-    for name, help_text, add_arguments, func in commands:
+    for name, help_text, module_name, add_arguments, func in COMMANDS:
         p = sub.add_parser(name, help=help_text)
-        add_arguments(p)
-        p.set_defaults(func=func)
+        if command in (None, name):
+            module = importlib.import_module(module_name, __package__)
+            getattr(module, add_arguments)(p)
+            p.set_defaults(func=getattr(module, func))
     return parser
+
+
+def command_named(argv: Sequence[str]) -> str | None:
+    """The command ``argv`` runs (its first word that is not an option, when that is a command), else None."""
+    first = next((a for a in argv if not a.startswith("-")), None)
+    return first if first in {c[0] for c in COMMANDS} else None
 
 
 class ClosedStream(io.TextIOBase):
@@ -117,7 +123,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .config import EX_CONFIG, ConfigError
 
     guard_standard_streams()
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(command_named(argv))
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
