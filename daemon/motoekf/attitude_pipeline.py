@@ -15,6 +15,7 @@ from .attitude_pipeline_step import (
     C_LEAN_RATE_TERM,
     C_MAX_VALID_STD,
     C_PAPER,
+    C_PITCH_RATE_ASSUMED,
     C_RESETTLE,
     C_SETTLE,
     CLOCK_OUTLIER,
@@ -187,6 +188,7 @@ def pipe_parameters(config: Config) -> list[float]:
     pp[C_SETTLE] = config.settle_s
     pp[C_RESETTLE] = min(config.settle_s, config.resettle_s)
     pp[C_GRAVITY] = config.gravity
+    pp[C_PITCH_RATE_ASSUMED] = 1.0 if config.missing_gyro else 0.0
     # rolling radius shrinks with lean: V_true = V_wheel * (1 - crown/radius * (1 - cos(roll))); a ground
     # speed (speed_kind: ground) is taken as it is
     for index, name in ((C_CROWN_FRONT, "front"), (C_CROWN_REAR, "rear")):

@@ -145,13 +145,25 @@ STATE_VECTORS = 13
  P_ANCHORED,  # with the gyro bias: standstill bias estimates given to the default filter so far
  P_SETTLED_START, P_CORRECTED_START,  # with the default filter: its start times (s, NaN: none)
  P_OUTLIER_TIMES,  # counter (PipelineStats): frames dropped for a time far from the others'
- P_STEP_T, P_STEP_FRAMES) = range(14)  # with the assembler: a clock step's candidate time (s), frames agreeing
-PIPE_STATE_SIZE = 14
+ P_STEP_T, P_STEP_FRAMES,  # with the assembler: a clock step's candidate time (s), frames agreeing
+ P_PREV_VDOT, P_PREV_VDOT_T,  # with the default filter (5-axis IMU): the last dV/dt (m/s^2), its time (s)
+ P_PITCH_UNSURE_UNTIL) = range(17)  # ... and until when (s) a dV/dt transient leaves its pitch unchecked
+PIPE_STATE_SIZE = 17
+# what the wheels' dV/dt lags the accelerometer by, at most (s): the derivative's 8 Hz Butterworth (28 ms) less
+# nothing of the sensor's own low-pass; its error at a jerk j is up to DVDT_LAG_S * j (a 5-axis IMU's pitch has no
+# gyro to hold it through a braking onset, so there that error goes into the longitudinal axis' R)
+DVDT_LAG_S = 0.03
+# a 5-axis IMU's pitch follows that error: beyond this much of it (m/s^2: 4.7 deg of pitch) the output is
+# degraded until the transient has settled (PITCH_SETTLE_S after it). On our circuit/race/urban rides with an
+# automotive IMU: 0 s valid while pitch > 5 deg wrong at 0.8 (0.3 s at 1.5); valid 73 / 31 / 63 %
+DVDT_LAG_LIMIT_MPS2 = 0.8
+PITCH_SETTLE_S = 1.0
 
 # the pipeline's constants prm[X_PIPE]
 (C_PAPER, C_LEAN_RATE_TERM, C_MAX_VALID_STD, C_SETTLE, C_RESETTLE, C_GRAVITY, C_CROWN_FRONT,
- C_CROWN_REAR) = range(8)
-PIPE_PRM_SIZE = 8
+ C_CROWN_REAR, C_PITCH_RATE_ASSUMED) = range(9)
+PIPE_PRM_SIZE = 9
+# C_PITCH_RATE_ASSUMED: 1.0 for a 5-axis IMU (no pitch-rate gyro): assumed_pitch_rate takes its place
 
 # one result res (AttitudeResult's fields, flattened: innovation and gyro bias as three each)
 (R_T, R_ROLL, R_PITCH, R_ROLL_STD, R_PITCH_STD, R_SPEED, R_ACCEL, R_BASELINE, R_STATUS, R_NIS, R_E0, R_E1,
@@ -176,6 +188,7 @@ def initial_pipe_state() -> list[float]:
     ps[P_LAST_T] = -math.inf
     ps[P_WAS_STALE_IMU] = ps[P_WAS_STALE_SPEED] = 1.0
     ps[P_SETTLED_START] = ps[P_CORRECTED_START] = math.nan
+    ps[P_PITCH_UNSURE_UNTIL] = -math.inf
     return ps
 
 
@@ -254,6 +267,14 @@ def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: floa
                             prm[X_PIPE][C_LEAN_RATE_TERM] != 0.0)
     res[R_SPEED], res[R_ACCEL] = v, vdot
     vdot_var = accel_long_variance(vdot, vdot_wheel)
+    if prm[X_PIPE][C_PITCH_RATE_ASSUMED] != 0.0:
+        dt = t - ps[P_PREV_VDOT_T]
+        if 0.0 < dt < 1.0:
+            lag = DVDT_LAG_S * (vdot - ps[P_PREV_VDOT]) / dt
+            vdot_var += lag * lag
+            if abs(lag) > DVDT_LAG_LIMIT_MPS2:
+                ps[P_PITCH_UNSURE_UNTIL] = t + PITCH_SETTLE_S
+        ps[P_PREV_VDOT], ps[P_PREV_VDOT_T] = vdot, t
     if not bias_filter_step(b_s, b_aux, b_prm, t, gx, gy, gz, ax, ay, az, v, vdot, measure, vdot_var):
         return 0
     checks = 0
@@ -284,6 +305,13 @@ def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: floa
                            b_s[P00] + floor2, b_s[P11] + floor2, b_aux[A_Q_ROLL], b_aux[A_Q_PITCH],
                            b_aux[A_RATE_ERR_ROLL], b_aux[A_RATE_ERR_PITCH])
     return checks
+
+
+def assumed_pitch_rate(s, gx: float, gz: float) -> float:
+    """The body pitch rate (rad/s) that keeps the pitch constant (theta_dot = 0 in eq. 5) at the default filter's
+    roll and pitch in ``s``, with its bias-corrected roll and yaw rates: the pitch-rate input of a 5-axis IMU."""
+    phi, theta = s[0], s[1]
+    return math.tan(phi) * (math.cos(theta) * (gz - s[4]) - math.sin(theta) * (gx - s[2]))
 
 
 def sample_step(st, prm, q, input_lost: bool, res, rec) -> None:
@@ -327,6 +355,8 @@ def sample_step(st, prm, q, input_lost: bool, res, rec) -> None:
         t = t_sample
         measure = not speed_stale
         gb = st[X_GYRO_BIAS]
+        if pp[C_PITCH_RATE_ASSUMED] != 0.0:
+            q[Q_GY] = assumed_pitch_rate(b_s, q[Q_GX], q[Q_GZ])
         rgx, rgy, rgz = q[Q_GX], q[Q_GY], q[Q_GZ]
         gyro_bias_step(gb, prm[X_GYRO_BIAS], t, rgx, rgy, rgz, measure and standstill)
         gyro = (rgx - gb[S_BIAS_X], rgy - gb[S_BIAS_Y], rgz - gb[S_BIAS_Z])
@@ -390,7 +420,7 @@ def sample_step(st, prm, q, input_lost: bool, res, rec) -> None:
                 status |= CONVERGING
         if monitor_degraded(st[X_MONITOR], t_sample) or corrections_degraded(st[X_CORRECTIONS], t_sample):
             status |= DEGRADED
-        if max(roll_std, pitch_std) > pp[C_MAX_VALID_STD]:
+        if max(roll_std, pitch_std) > pp[C_MAX_VALID_STD] or t_sample < ps[P_PITCH_UNSURE_UNTIL]:
             status |= DEGRADED
         nis, e0, e1, e2 = b_aux[A_NIS], b_aux[A_E0], b_aux[A_E1], b_aux[A_E2]
     if not status & (IMU_STALE | SPEED_STALE | CONVERGING | INPUT_REJECTED | DEGRADED):
@@ -440,5 +470,5 @@ KERNEL_FUNCTIONS = tuple(dict.fromkeys((
     *paper_step_module.KERNEL_FUNCTIONS, *bias_step_module.KERNEL_FUNCTIONS, *WHEEL_FUNCTIONS, *ASSEMBLER_FUNCTIONS,
     *INTEGRITY_FUNCTIONS, *GYRO_BIAS_FUNCTIONS, *MONITOR_FUNCTIONS, *CORRECTION_FUNCTIONS, *BASELINE_FUNCTIONS,
     speed_at_lean, accel_long_variance, pipeline_restart, forget_last_time, clock_check,
-    _bias_filter_step, sample_step, assemble_checked, frame_step,
+    _bias_filter_step, assumed_pitch_rate, sample_step, assemble_checked, frame_step,
 )))

@@ -47,7 +47,8 @@ SAMPLE_SIZE = 17
 AP_STALE_IMU, AP_STALE_WHEEL, AP_PERMUTED = range(3)  # s, s, 1.0 when the mounting is a signed permutation
 AP_PERM = 3  # (sensor axis, sign) of body x, y, z: 6 values
 AP_MATRIX = 9  # body = matrix @ sensor, row-major: 9 values
-AP_SIZE = 18
+AP_MISSING_GYRO = 18  # the sensor gyro axis (0, 1, 2) a 5-axis IMU does not have, read as 0 and never stale; -1: none
+AP_SIZE = 19
 
 # the assembler's state a
 A_VALUES = 0  # latest IMU values, IMU_INPUTS order (sensor axes): 6 values
@@ -96,6 +97,10 @@ def assembler_reset(a, fw, fp, rw, rp, vs, vp) -> None:
 def assembler_sample(a, ap, fw, fp, rw, rp, vs, vp, t: float, out) -> None:
     """The sample at host time t (s) from the latest values into out (Q_*; normally at the trigger frame)."""
     limit = t - ap[AP_STALE_IMU]
+    missing = int(ap[AP_MISSING_GYRO])
+    if missing >= 0:  # no such gyro: 0 (the pipeline puts the assumed pitch rate in its place), always fresh
+        a[A_VALUES + missing] = 0.0
+        a[A_TIMES + missing] = t
     oldest = a[A_TIMES]
     for k in range(1, 6):
         if a[A_TIMES + k] < oldest:
@@ -207,6 +212,7 @@ def assembler_parameters(config: Config) -> list[float]:
     ap = [0.0] * AP_SIZE
     ap[AP_STALE_IMU] = float(config.stale_imu_s)
     ap[AP_STALE_WHEEL] = float(config.stale_wheel_s)
+    ap[AP_MISSING_GYRO] = float(IMU_INPUTS.index(config.missing_gyro)) if config.missing_gyro else -1.0
     m = config.imu_matrix
     # a signed axis permutation (the usual case) needs no multiplications
     if all(sum(1 for v in row if v != 0.0) == 1 and abs(sum(row)) == 1.0 for row in m):

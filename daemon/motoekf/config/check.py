@@ -39,7 +39,8 @@ def print_summary(c: Config) -> None:
     for warning in c.warnings:
         print(f"motoekf: warning: {warning}", file=sys.stderr)
     print(f"  bus {c.interface} {c.channel}; DBC {', '.join(map(str, c.dbc_paths))}")
-    print(f"  inputs 0x{', 0x'.join(f'{i:X}' for i in c.input_ids)}; trigger {c.trigger}; wheels {wheels}")
+    five = f" (5-axis IMU: no {c.missing_gyro}, the pitch rate assumed)" if c.missing_gyro else ""
+    print(f"  inputs 0x{', 0x'.join(f'{i:X}' for i in c.input_ids)}{five}; trigger {c.trigger}; wheels {wheels}")
     print(f"  outputs {c.attitude_message}, " + ", ".join(c.diagnostics_messages))
     b, d = c.bias_ekf, math.degrees
     extended = (f"extended: gyro noise {d(b.gyro_noise):g} deg/sqrt(s), bias walks {d(b.roll_bias_walk):g} / "

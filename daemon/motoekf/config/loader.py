@@ -220,6 +220,7 @@ class Config:
     disagree_abs_mps: float
     e2e: dict[str, E2eSettings] = field(default_factory=dict)  # input message name -> its E2E checks
     imu_misalignment: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rad, roll pitch yaw (in imu_matrix)
+    missing_gyro: str | None = None  # a 5-axis IMU: the gyro input (sensor axis, body pitch) it does not have
     attitude_cycle_s: float = 0.01  # s: outputs.attitude_cycle_s, for an attitude message without GenMsgCycleTime
     warnings: list[str] = field(default_factory=list)  # what check-config prints beside OK (a likely mistake)
 
@@ -726,10 +727,16 @@ def _inputs(rd: _Reader, f: dict[str, Any]) -> None:
     """inputs: the six IMU signals and the wheels (with their vehicle.<wheel> geometry)."""
     inputs = rd.get("inputs", kind=dict)
     imu = {}
+    missing = [name for name in IMU_INPUTS if name not in inputs]
+    for name in missing:
+        if name.startswith("accel") or len(missing) > 1:
+            raise rd.fail(f"inputs.{name}", "is required (of the gyros, a 5-axis IMU may leave out the pitch rate "
+                          "alone; the three accelerometers are needed)")
     for name in IMU_INPUTS:
-        if name not in inputs:
-            raise rd.fail(f"inputs.{name}", "is required")
-        imu[name] = _signal(rd, f, f"inputs.{name}", "rate" if name.startswith("gyro") else "accel", inputs[name])
+        if name in inputs:
+            imu[name] = _signal(rd, f, f"inputs.{name}", "rate" if name.startswith("gyro") else "accel",
+                                inputs[name])
+    f["missing_gyro"] = missing[0] if missing else None
     wheels = {wheel: _wheel(rd, f, wheel, inputs.get(f"{wheel}_wheel")) for wheel in WHEELS}
     if wheels["front"] is None and wheels["rear"] is None:
         raise rd.fail("inputs", "needs front_wheel or rear_wheel (or both)")
@@ -808,6 +815,10 @@ def _imu_mounting(rd: _Reader, f: dict[str, Any]) -> None:
     matrix = misalignment_matrix(*mis) @ perm
     f["imu_matrix"] = tuple(tuple(float(v) for v in row) for row in matrix)
     f["imu_misalignment"] = (mis[0], mis[1], mis[2])
+    missing = f.get("missing_gyro")
+    if missing and abs(matrix[1][IMU_INPUTS.index(missing)]) < math.cos(math.radians(30.0)):
+        raise rd.fail(f"inputs.{missing}", "is required: the gyro a 5-axis IMU may leave out is the body's pitch "
+                      "axis, and imu_mounting maps this sensor axis to another")
 
 
 def _input_messages(f: dict[str, Any]) -> set[str]:
@@ -1029,7 +1040,11 @@ def _estimator_model(rd: _Reader, f: dict[str, Any]) -> None:
     # change on the tuning set's race rides, bench/RESULTS.md)
     f["sideslip"] = rd.number("vehicle.sideslip_rad_per_mps2", MonitorParams().slip_gain, allow_zero=True, hi=0.1)
     min_s = rd.number("estimator.gyro_bias_min_s", 0.5)
+    unmeasured_pitch_rate = deg(rd.number(ext + "unmeasured_pitch_rate_dps", 3.0, lo=0.01, hi=100.0))
     f["bias_ekf"] = BiasEkfParams(
+        # a 5-axis IMU: the pitch rate is assumed 0 and its std (the suspension's and the road's pitching) is
+        # pitch process noise, correlated over UNMEASURED_PITCH_RATE_TIME_S
+        unmeasured_pitch_rate=unmeasured_pitch_rate if f.get("missing_gyro") else 0.0,
         gyro_noise=deg(rd.number(ext + "gyro_noise_dps_per_rt_s", spec["gyro_noise_density_dps_per_rt_hz"],
                                  lo=1e-4, hi=10.0)),
         # the roll-rate bias state also takes the roll axis' model error (the sideslip rate of a roll-in): its

@@ -39,6 +39,9 @@ import numpy as np
 from . import attitude_bias_ekf_step as step
 from .attitude_ekf import STANDARD_GRAVITY, euler_rates
 
+UNMEASURED_PITCH_RATE_TIME_S = 0.2  # s: correlation time of a bike's pitch rate (suspension pitch ~1.5 Hz, the
+#                                     simulator's pitch_hz), for BiasEkfParams.unmeasured_pitch_rate
+
 N_STATES = 5
 ROLL, PITCH, BIAS_X, BIAS_Y, BIAS_Z = range(N_STATES)
 
@@ -74,6 +77,9 @@ class BiasEkfParams:
     wdot_tau_s: float = 0.0  # s, low-pass of the rates' derivative for the lever arm (0: the raw difference)
     model_error_time_s: float = 0.01  # s, correlation time of eq. (6)'s misfit: R per sample grows below it
     imu_position_std_m: float = 0.0  # m, how well imu_position_m is known (per axis): its lever-arm error in R
+    # a 5-axis IMU (no pitch-rate gyro): the std (rad/s) of the pitch rate the filter then assumes to be 0,
+    # correlated over UNMEASURED_PITCH_RATE_TIME_S, as pitch process noise (0: the pitch rate is measured)
+    unmeasured_pitch_rate: float = 0.0
 
     def __post_init__(self) -> None:
         limits = {
@@ -84,7 +90,7 @@ class BiasEkfParams:
             "max_gap_s": (1e-4, 3600.0), "yaw_bias_walk": (1e-8, 1.0), "gyro_scale_error": (0.0, 0.2),
             "gyro_cross_axis": (0.0, 0.2), "accel_scale_error": (0.0, 0.2), "accel_cross_axis": (0.0, 0.2),
             "rate_error_time_s": (0.0, 60.0), "wdot_tau_s": (0.0, 1.0), "model_error_time_s": (0.0, 10.0),
-            "imu_position_std_m": (0.0, 3.0),
+            "imu_position_std_m": (0.0, 3.0), "unmeasured_pitch_rate": (0.0, 2.0),
         }
         for key, (lo, hi) in limits.items():
             value = getattr(self, key)
@@ -146,6 +152,8 @@ def parameter_vector(params: BiasEkfParams, gravity: float = STANDARD_GRAVITY) -
     prm[step.K_WDOT_TAU], prm[step.K_MODEL_TIME] = p.wdot_tau_s, p.model_error_time_s
     prm[step.K_R_LEVER] = p.imu_position_std_m**2
     prm[step.K_GYRO_SCALE2], prm[step.K_GYRO_CROSS2] = p.gyro_scale_error**2, p.gyro_cross_axis**2
+    # a rate of std sigma correlated over T moves the pitch by a random walk of intensity 2 sigma^2 T (rad^2/s)
+    prm[step.K_Q_PITCH_UNMEASURED] = 2.0 * p.unmeasured_pitch_rate**2 * UNMEASURED_PITCH_RATE_TIME_S
     return [float(v) for v in prm]
 
 

@@ -54,8 +54,8 @@ AUX_SIZE = 41
 (K_GRAV, K_R0, K_R1, K_R2, K_RX, K_RY, K_RZ, K_GATE2, K_GATE_HOLD, K_ROLL_VAR0, K_PITCH_VAR0, K_MAX_ROLL,
  K_MAX_PITCH, K_MAX_GAP, K_Q_ANG, K_Q_BX, K_Q_B, K_Q_OPEN, K_LEAD, K_ANCHOR_VAR, K_FLOOR2,
  K_RATE_ERROR_TIME, K_R_ACCEL_SCALE, K_R_ACCEL_CROSS, K_WDOT_TAU, K_MODEL_TIME, K_BZ_WALK, K_R_LEVER,
- K_GYRO_SCALE2, K_GYRO_CROSS2) = range(30)
-PRM_SIZE = 30
+ K_GYRO_SCALE2, K_GYRO_CROSS2, K_Q_PITCH_UNMEASURED) = range(31)
+PRM_SIZE = 31
 # K_Q_BX, K_Q_B, K_BZ_WALK: the roll-, pitch- and yaw-rate bias random walks, (rad/s)^2 per s
 # K_GYRO_SCALE2, K_GYRO_CROSS2: the gyro's scale-factor and cross-axis errors, sigma^2 (1): the roll and pitch
 #   rate errors they make (rate_error_variance; aux A_RATE_ERR_*, for the correction monitor)
@@ -63,6 +63,7 @@ PRM_SIZE = 30
 # K_R_LEVER: the variance (m^2, per axis) of the configured IMU position: R_i += its lever-arm error's variance
 # K_R_ACCEL_SCALE, K_R_ACCEL_CROSS: the accelerometer's, sigma^2 (1): R_i += scale a_i^2 + cross (a_j^2 + a_k^2)
 # K_MODEL_TIME (s): how long eq. (6)'s misfit stays correlated; R per sample is K_R * max(1, K_MODEL_TIME / ts)
+# K_Q_PITCH_UNMEASURED (rad^2/s): pitch process noise for a pitch rate no gyro measures (a 5-axis IMU; 0: measured)
 
 
 def clamp(value: float, limit: float) -> float:
@@ -417,7 +418,7 @@ def filter_step(s, aux, prm, t: float, gx: float, gy: float, gz: float, ax: floa
         v_roll, v_pitch = rate_error_variance(s[0], s[1], wx - s[2], wy - s[3], wz - s[4], prm[K_GYRO_SCALE2],
                                               prm[K_GYRO_CROSS2])
         q_roll = (prm[K_Q_ANG] + prm[K_RATE_ERROR_TIME] * v_roll) * ts
-        q_pitch = (prm[K_Q_ANG] + prm[K_RATE_ERROR_TIME] * v_pitch) * ts
+        q_pitch = (prm[K_Q_ANG] + prm[K_RATE_ERROR_TIME] * v_pitch + prm[K_Q_PITCH_UNMEASURED]) * ts
         (aux[A_F01], aux[A_F10], aux[A_F11], aux[A_F02], aux[A_F04], aux[A_F12], aux[A_F13],
          aux[A_F14]) = predict_step(s, wx, wy, wz, ts, q_roll, q_pitch, q_bx, q_by, prm[K_BZ_WALK] * ts, max_roll,
                                     max_pitch)
