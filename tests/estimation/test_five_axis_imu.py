@@ -109,3 +109,25 @@ def test_the_compiled_kernel_replays_a_five_axis_log_alike(logs, tmp_path):
         assert main(["replay", str(log), "--config", str(five), "--out", str(out), "--engine", engine]) == 0
         csv[engine] = out.read_text()
     assert csv["python"] == csv["numba"] and csv["python"].count("\n") > 3900
+
+
+def test_cantools_mm510_dbc_drives_the_filter(tmp_path):
+    """cantools' own test DBC of a Bosch MM5.10 + ABS (tests/vendor/mm510_abs.dbc, its rate unit '°/s' in
+    Latin-1), simulated in that layout by `motoekf simulate --config` and replayed: roll within 1 deg RMS, never
+    valid while more than 5 deg wrong in roll or pitch."""
+    from motoekf.cli import main
+    from motoekf.offline.accuracy import load_csv_columns, match_times
+
+    config = REPO_ROOT / "tests" / "vendor" / "mm510_abs.yaml"
+    log, out = tmp_path / "mm510.log", tmp_path / "est.csv"
+    assert main(["simulate", "--config", str(config), "--duration", "40", "--seed", "7", "--out", str(log)]) == 0
+    assert main(["replay", str(log), "--config", str(config), "--out", str(out)]) == 0
+    est = load_csv_columns(out, ("t", "roll_deg", "pitch_deg", "status"))
+    truth = load_csv_columns(tmp_path / "mm510.truth.csv", ("t", "roll_deg", "pitch_deg"))
+    i, j = match_times(est["t"], truth["t"])
+    after = est["t"][i] > est["t"][0] + 5.0
+    roll = (est["roll_deg"][i] - truth["roll_deg"][j])[after]
+    pitch = (est["pitch_deg"][i] - truth["pitch_deg"][j])[after]
+    valid = (est["status"][i].astype(int) & 1 == 1)[after]
+    assert math.sqrt(np.mean(roll ** 2)) < 1.0 and valid.mean() > 0.4
+    assert not np.any(valid & ((np.abs(roll) > 5.0) | (np.abs(pitch) > 5.0)))
