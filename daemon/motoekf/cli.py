@@ -1,5 +1,5 @@
 """The ``motoekf`` command line: simulate, replay, report, run, check-config, config-example, demo, tune, calibrate,
-unit."""
+unit, warm."""
 
 from __future__ import annotations
 
@@ -48,6 +48,8 @@ COMMANDS = (
      ".offline.calibration", "add_calibrate_arguments", "calibrate_command"),
     ("unit", "print the systemd unit (motoekf@.service) for this installation, or its drop-in",
      ".service.systemd_unit", "add_unit_arguments", "unit_command"),
+    ("warm", "compile replay's kernel into its on-disk cache ahead of the first replay (motoekf[fast])",
+     ".offline.replay", "add_warm_arguments", "warm_command"),
 )
 
 

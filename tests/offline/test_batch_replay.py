@@ -223,6 +223,7 @@ def test_replay_engines_write_the_same_csv(tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     monkeypatch.setenv("MOTOEKF_CACHE_DIR", str(cache))
     monkeypatch.setattr(batch_replay, "KERNEL_MIN_BYTES_CACHED", log.stat().st_size)
+    monkeypatch.setattr(batch_replay, "_built", [])  # as in a new process (here it runs already: auto took it)
     assert batch_replay.choose_engine(log) == ("python", "")
     out = tmp_path / "fresh.csv"
     subprocess.run([sys.executable, "-m", "motoekf", "replay", str(log), "--out", str(out), "--engine", "numba"],
@@ -260,8 +261,8 @@ def test_host_clock_stepped_back_mid_ride(tmp_path, config_name, batch_path):
 
 @pytest.mark.numba
 def test_a_kernel_that_fails_to_build_is_one_line(tmp_path, monkeypatch, capsys):
-    """numba failing to compile the kernel: ``--engine numba`` exits 70 with one line, auto replays in Python
-    and says so in one line; never a traceback."""
+    """numba failing to compile the kernel: ``--engine numba`` exits 70 with one line (after the one saying it
+    compiles), auto replays in Python and says so in one line; never a traceback."""
     import motoekf.offline.batch_replay as batch_replay
 
     if numba_missing_reason():
@@ -279,11 +280,13 @@ def test_a_kernel_that_fails_to_build_is_one_line(tmp_path, monkeypatch, capsys)
     monkeypatch.setattr(batch_replay, "_built", [])
     monkeypatch.setattr(batch_replay, "KERNEL_MIN_BYTES_CACHED", 0)
     monkeypatch.setattr(batch_replay, "KERNEL_MIN_BYTES_COLD", 0)
+    monkeypatch.setenv("MOTOEKF_CACHE_DIR", str(tmp_path / "cache"))
     log = tmp_path / "c.log"
     write_candump(simulate("urban", duration_s=4.0, seed=2), log)
     assert main(["replay", str(log), "--out", str(tmp_path / "n.csv"), "--engine", "numba"]) == 70
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "failed to build" in err[0] and "TypingError" in err[0], err
+    assert len(err) == 2 and err[0].startswith("motoekf: compiling the replay kernel once"), err
+    assert "failed to build" in err[1] and "TypingError" in err[1], err
     assert main(["replay", str(log), "--out", str(tmp_path / "a.csv")]) == 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].endswith("replayed in Python"), err

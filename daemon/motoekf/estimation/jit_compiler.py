@@ -117,6 +117,16 @@ def kernel_in_cache(name: str, factory: Callable[..., Any], cache_sources: Seque
     return directory is not None and any(directory.rglob(f"*{name}*.nbi"))
 
 
+def kernel_cache_location(factory: Callable[..., Any], cache_sources: Sequence[Callable[..., Any]]) -> Path | None:
+    """The directory ``compile_kernel(..., cache_sources=...)`` keeps this kernel in (created), or None: no numba,
+    or no place that can be written (it then compiles in every process)."""
+    if numba_missing_reason():
+        return None
+    import numba
+
+    return _cache_subdir((*cache_sources, factory), numba.__version__)
+
+
 def compile_kernel(name: str, factory: Callable[..., Callable[..., Any]], parallel: bool = False,
                    cache_sources: Sequence[Callable[..., Any]] = (),
                    fastmath: bool | frozenset[str] = False) -> Callable[..., Any] | None:

@@ -17,13 +17,16 @@ Two engines step the decoded frames (``choose_engine``; ``motoekf replay --engin
   after each block, so the pipeline's counters and state are as after the Python engine). The
   E2E checks (``inputs.e2e``) read each frame's bytes: they run in Python before each block
   (``_e2e_codes``, after the same clock checks), the kernel gets their verdicts. Compiling the
-  kernel takes about 16 s; numba's on-disk cache keeps it (jit_compiler.kernel_cache_dir), after
-  which it loads in about 2 s. ``auto`` takes it where that pays: logs of KERNEL_MIN_BYTES_CACHED
-  with the kernel in the cache, or of KERNEL_MIN_BYTES_COLD without.
+  kernel takes about 30 s, once for this version: numba's on-disk cache keeps it
+  (``replay_kernel_cache_location``), after which it loads in about 1 s. ``auto`` takes it where
+  that pays (``auto_takes_kernel``: logs of KERNEL_MIN_BYTES_CACHED with the kernel in the cache,
+  of KERNEL_MIN_BYTES_COLD without, which then compile it, saying so in one line on stderr);
+  ``motoekf warm`` compiles it ahead.
 """
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -49,7 +52,13 @@ from ..bus.can_log import CANDUMP_SUFFIXES, PYTHON_CAN_SUFFIXES, STDIN, LogStats
 from ..bus.candump_bulk import FrameBlock, frames_to_blocks, read_candump_blocks
 from ..bus.frame_keys import frame_key
 from ..bus.sample_assembler import SAMPLE_SIZE
-from ..estimation.jit_compiler import compile_kernel, jit_functions, kernel_in_cache, numba_missing_reason
+from ..estimation.jit_compiler import (
+    compile_kernel,
+    jit_functions,
+    kernel_cache_location,
+    kernel_in_cache,
+    numba_missing_reason,
+)
 
 
 def batch_readable(path: str | Path) -> bool:
@@ -103,17 +112,27 @@ def replay_kernel() -> Callable[..., Any] | None:
     return compile_kernel("replay_block", _kernel_factory, cache_sources=step.KERNEL_FUNCTIONS)
 
 
+def replay_kernel_cache_location() -> Path | None:
+    """Where numba's cache keeps the replay kernel (created), or None (no numba, nowhere to write)."""
+    return kernel_cache_location(_kernel_factory, step.KERNEL_FUNCTIONS)
+
+
 def replay_kernel_cached() -> bool:
     """True when ``replay_kernel`` would load from numba's on-disk cache instead of compiling."""
     return kernel_in_cache("replay_block", _kernel_factory, step.KERNEL_FUNCTIONS)
 
 
 ENGINES = ("auto", "numba", "python")
-# below these sizes of candump text (about 1.4 MB a minute at 100 Hz), loading the kernel from the cache
-# (~2 s with numba's import), or compiling it (~16 s), costs more than it saves (0.23 s per MB: 0.30 s
-# in Python, 0.07 s compiled; bench/bench_replay.py and a cold and a warm `motoekf replay --engine numba`)
-KERNEL_MIN_BYTES_CACHED = 10_000_000
-KERNEL_MIN_BYTES_COLD = 70_000_000
+# auto's rule, from whole `motoekf replay` processes (median of 3, bench/bench_replay.py): a frame costs about
+# 24 us in Python and 5 us with the kernel (both with parsing, decoding and the CSV), and the kernel's process
+# about 1.2 s more to start (numba's import 0.3 s, the kernel from its cache 0.9 s): it is faster from about
+# 2 minutes of log at 100 Hz (2.7 MB of candump text, about 23 kB a second). Compiling it takes about 30 s,
+# once for this version (kept in numba's cache, ``replay_kernel_cache_location``): the first log of
+# KERNEL_MIN_BYTES_COLD (about 4 1/2 minutes), where each later replay of such a log saves about 2 s (of a
+# 30-minute log, 17 s), compiles it.
+KERNEL_MIN_BYTES_CACHED = 3_000_000
+KERNEL_MIN_BYTES_COLD = 6_000_000
+KERNEL_COMPILE_S = 30  # about, for the line that says it compiles
 
 
 class EngineError(ValueError):
@@ -147,19 +166,40 @@ def kernel_failure() -> str:
     return _built[0]
 
 
+def kernel_ready() -> bool:
+    """True when the kernel runs in this process already or loads from the cache (no compiling)."""
+    return (bool(_built) and not _built[0]) or replay_kernel_cached()
+
+
+def build_kernel() -> str:
+    """``kernel_failure()``, saying first in one line on stderr when that compiles the kernel (numba there, the
+    kernel neither in this process nor in the cache)."""
+    if not _built and not numba_missing_reason() and not replay_kernel_cached():
+        where = replay_kernel_cache_location()
+        kept = f"cached in {where}" if where else "no cache directory to keep it in: set MOTOEKF_CACHE_DIR"
+        print(f"motoekf: compiling the replay kernel once for this version (about {KERNEL_COMPILE_S} s; {kept})",
+              file=sys.stderr, flush=True)
+    return kernel_failure()
+
+
+def auto_takes_kernel(size: int) -> bool:
+    """True when ``--engine auto`` steps a log of ``size`` bytes with the kernel (numba there): KERNEL_MIN_BYTES_*."""
+    return size >= KERNEL_MIN_BYTES_CACHED and (size >= KERNEL_MIN_BYTES_COLD or kernel_ready())
+
+
 def choose_engine(path: str | Path, engine: str = "auto") -> tuple[str, str]:
     """("numba" (``run_log_kernel``) or "python" (``run_log_batch``), a note or '') for a log file.
 
-    auto: numba when it is installed and the log is large enough to pay for loading the kernel
-    (KERNEL_MIN_BYTES_*); the note says why it did not when the kernel failed to build. numba:
-    EngineError (exit 69 without numba, 70 when the kernel fails to build).
+    auto: numba when it is installed and the log is large enough (``auto_takes_kernel``), the kernel compiled
+    first if need be (``build_kernel``); the note says why not when it failed to build. numba: EngineError
+    (exit 69 without numba, 70 when the kernel fails to build).
     """
     if engine == "python":
         return "python", ""
     if engine == "numba":
         if numba_missing_reason():
             raise EngineError(f"--engine numba: {numba_missing_reason()}")
-        if kernel_failure():
+        if build_kernel():
             raise EngineError(f"--engine numba: {kernel_failure()}", 70)
         return "numba", ""
     if numba_missing_reason():
@@ -168,10 +208,9 @@ def choose_engine(path: str | Path, engine: str = "auto") -> tuple[str, str]:
         size = Path(path).stat().st_size
     except OSError:
         return "python", ""  # the reader reports it
-    cached = size >= KERNEL_MIN_BYTES_COLD or replay_kernel_cached()
-    if size < KERNEL_MIN_BYTES_CACHED or not cached:
+    if not auto_takes_kernel(size):
         return "python", ""
-    if kernel_failure():
+    if build_kernel():
         return "python", f"{kernel_failure()}: replayed in Python"
     return "numba", ""
 

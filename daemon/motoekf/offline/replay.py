@@ -28,8 +28,21 @@ from ..bus.can_log import STDIN, ExactASCWriter, Frame, LogError, LogFormatError
 from ..config import DEFAULT_CONFIG, Config, ConfigError, load_config
 from ..config.command_files import OutputError, OutputFile, check_outputs, input_problem
 from ..estimation.attitude_result import DEGRADED, INPUT_REJECTED
+from ..estimation.jit_compiler import numba_missing_reason
 from .accuracy import Accuracy, AccuracySums, TimeMatcher, iter_csv_rows
-from .batch_replay import ENGINES, EngineError, batch_readable, choose_engine, run_log_batch, run_log_kernel
+from .batch_replay import (
+    ENGINES,
+    KERNEL_MIN_BYTES_CACHED,
+    KERNEL_MIN_BYTES_COLD,
+    EngineError,
+    batch_readable,
+    choose_engine,
+    kernel_failure,
+    replay_kernel_cache_location,
+    replay_kernel_cached,
+    run_log_batch,
+    run_log_kernel,
+)
 from .progress_bar import ProgressBar
 from .smoother import SMOOTH_COLUMNS
 
@@ -523,8 +536,10 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
                              f"(by extension: {', '.join(FRAME_SUFFIXES)})")
     parser.add_argument("--engine", choices=ENGINES, default="auto",
                         help="how log files are stepped: numba = the pipeline's step compiled (the fast extra), "
-                             "python = the same step in Python; auto = numba where it pays "
-                             "(a log of 10 MB or more with the kernel in its cache, 70 MB to compile it). "
+                             "python = the same step in Python; auto = numba where it pays: a log of "
+                             f"{KERNEL_MIN_BYTES_CACHED / 1e6:g} MB or more (about 2 minutes at 100 Hz) with the "
+                             f"kernel in its cache; the first of {KERNEL_MIN_BYTES_COLD / 1e6:g} MB or more compiles "
+                             "it, once for this version (about 30 s; motoekf warm does it ahead). "
                              "The same CSV either way")
     parser.add_argument("--smooth", action="store_true",
                         help="also the default filter smoothed over the whole log (RTS, offline/smoother.py): the "
@@ -650,6 +665,26 @@ def _replay_inputs(logs: list[str], config: Config, args: argparse.Namespace) ->
     return inputs + ([("--truth", args.truth)] if args.truth else [])
 
 
+def _kernel_before_workers(logs: list[str], engine: str) -> None:
+    """Before the worker processes of ``--jobs``: the compiled kernel built here (compiled once, or loaded) when
+    the largest log takes it, so that the workers, forked from here, do not each compile it. Its failures are
+    the workers' to report, log by log."""
+    readable = [log for log in logs if batch_readable(log)]
+    if engine == "python" or not readable:
+        return
+    try:
+        choose_engine(max(readable, key=_file_size), engine)
+    except EngineError:
+        pass
+
+
+def _file_size(path: str) -> int:
+    try:
+        return Path(path).stat().st_size
+    except OSError:
+        return -1
+
+
 def replay_command(args: argparse.Namespace) -> int:
     logs: list[str] = args.logs
     several = len(logs) > 1
@@ -708,6 +743,7 @@ def replay_command(args: argparse.Namespace) -> int:
             show(*_replay_one(log, out, config, args))
             bar.update(i + 1)
     else:
+        _kernel_before_workers(logs, args.engine)
         with cf.ProcessPoolExecutor(min(args.jobs, len(logs))) as pool:
             futures = [pool.submit(_replay_job, log, out, args) for log, out in zip(logs, outs, strict=True)]
             for i, fut in enumerate(futures):  # in the order given, so the report reads like one by one
@@ -719,3 +755,33 @@ def replay_command(args: argparse.Namespace) -> int:
     bar.close()
     return status
 
+
+
+def add_warm_arguments(parser: argparse.ArgumentParser) -> None:
+    """``motoekf warm`` takes no arguments."""
+
+
+def warm_command(args: argparse.Namespace) -> int:
+    """``motoekf warm``: the replay kernel compiled into numba's on-disk cache, or loaded from it; one line.
+
+    Exit 69 without numba (the ``fast`` extra), 70 when it fails to build, 73 when it could not be kept
+    (no cache directory that can be written: MOTOEKF_CACHE_DIR, jit_compiler.kernel_cache_dir)."""
+    if numba_missing_reason():
+        print(f"motoekf warm: {numba_missing_reason()}", file=sys.stderr)
+        return EX_UNAVAILABLE
+    cached = replay_kernel_cached()
+    start = time.perf_counter()
+    failure = kernel_failure()
+    took = time.perf_counter() - start
+    if failure:
+        print(f"motoekf warm: {failure}", file=sys.stderr)
+        return EX_SOFTWARE
+    where = replay_kernel_cache_location()
+    if where is None or not replay_kernel_cached():
+        print(f"motoekf warm: the replay kernel runs ({took:.0f} s) but could not be kept in "
+              f"{where or 'a cache directory'}: set MOTOEKF_CACHE_DIR to one that can be written", file=sys.stderr)
+        return 73  # EX_CANTCREAT
+    did = f"loaded the replay kernel from {where} in {took:.1f} s" if cached else \
+        f"compiled the replay kernel in {took:.0f} s into {where}"
+    print(f"motoekf warm: {did}; replay takes it for logs of {KERNEL_MIN_BYTES_CACHED / 1e6:g} MB or more")
+    return 0
