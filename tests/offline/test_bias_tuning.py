@@ -13,13 +13,17 @@ import pytest
 import yaml
 
 from motoekf.attitude_pipeline import AttitudePipeline
+from motoekf.attitude_pipeline_step import R_CHECKS, R_STATUS
 from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
 from motoekf.estimation.attitude_bias_ekf import AttitudeBiasEKF
 from motoekf.estimation.attitude_bias_ekf_bank import AttitudeBiasEKFBank
+from motoekf.estimation.attitude_result import VALID
 from motoekf.estimation.jit_compiler import numba_missing_reason
 from motoekf.estimation.wheel_speed import accel_long_variance, speed_at_lean
+from motoekf.offline.batch_replay import run_log_batch
 from motoekf.offline.bias_tuning import INPUT_KEYS, record_bias_ekf_inputs
+from motoekf.offline.pipeline_bank import PipelineBank, decode_log
 from motoekf.offline.tuning import add_tune_arguments, tune_command
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
@@ -224,3 +228,62 @@ def test_tune_defaults_to_the_filter_that_drives_the_outputs(tmp_path, capsys):
     assert "gyro_noise_dps_per_rt_s" in picked["extended"] and "q" not in picked
     assert _cli([f"{log}:{truth}", *small, "--model", "paper", "-o", str(tmp_path / "b")]) == 0
     assert "q" in yaml.safe_load((tmp_path / "b" / "tune.yaml").read_text())["estimator"]
+
+
+# --- the pipeline bank ----------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def circuit_log(tmp_path_factory):
+    """A 30 s simulated circuit: (log, truth)."""
+    d = tmp_path_factory.mktemp("circuit")
+    log, truth = d / "circuit.log", d / "circuit.truth.csv"
+    ride = simulate("circuit", 30.0, seed=31)
+    write_candump(ride, log)
+    write_truth_csv(ride, truth)
+    return log, truth
+
+
+@pytest.mark.parametrize("compiled", KERNELS)
+def test_pipeline_bank_members_are_replays_with_their_parameters(circuit_log, compiled):
+    """Every member of the bank gives, sample for sample, what motoekf replay gives with its parameters: the whole
+    pipeline (monitors, std gate, status bits), not the filter alone."""
+    log, _ = circuit_log
+    config = load_config(DEFAULT_CONFIG)
+    base = config.bias_ekf
+    params = [base, dataclasses.replace(base, gyro_noise=math.radians(1.33),
+                                        accel_noise=tuple(2 * a for a in base.accel_noise))]
+    outs = []
+    decoded = decode_log(config, log)
+    n = PipelineBank(config, params, compiled=compiled).run(decoded, lambda first, res: outs.append(res.copy()))
+    got = np.concatenate(outs, axis=1)
+    assert n == decoded.samples == got.shape[1]
+    for j, p in enumerate(params):
+        replay = np.array([list(r[:10]) + [r.checks] for r in
+                           run_log_batch(AttitudePipeline(dataclasses.replace(config, bias_ekf=p)), log)])
+        assert np.array_equal(got[j][:, list(range(10)) + [R_CHECKS]], replay, equal_nan=True)
+    status = got[:, :, R_STATUS].astype(int)
+    assert (status[0] & VALID != 0).sum() != (status[1] & VALID != 0).sum()  # another member, another Valid
+
+
+def test_pipeline_bank_on_a_layout_with_e2e_checks_and_faults(tmp_path):
+    """config/mm710_abs.yaml (CRC, alive counters, status signals on the IMU frames) on a ride with IMU gaps,
+    frozen values and time jitter: the E2E verdicts are worked out once (decode_log) and every member still
+    gives replay's results (it overran its result rows where a chunk ended between a trigger and the next)."""
+    from motoekf.sim.ride_simulator import write_candump_for_config
+
+    config = load_config(REPO_ROOT / "config" / "mm710_abs.yaml")
+    assert config.e2e
+    log = tmp_path / "mm710.log"
+    write_candump_for_config(simulate("circuit", 20.0, seed=5, faults="imu-gap,time-jitter,imu-frozen"), log, config)
+    decoded = decode_log(config, log)
+    assert (decoded.codes != 0).any()
+    params = [config.bias_ekf, dataclasses.replace(config.bias_ekf, gyro_noise=math.radians(1.0))]
+    outs = []
+    n = PipelineBank(config, params, compiled=False).run(decoded, lambda first, res: outs.append(res.copy()),
+                                                         chunk=1001)
+    got = np.concatenate(outs, axis=1)
+    for j, p in enumerate(params):
+        replay = np.array([list(r[:10]) for r in
+                           run_log_batch(AttitudePipeline(dataclasses.replace(config, bias_ekf=p)), log)])
+        assert n == len(replay) and np.array_equal(got[j][:, :10], replay, equal_nan=True)
