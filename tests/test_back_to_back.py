@@ -107,6 +107,14 @@ def test_mm710_abs_bus_back_to_back(tmp_path):
     check_back_to_back(config, log)
 
 
+def test_mm510_five_axis_bus_back_to_back(tmp_path):
+    """A 5-axis IMU (cantools' MM5.10 + ABS test DBC, no pitch-rate gyro): live on virtual = replay."""
+    config = load_config(REPO_ROOT / "config" / "mm510_abs.yaml")
+    log = tmp_path / "mm510.log"
+    write_candump_for_config(simulate("circuit", duration_s=25.0, seed=4), log, config)
+    check_back_to_back(config, log)
+
+
 def test_mm710_e2e_faults_back_to_back(tmp_path):
     """E2E faults (random payloads, a lost, a duplicated and a corrupted frame) are dropped alike."""
     import numpy as np
@@ -210,7 +218,7 @@ def test_mm710_abs_bus_accuracy(tmp_path):
     assert np.abs(e["roll_deg"] - t["roll_deg"])[valid].max() < 5.0
 
 
-@pytest.mark.parametrize("name", ["motoekf.yaml", "mm710_abs.yaml"])
+@pytest.mark.parametrize("name", ["motoekf.yaml", "mm710_abs.yaml", "mm510_abs.yaml"])
 def test_check_config_accepts_shipped_configs(name, capsys):
     from motoekf.cli import main
 

@@ -11,7 +11,8 @@ import pytest
 
 from motoekf.config import REPO_ROOT
 
-DBCS = sorted((REPO_ROOT / "dbc").glob("*.dbc"))
+VENDOR_DBCS = ("mm510_abs.dbc",)  # shipped as their vendors wrote them (our messages come from motoekf.dbc)
+DBCS = sorted(p for p in (REPO_ROOT / "dbc").glob("*.dbc") if p.name not in VENDOR_DBCS)
 
 
 @pytest.mark.parametrize("path", DBCS, ids=lambda p: p.name)
@@ -33,6 +34,12 @@ def test_cantools_dump_prints_no_warning(path):
     assert r.returncode == 0, r.stderr
     assert "warning" not in (r.stdout + r.stderr).lower()
     assert "MOTOEKF_ATTITUDE" in r.stdout
+
+
+@pytest.mark.parametrize("name", VENDOR_DBCS)
+def test_vendor_dbcs_load_strictly(name):
+    db = cantools.database.load_file(str(REPO_ROOT / "dbc" / name), strict=True)
+    assert db.messages and not any(m.name.startswith("MOTOEKF") for m in db.messages)
 
 
 def test_candump_lines_decode_with_the_cantools_cli(tmp_path):

@@ -70,7 +70,7 @@ def test_a_file_beside_the_config_comes_first(tmp_path):
 
 def test_bare_name_found_nowhere(tmp_path):
     refused(write(tmp_path, default_data(dbc="bike.dbc")), "dbc",
-            f"file not found: {tmp_path / 'bike.dbc'} (nor a packaged one: mm710_abs.dbc, motoekf.dbc)")
+            f"file not found: {tmp_path / 'bike.dbc'} (nor a packaged one: mm510_abs.dbc, mm710_abs.dbc, motoekf.dbc)")
 
 
 def test_a_path_is_not_looked_up_in_the_package(tmp_path):
@@ -224,10 +224,10 @@ def test_config_example_works_as_is_anywhere(tmp_path, capsys, name):
 
 
 def test_config_example_names_and_unknown(capsys):
-    assert example_names() == ["mm710_abs", "motoekf"]
+    assert example_names() == ["mm510_abs", "mm710_abs", "motoekf"]
     assert main(["config-example", "nope"]) == 64
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "unknown example 'nope' (known: mm710_abs, motoekf)" in err
+    assert err.count("\n") == 1 and "unknown example 'nope' (known: mm510_abs, mm710_abs, motoekf)" in err
 
 
 def test_check_config_of_several_files(tmp_path, capsys):

@@ -112,13 +112,13 @@ def test_the_compiled_kernel_replays_a_five_axis_log_alike(logs, tmp_path):
 
 
 def test_cantools_mm510_dbc_drives_the_filter(tmp_path):
-    """cantools' own test DBC of a Bosch MM5.10 + ABS (tests/vendor/mm510_abs.dbc, its rate unit '°/s' in
+    """cantools' own test DBC of a Bosch MM5.10 + ABS (dbc/mm510_abs.dbc, its rate unit '°/s' in
     Latin-1), simulated in that layout by `motoekf simulate --config` and replayed: roll within 1 deg RMS, never
     valid while more than 5 deg wrong in roll or pitch."""
     from motoekf.cli import main
     from motoekf.offline.accuracy import load_csv_columns, match_times
 
-    config = REPO_ROOT / "tests" / "vendor" / "mm510_abs.yaml"
+    config = REPO_ROOT / "config" / "mm510_abs.yaml"
     log, out = tmp_path / "mm510.log", tmp_path / "est.csv"
     assert main(["simulate", "--config", str(config), "--duration", "40", "--seed", "7", "--out", str(log)]) == 0
     assert main(["replay", str(log), "--config", str(config), "--out", str(out)]) == 0

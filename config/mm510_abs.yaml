@@ -1,6 +1,6 @@
 # A Bosch MM5.10 (5-axis: yaw rate + AY, roll rate + AX, AZ; no pitch-rate gyro) and an ABS unit's wheel
-# speeds, read from cantools' own test DBC (tests/vendor/mm510_abs.dbc = cantools tests/files/dbc/abs.dbc at
-# c1dcd39, MIT, Copyright (c) 2015-2019 Erik Moqvist), not written for motoekf. The output goes in
+# speeds, read from cantools' own test DBC (dbc/mm510_abs.dbc = cantools tests/files/dbc/abs.dbc at c1dcd39,
+# MIT, Copyright (c) 2015-2019 Erik Moqvist: the notice is in motoekf's LICENSE), not written for motoekf. The output goes in
 # motoekf's own messages. The roll rate's sign is the right-hand rule's here: the DBC does not say, and the
 # MM7.10's driver negates its roll rate; check yours (`motoekf calibrate` on a ride, or a lean on the stand).
 bus: {interface: socketcan, channel: can0}
