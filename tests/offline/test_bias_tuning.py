@@ -18,13 +18,27 @@ from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
 from motoekf.estimation.attitude_bias_ekf import AttitudeBiasEKF
 from motoekf.estimation.attitude_bias_ekf_bank import AttitudeBiasEKFBank
-from motoekf.estimation.attitude_result import VALID
+from motoekf.estimation.attitude_result import CHECK_GATED_X, CHECK_GATED_Y, CHECK_GATED_Z, CHECK_REPEATED, VALID
 from motoekf.estimation.jit_compiler import numba_missing_reason
 from motoekf.estimation.wheel_speed import accel_long_variance, speed_at_lean
 from motoekf.offline.batch_replay import run_log_batch
-from motoekf.offline.bias_tuning import INPUT_KEYS, record_bias_ekf_inputs
+from motoekf.offline.bias_tuning import (
+    INPUT_KEYS,
+    TIE_TOLERANCE,
+    Score,
+    Targets,
+    edge_side,
+    format_summary,
+    pick,
+    record_bias_ekf_inputs,
+    score_members,
+    tune_bias_ekf,
+    tune_run,
+    widen_edges,
+    widened,
+)
 from motoekf.offline.pipeline_bank import PipelineBank, decode_log
-from motoekf.offline.tuning import add_tune_arguments, tune_command
+from motoekf.offline.tuning import RunSpec, add_tune_arguments, extract_run, log_grid, tune_command
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
 pytestmark = pytest.mark.numba  # the bank runs compiled where numba is installed
@@ -114,64 +128,6 @@ def _cli(argv):
     return tune_command(parser.parse_args(argv))
 
 
-def test_cli_extended_end_to_end(tmp_path, capsys):
-    runs = []
-    for scenario, seed in (("circuit", 21), ("slalom", 22)):
-        r = simulate(scenario, 25.0, seed=seed)
-        log, truth = tmp_path / f"{scenario}.log", tmp_path / f"{scenario}.truth.csv"
-        write_candump(r, log)
-        write_truth_csv(r, truth)
-        runs.append(f"{log}:{truth}")
-    out = tmp_path / "out"
-    rc = _cli([*runs, "--model", "extended", "--gyro-noise-grid", "0.01:0.25:3", "--accel-scale-grid", "0.5:2:3",
-               "--roll-bias-walk-grid", "0.005:0.08:3", "--bias-walk-grid", "0.001:0.01:2", "--skip", "3",
-               "-o", str(out)])
-    captured = capsys.readouterr()
-    assert rc == 0, captured.err
-    snippet = (out / "tune.yaml").read_text()
-    assert snippet in captured.out
-    ext = yaml.safe_load(snippet)["estimator"]["extended"]
-    assert set(ext) == {"gyro_noise_dps_per_rt_s", "model_error_mps2", "roll_bias_walk_dps_per_rt_s",
-                        "bias_walk_dps_per_rt_s", "imu_delay_s"}
-    assert any(math.isclose(ext["gyro_noise_dps_per_rt_s"], g, rel_tol=1e-5) for g in (0.01, 0.05, 0.25))
-    # the best is no worse than the configured filter (the configured point lies on the stage-1 grid)
-    best = float(captured.out.split("objective ")[1].split(" deg^2")[0])
-    configured = float(captured.out.split("configured ")[1].split(" deg")[0])
-    assert math.sqrt(best) <= configured + 1e-3
-    lines = (out / "tune_results.csv").read_text().splitlines()
-    assert len(lines) == 1 + 9 + 6
-    # the pick and the configured values through the whole pipeline: accuracy, valid share, honesty
-    table = captured.out.split("through the whole pipeline")[1].splitlines()
-    rows = {line.split()[0]: line.split() for line in table[2:4]}
-    assert set(rows) == {"configured", "pick"}
-    for row in rows.values():
-        rmse, valid, within = (float(v.rstrip("°%")) for v in row[1:4])
-        assert 0.0 < rmse < 2.0 and 50.0 < valid <= 100.0 and 90.0 <= within <= 100.0
-    # the snippet pastes into the config format, and the filter takes those values
-    data = yaml.safe_load(Path(DEFAULT_CONFIG).read_text())
-    data["estimator"].setdefault("extended", {}).update(ext)
-    data["dbc"] = str(REPO_ROOT / "dbc" / "motoekf.dbc")
-    cfg_path = tmp_path / "tuned.yaml"
-    cfg_path.write_text(yaml.safe_dump(data))
-    tuned = load_config(cfg_path).bias_ekf
-    assert math.isclose(math.degrees(tuned.gyro_noise), ext["gyro_noise_dps_per_rt_s"], rel_tol=1e-12)
-    assert tuned.accel_noise == tuple(ext["model_error_mps2"])
-    if importlib.util.find_spec("matplotlib") is not None:
-        for name in ("tune_noise.png", "tune_bias_walk.png"):
-            assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-
-
-def test_pick_check_warns_when_the_pick_is_less_available_or_less_honest():
-    from motoekf.offline.bias_tuning import PickCheck, format_pick_checks
-
-    configured = PickCheck("configured", 0.9, 95.0, 99.5, 0.0)
-    assert "note:" not in format_pick_checks([configured, PickCheck("pick", 0.8, 94.0, 99.0, 0.0)])
-    for pick in (PickCheck("pick", 0.7, 60.0, 99.0, 0.0), PickCheck("pick", 0.7, 95.0, 80.0, 0.0),
-                 PickCheck("pick", 0.7, 95.0, 99.0, 0.5)):
-        assert "note: the pick is more accurate but less available or less honest" in format_pick_checks(
-            [configured, pick])
-
-
 def test_configured_member_follows_a_pipeline_restart(tmp_path):
     """A host clock stepped back restarts the pipeline (and the filter) between two steps; the bank does too."""
     config = load_config(DEFAULT_CONFIG)
@@ -222,7 +178,7 @@ def test_tune_defaults_to_the_filter_that_drives_the_outputs(tmp_path, capsys):
     write_truth_csv(r, truth)
     small = ["--gyro-noise-grid", "0.05:0.1:2", "--accel-scale-grid", "1:2:2", "--roll-bias-walk-grid", "0.02:0.04:2",
              "--bias-walk-grid", "0.003:0.006:2", "--q-grid", "1e-7:1e-5:2", "--r-grid", "10:100:2", "--kq-grid",
-             "1:2:2", "--kr-grid", "1:2:2", "--skip", "3", "--no-plots", "--quiet"]
+             "1:2:2", "--kr-grid", "1:2:2", "--skip", "3", "--no-plots", "--quiet", "--max-widen", "0"]
     assert _cli([f"{log}:{truth}", *small, "-o", str(tmp_path / "a")]) == 0
     picked = yaml.safe_load((tmp_path / "a" / "tune.yaml").read_text())["estimator"]
     assert "gyro_noise_dps_per_rt_s" in picked["extended"] and "q" not in picked
@@ -230,7 +186,7 @@ def test_tune_defaults_to_the_filter_that_drives_the_outputs(tmp_path, capsys):
     assert "q" in yaml.safe_load((tmp_path / "b" / "tune.yaml").read_text())["estimator"]
 
 
-# --- the pipeline bank ----------------------------------------------------------------------------------------
+# --- the pipeline bank and the rule of tune --model extended ----------------------------------------------
 
 
 @pytest.fixture(scope="module")
@@ -242,6 +198,14 @@ def circuit_log(tmp_path_factory):
     write_candump(ride, log)
     write_truth_csv(ride, truth)
     return log, truth
+
+
+@pytest.fixture(scope="module")
+def circuit(circuit_log):
+    """The 30 s circuit, the default config and the run tune reads from it."""
+    log, truth = circuit_log
+    config = load_config(DEFAULT_CONFIG)
+    return log, truth, config, tune_run(extract_run(RunSpec(log, truth)), log, config)
 
 
 @pytest.mark.parametrize("compiled", KERNELS)
@@ -287,3 +251,199 @@ def test_pipeline_bank_on_a_layout_with_e2e_checks_and_faults(tmp_path):
         replay = np.array([list(r[:10]) for r in
                            run_log_batch(AttitudePipeline(dataclasses.replace(config, bias_ekf=p)), log)])
         assert n == len(replay) and np.array_equal(got[j][:, :10], replay, equal_nan=True)
+
+
+@pytest.fixture(scope="module")
+def drift(tmp_path_factory):
+    """The circuit with a yaw-rate gyro bias ramp of 4 deg/s from 3 to 20 s: even the configured filter is then
+    valid while more than 5 deg wrong for seconds (measured 4.6 s)."""
+    d = tmp_path_factory.mktemp("drift")
+    log, truth = d / "drift.log", d / "drift.truth.csv"
+    ride = simulate("circuit", 30.0, seed=31, gyro_bias_ramp_dps=(0.0, 0.0, 4.0), gyro_bias_ramp_s=(3.0, 20.0))
+    write_candump(ride, log)
+    write_truth_csv(ride, truth)
+    config = load_config(DEFAULT_CONFIG)
+    return log, truth, config, tune_run(extract_run(RunSpec(log, truth)), log, config)
+
+
+def test_scores_are_what_replay_reports(circuit, drift):
+    """A candidate's Score (pooled sums of the bank's results) against motoekf replay's accuracy with the same
+    parameters: roll and pitch RMSE, valid share, share within 3 sigma and the seconds valid while wrong. On the
+    circuit the overconfident member is within 3 sigma 99.8 % of the time (the others 100 %), the noisy one valid
+    less; on the drift ride both are valid while wrong for seconds."""
+    import io
+
+    from motoekf.offline.replay import replay_log
+
+    base = circuit[2].bias_ekf
+    sure = dataclasses.replace(base, gyro_noise=math.radians(0.001), roll_bias_walk=math.radians(0.0002),
+                               accel_noise=tuple(0.15 * a for a in base.accel_noise))
+    noisy = dataclasses.replace(base, gyro_noise=math.radians(1.33), accel_noise=tuple(2 * a for a in
+                                                                                       base.accel_noise))
+    for (log, truth, config, run), params in ((circuit, [base, sure, noisy]), (drift, [base, sure])):
+        scores = score_members(run, config, params, 3.0, compiled=False)
+        if len(params) == 3:
+            assert scores[1].within_3sigma_pct < 99.9 and scores[2].valid_pct < scores[0].valid_pct - 5.0
+        else:
+            assert min(s.wrong_s for s in scores) > 1.0
+        for p, s in zip(params, scores, strict=True):
+            acc = replay_log(str(log), dataclasses.replace(config, bias_ekf=p), io.StringIO(), "-", str(truth),
+                             3.0).accuracy
+            assert s.n == acc["output_roll"].n
+            assert s.roll_rmse_deg == pytest.approx(acc["output_roll"].rmse_deg, rel=1e-9)
+            assert s.pitch_rmse_deg == pytest.approx(acc["output_pitch"].rmse_deg, rel=1e-9)
+            assert s.valid_pct == pytest.approx(acc["valid_pct"], rel=1e-12)
+            assert s.within_3sigma_pct == pytest.approx(acc["within_3sigma_pct"], rel=1e-12)
+            assert s.wrong_s == pytest.approx(acc["valid_wrong_s"], abs=1e-9)
+
+
+def _score(rmse=1.0, valid=95.0, within=99.5, n=1000):
+    """A Score with these roll RMSE (deg), valid share (%) and share within 3 sigma (%)."""
+    v = int(round(valid * n / 100.0))
+    return Score(n=n, sse_roll=rmse * rmse * n, valid=v, within=int(round(within * v / 100.0)), nis=2.0 * v,
+                 nis_dof=3.0 * v, nis_n=v)
+
+
+def test_rule_takes_the_lowest_rmse_that_meets_the_targets_else_the_smallest_miss():
+    targets = Targets(min_within_3sigma_pct=99.0, valid_floor_pct=93.0)
+    scores = [_score(0.9, 95.0, 99.5), _score(0.7, 60.0, 99.9), _score(0.6, 97.0, 90.0), _score(0.8, 94.0, 99.2)]
+    assert pick(scores, targets) == 3  # 0.6 (3 sigma 90 %) and 0.7 (valid 60 %) miss the targets
+    assert targets.shortfall(scores[1]) == pytest.approx(33.0) and targets.shortfall(scores[2]) == pytest.approx(9.0)
+    assert pick(scores[:3], targets) == 0
+    assert pick(scores[1:3], targets) == 1  # none meets them: the smallest miss (9 points), not the lowest RMSE
+    # objectives within TIE_TOLERANCE count as equal: the one nearest the configured values
+    ties = [_score(0.8, 96.0), _score(0.8 * (1 + TIE_TOLERANCE / 4), 96.0)]
+    assert pick(ties, targets, [2.0, 0.5]) == 1 and pick(ties, targets) == 0
+    nis = Targets(99.0, 93.0, nis_band=2.0)  # mean NIS 2 of 3 expected: inside [1/2, 2]
+    assert nis.nis_miss(scores[0]) == 0.0
+    assert Targets(99.0, 93.0, nis_band=1.2).nis_miss(scores[0]) == pytest.approx(100.0 * (1 / 1.2 - 2 / 3) / (1 / 1.2))
+
+
+def test_rule_does_not_take_a_pick_that_is_best_on_rmse_alone(circuit):
+    """On this ride gyro_noise 1.33 deg/sqrt(s) with twice the model error has the lowest roll RMSE of the grid,
+    but its larger sigma fails the std gate: it is valid 90 % of the time against the configured 98 %. The rule
+    does not take it (the paper's objective would)."""
+    _, _, config, run = circuit
+    grids = [np.array([0.05, 1.33]), np.array([1.0, 2.0]), np.array([0.02]), np.array([0.003])]
+    result = tune_bias_ekf([run], config, grids, skip_s=3.0, max_widen=0, compiled=False, quiet=True)
+    alone_point, alone = result.rmse_alone
+    assert alone_point[:2] == (1.33, 2.0)  # measured: 0.402 deg, valid 90.0 %
+    assert alone.objective() < result.pick.objective()
+    assert alone.valid_pct < result.targets.valid_floor_pct and result.targets.shortfall(alone) > 0
+    assert result.point != alone_point and result.met
+    assert result.pick.valid_pct >= result.configured.valid_pct - 2.0 and result.pick.within_3sigma_pct >= 99.0
+    # the paper's rule, RMSE alone, on the same scores: it takes the other point
+    stage = result.stage1
+    assert np.unravel_index(np.argmin(stage.result.values), stage.result.values.shape) == (1, 1)
+    assert stage.pick != (1, 1)
+
+
+def _summary_rows(out: str) -> dict[str, list[float]]:
+    """The numbers of the summary lines configured / pick (roll, pitch RMSE, NIS, expected, 3 sigma, valid, s)."""
+    rows = {}
+    for line in out.splitlines():
+        words = line.split()
+        if words and words[0] in ("configured", "pick") and len(words) == 8:
+            rows[words[0]] = [float(w) for w in words[1:]]
+    return rows
+
+
+def _replay_scores(log, truth, config_path, tmp_path, skip_s):
+    """roll RMSE, pitch RMSE, valid %, within 3 sigma %, valid-while-wrong s from motoekf replay's accuracy table,
+    and mean NIS and its expectation from its CSV: the independent recomputation of a summary line."""
+    import contextlib
+    import io
+
+    from motoekf.cli import main
+    from motoekf.offline.accuracy import load_csv_columns
+
+    csv = tmp_path / f"replay-{config_path.stem}.csv"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["replay", str(log), "--config", str(config_path), "--truth", str(truth), "--skip", str(skip_s),
+                     "--out", str(csv)]) == 0
+    text = buf.getvalue()
+    table = next(line for line in text.splitlines() if line.startswith("EKF (motoekf default)")).split()
+    roll, pitch = float(table[3]), float(table[6])
+    tail = text.split("output valid ")[1]
+    valid = float(tail.split(" %")[0])
+    wrong = float(tail.split("> 5 deg ")[1].split(" s")[0])
+    within = float(tail.split("within 3 sigma ")[1].split(" %")[0])
+    c = load_csv_columns(csv, ("t", "nis", "status", "checks"))
+    status, checks = c["status"].astype(int), c["checks"].astype(int)
+    use = (c["t"] >= c["t"][0] + skip_s) & (status & VALID != 0) & (checks & CHECK_REPEATED == 0)
+    gated = sum((checks[use] & bit != 0).astype(int) for bit in (CHECK_GATED_X, CHECK_GATED_Y, CHECK_GATED_Z))
+    return [roll, pitch, float(c["nis"][use].mean()), float((3 - gated).mean()), within, valid, wrong]
+
+
+def test_summary_matches_replays_of_the_configured_values_and_the_pick(circuit, tmp_path, capsys):
+    """The printed lines for the configured values and for the pick are what motoekf replay (accuracy table and
+    CSV) gives with the default config and with the printed snippet pasted into it."""
+    log, truth, _, _ = circuit
+    out = tmp_path / "out"
+    rc = _cli([f"{log}:{truth}", "--model", "extended", "--gyro-noise-grid", "0.05:1.33:2", "--accel-scale-grid",
+               "1:2:2", "--roll-bias-walk-grid", "0.02:0.02:1", "--bias-walk-grid", "0.003:0.003:1", "--skip", "3",
+               "--max-widen", "0", "-o", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    if importlib.util.find_spec("matplotlib") is not None:
+        for name in ("tune_noise.png", "tune_bias_walk.png"):
+            assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "rule: the lowest roll RMSE among the candidates with >= 99 % of the valid samples within 3 sigma" in (
+        captured.out)
+    rows = _summary_rows(captured.out)
+    snippet = (out / "tune.yaml").read_text()
+    ext = yaml.safe_load(snippet)["estimator"]["extended"]
+    assert set(ext) == {"gyro_noise_dps_per_rt_s", "model_error_mps2", "roll_bias_walk_dps_per_rt_s",
+                        "bias_walk_dps_per_rt_s", "imu_delay_s"}
+    data = yaml.safe_load(Path(DEFAULT_CONFIG).read_text())
+    data["dbc"] = str(REPO_ROOT / "dbc" / "motoekf.dbc")
+    configured_path, tuned_path = tmp_path / "configured.yaml", tmp_path / "tuned.yaml"
+    configured_path.write_text(yaml.safe_dump(data))
+    data["estimator"].setdefault("extended", {}).update(ext)
+    tuned_path.write_text(yaml.safe_dump(data))
+    tolerances = [0.0015, 0.0015, 0.015, 0.015, 0.15, 0.15, 0.015]  # half a printed digit, and a hair
+    for label, path in (("configured", configured_path), ("pick", tuned_path)):
+        expected = _replay_scores(log, truth, path, tmp_path, 3.0)
+        for got, want, tol, what in zip(rows[label], expected, tolerances, ("roll RMSE", "pitch RMSE", "mean NIS",
+                                        "NIS expected", "within 3 sigma", "valid", "valid while wrong"),
+                                        strict=True):
+            assert abs(got - want) <= tol, f"{label} {what}: printed {got}, replay {want}"
+    assert rows["pick"][5] >= rows["configured"][5] - 2.0 and rows["pick"][4] >= 99.0
+    lines = (out / "tune_results.csv").read_text().splitlines()
+    assert len(lines) == 1 + 4 + 1 and lines[0].split(",")[6:14] == [
+        "roll_rmse_deg", "pitch_rmse_deg", "mean_nis", "nis_expected", "within_3sigma_pct", "valid_pct", "wrong_s",
+        "meets"]
+
+
+def test_edge_of_a_grid_is_widened_and_searched_again(circuit):
+    """The accel-scale grid 3..4 lies above this ride's optimum (near 1): its pick 3 is on the bottom edge; the
+    grid is widened down at its own step (x 3/4) and searched again, until the pick is inside or --max-widen."""
+    _, _, config, run = circuit
+    grids = [np.array([0.05]), np.array([3.0, 4.0]), np.array([0.02]), np.array([0.003])]
+    result = tune_bias_ekf([run], config, grids, skip_s=3.0, max_widen=2, compiled=False, quiet=True)
+    edges = [(w.name, w.side, w.before, w.after) for w in result.widenings]
+    assert edges[0] == ("accel_scale", "low", (3.0, 4.0), (1.6875, 4.0))
+    assert edges[1][:3] == ("accel_scale", "low", (1.6875, 4.0))
+    assert result.point[1] < 3.0 and list(result.grids[1][:3]) == [0.949219, 1.26562, 1.6875]
+    # without widening the pick stays on the edge, and the summary says so
+    kept = tune_bias_ekf([run], config, grids, skip_s=3.0, max_widen=0, compiled=False, quiet=True)
+    assert kept.point[1] == 3.0 and kept.pick.objective() > result.pick.objective()
+    summary = format_summary(kept, 2.0, True)
+    assert "edge: accel_scale: the pick 3 lies on the bottom edge of [3, 4]; not widened: --max-widen 0 reached" in (
+        summary)
+    assert "grid widened to [1.688, 4] and searched again" in format_summary(result, 2.0, True)
+
+
+def test_widened_grid_keeps_its_step_and_the_filters_range():
+    grid = np.array([0.01, 0.1, 1.0])
+    assert list(widened(grid, "high", lambda v: True)) == [0.01, 0.1, 1.0, 10.0, 100.0]
+    assert list(widened(grid, "low", lambda v: v >= 0.001)) == [0.001, 0.01, 0.1, 1.0]
+    assert widened(grid, "low", lambda v: False) is None
+    assert list(widened(log_grid(0.25, 4.0, 9), "high", lambda v: True))[-3:] == [5.65685, 8.0, 11.3137]
+    assert edge_side(grid, 0.01) == "low" and edge_side(grid, 1.0) == "high" and edge_side(grid, 0.1) is None
+    assert edge_side(np.array([0.5]), 0.5) is None and edge_side(np.array([0.5, 0.5]), 0.5) is None
+    base = load_config(DEFAULT_CONFIG).bias_ekf  # roll_bias_walk >= 1e-8 rad/s/sqrt(s): 5.7e-7 deg/s/sqrt(s)
+    new, notes = widen_edges([np.array([0.05]), np.array([1.0]), np.array([6e-7, 1e-3]), np.array([0.003])],
+                             (0.05, 1.0, 6e-7, 0.003), base)
+    assert notes[0].after is None and "the filter's range ends there" in notes[0].line()

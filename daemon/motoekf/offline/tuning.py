@@ -167,6 +167,29 @@ def pipeline_results(pipeline: Any, log: str | Path, stats: LogStats | None = No
         yield t, arb, data, result
 
 
+def _truth_reference(spec: RunSpec, t: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """The truth CSV's roll and pitch (rad; pitch None without a pitch_deg column) at the sample times t (s), joined
+    within 1 ms (NaN where no row matches)."""
+    assert spec.truth is not None
+    try:
+        truth = load_csv_columns(spec.truth, ("t", "roll_deg"))
+    except (OSError, ValueError) as exc:
+        raise RunArgumentError(f"{spec.truth}: {exc}", EX_DATAERR) from None
+    i_est, i_ref = match_times(t, truth["t"])
+    if i_est.size == 0:
+        raise RunArgumentError(f"{spec.truth}: no truth sample matches the times of {spec.log} (within 1 ms)",
+                               EX_DATAERR)
+    out: list[np.ndarray | None] = []
+    for column in ("roll_deg", "pitch_deg"):
+        ref = None
+        if column in truth:
+            ref = np.full(len(t), math.nan)
+            ref[i_est] = np.radians(truth[column][i_ref])
+        out.append(ref)
+    assert out[0] is not None
+    return out[0], out[1]
+
+
 def extract_run(
     spec: RunSpec,
     config_path: str | Path = DEFAULT_CONFIG,
@@ -226,23 +249,9 @@ def extract_run(
     if not rows:
         raise RunArgumentError(f"{spec.log}: no estimator sample (no {config.trigger} frames decoded)", EX_DATAERR)
     arr = np.array([r[:10] for r in rows], dtype=float)
-    n = len(rows)
     t = arr[:, 0]
-    ref_pitch = None
     if spec.truth is not None:
-        try:
-            truth = load_csv_columns(spec.truth, ("t", "roll_deg"))
-        except (OSError, ValueError) as exc:
-            raise RunArgumentError(f"{spec.truth}: {exc}", EX_DATAERR) from None
-        i_est, i_ref = match_times(t, truth["t"])
-        if i_est.size == 0:
-            raise RunArgumentError(f"{spec.truth}: no truth sample matches the times of {spec.log} (within 1 ms)",
-                                   EX_DATAERR)
-        ref_roll = np.full(n, math.nan)
-        ref_roll[i_est] = np.radians(truth["roll_deg"][i_ref])
-        if "pitch_deg" in truth:
-            ref_pitch = np.full(n, math.nan)
-            ref_pitch[i_est] = np.radians(truth["pitch_deg"][i_ref])
+        ref_roll, ref_pitch = _truth_reference(spec, t)
         reference = "truth"
     else:
         d = np.array(tel, dtype=float)
@@ -250,7 +259,7 @@ def extract_run(
             raise RunArgumentError(
                 f"{spec.log}: no truth CSV given (RUN is LOG:TRUTH.csv) and the log has no "
                 f"{telemeter_left} / {telemeter_right} frames for the eq. (1) reference", EX_DATAERR)
-        ref_roll = telemeter_roll(d[:, 0], d[:, 1], telemeter_spacing_m)
+        ref_roll, ref_pitch = telemeter_roll(d[:, 0], d[:, 1], telemeter_spacing_m), None
         reference = "telemeter"
     return RunData(
         name=spec.name, t=t, gyro=arr[:, 1:4].copy(), accel=arr[:, 4:7].copy(), speed=arr[:, 7].copy(),
@@ -686,8 +695,59 @@ def _grid_arg(name: str) -> Callable[[str], tuple[float, float, int]]:
     return parse
 
 
+def _percent_arg(name: str) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+            if not 0.0 <= value <= 100.0:
+                raise ValueError
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected a number in [0, 100], got {text!r}") from None
+        return value
+
+    return parse
+
+
+def _nis_band_arg(text: str) -> float:
+    try:
+        value = float(text)
+        if not (value == 0.0 or 1.0 < value < math.inf):
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--nis-band: expected 0 or a number > 1, got {text!r}") from None
+    return value
+
+
+def _count_arg(name: str) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+            if not 0 <= value <= 20:
+                raise ValueError
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected a whole number in [0, 20], got {text!r}") from None
+        return value
+
+    return parse
+
+
+TUNE_EPILOG = (
+    "--model extended chooses by what a user reads, through the whole pipeline (monitors and Valid included): "
+    "among the candidates with at least --min-within-3sigma % of the valid samples within 3 sigma of the "
+    "reference and a valid share at least that of the configured values on the same runs less --valid-margin "
+    "points (and, with --nis-band F, a mean NIS within [1/F, F] times its expectation), the lowest roll RMSE "
+    "(--pitch: roll MSE + pitch MSE); if none meets them, the one that misses them by the fewest points; "
+    "objectives within 0.5 % count as equal, and of those the one nearest the configured values is taken. It "
+    "prints roll (and pitch) RMSE, mean NIS against its expectation, % within 3 sigma, valid share and the "
+    "seconds valid while more than 5 deg wrong for the configured values, the lowest RMSE alone and the pick. "
+    "A pick on an edge of its grid widens that grid (its own geometric step) and searches again, at most "
+    "--max-widen times. --model paper tunes the paper's q, r, Kq, Kr on the MSE alone (section 4)."
+)
+
+
 def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``motoekf tune``."""
+    """Arguments of ``motoekf tune`` (and the rule of ``--model extended`` in its help's epilog)."""
+    parser.epilog = TUNE_EPILOG
     parser.add_argument("runs", nargs="+", metavar="RUN",
                         help="LOG:TRUTH.csv (reference: the truth CSV's roll_deg, pitch_deg) or LOG "
                              "(reference: the optical telemeters, eq. 1)")
@@ -716,6 +776,18 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bias-walk-grid", type=_grid_arg("--bias-walk-grid"), default=(0.0003, 0.03, 9),
                         metavar="MIN:MAX:N", help="extended, stage 2: pitch/yaw-rate bias walk, deg/s/sqrt(s) "
                                                   "(default 0.0003:0.03:9)")
+    parser.add_argument("--min-within-3sigma", type=_percent_arg("--min-within-3sigma"), default=99.0,
+                        metavar="PCT", help="extended: the pick's valid samples within 3 sigma of the reference, "
+                                            "at least PCT %% (default %(default)g)")
+    parser.add_argument("--valid-margin", type=_percent_arg("--valid-margin"), default=2.0, metavar="POINTS",
+                        help="extended: the pick is valid at most POINTS percentage points less often than the "
+                             "configured values on the same runs (default %(default)g)")
+    parser.add_argument("--nis-band", type=_nis_band_arg, default=0.0, metavar="F",
+                        help="extended: also require the mean NIS within [1/F, F] times its expectation (the axes "
+                             "the update used; F > 1; default 0: not required)")
+    parser.add_argument("--max-widen", type=_count_arg("--max-widen"), default=3, metavar="N",
+                        help="extended: a pick on an edge of its grid widens that grid and searches again, at "
+                             "most N times (default %(default)s; 0: never)")
     parser.add_argument("--skip", type=float, default=5.0, metavar="SECONDS",
                         help="leave the first SECONDS of each run out of the objective (default 5)")
     parser.add_argument("--pitch", action="store_true",
@@ -806,66 +878,87 @@ def _tune_inputs(specs: Sequence[RunSpec], config) -> list[tuple[str, str]]:
                                                          for p in config.dbc_paths]
 
 
-def tune_command(args: argparse.Namespace) -> int:
-    """Run ``motoekf tune``; returns the exit status (0 ok, 64/66/65 bad RUN, 78 bad config)."""
-    err = sys.stderr
+class TuneRefused(Exception):
+    """``motoekf tune`` stops before the work: one line on stderr and an exit status."""
+
+    def __init__(self, message: str, exit_code: int) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+def _check_out_dir(out_dir: Path) -> None:
+    """Before the work: a folder that cannot be written is one line now, not a traceback at the end."""
     try:
-        specs = [parse_run(text) for text in args.runs]
-    except RunArgumentError as exc:
-        print(f"motoekf tune: {exc}", file=err)
-        return exc.exit_code
-    if not args.telemeter_spacing > 0:
-        print(f"motoekf tune: --telemeter-spacing must be > 0, got {args.telemeter_spacing}", file=err)
-        return EX_USAGE
-    if args.skip < 0:
-        print(f"motoekf tune: --skip must be >= 0, got {args.skip}", file=err)
-        return EX_USAGE
-    try:
-        config = load_config(args.config)
-    except ConfigError as exc:
-        print(f"motoekf tune: {exc}", file=err)
-        return EX_CONFIG
-    jobs = args.jobs if args.jobs is not None else min(len(specs), os.cpu_count() or 1)
-    if jobs < 1:
-        print(f"motoekf tune: --jobs must be >= 1, got {jobs}", file=err)
-        return EX_USAGE
-    try:  # before the work: a folder that cannot be written is one line now, not a traceback at the end
-        out_dir = Path(args.out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         probe = out_dir / ".motoekf-tune-probe"
         probe.write_text("")
         probe.unlink()
     except OSError as exc:
-        print(f"motoekf tune: --out-dir {args.out_dir}: cannot write there ({exc.strerror or exc})", file=err)
-        return EX_CANTCREAT
+        raise TuneRefused(f"--out-dir {out_dir}: cannot write there ({exc.strerror or exc})", EX_CANTCREAT) from None
+
+
+def _tune_setup(args: argparse.Namespace) -> tuple[list[RunSpec], Any, int]:
+    """The runs, the config and the number of jobs of ``motoekf tune``, every argument checked (TuneRefused)."""
+    try:
+        specs = [parse_run(text) for text in args.runs]
+    except RunArgumentError as exc:
+        raise TuneRefused(str(exc), exc.exit_code) from None
+    if not args.telemeter_spacing > 0:
+        raise TuneRefused(f"--telemeter-spacing must be > 0, got {args.telemeter_spacing}", EX_USAGE)
+    if args.skip < 0:
+        raise TuneRefused(f"--skip must be >= 0, got {args.skip}", EX_USAGE)
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        raise TuneRefused(str(exc), EX_CONFIG) from None
+    jobs = args.jobs if args.jobs is not None else min(len(specs), os.cpu_count() or 1)
+    if jobs < 1:
+        raise TuneRefused(f"--jobs must be >= 1, got {jobs}", EX_USAGE)
+    out_dir = Path(args.out_dir)
+    _check_out_dir(out_dir)
     try:
         check_outputs(_tune_inputs(specs, config), [("--out-dir", str(out_dir / name)) for name in TUNE_OUTPUTS])
     except OutputError as exc:
-        print(f"motoekf tune: {exc}", file=err)
-        return exc.exit_code
-    if args.model is None:
-        args.model = config.model  # the filter whose frames the user reads
-    extended_grids = None
-    if args.model == "extended":  # before the work: a grid outside the filter's range is refused now
-        extended_grids = _extended_grids(args, config)
-        if extended_grids is None:
-            return EX_USAGE
-    t_start = time.perf_counter()
+        raise TuneRefused(str(exc), exc.exit_code) from None
+    return specs, config, jobs
+
+
+def _read_tune_runs(args: argparse.Namespace, specs: Sequence[RunSpec], jobs: int) -> list[RunData]:
+    """Every run through the pipeline, and a note for each that cannot inform the tuning (TuneRefused: none can,
+    or a run cannot be read)."""
     try:
         runs = load_runs(specs, args.config, jobs, args.telemeter_left, args.telemeter_right,
-                         args.telemeter_spacing, record_bias=extended_grids is not None)
+                         args.telemeter_spacing)
     except (RunArgumentError, LogError) as exc:
-        print(f"motoekf tune: {exc}", file=err)
-        return exc.exit_code
+        raise TuneRefused(str(exc), exc.exit_code) from None
     except (OSError, ValueError) as exc:
-        print(f"motoekf tune: {exc}", file=err)
-        return EX_DATAERR
+        raise TuneRefused(str(exc), EX_DATAERR) from None
     unusable = [why for why in map(_run_unusable, runs) if why]
     if len(unusable) == len(runs):  # a snippet tuned on nothing would read as confidently as a real one
-        print(f"motoekf tune: nothing to tune on: {'; '.join(unusable)}", file=err)
-        return EX_DATAERR
+        raise TuneRefused(f"nothing to tune on: {'; '.join(unusable)}", EX_DATAERR)
     for why in unusable:
-        print(f"motoekf tune: note: {why}; the other runs decide", file=err)
+        print(f"motoekf tune: note: {why}; the other runs decide", file=sys.stderr)
+    return runs
+
+
+def tune_command(args: argparse.Namespace) -> int:
+    """Run ``motoekf tune``; returns the exit status (0 ok, 64/66/65 bad RUN, 78 bad config)."""
+    err = sys.stderr
+    try:
+        specs, config, jobs = _tune_setup(args)
+        if args.model is None:
+            args.model = config.model  # the filter whose frames the user reads
+        extended_grids = None
+        if args.model == "extended":  # before the work: a grid outside the filter's range is refused now
+            extended_grids = _extended_grids(args, config)
+            if extended_grids is None:
+                return EX_USAGE
+        t_start = time.perf_counter()
+        runs = _read_tune_runs(args, specs, jobs)
+    except TuneRefused as exc:
+        print(f"motoekf tune: {exc}", file=err)
+        return exc.exit_code
+    out_dir = Path(args.out_dir)
     n_samples = sum(run.n for run in runs)
     print(f"{len(runs)} run(s), {n_samples} samples "
           f"({', '.join(f'{r.name}: {r.n} vs {r.reference}' for r in runs)}), "
@@ -924,58 +1017,53 @@ def _extended_grids(args: argparse.Namespace, config: Any) -> list[np.ndarray] |
 
 def _tune_extended(args: argparse.Namespace, specs: Sequence[RunSpec], runs: list[RunData], config: Any, jobs: int,
                    t_start: float, grids: list[np.ndarray]) -> int:
-    """``motoekf tune --model extended`` after the runs are read with the default filter's inputs
-    (offline/bias_tuning.py)."""
-    from .bias_tuning import (
-        check_pick,
-        extract_bias_run,
-        format_bias_snippet,
-        format_pick_checks,
-        pick_params,
-        tune_bias_ekf,
-        write_bias_results_csv,
-    )
+    """``motoekf tune --model extended`` after the runs are read (offline/bias_tuning.py: the rule, the search
+    and the edges); the candidates run with the IMU delay fitted first, as the snippet writes it."""
+    from .bias_tuning import format_bias_snippet, tune_bias_ekf, tune_run, write_bias_results_csv
 
     err = sys.stderr
+    delay = _imu_delay_or_none(runs, specs, args, jobs)
+    lead = round(delay.lag_s, 3) if delay is not None else None  # as the snippet writes it
+    base = config.bias_ekf if lead is None else dataclasses.replace(config.bias_ekf, output_lead_s=lead)
     try:
-        bias_runs = [extract_bias_run(run) for run in runs]
-        result = tune_bias_ekf(bias_runs, config.bias_ekf, *grids, gravity=config.gravity, skip_s=args.skip,
-                               use_pitch=args.pitch, lean_rate_term=config.lean_rate_term, jobs=jobs,
-                               quiet=args.quiet)
-    except (OSError, ValueError) as exc:
+        tune_runs = [tune_run(run, spec.log, config) for run, spec in zip(runs, specs, strict=True)]
+        result = tune_bias_ekf(tune_runs, config, grids, base, skip_s=args.skip, use_pitch=args.pitch,
+                               min_within_3sigma_pct=args.min_within_3sigma, valid_margin_pct=args.valid_margin,
+                               nis_band=args.nis_band, max_widen=args.max_widen, jobs=jobs, quiet=args.quiet)
+    except (OSError, ValueError, LogError) as exc:
         print(f"motoekf tune: {exc}", file=err)
         return EX_DATAERR
-    delay = _imu_delay_or_none(runs, specs, args, jobs)
     out_dir = Path(args.out_dir)  # made and tried writable by tune_command
-    snippet = format_bias_snippet(result, args.skip, delay.lag_s if delay is not None else None)
+    snippet = format_bias_snippet(result, args.skip, lead)
     (out_dir / "tune.yaml").write_text(snippet)
     write_bias_results_csv(result, out_dir / "tune_results.csv")
-    print(f"best: gyro_noise {result.gyro_noise_dps:.4g} deg/sqrt(s), accel_noise x {result.accel_scale:.4g}, "
-          f"roll-rate bias walk {result.roll_bias_walk_dps:.4g}, bias walk {result.bias_walk_dps:.4g} deg/s/sqrt(s); "
-          f"objective {result.objective:.6g} deg^2 (RMSE {math.sqrt(result.objective):.4f} deg; configured "
-          f"{math.sqrt(result.configured_objective):.4f} deg) in {time.perf_counter() - t_start:.1f} s")
-    if delay is not None:
-        print(format_imu_delay(delay, len(runs)))
-    print("\nstage 1 (gyro_noise deg/sqrt(s), accel_scale):")
-    print(format_top_table(result.stage1, args.top))
-    print(f"\nstage 2 (bias walks, deg/s/sqrt(s)) at gyro_noise {result.gyro_noise_dps:.4g}, "
-          f"accel_scale {result.accel_scale:.4g}:")
-    print(format_top_table(result.stage2, args.top))
-    try:  # what the user gets from the pick, not only its MSE: availability and an honest std too
-        checks = [check_pick(specs, runs, config, label, params, args.skip) for label, params in
-                  (("configured", config.bias_ekf), ("pick", pick_params(result, config.bias_ekf)))]
-        print("\n" + format_pick_checks(checks))
-    except (OSError, ValueError, LogError) as exc:
-        print(f"motoekf tune: the pick could not be checked through the pipeline: {exc}", file=err)
+    _print_extended(args, result, delay, len(runs), all(r.reference == "truth" for r in runs), t_start)
     print(f"\n{snippet}", end="")
-    _edge_notes(("gyro_noise", "accel_scale", "roll_bias_walk", "bias_walk"),
-                (result.gyro_noise_dps, result.accel_scale, result.roll_bias_walk_dps, result.bias_walk_dps), grids,
-                delay)
+    _edge_notes((), (), (), delay)  # the grids' edges: in the summary (widened)
+    s1, s2 = result.stage1, result.stage2
     unit = " [deg/s/sqrt(s)]"
     _write_plots_and_list(args, out_dir, lambda: write_stage_heatmaps([
-        (result.stage1, "tune_noise.png", "stage 1 (default filter)", (result.gyro_noise_dps, result.accel_scale),
-         (" [deg/sqrt(s)]", "")),
-        (result.stage2, "tune_bias_walk.png", "stage 2 (default filter)",
-         (result.roll_bias_walk_dps, result.bias_walk_dps), (unit, unit)),
+        (s1.result, "tune_noise.png", "stage 1 (default filter)", s1.picked, (" [deg/sqrt(s)]", "")),
+        (s2.result, "tune_bias_walk.png", "stage 2 (default filter)", s2.picked, (unit, unit)),
     ], out_dir))
     return 0
+
+
+def _print_extended(args: argparse.Namespace, result: Any, delay: LagFit | None, n_runs: int, truth: bool,
+                    t_start: float) -> None:
+    """What ``tune --model extended`` prints before the snippet: the pick, the delay, the three lines of the
+    rule's trade, the stage tables."""
+    from .bias_tuning import format_point, format_rule_table, format_summary
+
+    print(f"best: {format_point(result.point)}; objective {result.objective:.6g} deg^2 (roll RMSE "
+          f"{result.pick.roll_rmse_deg:.4f} deg; configured {result.configured.roll_rmse_deg:.4f} deg); "
+          f"{result.candidates} parameter sets through the whole pipeline in {time.perf_counter() - t_start:.1f} s")
+    if delay is not None:
+        print(format_imu_delay(delay, n_runs))
+    print("\n" + format_summary(result, args.valid_margin, truth))
+    s1, s2 = result.stage1, result.stage2
+    print("\nstage 1 (gyro_noise deg/sqrt(s), accel_scale), in the rule's order:")
+    print(format_rule_table(s1, result.targets, args.top))
+    g, k = s2.points[0][0][:2]
+    print(f"\nstage 2 (bias walks, deg/s/sqrt(s)) at gyro_noise {g:.4g}, accel_scale {k:.4g}:")
+    print(format_rule_table(s2, result.targets, args.top))
