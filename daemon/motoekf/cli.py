@@ -42,7 +42,8 @@ COMMANDS = (
      ".config.examples", "add_config_example_arguments", "config_example_command"),
     ("demo", "no hardware: simulated ride -> virtual bus -> live service -> accuracy",
      ".sim.demo", "add_demo_arguments", "demo_command"),
-    ("tune", "noise levels from recorded runs: the paper's q, r, Kq, Kr (section 4), or the default filter's",
+    ("tune", "noise levels from recorded runs: the default filter's for accuracy, an honest sigma and the valid "
+     "share, or the paper's q, r, Kq, Kr (section 4)",
      ".offline.tuning", "add_tune_arguments", "tune_command"),
     ("calibrate", "IMU misalignment (roll, pitch, yaw) from a ride: a config snippet",
      ".offline.calibration", "add_calibrate_arguments", "calibrate_command"),
