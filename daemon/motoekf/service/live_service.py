@@ -204,6 +204,59 @@ def _where(exc: BaseException) -> str:
     return f"{Path(f.filename).stem}.{f.name}"
 
 
+
+ECHO_WINDOW_S = 0.1  # s: an echo of one of our frames comes back within this (a USB adapter: ms), or not at all
+MARKS_OWN_ECHOES = frozenset({"virtual"})  # python-can sets is_rx False on what this echoes of ours
+
+
+class EchoLedger:
+    """Our frames sent in the last ECHO_WINDOW_S (service clock, s), for recognising their echoes.
+
+    Each echo takes one sent frame of the same key and payload off the ledger, so a second sender's identical
+    frame beside our echo is still counted as foreign; however many frames we send in between, an echo within
+    the window is recognised (the former 16-frame window missed echoes that came back late behind a burst).
+    Bounded: at most what is sent in ECHO_WINDOW_S.
+    """
+
+    def __init__(self, window_s: float = ECHO_WINDOW_S) -> None:
+        self.window_s = window_s
+        self._order: deque[tuple[float, tuple[int, bytes]]] = deque()  # (time sent, (key, data)), oldest first
+        self._pending: dict[tuple[int, bytes], deque[float]] = {}  # (key, data) -> send times not echoed yet
+
+    def sent(self, key: int, data: bytes, now: float) -> None:
+        """A frame we sent at now (s)."""
+        if self.window_s <= 0.0:  # nothing we send comes back unmarked
+            return
+        self._expire(now)
+        item = (key, data)
+        self._order.append((now, item))
+        self._pending.setdefault(item, deque()).append(now)
+
+    def echoed(self, key: int, data: bytes, now: float) -> bool:
+        """Whether a received frame is the echo of one we sent (taking the oldest such one off the ledger)."""
+        self._expire(now)
+        times = self._pending.get((key, data))
+        if not times:
+            return False
+        times.popleft()
+        if not times:
+            del self._pending[(key, data)]
+        return True
+
+    def __len__(self) -> int:
+        return sum(len(t) for t in self._pending.values())
+
+    def _expire(self, now: float) -> None:
+        order, pending = self._order, self._pending
+        while order and not now - order[0][0] <= self.window_s:  # NaN times expire too
+            sent_at, item = order.popleft()
+            times = pending.get(item)
+            if times and times[0] <= sent_at:  # not echoed (an echo takes the oldest first)
+                times.popleft()
+                if not times:
+                    del pending[item]
+
+
 class AttitudeService:
     """One long-running service instance; ``run()`` returns the exit status."""
 
@@ -243,7 +296,9 @@ class AttitudeService:
         self._faults: dict[str, _Fault] = {}
         self._foreign_logged = False
         self._suppressed_logged = False
-        self._sent_recently: deque[tuple[int, bytes]] = deque(maxlen=16)  # (frame key, data) of our last frames
+        # what we sent lately, for telling our unmarked echoes from another sender's frames; on an interface that
+        # marks its echoes (is_rx False), an unmarked frame on our IDs is never ours
+        self._echoes = EchoLedger(0.0 if config.interface in MARKS_OWN_ECHOES else ECHO_WINDOW_S)
         self.last_result: AttitudeResult | None = None
         self._trust_flags = 0  # DEGRADED | INPUT_REJECTED of the last result that was valid or flagged
         self._trust_since = 0.0
@@ -449,7 +504,7 @@ class AttitudeService:
             self.counters.tx_errors += 1
             self._fault("send", exc)
             return False
-        self._sent_recently.append((frame_id | EXTENDED_FLAG if extended else frame_id, data))
+        self._echoes.sent(frame_id | EXTENDED_FLAG if extended else frame_id, bytes(data), self.clock())
         if self._tx_trouble is not None:
             log.info("transmit recovered (%s)", self._tx_trouble)
             self._tx_trouble = None
@@ -561,7 +616,7 @@ class AttitudeService:
     # --- main loop -----------------------------------------------------------------------
     def _foreign(self, msg: can.Message, key: int) -> None:
         """A frame with one of our output keys reached us: count it unless it is our own echo."""
-        if msg.is_rx is False or (key, bytes(msg.data)) in self._sent_recently:
+        if msg.is_rx is False or self._echoes.echoed(key, bytes(msg.data), self.clock()):
             # python-can marks our own frames is_rx=False; some interfaces echo them without it
             c = self.pipeline.decoder.counters
             c.received += 1
