@@ -264,3 +264,19 @@ def test_frames_out_paces_our_attitude_frames_like_the_live_service(tmp_path, ca
     in_flood = [t for t in sent if t > t_end]
     assert len(sent) - len(in_flood) >= 295  # the ride before it: one a step (301 steps)
     assert len(in_flood) <= 0.2 / 0.005 + 2
+
+
+@pytest.mark.parametrize("stamp", ["nan", "inf", "-inf", "1e12"])
+def test_a_log_without_one_usable_timestamp_says_so(tmp_path, capsys, stamp):
+    """Every frame's time unusable: the one line names that, not the IDs (which are all there)."""
+    from motoekf.cli import main
+    from motoekf.sim.ride_simulator import simulate, write_candump
+
+    log = tmp_path / "ride.log"
+    write_candump(simulate("urban", 1.0, seed=2), log)
+    lines = [f"({stamp}) " + line.split(") ", 1)[1] for line in log.read_text().splitlines()]
+    bad = tmp_path / "bad.log"
+    bad.write_text("\n".join(lines) + "\n")
+    assert main(["replay", str(bad), "--out", str(tmp_path / "out.csv")]) == 65
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "has a usable timestamp" in err and "BadTimestamps" in err, err

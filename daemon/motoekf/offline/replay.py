@@ -381,8 +381,13 @@ def _hex_ids(ids: Iterable[int]) -> str:
     return ", ".join(f"0x{i:X}" for i in ids)
 
 
-def no_step_reason(log: str, config: Config, stats: LogStats, decode_errors: int, channel: str | None) -> str:
-    """Why a replay gave no estimator step: the IDs the config expects and those the log has."""
+def no_step_reason(log: str, config: Config, stats: LogStats, decode_errors: int, channel: str | None,
+                   bad_timestamps: int = 0, timed_frames: int = 0) -> str:
+    """Why a replay gave no estimator step: the frames without a usable time, the IDs the config expects and those
+    the log has (``timed_frames``: the frames that reached the pipeline with a usable time)."""
+    if bad_timestamps and not timed_frames:
+        return (f"{log}: no estimator step: none of its {bad_timestamps} input frames has a usable timestamp (not "
+                f"finite, or beyond +-1e10 s: counted as BadTimestamps)")
     where = f" on {channel}" if channel else ""
     expected = f"expected frames on {_hex_ids(sorted(config.input_ids))} (trigger 0x{config.trigger_id:X})"
     if not stats.ids:
@@ -390,6 +395,8 @@ def no_step_reason(log: str, config: Config, stats: LogStats, decode_errors: int
     else:
         top = ", ".join(f"0x{i:X} ({n})" for i, n in stats.top_ids())
         seen = f"the log has {top}" + (" ..." if len(stats.ids) > 8 else "")
+    if bad_timestamps:
+        seen += f"; {bad_timestamps} frames had no usable timestamp (BadTimestamps)"
     if decode_errors:
         seen += f"; {decode_errors} input frames did not decode (wrong length?)"
     if stats.malformed:
@@ -499,7 +506,8 @@ def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str 
             recorder.close()
     c = pipeline.decoder.counters
     if steps == 0:
-        raise ReplayError(no_step_reason(name, config, stats, c.decode_errors, channel or stats.channel))
+        raise ReplayError(no_step_reason(name, config, stats, c.decode_errors, channel or stats.channel,
+                                         pipeline.stats.bad_timestamps, c.received))
     summary = ReplaySummary(name, out_name, steps, stats, c.decode_errors, pipeline.stats.rejected_samples,
                             pipeline.resets, frames_out, recorder.written if recorder else 0, fates=fates,
                             bad_timestamps=pipeline.stats.bad_timestamps, outlier_times=pipeline.stats.outlier_times,
