@@ -682,46 +682,6 @@ def vehicle_initial_state(vp: Sequence[float]) -> list[float]:
 # --- the holders (the live objects) ----------------------------------------------------------
 
 
-class ToothEdgeTiming:
-    """Edge-timed speed of one wheel from its unwrapped (tooth count, edge time) points.
-
-    pitch_m: arc length per tooth (m). The speed is the mean over the newest window
-    of at least window_s (s) and min_teeth teeth, referred to the newest edge with a
-    rough acceleration. Points older than span_s (s) are dropped; at most
-    ``history`` points are kept. (``wheel_timing_*`` on an encoder-shaped ``w``, ``wp``.)
-    """
-
-    __slots__ = ("w", "wp")
-
-    def __init__(self, pitch_m: float, window_s: float, min_teeth: int, span_s: float, history: int) -> None:
-        wp = [0.0] * WP_SIZE
-        wp[WP_KIND] = float(WHEEL_ENCODER)
-        wp[WP_PITCH], wp[WP_MIN_TEETH] = pitch_m, float(min_teeth)
-        wp[WP_WIN_US], wp[WP_SPAN_US], wp[WP_HISTORY] = window_s * 1e6, span_s * 1e6, float(int(history))
-        self.wp = wp
-        self.w = [0.0] * (W_RING + 2 * int(history))
-        self.reset()
-
-    @property
-    def pitch_m(self) -> float:
-        return self.wp[WP_PITCH]
-
-    @property
-    def min_teeth(self) -> int:
-        return int(self.wp[WP_MIN_TEETH])
-
-    def reset(self) -> None:
-        """Forget all points."""
-        wheel_timing_reset(self.w)
-
-    def restart(self, count: int, edge_us: int) -> None:
-        """Start afresh from this one point (tooth count, edge time in us); no speed yet."""
-        wheel_timing_restart(self.w, self.wp, float(count), float(edge_us))
-
-    def add_edge(self, c_n: int, e_n: int) -> float:
-        """Add a newer point (unwrapped tooth count, edge time in us); the speed at that edge (m/s, >= 0)."""
-        return wheel_timing_add_edge(self.w, self.wp, float(c_n), float(e_n))
-
 
 class EncoderWheel:
     """One wheel from (cumulative tooth count, latest edge time) frames.
@@ -829,35 +789,6 @@ class SpeedSignalWheel:
     def speed(self, t: float) -> float:
         """Latest speed (m/s) at host time t (s); nan before the first value or when stale."""
         return signal_speed_at(self.w, self.wp, t)
-
-
-class FrontRearSelection:
-    """Which wheel drives V at each update, and its speed (m/s).
-
-    source ("front" or "rear") is preferred while it is available, the other is
-    the fallback. While both wheels decelerate harder than braking_mps2 (each
-    wheel's own smoothed slope, m/s^2) and the other wheel reads clearly faster,
-    the preferred one is locking: the other drives V (the lock hand-over) until
-    the two agree again. (``vehicle_select`` on a vehicle state ``vs``.)
-    """
-
-    __slots__ = ("vs", "vp")
-
-    def __init__(self, source: str, braking_mps2: float) -> None:
-        self.vp = vehicle_parameters(SOURCE_FRONT if source == "front" else SOURCE_REAR, braking_mps2=braking_mps2)
-        self.vs = vehicle_initial_state(self.vp)
-
-    source = property(lambda self: SOURCE_NAMES[int(self.vp[VP_SOURCE])], doc='"front" or "rear".')
-    braking_mps2 = property(lambda self: self.vp[VP_BRAKING], doc="Braking threshold, m/s^2.")
-
-    def reset(self) -> None:
-        """Forget the slopes and any lock hand-over."""
-        vehicle_reset(self.vs, self.vp)
-
-    def select(self, t: float, vf: float, vr: float, f_ok: bool, r_ok: bool) -> tuple[str, float]:
-        """(source, V) at host time t (s) from the wheel speeds vf, vr (m/s; f_ok/r_ok: not nan)."""
-        src, v = vehicle_select(self.vs, self.vp, t, vf, vr, f_ok, r_ok)
-        return SOURCE_NAMES[int(src)], v
 
 
 _NO_WHEEL_WP = no_wheel_parameters()
