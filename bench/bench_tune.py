@@ -7,10 +7,14 @@
    is timed separately) and for the same kernel run as Python.
 2. Wall time of a 20x20 (q, r) grid over four 5-minute simulated runs (sample extraction
    through the live pipeline timed separately), ``--jobs`` processes.
-3. The same for the default filter (``tune --model extended``): ``AttitudeBiasEKFBank`` vs the
-   scalar ``AttitudeBiasEKF.step`` loop on the inputs the pipeline gave it, and a 20x20
-   (gyro_noise, accel_scale) grid over the four runs (their pass through the pipeline timed
-   separately).
+3. The default filter's own bank: ``AttitudeBiasEKFBank`` vs the scalar ``AttitudeBiasEKF.step``
+   loop on the inputs the pipeline gave it.
+4. ``tune --model extended`` as a user runs it (offline/bias_tuning.py: the whole pipeline per
+   candidate, the rule, the edges), default grids, over the four runs with their truth: the
+   pipeline bank's member-samples per second, then for the configured values (before), the lowest
+   roll RMSE alone (the paper's objective) and the rule's pick (after): roll and pitch RMSE, mean
+   NIS against its expectation, % within 3 sigma, valid share, seconds valid while > 5 deg wrong;
+   the edges widened, and the wall time. ``--extended-only``: 4 alone.
 
     python bench/bench_tune.py [--duration 300] [--members 225 400 1600] [--jobs 2]
 """
@@ -18,6 +22,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import sys
@@ -33,8 +38,16 @@ from motoekf.estimation.attitude_bias_ekf_bank import AttitudeBiasEKFBank
 from motoekf.estimation.attitude_ekf import AttitudeEKF
 from motoekf.estimation.attitude_ekf_bank import AttitudeEKFBank
 from motoekf.estimation.jit_compiler import numba_missing_reason, set_kernel_threads
-from motoekf.offline.bias_tuning import INPUT_KEYS, extract_bias_run, tune_bias_ekf
-from motoekf.offline.tuning import Evaluator, RunSpec, load_runs, log_grid
+from motoekf.offline.bias_tuning import (
+    INPUT_KEYS,
+    extract_bias_run,
+    format_point,
+    format_summary,
+    score_members,
+    tune_bias_ekf,
+    tune_run,
+)
+from motoekf.offline.tuning import Evaluator, RunSpec, estimate_imu_delay, load_runs, log_grid
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
 
@@ -80,6 +93,117 @@ def bias_bank_steps_per_s(run, n: int, params, m: int, compiled: bool) -> float:
     return m * n / (time.perf_counter() - t0)
 
 
+# tune --model extended's default grids (offline/tuning.py's add_tune_arguments)
+DEFAULT_GRIDS = ((0.005, 0.5, 11), (0.25, 4.0, 9), (0.002, 0.2, 9), (0.0003, 0.03, 9))
+
+
+def extended_tune(args: argparse.Namespace, config, specs, runs) -> None:
+    """Section 4: the pipeline bank's speed, then tune --model extended with its default grids and rule."""
+    t0 = time.perf_counter()
+    tune_runs = [tune_run(r, s.log, config) for r, s in zip(runs, specs, strict=True)]
+    print(f"\ntune --model extended: the four logs decoded for the pipeline bank in {time.perf_counter() - t0:.2f} s")
+    if not numba_missing_reason():
+        set_kernel_threads(1)
+        t0 = time.perf_counter()
+        score_members(tune_runs[0], config, [config.bias_ekf], 5.0, compiled=True)
+        print(f"  pipeline bank kernel: first call (load or compile, one run) {time.perf_counter() - t0:.2f} s")
+        for threads in sorted({1, args.jobs}):
+            set_kernel_threads(threads)
+            m = 40
+            t0 = time.perf_counter()
+            score_members(tune_runs[0], config, [config.bias_ekf] * m, 5.0, compiled=True)
+            dt = time.perf_counter() - t0
+            print(f"  pipeline bank M={m}, {threads} thread(s): {m * tune_runs[0].n / dt / 1e3:.1f} k member-samples/s "
+                  f"({1e6 * dt / (m * tune_runs[0].n):.2f} us each)")
+    t0 = time.perf_counter()
+    lead = round(estimate_imu_delay(runs, [s.log for s in specs], DEFAULT_CONFIG, 5.0, args.jobs).lag_s, 3)
+    print(f"  IMU delay fit (as tune does, before the grids): {lead:.3f} s in {time.perf_counter() - t0:.1f} s")
+    t0 = time.perf_counter()
+    base = dataclasses.replace(config.bias_ekf, output_lead_s=lead)
+    res = tune_bias_ekf(tune_runs, config, [log_grid(*g) for g in DEFAULT_GRIDS], base, jobs=args.jobs, quiet=True)
+    print(f"  default grids, the rule (>= 99 % within 3 sigma, valid >= configured - 2 points), 4 x "
+          f"{args.duration:g} s runs, {args.jobs} threads: {res.candidates} parameter sets in "
+          f"{time.perf_counter() - t0:.1f} s")
+    print("  pick: " + format_point(res.point))
+    print("  lowest RMSE alone: " + format_point(res.rmse_alone[0]))
+    print("\n".join("  " + line for line in format_summary(res, 2.0, True).splitlines()))
+    t0 = time.perf_counter()
+    band = tune_bias_ekf(tune_runs, config, [log_grid(*g) for g in DEFAULT_GRIDS], base, nis_band=3.0, jobs=args.jobs,
+                         quiet=True, scorer=res.scorer)
+    print(f"\n  the same with --nis-band 3 (mean NIS within [1/3, 3] x its expectation), the scores above reused and "
+          f"{band.candidates - res.candidates} more in {time.perf_counter() - t0:.1f} s:")
+    print("  pick: " + format_point(band.point))
+    print("\n".join("  " + line for line in format_summary(band, 2.0, True).splitlines()))
+
+
+def filter_banks(args: argparse.Namespace, config, runs, t_extract: float) -> None:
+    """Sections 1-3: the paper filter's bank against its scalar loop, its (q, r) grid, the default filter's bank."""
+    run = runs[0]
+    n = min(args.steps, run.n)
+    scalar = statistics.median(scalar_steps_per_s(run, n, config.ekf) for _ in range(args.repeats))
+    print(f"\nfilter-steps/s on {n} samples of {run.name}, median of {args.repeats}:")
+    print(f"  scalar AttitudeEKF loop: {scalar / 1e6:8.3f} M/s ({1e6 / scalar:.2f} us/step)")
+    kernels = [("python kernel", False, 1)]
+    if not numba_missing_reason():
+        t0 = time.perf_counter()
+        AttitudeEKFBank([1e-6], [1.0], compiled=True).step(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 9.8), 1.0, 0.0)
+        print(f"  numba: first compile of the bank kernel {time.perf_counter() - t0:.2f} s")
+        kernels = [("numba, 1 thread", True, 1), (f"numba, {args.jobs} threads", True, args.jobs)] + kernels
+    else:
+        print(f"  ({numba_missing_reason()})")
+    for label, compiled, threads in kernels:
+        set_kernel_threads(threads)
+        for m in args.members if compiled else args.members[:1]:
+            # the scalar loop right before each bank run: on a shared machine the load changes by the second
+            pairs = [(scalar_steps_per_s(run, n, config.ekf), bank_steps_per_s(run, n, config.ekf, m, compiled))
+                     for _ in range(args.repeats if compiled else 1)]
+            bank = statistics.median(b for _, b in pairs)
+            ratio = statistics.median(b / s for s, b in pairs)
+            print(f"  bank M={m:5d} {label:18s}: {bank / 1e6:8.3f} M/s ({1e6 * m / bank:.1f} us/time step)  "
+                  f"ratio {ratio:6.1f}x")
+
+    q, r = log_grid(1e-8, 1e-1, args.grid), log_grid(1.0, 1e4, args.grid)
+    qq, rr = np.meshgrid(q, r, indexing="ij")
+    ones = np.ones(qq.size)
+    set_kernel_threads(args.jobs)
+    t0 = time.perf_counter()
+    with Evaluator(runs, config.ekf, config.gravity, 5.0, False, args.jobs, quiet=True) as ev:
+        obj, _ = ev.evaluate(qq.ravel(), rr.ravel(), ones, ones, "grid")
+    t_grid = time.perf_counter() - t0
+    i = int(np.argmin(obj))
+    print(f"\n{args.grid}x{args.grid} (q, r) grid over 4 x {args.duration:g} s runs, {args.jobs} processes: "
+          f"{t_grid:.2f} s (+ {t_extract:.2f} s sample extraction = {t_grid + t_extract:.2f} s); "
+          f"best q={qq.ravel()[i]:.3g} r={rr.ravel()[i]:.3g} objective {obj[i]:.4g} deg^2")
+
+    # --- the default filter (tune --model extended) ---
+    t0 = time.perf_counter()
+    bias_runs = [extract_bias_run(r) for r in runs]  # recorded in the extraction's pipeline pass
+    t_extract_b = t_extract + time.perf_counter() - t0
+    print(f"\ndefault filter: its inputs from the same pass through the pipeline: {t_extract_b:.2f} s, "
+          f"{sum(r.n for r in bias_runs)} steps")
+    brun = bias_runs[0]
+    nb = min(args.steps, brun.n)
+    kernels = [("python kernel", False, 1)]
+    if not numba_missing_reason():
+        t0 = time.perf_counter()
+        bias_bank_steps_per_s(brun, 2, config.bias_ekf, 1, True)
+        print(f"  numba: first compile of the default filter's bank kernel {time.perf_counter() - t0:.2f} s")
+        kernels = [("numba, 1 thread", True, 1), (f"numba, {args.jobs} threads", True, args.jobs)] + kernels
+    scalar_b = statistics.median(bias_scalar_steps_per_s(brun, nb, config.bias_ekf) for _ in range(args.repeats))
+    print(f"  scalar AttitudeBiasEKF loop: {scalar_b / 1e6:8.3f} M/s ({1e6 / scalar_b:.2f} us/step)")
+    for label, compiled, threads in kernels:
+        set_kernel_threads(threads)
+        for m in args.members if compiled else args.members[:1]:
+            mb = m if compiled else 4
+            pairs = [(bias_scalar_steps_per_s(brun, nb, config.bias_ekf),
+                      bias_bank_steps_per_s(brun, nb, config.bias_ekf, mb, compiled))
+                     for _ in range(args.repeats if compiled else 1)]
+            bank = statistics.median(b for _, b in pairs)
+            ratio = statistics.median(b / s for s, b in pairs)
+            print(f"  bank M={mb:5d} {label:18s}: {bank / 1e6:8.3f} M/s ({1e6 * mb / bank:.1f} us/time step)  "
+                  f"ratio {ratio:6.1f}x")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=300.0, help="length of each simulated run, s")
@@ -88,6 +212,7 @@ def main() -> int:
     ap.add_argument("--members", type=int, nargs="+", default=[225, 400, 1600])
     ap.add_argument("--grid", type=int, default=20, help="(q, r) grid side")
     ap.add_argument("--jobs", type=int, default=min(4, os.cpu_count() or 1))
+    ap.add_argument("--extended-only", action="store_true", help="only tune --model extended (section 4)")
     args = ap.parse_args()
     config = load_config(DEFAULT_CONFIG)
     with tempfile.TemporaryDirectory() as tmp:
@@ -106,78 +231,9 @@ def main() -> int:
         print(f"sample extraction (through the pipeline, {args.jobs} processes): {t_extract:.2f} s, "
               f"{sum(r.n for r in runs)} samples")
 
-        run = runs[0]
-        n = min(args.steps, run.n)
-        scalar = statistics.median(scalar_steps_per_s(run, n, config.ekf) for _ in range(args.repeats))
-        print(f"\nfilter-steps/s on {n} samples of {run.name}, median of {args.repeats}:")
-        print(f"  scalar AttitudeEKF loop: {scalar / 1e6:8.3f} M/s ({1e6 / scalar:.2f} us/step)")
-        kernels = [("python kernel", False, 1)]
-        if not numba_missing_reason():
-            t0 = time.perf_counter()
-            AttitudeEKFBank([1e-6], [1.0], compiled=True).step(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 9.8), 1.0, 0.0)
-            print(f"  numba: first compile of the bank kernel {time.perf_counter() - t0:.2f} s")
-            kernels = [("numba, 1 thread", True, 1), (f"numba, {args.jobs} threads", True, args.jobs)] + kernels
-        else:
-            print(f"  ({numba_missing_reason()})")
-        for label, compiled, threads in kernels:
-            set_kernel_threads(threads)
-            for m in args.members if compiled else args.members[:1]:
-                # the scalar loop right before each bank run: on a shared machine the load changes by the second
-                pairs = [(scalar_steps_per_s(run, n, config.ekf), bank_steps_per_s(run, n, config.ekf, m, compiled))
-                         for _ in range(args.repeats if compiled else 1)]
-                bank = statistics.median(b for _, b in pairs)
-                ratio = statistics.median(b / s for s, b in pairs)
-                print(f"  bank M={m:5d} {label:18s}: {bank / 1e6:8.3f} M/s ({1e6 * m / bank:.1f} us/time step)  "
-                      f"ratio {ratio:6.1f}x")
-
-        q, r = log_grid(1e-8, 1e-1, args.grid), log_grid(1.0, 1e4, args.grid)
-        qq, rr = np.meshgrid(q, r, indexing="ij")
-        ones = np.ones(qq.size)
-        set_kernel_threads(args.jobs)
-        t0 = time.perf_counter()
-        with Evaluator(runs, config.ekf, config.gravity, 5.0, False, args.jobs, quiet=True) as ev:
-            obj, _ = ev.evaluate(qq.ravel(), rr.ravel(), ones, ones, "grid")
-        t_grid = time.perf_counter() - t0
-        i = int(np.argmin(obj))
-        print(f"\n{args.grid}x{args.grid} (q, r) grid over 4 x {args.duration:g} s runs, {args.jobs} processes: "
-              f"{t_grid:.2f} s (+ {t_extract:.2f} s sample extraction = {t_grid + t_extract:.2f} s); "
-              f"best q={qq.ravel()[i]:.3g} r={rr.ravel()[i]:.3g} objective {obj[i]:.4g} deg^2")
-
-        # --- the default filter (tune --model extended) ---
-        t0 = time.perf_counter()
-        bias_runs = [extract_bias_run(r) for r in runs]  # recorded in the extraction's pipeline pass
-        t_extract_b = t_extract + time.perf_counter() - t0
-        print(f"\ndefault filter: its inputs from the same pass through the pipeline: {t_extract_b:.2f} s, "
-              f"{sum(r.n for r in bias_runs)} steps")
-        brun = bias_runs[0]
-        nb = min(args.steps, brun.n)
-        kernels = [("python kernel", False, 1)]
-        if not numba_missing_reason():
-            t0 = time.perf_counter()
-            bias_bank_steps_per_s(brun, 2, config.bias_ekf, 1, True)
-            print(f"  numba: first compile of the default filter's bank kernel {time.perf_counter() - t0:.2f} s")
-            kernels = [("numba, 1 thread", True, 1), (f"numba, {args.jobs} threads", True, args.jobs)] + kernels
-        scalar_b = statistics.median(bias_scalar_steps_per_s(brun, nb, config.bias_ekf) for _ in range(args.repeats))
-        print(f"  scalar AttitudeBiasEKF loop: {scalar_b / 1e6:8.3f} M/s ({1e6 / scalar_b:.2f} us/step)")
-        for label, compiled, threads in kernels:
-            set_kernel_threads(threads)
-            for m in args.members if compiled else args.members[:1]:
-                mb = m if compiled else 4
-                pairs = [(bias_scalar_steps_per_s(brun, nb, config.bias_ekf),
-                          bias_bank_steps_per_s(brun, nb, config.bias_ekf, mb, compiled))
-                         for _ in range(args.repeats if compiled else 1)]
-                bank = statistics.median(b for _, b in pairs)
-                ratio = statistics.median(b / s for s, b in pairs)
-                print(f"  bank M={mb:5d} {label:18s}: {bank / 1e6:8.3f} M/s ({1e6 * mb / bank:.1f} us/time step)  "
-                      f"ratio {ratio:6.1f}x")
-        t0 = time.perf_counter()
-        res = tune_bias_ekf(bias_runs, config.bias_ekf, log_grid(0.005, 0.5, args.grid), log_grid(0.25, 4.0, args.grid),
-                            np.array([0.02]), np.array([0.003]), config.gravity, jobs=args.jobs, quiet=True)
-        t_grid_b = time.perf_counter() - t0
-        print(f"{args.grid}x{args.grid} (gyro_noise, accel_scale) grid over 4 x {args.duration:g} s runs, "
-              f"{args.jobs} threads: {t_grid_b:.2f} s (+ {t_extract_b:.2f} s through the pipeline); best "
-              f"gyro_noise {res.gyro_noise_dps:.3g} deg/sqrt(s), accel_scale {res.accel_scale:.3g}, RMSE "
-              f"{res.objective ** 0.5:.3f} deg (configured {res.configured_objective ** 0.5:.3f})")
+        if not args.extended_only:
+            filter_banks(args, config, runs, t_extract)
+        extended_tune(args, config, specs, runs)
     return 0
 
 
