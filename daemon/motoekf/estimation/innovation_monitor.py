@@ -225,9 +225,3 @@ class InnovationMonitor:
         monitor_update(self.s, self.prm, t, innovation[0], innovation[1], innovation[2], bool(gated[0]),
                        bool(gated[1]), bool(gated[2]), speed, roll_rate, gravity, accel_long_std, allowance[0],
                        allowance[1], allowance[2])
-
-    @property
-    def level(self) -> tuple[float, float, float]:
-        """The low-passed innovations (m/s^2) that ``limits`` apply to."""
-        s = self.s
-        return s[S_FAST], s[S_FAST + 1], s[S_FAST + 2]
