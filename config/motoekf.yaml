@@ -120,7 +120,7 @@ vehicle:
   # rolling radius at lean is radius_m - crown_radius_m * (1 - cos(roll)) (0 switches it off)
   front: {teeth: 48, radius_m: 0.30, crown_radius_m: 0.06}
   rear: {teeth: 48, radius_m: 0.31, crown_radius_m: 0.08}
-  # imu_position_m: [0.0, 0.0, 0.7]   # the IMU from the reference point on the ground (body x fwd, y left, z up)
+  # imu_position_m: [0.0, 0.0, 0.7]   # the IMU from the rear tyre's contact point (x fwd, y left, z up; tape)
   imu_position_std_m: 0.2       # how well that is known (per axis): a tape measure gives 0.05
   standstill_s: 0.5             # no tooth edge for this long -> V = 0
   disagree_rel: 0.20            # flag |Vf - Vr| > max(disagree_abs_mps, disagree_rel * V)
