@@ -1,8 +1,10 @@
-"""motoekf calibrate: IMU misalignment from a simulated ride with a known one of (1.5, -2, 3) deg.
+"""motoekf calibrate: IMU misalignment from a simulated ride with a known one of (1.5, -2, 3) deg, and the
+IMU position from a ride with the IMU where the default config does not have it.
 
 The simulator writes a misaligned IMU through write_candump_for_config with a config that
 declares the misalignment (sensor = M^T body); the calibration then reads the log with a
-config that does not (or declares part of it).
+config that does not (or declares part of it). The misalignment tests run ``--no-position``
+(the position replays the log a few times); the position tests have rides of their own.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from motoekf.cli import main
 from motoekf.config import REPO_ROOT, load_config, misalignment_matrix
 from motoekf.offline.accuracy import accuracy
 from motoekf.offline.calibration import body_samples, estimate
-from motoekf.sim.ride_simulator import simulate, write_candump_for_config, write_truth_csv
+from motoekf.sim.ride_simulator import simulate, write_candump, write_candump_for_config, write_truth_csv
 
 TRUE_DEG = (1.5, -2.0, 3.0)  # roll, pitch, yaw
 DEFAULT = REPO_ROOT / "config" / "motoekf.yaml"
@@ -93,7 +95,7 @@ def test_noisy_ride_within_the_bounds(noisy):
 def test_snippet_applied_reduces_the_replay_error(work, noisy):
     d, mis = work
     _, log, truth = noisy
-    code, out = run_calibrate(log)
+    code, out = run_calibrate(log, "--no-position")
     assert code == 0
     snippet = yaml.safe_load(out)
     assert set(snippet) == {"imu_misalignment_deg"} and set(snippet["imu_misalignment_deg"]) == {"roll", "pitch", "yaw"}
@@ -126,7 +128,7 @@ def test_configured_misalignment_is_accounted_for(work, noisy):
     cal = estimate(body_samples(cfg, log), cfg.imu_misalignment)
     np.testing.assert_allclose(np.degrees(cal.total), np.degrees(base.total), atol=0.03)
     np.testing.assert_allclose(np.degrees(cal.correction), np.degrees(base.total) - (1.0, 0.0, 2.0), atol=0.1)
-    code, out = run_calibrate(log, "--config", partial)
+    code, out = run_calibrate(log, "--config", partial, "--no-position")
     assert code == 0 and "configured 1.00, correction" in out
     printed = yaml.safe_load(out)["imu_misalignment_deg"]
     np.testing.assert_allclose([printed[k] for k in ("roll", "pitch", "yaw")], np.degrees(base.total), atol=0.02)
@@ -149,3 +151,47 @@ def test_refused_without_straight_line_acceleration(work, capsys):
 def test_missing_log(tmp_path, capsys):
     assert run_calibrate(tmp_path / "none.log")[0] == 66
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+# --- the IMU position -------------------------------------------------------------------------------------------
+
+AUTOMOTIVE = {"gyro_scale_error": 0.01, "accel_scale_error": 0.01, "gyro_misalignment_deg": 0.5,
+              "accel_misalignment_deg": 0.5}
+RAISED = (0.6, 0.0, 1.0)  # m from the rear contact; the default config has (0, 0, 0.7)
+
+
+@pytest.fixture(scope="module")
+def raised(work):
+    """40 s of the race track (the main straight, braking into T1, the chicane, T3, T4) with the IMU at RAISED,
+    the automotive IMU errors and a standstill long enough for roll and pitch, through ``motoekf calibrate``."""
+    d, _ = work
+    ride = simulate("race", duration_s=40.0, seed=3, imu_pos=RAISED, start_still_s=4.0, **AUTOMOTIVE)
+    log = d / "raised.log"
+    write_candump(ride, log)
+    return log, run_calibrate(log)
+
+
+def test_position_recovered(raised):
+    log, (code, out) = raised
+    assert code == 0
+    snippet = yaml.safe_load(out)
+    assert set(snippet) == {"imu_misalignment_deg", "vehicle"} and set(snippet["vehicle"]) == {"imu_position_m"}
+    x, y, z = snippet["vehicle"]["imu_position_m"]
+    # measured (seed 3): x 0.70, z 1.03 m, standard errors 0.05 and 0.01 m, 3 replays; seeds 1-5: x 0.63-0.79,
+    # z 0.99-1.03 (x is the weaker: steady turns tell it only against the pitch, roll-ins against the sideslip)
+    assert abs(z - RAISED[2]) < 0.05 and abs(x - RAISED[0]) < 0.15, (x, z)
+    assert y == 0.0 and "y left at 0" in out  # on the centre line: not told apart from 0
+    assert "replays" in out and "not converged" not in out
+
+
+def test_position_without_turning_is_refused(work, capsys):
+    """The first block of the urban ride: away from the stop line, a straight, braking to the next stop.
+
+    measured: standard error x 0.21 m (z, 0.05 m, is told by the pitch of braking alone)."""
+    _, log, _ = misaligned_log(work, "straight", duration_s=22.0, seed=1)
+    code, out = run_calibrate(log)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 65 and out == "" and len(err) == 1, (code, out, err)
+    assert "too little rotation to tell the IMU position" in err[0] and "standard error x" in err[0]
+    code, out = run_calibrate(log, "--no-position")  # the misalignment alone is there
+    assert code == 0 and set(yaml.safe_load(out)) == {"imu_misalignment_deg"}

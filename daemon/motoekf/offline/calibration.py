@@ -1,4 +1,4 @@
-"""``motoekf calibrate LOG [--config C]``: the IMU's mounting misalignment from a recorded ride.
+"""``motoekf calibrate LOG [--config C] [--no-position]``: the IMU's mounting misalignment and position from a ride.
 
 The samples come from the replay path (``AttitudePipeline.assemble``: decoding, E2E checks,
 assembly), in body axes as the config maps them, its own ``imu_misalignment_deg`` already
@@ -21,24 +21,60 @@ config's misalignment composed with it (the total, to replace the configured val
   bias and a mean lean. Its standard error is the least-squares one with the sample count
   reduced for the residuals' lag-1 autocorrelation (the 7 Hz sensor filter, slow wander).
 
+- Position (``vehicle.imu_position_m``: body x forward, y left, z up, m, from the rear tyre's
+  contact point, the model's reference point with no lateral velocity): the specific force at
+  the IMU is a = h(phi, theta, w, V, dV/dt) + M(w, w_dot) r, eq. (6) at the reference point plus
+  the lever arm, M = [w_dot]x + [w]x [w]x, linear in r (the filter's ``measurement`` and
+  ``lever_arm_accel``, attitude_bias_ekf_step.py). The log is replayed as ``motoekf replay``
+  does, with the misalignment found above, and the replay's RTS smoother (offline/smoother.py)
+  runs over the default filter's forward pass. At every measurement step of the settled filter
+  above POSITION_MIN_SPEED, e = a - h (r = 0) is taken at the smoothed attitude, with the rates
+  less the smoothed bias states and the V and dV/dt the filter was given; w_dot is a centred
+  difference of those rates. Two things eq. (6) leaves out are modelled beside the lever arm,
+  since both look like one (measured on the simulator's rides): the contact's travel round the
+  rear tyre's crown (``vehicle.rear.crown_radius_m``) at lean, known (``tyre_terms``; without it
+  z came out 0.06 m low with the simulator's 0.07 m crown), and the tyres' sideslip beta = k
+  a_lat, a_lat = -g tan(roll), with k fitted (``sideslip_regressor``; without it x came out
+  0.6-0.9 m short on the simulator's race and circuit rides, which have 0.003 rad per m/s^2).
+  e, M and the sideslip term s are averaged over POSITION_BLOCK_S blocks (a linear filter keeps
+  e = c + M r + k s exact and takes the differentiator's noise out of M, which would bias r
+  towards 0) and e_i = c_i + M_i r + k s_i is fitted by weighted least squares over the three
+  axes, the offsets c taking up the accelerometer biases.
+
+  The filter took up part of the misfit of its configured r (and of the sideslip) into its
+  attitude, so the log is replayed with the fitted r, the filter given the specific force less
+  the fitted sideslip's and the tyre's, and refitted, until r moves by less than POSITION_TOL_M
+  (at most POSITION_MAX_REPLAYS replays; after three, Aitken's extrapolation to the fixed
+  point). Standard errors as the yaw's: least squares with the sample count reduced for the
+  residuals' lag-1 autocorrelation (per axis). y stays 0 unless it is well determined (its
+  error at most Y_MAX_SE_M, |y| at least Y_MIN_M and Y_SIGMAS of it): a bike's IMU is usually
+  on its centre line, and x and z are then fitted with y = 0.
+
 Refuses (exit 65, one line) a log without a usable standstill or without straight-line
-acceleration and braking.
+acceleration and braking, and (the position) one with too little rotation to tell it: a
+standard error above POSITION_MAX_SE_M on x or z (``--no-position`` leaves the position out).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
+import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..attitude_pipeline import AttitudePipeline
+from ..attitude_pipeline import INPUT_REJECTED, STANDSTILL, AttitudePipeline, AttitudeResult
 from ..bus.can_log import LogError, LogFormatError, LogStats, read_log
 from ..config import DEFAULT_CONFIG, Config, load_config, misalignment_angles, misalignment_matrix
 from ..config.command_files import input_problem
+from ..estimation.attitude_bias_ekf_step import A_START, lever_arm_accel, measurement
+from .batch_replay import batch_readable, run_log_batch
+from .smoother import ForwardRecorder, backward_pass
 
 EX_DATAERR, EX_NOINPUT = 65, 66
 TRIM_S = 0.5  # left out at both ends of a standstill (the stop's pitch rebound, pulling away)
@@ -51,6 +87,16 @@ STRAIGHT_SMOOTH_S = 0.5  # rates averaged over this (centred) before the thresho
 STRAIGHT_TRIM_S = 0.5  # left out at both ends of a straight stretch
 MIN_ACCEL = 1.0  # m/s^2: |u_x| above this counts as acceleration or braking
 MIN_ACCEL_SAMPLES = 100  # of each sign (1 s at 100 Hz)
+# the IMU position
+POSITION_MIN_SPEED = 5.0  # m/s: the samples fitted
+POSITION_BLOCK_S = 0.2  # s: e and M averaged over blocks this long before the fit
+POSITION_MAX_SE_M = 0.15  # a larger standard error on x or z: too little rotation to tell (refused)
+POSITION_TOL_M = 0.01  # replays stop once the fit moves r by less than this on every axis
+POSITION_MAX_REPLAYS = 5
+POSITION_MAX_RATIO = 0.9  # Aitken's extrapolation where successive steps shrink by less than this
+Y_MAX_SE_M = 0.05  # y is kept (not 0) only with a standard error at most this ...
+Y_SIGMAS = 4.0  # ... |y| at least this many of it (the error is a little optimistic: 40 s rides, seeds 1-5) ...
+Y_MIN_M = 0.05  # ... and at least this: a smaller offset moves the lever arm by < 0.05 m/s^2 per rad/s^2
 
 
 class CalibrationError(ValueError):
@@ -204,6 +250,323 @@ def format_snippet(cal: Calibration, configured: tuple[float, float, float]) -> 
     return "\n".join(lines)
 
 
+@dataclass(frozen=True)
+class PositionFit:
+    """One fit of the IMU position over one replay: r and its standard errors (m, body x fwd, y left, z up)."""
+
+    r: tuple[float, float, float]  # y 0 unless y_kept
+    std_error: tuple[float, float, float]  # x and z of the fit given; y's of the three-axis fit
+    y_free: float  # m, y as the three-axis fit gives it
+    y_kept: bool  # y well determined (Y_MAX_SE_M, Y_SIGMAS): r[1] is y_free, else 0
+    sideslip: float  # rad per m/s^2 of lateral acceleration, fitted with r (``sideslip_regressor``)
+    sideslip_se: float
+    samples: int  # moving samples of a settled filter fitted
+    blocks: int  # POSITION_BLOCK_S blocks of them
+
+
+@dataclass(frozen=True)
+class Position:
+    """The IMU position from a ride: the last fit and the positions replayed with (m, body)."""
+
+    fit: PositionFit
+    configured: tuple[float, float, float]
+    replayed: tuple[tuple[float, float, float], ...]  # r of each replay, the configured one first
+    change_m: float  # |fit - r| of the last replay, largest axis: below POSITION_TOL_M once converged
+
+    @property
+    def r(self) -> tuple[float, float, float]:
+        return self.fit.r
+
+
+def with_calibration(config: Config, correction: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                     imu_position: tuple[float, float, float] | None = None) -> Config:
+    """config with the misalignment correction (rad, Euler ZXY, as ``Calibration.correction``) composed
+    into its IMU mapping and, if given, ``vehicle.imu_position_m`` set to imu_position (m, body)."""
+    m = misalignment_matrix(*correction)
+    matrix = m @ np.asarray(config.imu_matrix, dtype=float)
+    total = misalignment_angles(m @ misalignment_matrix(*config.imu_misalignment))
+    bias_ekf = config.bias_ekf if imu_position is None else dataclasses.replace(
+        config.bias_ekf, imu_position_m=tuple(float(v) for v in imu_position))
+    return dataclasses.replace(config, imu_matrix=tuple(tuple(float(v) for v in row) for row in matrix),
+                               imu_misalignment=total, bias_ekf=bias_ekf)
+
+
+def _replay_results(pipeline: AttitudePipeline, log: str | Path, channel: str | None,
+                    accel_less: tuple[np.ndarray, np.ndarray] | None = None) -> Iterator[AttitudeResult]:
+    """The log through the pipeline as ``motoekf replay`` runs it (the batch path, stepped in Python); with
+    accel_less = (t, d): each sample at a time of t (s) is stepped with its specific force less that row of
+    d (m/s^2, body), through ``assemble`` and ``step``."""
+    ids = frozenset(pipeline.config.input_ids)
+    if accel_less is None and batch_readable(log):
+        yield from run_log_batch(pipeline, log, LogStats(), ids, channel=channel)
+        return
+    assemble, step = pipeline.assemble, pipeline.step
+    times, less = accel_less if accel_less is not None else (np.zeros(0), np.zeros((0, 3)))
+    where = dict(zip(times.tolist(), less.tolist(), strict=True))
+    for t, arb, data, ext in read_log(log, LogStats(), ids, channel=channel):
+        got = assemble(t, arb, data, ext)
+        if got is None:
+            continue
+        sample, lost = got
+        d = where.get(sample.t)
+        if d is not None:
+            a = sample.accel
+            sample = sample._replace(accel=(a[0] - d[0], a[1] - d[1], a[2] - d[2]))
+        yield step(sample, lost)
+
+
+def filter_samples(config: Config, log: str | Path, channel: str | None = None,
+                   accel_less: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """The default filter's inputs and smoothed state at each of its steps, replaying the log with ``config``.
+
+    t (s); w: the raw rates less the bias states (rad/s, body); accel: the log's specific force (m/s^2, body;
+    the filter was given it less ``accel_less``, see ``_replay_results``); v, vdot: the V (m/s) and dV/dt
+    (m/s^2) the filter was given (lean-corrected); roll, pitch (rad) and the biases: the forward pass
+    smoothed by the replay's RTS smoother (offline/smoother.py); use: a measurement step of a filter
+    started at least ``settle_s`` before, not at standstill, not rejected.
+    """
+    pipeline = AttitudePipeline(config)
+    aux = pipeline.bias_ekf.aux
+    settle = config.settle_s
+    with tempfile.TemporaryDirectory(prefix="motoekf_calibrate_") as tmp:
+        recorder = ForwardRecorder(tmp)
+        recorder.attach(pipeline)
+        on_step = pipeline.bias_ekf_inputs
+        fed: list[tuple[float, ...]] = []
+
+        def record(t, raw, accel, v_wheel, vdot_wheel, ratio, measure, anchor) -> None:
+            on_step(t, raw, accel, v_wheel, vdot_wheel, ratio, measure, anchor)
+            settled = bool(measure) and t - aux[A_START] >= settle  # False before a start (NaN)
+            fed.append((t, raw[0], raw[1], raw[2], *accel, float(settled)))
+
+        pipeline.bias_ekf_inputs = record  # called after each step the filter was given
+        rows, where = [], []
+        for i, r in enumerate(_replay_results(pipeline, log, channel, accel_less)):
+            recorder.result(r)
+            if len(fed) > len(rows):  # this result's step was given to the filter
+                ok = fed[-1][-1] and not r.status & (INPUT_REJECTED | STANDSTILL)
+                rows.append((*fed[-1][:-1], r.speed, r.accel, float(ok)))
+                where.append(i)
+        spill = recorder.finish()
+        smoothed = np.full((spill.rows, 5), math.nan)
+
+        def keep(lo: int, xs: np.ndarray, _ps: np.ndarray) -> None:
+            smoothed[lo:lo + xs.shape[0]] = xs
+
+        backward_pass(spill, keep)
+        spill.close()
+    # t, raw gyro, accel, V, dV/dt, use, smoothed roll, pitch and biases
+    a = np.column_stack([np.array(rows, dtype=float).reshape(-1, 10), smoothed[np.array(where, dtype=int)]])
+    a = a[np.isfinite(a).all(axis=1)]
+    if accel_less is not None:  # the specific force as the log has it
+        back = dict(zip(accel_less[0].tolist(), accel_less[1].tolist(), strict=True))
+        a[:, 4:7] += np.array([back.get(t, (0.0, 0.0, 0.0)) for t in a[:, 0].tolist()]).reshape(-1, 3)
+    return {"t": a[:, 0], "w": a[:, 1:4] - a[:, 12:15], "accel": a[:, 4:7], "v": a[:, 7], "vdot": a[:, 8],
+            "use": a[:, 9] > 0, "roll": a[:, 10], "pitch": a[:, 11]}
+
+
+def time_derivative(x: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """dx/dt (per s) by centred differences of x (n or n x k) within the runs of t without gaps."""
+    out = np.zeros_like(x)
+    for run in _stretches(np.ones(t.size, dtype=bool), t, max_gap_s=0.1):
+        if run.size > 1:
+            out[run] = np.gradient(x[run], t[run], axis=0)
+    return out
+
+
+def lever_arm_regressors(w: np.ndarray, wdot: np.ndarray) -> np.ndarray:
+    """M(w, w_dot) (n x 3 x 3, 1/s^2): specific force (m/s^2) at r = M r; column j is the step's
+    ``lever_arm_accel`` at the unit vector e_j (it is linear in r). w (rad/s), w_dot (rad/s^2), body."""
+    cols = [np.column_stack(lever_arm_accel(*w.T, *wdot.T, *unit)) for unit in np.eye(3)]
+    return np.stack(cols, axis=2)
+
+
+def model_residuals(fs: dict[str, np.ndarray], gravity: float) -> np.ndarray:
+    """a - h (m/s^2, n x 3, body): the specific force less eq. (6) (the step's ``measurement``) at the
+    filter's attitude, rates, V and dV/dt, without the lever arm (r = 0)."""
+    h = [measurement(p, q, wx, wz, v, vd, gravity)[:3] for p, q, wx, wz, v, vd in zip(
+        fs["roll"].tolist(), fs["pitch"].tolist(), fs["w"][:, 0].tolist(), fs["w"][:, 2].tolist(),
+        fs["v"].tolist(), fs["vdot"].tolist(), strict=True)]
+    return fs["accel"] - np.array(h, dtype=float).reshape(-1, 3)
+
+
+def tyre_terms(fs: dict[str, np.ndarray], wdot: np.ndarray, crown: float) -> np.ndarray:
+    """The specific force (m/s^2, n x 3, body) the rear contact's travel round the tyre adds: the contact is a
+    crown radius (m) from the tyre's crown centre along the road normal n_b = (-sin theta cos phi, sin phi,
+    cos theta cos phi) (body; level road), so it sits d = crown (n_b - e_z) from the upright contact point and
+    the IMU at r + d from it sees M (r + d) + d_ddot + 2 w x d_dot besides eq. (6); this is all but M r."""
+    phi, theta = fs["roll"], fs["pitch"]
+    d = crown * np.column_stack([-np.sin(theta) * np.cos(phi), np.sin(phi), np.cos(theta) * np.cos(phi) - 1.0])
+    d_dot = time_derivative(d, fs["t"])
+    w = fs["w"]
+    return (np.column_stack(lever_arm_accel(*w.T, *wdot.T, *d.T)) + time_derivative(d_dot, fs["t"])
+            + 2.0 * np.cross(w, d_dot))
+
+
+def sideslip_regressor(fs: dict[str, np.ndarray], gravity: float) -> np.ndarray:
+    """Specific force (m/s^2, n x 3, body) per rad/(m/s^2) of tyre sideslip beta = k a_lat, a_lat = -g tan(phi)
+    the lateral force of the balanced lean: the contact moves at V (1, -beta) in the frame yawing at
+    Omega (eq. (6)'s psi_dot, rad/s), which adds (Omega V beta, -d(V beta)/dt) to eq. (6), resolved on
+    the rolled body axes (y cos phi, z -sin phi)."""
+    phi, theta, w, v = fs["roll"], fs["pitch"], fs["w"], fs["v"]
+    omega = (-np.sin(theta) * w[:, 0] + np.cos(theta) * w[:, 2]) / np.cos(phi)
+    a_lat = -gravity * np.tan(phi)
+    q_dot = time_derivative(v * a_lat, fs["t"])
+    return np.column_stack([omega * v * a_lat, -q_dot * np.cos(phi), q_dot * np.sin(phi)])
+
+
+def _blocks(mask: np.ndarray, t: np.ndarray, arrays: list[np.ndarray]) -> list[np.ndarray]:
+    """Each array (first axis: samples) averaged over blocks of POSITION_BLOCK_S of consecutive samples of
+    mask: blocks x ... each."""
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    k = max(1, int(round(POSITION_BLOCK_S / dt)))
+    out: list[list[np.ndarray]] = [[] for _ in arrays]
+    for run in _stretches(mask, t):
+        cut = run[:run.size // k * k]
+        if cut.size:
+            for o, a in zip(out, arrays, strict=True):
+                o.append(a[cut].reshape(-1, k, *a.shape[1:]).mean(axis=1))
+    return [np.concatenate(o) if o else np.zeros((0, *a.shape[1:])) for o, a in zip(out, arrays, strict=True)]
+
+
+def _weighted_fit(e: np.ndarray, x_cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """e_i = c_i + X_i b over blocks (e: b x 3, x_cols: b x 3 x p), each axis weighted by its residuals'
+    inverse std: (b, its standard errors), the sample count reduced per axis by ``_effective_n``."""
+    n_blocks, p = x_cols.shape[0], x_cols.shape[2]
+    x = np.zeros((n_blocks, 3, p + 3))
+    x[:, :, :p] = x_cols
+    x[:, [0, 1, 2], [p, p + 1, p + 2]] = 1.0  # the offsets c
+    weight = np.ones(3)
+    for _ in range(3):  # the last pass's weights from the residuals of the one before
+        xw, ew = x * weight[None, :, None], e * weight
+        coef, *_ = np.linalg.lstsq(xw.reshape(-1, p + 3), ew.reshape(-1), rcond=None)
+        u = ew - xw @ coef
+        weight = weight / np.maximum(u.std(axis=0), 1e-9)
+    n = u.size
+    if n <= 2 * (p + 3):
+        return coef[:p], np.full(p, math.inf)
+    s2 = float((u * u).sum()) / (n - p - 3)
+    n_eff = sum(_effective_n(u[:, i]) for i in range(3))
+    xx = xw.reshape(-1, p + 3)
+    cov = np.linalg.pinv(xx.T @ xx) * s2 * n / n_eff
+    return coef[:p], np.sqrt(np.maximum(np.diag(cov)[:p], 0.0))
+
+
+def _triple(v) -> tuple[float, float, float]:
+    return float(v[0]), float(v[1]), float(v[2])
+
+
+def fit_position(fs: dict[str, np.ndarray], gravity: float, crown: float = 0.0) -> PositionFit:
+    """The IMU position (m, body, from the rear contact) and the sideslip from one replay's ``filter_samples``
+    (see the module text); gravity (m/s^2); crown: the rear tyre's crown radius (m)."""
+    t = fs["t"]
+    use = fs["use"] & (fs["v"] > POSITION_MIN_SPEED)
+    wdot = time_derivative(fs["w"], t)
+    rows = np.flatnonzero(use)
+    e = np.zeros((t.size, 3))
+    e[rows] = model_residuals({k: v[rows] for k, v in fs.items()}, gravity)
+    x = np.concatenate([lever_arm_regressors(fs["w"], wdot), sideslip_regressor(fs, gravity)[:, :, None]], axis=2)
+    e, x = _blocks(use, t, [e - tyre_terms(fs, wdot, crown), x])
+    if e.shape[0] < 10:
+        raise CalibrationError(f"too few moving samples for the IMU position ({rows.size} above "
+                               f"{POSITION_MIN_SPEED:g} m/s with a settled filter)")
+    b3, se3 = _weighted_fit(e, x)
+    y_kept = bool(se3[1] <= Y_MAX_SE_M and abs(b3[1]) >= max(Y_SIGMAS * se3[1], Y_MIN_M))
+    if y_kept:
+        r, se, k, se_k = b3[:3], se3[:3], b3[3], se3[3]
+    else:
+        b2, se2 = _weighted_fit(e, x[:, :, [0, 2, 3]])
+        r, se, k, se_k = (b2[0], 0.0, b2[1]), (se2[0], se3[1], se2[1]), b2[2], se2[2]
+    return PositionFit(_triple(r), _triple(se), float(b3[1]), y_kept, float(k), float(se_k), int(rows.size),
+                       int(e.shape[0]))
+
+
+def _check_determined(fit: PositionFit) -> None:
+    """CalibrationError (one line) when x or z is not told by the ride (POSITION_MAX_SE_M)."""
+    bad = [f"{axis} {fit.std_error[i]:.2f} m" for i, axis in ((0, "x"), (2, "z"))
+           if not fit.std_error[i] <= POSITION_MAX_SE_M]
+    if bad:
+        raise CalibrationError(
+            f"too little rotation to tell the IMU position: standard error {' and '.join(bad)} (over "
+            f"{POSITION_MAX_SE_M:g} m; corners give it, or --no-position leaves it out)")
+
+
+def neglected_terms(fs: dict[str, np.ndarray], sideslip: float, gravity: float, crown: float) -> np.ndarray:
+    """What eq. (6) and the lever arm leave out (m/s^2, n x 3, body) at one replay's samples: the specific force
+    of a tyre sideslip (rad per m/s^2 of lateral acceleration, ``sideslip_regressor``) and of the contact's
+    travel round a tyre of crown radius crown (m, ``tyre_terms``)."""
+    wdot = time_derivative(fs["w"], fs["t"])
+    return sideslip * sideslip_regressor(fs, gravity) + tyre_terms(fs, wdot, crown)
+
+
+def _next_position(fits: list[np.ndarray]) -> np.ndarray:
+    """The parameters (x, y, z in m, sideslip in rad/(m/s^2)) to replay next, from the fits of the replays so far,
+    each replayed with the fit before: the last fit, or after three such, Aitken's extrapolation of them to the
+    fixed point (the filter takes up part of the misfit, so each replay moves the fit only part of the way,
+    about the same part each time); per parameter, where the three shrink steadily."""
+    f = fits[-1]
+    if len(fits) < 3:
+        return f
+    d1, d2 = fits[-2] - fits[-3], f - fits[-2]
+    denom = d2 - d1
+    ratio = np.divide(d2, d1, out=np.zeros_like(d2), where=d1 != 0)
+    steady = (ratio > 0.0) & (ratio < POSITION_MAX_RATIO) & (denom != 0)
+    return np.where(steady, f - d2 * d2 / np.where(steady, denom, 1.0), f)
+
+
+def estimate_position(config: Config, log: str | Path, channel: str | None = None) -> Position:
+    """The IMU position (m, body, from the rear contact) from a ride, replayed with ``config`` (its
+    misalignment already calibrated: ``with_calibration``); raises CalibrationError."""
+    if not batch_readable(log):
+        raise CalibrationError("the IMU position replays the log several times: give a log file, not standard "
+                               "input (or --no-position)")
+    configured = tuple(float(v) for v in config.bias_ekf.imu_position_m)
+    rear = config.wheels.get("rear")
+    crown = rear.crown_radius_m if rear is not None else 0.0
+    # p = (r (m), sideslip): each replay's filter runs with r and is given the specific force less the sideslip's
+    # and the tyre's (neglected_terms at the replay before), so that its attitude is not pulled by them
+    p, replayed, less, fits = np.array([*configured, 0.0]), [], None, []
+    for _ in range(POSITION_MAX_REPLAYS):
+        r = _triple(p)
+        replayed.append(r)
+        fs = filter_samples(with_calibration(config, imu_position=r), log, channel, less)
+        fit = fit_position(fs, config.gravity, crown)
+        _check_determined(fit)
+        f = np.array([*fit.r, fit.sideslip])
+        change = float(np.abs(f[:3] - p[:3]).max())
+        if change < POSITION_TOL_M:
+            break
+        fits.append(f)
+        p = _next_position(fits)
+        if len(fits) == 3:  # extrapolated: the replays after it are a new run
+            fits = []
+        less = (fs["t"], neglected_terms(fs, float(p[3]), config.gravity, crown))
+    return Position(fit, configured, tuple(replayed), change)
+
+
+def format_position_snippet(pos: Position) -> str:
+    """A ready ``vehicle: imu_position_m`` snippet (merge it into the config's vehicle section) with its
+    standard errors, what was configured, how y was decided and the sideslip fitted with it."""
+    f = pos.fit
+    x, y, z = f.r
+    sx, sy, sz = f.std_error
+    conf = ", ".join(f"{v:.2f}" for v in pos.configured)
+    if f.y_kept:
+        y_note = f"y {f.y_free:+.3f} +- {sy:.3f} m, well determined: kept"
+    else:
+        y_note = (f"y left at 0: the ride gives {f.y_free:+.3f} +- {sy:.3f} m, not well determined (a bike's IMU "
+                  "is usually on its centre line)")
+    converged = "" if pos.change_m < POSITION_TOL_M else f", not converged (last change {pos.change_m:.3f} m)"
+    return "\n".join([
+        "vehicle:  # from motoekf calibrate: merge into the config's vehicle section",
+        f"  imu_position_m: [{x:.3f}, {y:.3f}, {z:.3f}]  # x fwd, y left, z up from the rear tyre's contact point; "
+        f"+- {sx:.3f}, {sy:.3f}, {sz:.3f} m (standard error); configured [{conf}]",
+        f"  # {y_note}",
+        f"  # fitted with it, as a nuisance: tyre sideslip {f.sideslip:.4f} rad per m/s^2 of lateral acceleration; "
+        f"{f.samples} moving samples, {len(pos.replayed)} replays" + converged,
+    ])
+
+
 def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", help="recorded ride with standstills and straight-line acceleration/braking")
     parser.add_argument("--config", "-c", default=str(DEFAULT_CONFIG), help="config YAML (default: %(default)s)")
@@ -211,6 +574,9 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the interface to read in a multi-interface log (candump: can0; .asc/.blf: "
                              "python-can's channel number, from 0, where Vector's tools say CAN 1); "
                              "default: the only one in the log")
+    parser.add_argument("--no-position", action="store_true",
+                        help="the misalignment alone: leave out the IMU position (vehicle.imu_position_m), which "
+                             "needs corners and replays the log a few times")
 
 
 def calibrate_command(args: argparse.Namespace) -> int:
@@ -224,6 +590,8 @@ def calibrate_command(args: argparse.Namespace) -> int:
     try:
         samples = body_samples(config, log, stats, args.channel)
         cal = estimate(samples, config.imu_misalignment)
+        pos = None if args.no_position else estimate_position(with_calibration(config, cal.correction), log,
+                                                              args.channel)
     except LogError as exc:  # names the log itself
         print(f"motoekf: {exc}", file=sys.stderr)
         return exc.exit_code
@@ -235,4 +603,6 @@ def calibrate_command(args: argparse.Namespace) -> int:
           + f"; {cal.straight_samples} straight-line samples, {cal.accel_samples} accelerating or braking")
     print("# assumed: upright on level ground on average at the stops; roll and pitch as the config's Euler ZXY")
     print(format_snippet(cal, config.imu_misalignment))
+    if pos is not None:
+        print(format_position_snippet(pos))
     return 0
