@@ -45,8 +45,8 @@ COMMANDS = (
     ("tune", "noise levels from recorded runs: the default filter's for accuracy, an honest sigma and the valid "
      "share, or the paper's q, r, Kq, Kr (section 4)",
      ".offline.tuning", "add_tune_arguments", "tune_command"),
-    ("calibrate", "IMU misalignment (roll, pitch, yaw) from a ride: a config snippet",
-     ".offline.calibration", "add_calibrate_arguments", "calibrate_command"),
+    ("calibrate", "IMU misalignment (roll, pitch, yaw) and position (vehicle.imu_position_m) from a ride: "
+     "config snippets", ".offline.calibration", "add_calibrate_arguments", "calibrate_command"),
     ("unit", "print the systemd unit (motoekf@.service) for this installation, or its drop-in",
      ".service.systemd_unit", "add_unit_arguments", "unit_command"),
     ("warm", "compile replay's kernel into its on-disk cache ahead of the first replay (motoekf[fast])",
