@@ -149,7 +149,8 @@ _ADVENTURE = {"imu_pos": (0.75, 0.0, 1.0), "cog_h": 0.72, "wheelbase": 1.58, "le
               "pitch_per_accel": math.radians(1.0), "sideslip_per_alat": 0.005, "front_radius": 0.32,
               "rear_radius": 0.33, "front_tyre_t": 0.065, "rear_tyre_t": 0.09, "tyre_t": 0.08}
 FRESH_CASES: tuple[Case, ...] = (
-    Case("h2_naked", "naked bike (IMU 0.65 m ahead of the rear contact, 0.75 m up), worse IMU (1.5 %, 0.8 deg, 3.5 m/s^2 vibration)",
+    Case("h2_naked", "naked bike (IMU 0.65 m ahead of the rear contact, 0.75 m up), worse IMU (1.5 %, 0.8 deg, "
+         "3.5 m/s^2 vibration)",
          {**_WORSE_IMU, **_NAKED}, held_out=True),
     Case("h2_naked_lp5", "the same with the ECU's low-pass at 5 Hz (config: 7 Hz)",
          {**_WORSE_IMU, **_NAKED, "lowpass_hz": 5.0}, held_out=True),
