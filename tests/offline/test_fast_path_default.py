@@ -117,3 +117,20 @@ def test_warm_without_numba_is_one_line_exit_69(tmp_path, long_log):
     assert replay.returncode == 0 and replay.stderr == "", replay.stderr
     assert out.read_text() == python_csv
     assert not (tmp_path / "cache").exists()
+
+
+def test_jobs_build_the_kernel_once_before_forking_the_workers(tmp_path, monkeypatch):
+    """``replay --jobs N`` asks for the kernel in the parent, for its largest log, so that the workers forked
+    from it do not each compile it; not with ``--engine python``."""
+    import motoekf.offline.replay as replay
+
+    asked = []
+    monkeypatch.setattr(replay, "choose_engine", lambda log, engine: asked.append((log, engine)) or ("python", ""))
+    logs = []
+    for seconds in (2.0, 6.0, 4.0):
+        logs.append(str(tmp_path / f"r{seconds:g}.log"))
+        write_candump(simulate("urban", duration_s=seconds, seed=1), logs[-1])
+    replay._kernel_before_workers([*logs, str(tmp_path / "missing.log")], "auto")
+    assert asked == [(logs[1], "auto")]
+    replay._kernel_before_workers(logs, "python")
+    assert asked == [(logs[1], "auto")]

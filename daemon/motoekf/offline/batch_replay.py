@@ -17,7 +17,7 @@ Two engines step the decoded frames (``choose_engine``; ``motoekf replay --engin
   after each block, so the pipeline's counters and state are as after the Python engine). The
   E2E checks (``inputs.e2e``) read each frame's bytes: they run in Python before each block
   (``_e2e_codes``, after the same clock checks), the kernel gets their verdicts. Compiling the
-  kernel takes about 30 s, once for this version: numba's on-disk cache keeps it
+  kernel takes about 20 s, once for this version: numba's on-disk cache keeps it
   (``replay_kernel_cache_location``), after which it loads in about 1 s. ``auto`` takes it where
   that pays (``auto_takes_kernel``: logs of KERNEL_MIN_BYTES_CACHED with the kernel in the cache,
   of KERNEL_MIN_BYTES_COLD without, which then compile it, saying so in one line on stderr);
@@ -123,16 +123,17 @@ def replay_kernel_cached() -> bool:
 
 
 ENGINES = ("auto", "numba", "python")
-# auto's rule, from whole `motoekf replay` processes (median of 3, bench/bench_replay.py): a frame costs about
-# 24 us in Python and 5 us with the kernel (both with parsing, decoding and the CSV), and the kernel's process
-# about 1.2 s more to start (numba's import 0.3 s, the kernel from its cache 0.9 s): it is faster from about
-# 2 minutes of log at 100 Hz (2.7 MB of candump text, about 23 kB a second). Compiling it takes about 30 s,
-# once for this version (kept in numba's cache, ``replay_kernel_cache_location``): the first log of
-# KERNEL_MIN_BYTES_COLD (about 4 1/2 minutes), where each later replay of such a log saves about 2 s (of a
-# 30-minute log, 17 s), compiles it.
+# auto's rule, from whole `motoekf replay` processes (bench/bench_replay.py, median of 3, the 2-core development
+# machine when quiet): a frame costs about 19 us in Python and 2.3 us with the kernel (parse, decode, step and
+# CSV), and the kernel's process about 0.9 s more to start (numba's import and registries, the kernel from its
+# cache), so it is faster from about 2 minutes of log at 100 Hz (2.5 MB of candump text at 23 kB a second; 2.7
+# MB measured under load). Compiling it takes about 16 s (30-40 s on a loaded machine), once for this version
+# (numba's cache, ``replay_kernel_cache_location``): the first log of KERNEL_MIN_BYTES_COLD (about 4 1/2
+# minutes), where each later replay of such a log saves about 3 s, compiles it. A 30-minute log's first
+# replay, compiling, costs about what Python's does (19.6 against 18.0 s CPU), each later one 3.6 s.
 KERNEL_MIN_BYTES_CACHED = 3_000_000
 KERNEL_MIN_BYTES_COLD = 6_000_000
-KERNEL_COMPILE_S = 30  # about, for the line that says it compiles
+KERNEL_COMPILE_S = 20  # about, for the line that says it compiles
 
 
 class EngineError(ValueError):

@@ -32,6 +32,7 @@ from ..estimation.jit_compiler import numba_missing_reason
 from .accuracy import Accuracy, AccuracySums, TimeMatcher, iter_csv_rows
 from .batch_replay import (
     ENGINES,
+    KERNEL_COMPILE_S,
     KERNEL_MIN_BYTES_CACHED,
     KERNEL_MIN_BYTES_COLD,
     EngineError,
@@ -547,7 +548,7 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
                              "python = the same step in Python; auto = numba where it pays: a log of "
                              f"{KERNEL_MIN_BYTES_CACHED / 1e6:g} MB or more (about 2 minutes at 100 Hz) with the "
                              f"kernel in its cache; the first of {KERNEL_MIN_BYTES_COLD / 1e6:g} MB or more compiles "
-                             "it, once for this version (about 30 s; motoekf warm does it ahead). "
+                             f"it, once for this version (about {KERNEL_COMPILE_S} s; motoekf warm does it ahead). "
                              "The same CSV either way")
     parser.add_argument("--smooth", action="store_true",
                         help="also the default filter smoothed over the whole log (RTS, offline/smoother.py): the "
