@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -86,13 +87,19 @@ def test_warm_compiles_the_kernel_into_an_empty_cache(tmp_path, cache_env, long_
 
 def test_auto_takes_the_kernel_from_its_size_thresholds(monkeypatch):
     """Below KERNEL_MIN_BYTES_CACHED the kernel does not pay even loaded from the cache: auto takes Python,
-    whatever the cache holds; below KERNEL_MIN_BYTES_COLD it compiles nothing."""
+    whatever the cache holds; below KERNEL_MIN_BYTES_COLD it compiles nothing, nor below
+    KERNEL_MIN_BYTES_UNCACHED where it could not be kept."""
     monkeypatch.setattr(batch_replay, "kernel_ready", lambda: True)
     assert not batch_replay.auto_takes_kernel(batch_replay.KERNEL_MIN_BYTES_CACHED - 1)
     assert batch_replay.auto_takes_kernel(batch_replay.KERNEL_MIN_BYTES_CACHED)
     monkeypatch.setattr(batch_replay, "kernel_ready", lambda: False)
+    monkeypatch.setattr(batch_replay, "replay_kernel_cache_location", lambda: Path("/cache"))
     assert not batch_replay.auto_takes_kernel(batch_replay.KERNEL_MIN_BYTES_COLD - 1)
     assert batch_replay.auto_takes_kernel(batch_replay.KERNEL_MIN_BYTES_COLD)
+    # nowhere to keep it: every process would compile it, so only a log whose own replay pays for that
+    monkeypatch.setattr(batch_replay, "replay_kernel_cache_location", lambda: None)
+    assert not batch_replay.auto_takes_kernel(batch_replay.KERNEL_MIN_BYTES_UNCACHED - 1)
+    assert batch_replay.auto_takes_kernel(batch_replay.KERNEL_MIN_BYTES_UNCACHED)
 
 
 def without_numba(tmp_path) -> dict[str, str]:

@@ -20,8 +20,9 @@ Two engines step the decoded frames (``choose_engine``; ``motoekf replay --engin
   kernel takes about 20 s, once for this version: numba's on-disk cache keeps it
   (``replay_kernel_cache_location``), after which it loads in about 1 s. ``auto`` takes it where
   that pays (``auto_takes_kernel``: logs of KERNEL_MIN_BYTES_CACHED with the kernel in the cache,
-  of KERNEL_MIN_BYTES_COLD without, which then compile it, saying so in one line on stderr);
-  ``motoekf warm`` compiles it ahead.
+  of KERNEL_MIN_BYTES_COLD without, which then compile it, saying so in one line on stderr, of
+  KERNEL_MIN_BYTES_UNCACHED where no cache directory can be written); ``motoekf warm`` compiles
+  it ahead.
 """
 
 from __future__ import annotations
@@ -133,6 +134,9 @@ ENGINES = ("auto", "numba", "python")
 # replay, compiling, costs about what Python's does (19.6 against 18.0 s CPU), each later one 3.6 s.
 KERNEL_MIN_BYTES_CACHED = 3_000_000
 KERNEL_MIN_BYTES_COLD = 6_000_000
+# no cache directory that can be written: every process compiles it, so only a log whose own replay saves about
+# the compile (17 us a frame against 16 s quiet, 24 us against 31 s loaded: 40-60 MB, 30-45 minutes)
+KERNEL_MIN_BYTES_UNCACHED = 50_000_000
 KERNEL_COMPILE_S = 20  # about, for the line that says it compiles
 
 
@@ -185,7 +189,11 @@ def build_kernel() -> str:
 
 def auto_takes_kernel(size: int) -> bool:
     """True when ``--engine auto`` steps a log of ``size`` bytes with the kernel (numba there): KERNEL_MIN_BYTES_*."""
-    return size >= KERNEL_MIN_BYTES_CACHED and (size >= KERNEL_MIN_BYTES_COLD or kernel_ready())
+    if size < KERNEL_MIN_BYTES_CACHED:
+        return False
+    if size >= KERNEL_MIN_BYTES_UNCACHED or kernel_ready():
+        return True
+    return size >= KERNEL_MIN_BYTES_COLD and replay_kernel_cache_location() is not None
 
 
 def choose_engine(path: str | Path, engine: str = "auto") -> tuple[str, str]:
