@@ -64,6 +64,13 @@ def test_page_numbers_are_replays(page, tmp_path, capsys):
     assert f"<th>valid while |roll error| &gt; 5 deg [s]</th><td>{wrong}</td>" in text
 
 
+def test_page_has_its_lap_section(page):
+    """30 s of the race ride turn less than a full circle: the per-lap section says there are no laps (the
+    table itself: tests/offline/test_laps.py, on a closed track)."""
+    text = page[0].read_text(encoding="utf-8")
+    assert "<h3>laps</h3><p class='laps'>no laps detected (not a closed track)</p>" in text
+
+
 def test_without_matplotlib_one_line_and_exit_69(tmp_path, capsys, monkeypatch):
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "matplotlib" else real(name, *a))

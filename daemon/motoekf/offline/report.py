@@ -5,8 +5,9 @@ DIR/NAME.estimate.csv); the page DIR/report.html holds, per log, a summary table
 wrong, and with a truth the causal and smoothed RMSE / max of roll and pitch: the numbers replay prints), the
 counters, and PNG plots embedded as base64 data URIs (matplotlib, the ``plot`` extra; Agg backend): roll and pitch
 against time (causal, smoothed, truth) and roll against distance, speed with the status as a band (valid /
-degraded / input rejected / other), the bias estimates, the innovations and NIS. Nothing is fetched when the page
-is opened: it works from disk, offline.
+degraded / input rejected / other), the bias estimates, the innovations and NIS, and a per-lap table where the
+ride is a closed track (``laps``: the heading from the log's body rates by eq. (5), a lap each full 2 pi turn of
+about the first lap's length). Nothing is fetched when the page is opened: it works from disk, offline.
 
 Angles in degrees, rates in deg/s, speed in m/s, time in s from the log's first estimate.
 """
@@ -37,6 +38,7 @@ from ..estimation.attitude_result import (
     VALID,
 )
 from .accuracy import load_csv_columns
+from .laps import find_laps, lap_rows, lap_table_html
 
 EX_UNAVAILABLE, EX_CONFIG = 69, 78
 PLOT_MISSING = "motoekf report: the plots need matplotlib: pip install 'motoekf[plot]'"
@@ -207,8 +209,9 @@ th,td{{border:1px solid #ccc;padding:2px 8px;text-align:left}} td{{text-align:ri
 """
 
 
-def log_section(name: str, summary, est: dict[str, np.ndarray], truth: dict[str, np.ndarray] | None) -> str:
-    """One log's part of the page: its tables and plots."""
+def log_section(name: str, summary, est: dict[str, np.ndarray], truth: dict[str, np.ndarray] | None,
+                laps_html: str = "") -> str:
+    """One log's part of the page: its tables (laps_html: the per-lap table) and plots."""
     t0 = float(est["t"][0])
     plots = [("roll and pitch", attitude_plot(est, truth, t0)), ("roll against distance", distance_plot(est)),
              ("speed and status", status_plot(est, t0)), ("gyro bias", bias_plot(est, t0)),
@@ -217,7 +220,7 @@ def log_section(name: str, summary, est: dict[str, np.ndarray], truth: dict[str,
                      for title, uri in plots)
     return (f"<h2>{html.escape(name)}</h2><div class='tables'><div><h3>summary</h3>"
             f"{_table(summary_rows(summary, est))}</div><div><h3>counters</h3>{_table(counter_rows(summary, est))}"
-            f"</div></div>{images}")
+            f"</div></div><h3>laps</h3>{laps_html}{images}")
 
 
 def report_log(log: str, config, out_dir: Path, truth: str | None, skip_s: float) -> str:
@@ -229,7 +232,10 @@ def report_log(log: str, config, out_dir: Path, truth: str | None, skip_s: float
         summary = replay_smoothed(log, config, out, str(csv_path), truth, skip_s)
     est = load_csv_columns(csv_path, ("t", "roll_deg", "pitch_deg", "status", "speed_mps"))
     ref = load_csv_columns(truth, ("t", "roll_deg", "pitch_deg")) if truth else None
-    return log_section(Path(log).name, summary, est, ref)
+    laps, track = find_laps(log, config, est)
+    valid = (est["status"].astype(np.int64) & VALID) != 0
+    laps_html = lap_table_html(lap_rows(est, laps, valid, track, ref), ref is not None)
+    return log_section(Path(log).name, summary, est, ref, laps_html)
 
 
 def add_report_arguments(parser: argparse.ArgumentParser) -> None:
