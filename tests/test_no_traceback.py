@@ -182,6 +182,7 @@ def commands(ride) -> dict[str, list[str]]:
         "calibrate": ["calibrate", log],
         "unit": ["unit"],
         "report": ["report", log, "--truth", truth, "--out", "r"],
+        "warm": ["warm"],  # with numba, the first compiles replay's kernel (~20 s, up to ~70 s on a loaded host)
     }
 
 
