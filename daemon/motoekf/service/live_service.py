@@ -205,7 +205,7 @@ def _where(exc: BaseException) -> str:
 
 
 
-ECHO_WINDOW_S = 0.1  # s: an echo of one of our frames comes back within this (a USB adapter: ms), or not at all
+ECHO_WINDOW_S = 1.0  # s: an echo of one of our frames comes back within this (ms; udp_multicast under load: more), or not at all
 MARKS_OWN_ECHOES = frozenset({"virtual"})  # python-can sets is_rx False on what this echoes of ours
 
 
