@@ -776,7 +776,7 @@ def test_reload_of_a_2000_message_dbc_does_not_stop_attitude_frames(tmp_path):
         bike.shutdown()
     assert service.counters.reloads == 1 and len(service.config.db.messages) == 2009
     assert service.pipeline.ekf is old_ekf
-    assert t_done - t_reload > 1.0  # the DBC took its time to load...
+    assert t_done - t_reload > 0.3  # the DBC took its time to load (0.6-1.4 s on the 2-core machine)...
     times = [t for t, _ in received if t_reload - 0.1 <= t <= t_done + 0.2]
     assert len(times) >= 50 * (t_done - t_reload)  # ...and the attitude frames went on meanwhile
     gap = max(b - a for a, b in zip(times, times[1:]))  # noqa: B905
