@@ -817,3 +817,13 @@ def test_a_lone_frame_stamped_years_off_is_an_outlier_not_a_restart(config):
     stats = service.pipeline.stats
     assert stats.clock_steps == 0 and stats.outlier_times == len(range(150, len(frames), 500)) >= 4
     assert all(r.status & VALID for r in results[-100:])
+
+
+@pytest.mark.parametrize("name", ["typo", "SocketCAN", "virtual "])
+def test_run_refuses_an_unknown_interface_override_in_one_line(capsys, name):
+    """`run --interface typo`: a usage error naming python-can's interfaces, not "its driver is missing"."""
+    from motoekf.cli import main
+
+    assert main(["run", "--interface", name, "--channel", "x"]) == 64
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "unknown python-can interface" in err and "socketcan" in err, err

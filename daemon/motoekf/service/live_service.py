@@ -36,6 +36,7 @@ import gc
 import logging
 import math
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -62,6 +63,7 @@ from ..config import EX_CONFIG, Config, load_config
 from .sd_notify import SystemdNotifier
 
 log = logging.getLogger("motoekf")
+EX_USAGE = 64  # sysexits.h: a bad command-line argument
 
 BusFactory = Callable[[Config], can.BusABC]
 
@@ -204,8 +206,8 @@ def _where(exc: BaseException) -> str:
     return f"{Path(f.filename).stem}.{f.name}"
 
 
-
-ECHO_WINDOW_S = 1.0  # s: an echo of one of our frames comes back within this (ms; udp_multicast under load: more), or not at all
+# s: an echo of one of our frames comes back within this (ms; udp_multicast under load: more), or not at all
+ECHO_WINDOW_S = 1.0
 MARKS_OWN_ECHOES = frozenset({"virtual"})  # python-can sets is_rx False on what this echoes of ours
 
 
@@ -728,5 +730,9 @@ def run_command(args: Any) -> int:
     except ConfigError as exc:
         log.error("%s", exc)
         return EX_CONFIG
+    if args.interface and args.interface not in can.VALID_INTERFACES:  # as the config's bus.interface is checked
+        print(f"motoekf run: --interface {args.interface[:60]!r}: unknown python-can interface (known: "
+              + ", ".join(sorted(can.VALID_INTERFACES)) + ")", file=sys.stderr)
+        return EX_USAGE
     overrides = {k: v for k, v in (("interface", args.interface), ("channel", args.channel)) if v}
     return AttitudeService(config, overrides=overrides).run()
