@@ -724,15 +724,15 @@ def run_command(args: Any) -> int:
     from ..config import ConfigError
     from .service_logging import setup_logging
 
+    if args.interface and args.interface not in can.VALID_INTERFACES:  # as the config's bus.interface is checked
+        print(f"motoekf run: --interface {args.interface[:60]!r}: unknown python-can interface (known: "
+              + ", ".join(sorted(can.VALID_INTERFACES)) + ")", file=sys.stderr)
+        return EX_USAGE  # before any logging is set up: a usage error leaves nothing behind
     setup_logging(args.verbose)
     try:
         config = load_config(args.config)
     except ConfigError as exc:
         log.error("%s", exc)
         return EX_CONFIG
-    if args.interface and args.interface not in can.VALID_INTERFACES:  # as the config's bus.interface is checked
-        print(f"motoekf run: --interface {args.interface[:60]!r}: unknown python-can interface (known: "
-              + ", ".join(sorted(can.VALID_INTERFACES)) + ")", file=sys.stderr)
-        return EX_USAGE
     overrides = {k: v for k, v in (("interface", args.interface), ("channel", args.channel)) if v}
     return AttitudeService(config, overrides=overrides).run()
