@@ -314,118 +314,148 @@ def assumed_pitch_rate(s, gx: float, gz: float) -> float:
     return math.tan(phi) * (math.cos(theta) * (gz - s[4]) - math.sin(theta) * (gx - s[2]))
 
 
-def sample_step(st, prm, q, input_lost: bool, res, rec) -> None:
-    """One assembled sample q (bus/sample_assembler.py's Q_* layout) through the estimators: the result in res.
-
-    ``input_lost``: an input frame of this sample was dropped (E2E): no estimator step, status
-    InputRejected. Both filters run on every sample (the paper's as the reference, beside the
-    default); prm[X_PIPE][C_PAPER] chooses the one the outputs come from. rec: what the filters got.
-    """
-    ps, pp = st[X_PIPE], prm[X_PIPE]
-    ekf = st[X_EKF]
-    b_s, b_aux, b_prm = st[X_BEKF], st[X_BEKF_AUX], prm[X_BEKF]
-    ps[P_SAMPLES] += 1.0
-    t_sample = q[Q_T]
+def input_status(ps, q) -> int:
+    """The status bits the inputs alone give (stale, wheels disagree, standstill); counts stale events in ps."""
     imu_stale = q[Q_IMU_STALE] != 0.0
     speed_stale = q[Q_SPEED_STALE] != 0.0
-    source = q[Q_SOURCE]
-    checks = 0
-    status = (IMU_STALE if imu_stale else 0) | (SPEED_STALE if speed_stale else 0)
     if imu_stale and ps[P_WAS_STALE_IMU] == 0.0:
         ps[P_STALE_EVENTS] += 1.0
     if speed_stale and ps[P_WAS_STALE_SPEED] == 0.0:
         ps[P_STALE_EVENTS] += 1.0
     ps[P_WAS_STALE_IMU] = 1.0 if imu_stale else 0.0
     ps[P_WAS_STALE_SPEED] = 1.0 if speed_stale else 0.0
+    status = (IMU_STALE if imu_stale else 0) | (SPEED_STALE if speed_stale else 0)
     if q[Q_DISAGREE] != 0.0:
         status |= WHEEL_DISAGREE
-    standstill = q[Q_STANDSTILL] != 0.0
-    if standstill:
+    if q[Q_STANDSTILL] != 0.0:
         status |= STANDSTILL
-    baseline = st[X_BASELINE]
+    return status
+
+
+def estimators_step(st, prm, q, res, rec) -> tuple[int, int, float, float, float]:
+    """Both filters on one fresh IMU sample q: the standstill gyro bias, the input checks, the paper's filter
+    and its baseline, the default filter and its monitors.
+
+    Returns (status bits, CHECK_* bits, V (m/s), dV/dt (m/s^2) of the filter that drives the output, the
+    baseline roll (rad)); rec: what the filters got.
+    """
+    ps, pp = st[X_PIPE], prm[X_PIPE]
+    ekf, b_s, baseline = st[X_EKF], st[X_BEKF], st[X_BASELINE]
+    t = q[Q_T]
+    measure = q[Q_SPEED_STALE] == 0.0
+    gb = st[X_GYRO_BIAS]
+    if pp[C_PITCH_RATE_ASSUMED] != 0.0:
+        q[Q_GY] = assumed_pitch_rate(b_s, q[Q_GX], q[Q_GZ])
+    rgx, rgy, rgz = q[Q_GX], q[Q_GY], q[Q_GZ]
+    gyro_bias_step(gb, prm[X_GYRO_BIAS], t, rgx, rgy, rgz, measure and q[Q_STANDSTILL] != 0.0)
+    gyro = (rgx - gb[S_BIAS_X], rgy - gb[S_BIAS_Y], rgz - gb[S_BIAS_Z])
+    ax, ay, az = q[Q_AX], q[Q_AY], q[Q_AZ]
+    v_wheel, vdot_wheel = q[Q_SPEED], q[Q_ACCEL_LONG]
+    source = q[Q_SOURCE]
+    ratio = pp[C_CROWN_FRONT] if source == SOURCE_FRONT else (pp[C_CROWN_REAR] if source == SOURCE_REAR else 0.0)
     baseline_roll = baseline[BL_ROLL]
-    rec[REC_FED] = 0.0
-    v = vdot = math.nan
-    if input_lost:
-        status |= INPUT_REJECTED
-        checks |= CHECK_INPUT_LOST
-    elif not imu_stale:
-        # the estimators' inputs: gyro less the standstill bias, V and dV/dt as the wheels give them, the
-        # source wheel's crown ratio (each filter scales V by 1 - ratio (1 - cos roll) at its own roll)
-        t = t_sample
-        measure = not speed_stale
-        gb = st[X_GYRO_BIAS]
-        if pp[C_PITCH_RATE_ASSUMED] != 0.0:
-            q[Q_GY] = assumed_pitch_rate(b_s, q[Q_GX], q[Q_GZ])
-        rgx, rgy, rgz = q[Q_GX], q[Q_GY], q[Q_GZ]
-        gyro_bias_step(gb, prm[X_GYRO_BIAS], t, rgx, rgy, rgz, measure and standstill)
-        gyro = (rgx - gb[S_BIAS_X], rgy - gb[S_BIAS_Y], rgz - gb[S_BIAS_Z])
-        ax, ay, az = q[Q_AX], q[Q_AY], q[Q_AZ]
-        v_wheel, vdot_wheel = q[Q_SPEED], q[Q_ACCEL_LONG]
-        ratio = pp[C_CROWN_FRONT] if source == SOURCE_FRONT else (pp[C_CROWN_REAR] if source == SOURCE_REAR else 0.0)
-        integrity = st[X_INTEGRITY]
-        verdict = integrity_check_imu(integrity, prm[X_INTEGRITY], t, rgx, rgy, rgz, ax, ay, az,
-                                      v_wheel if measure else 0.0, q[Q_IMU_UPDATED] != 0.0)
-        if verdict == SKIP:
-            checks |= CHECK_REPEATED  # no new IMU data: no step, the last estimate stands
-        elif verdict != OK:
-            status |= INPUT_REJECTED
-            checks |= CHECK_FROZEN if verdict == FROZEN else CHECK_OUT_OF_RANGE
-            ps[P_REJECTED_SAMPLES] += 1.0
-        else:
-            if measure and not integrity_speed_ok(integrity, prm[X_INTEGRITY], t, v_wheel):
-                measure = False  # this sample's speed is not believable: predict only
-                status |= SPEED_STALE
-                checks |= CHECK_SPEED_JUMP
-            lean_rate_term = pp[C_LEAN_RATE_TERM] != 0.0
-            v, vdot = speed_at_lean(ekf[S_PHI], ekf[S_THETA], gyro, v_wheel, vdot_wheel, ratio, lean_rate_term)
-            rec[REC_FED], rec[REC_T], rec[REC_GX], rec[REC_GY], rec[REC_GZ] = 1.0, t, gyro[0], gyro[1], gyro[2]
-            rec[REC_AX], rec[REC_AY], rec[REC_AZ] = ax, ay, az
-            rec[REC_V_WHEEL], rec[REC_VDOT_WHEEL] = v_wheel, vdot_wheel
-            rec[REC_RATIO], rec[REC_MEASURE] = ratio, 1.0 if measure else 0.0
-            if paper_filter_step(ekf, prm[X_EKF], t, gyro[0], gyro[1], gyro[2], ax, ay, az, v, vdot, measure):
-                if measure:
-                    kb = 1.0 - ratio * (1.0 - math.cos(baseline[BL_ROLL]))
-                    baseline_roll = baseline_step(baseline, prm[X_BASELINE], t, gyro[0], gyro[2], v_wheel * kb)
-            else:
-                status |= INPUT_REJECTED
-                ps[P_REJECTED_SAMPLES] += 1.0
-            paper_v, paper_vdot = v, vdot
-            checks |= _bias_filter_step(st, prm, q, v_wheel, vdot_wheel, ratio, measure, res, rec)
-            if pp[C_PAPER] != 0.0:
-                v, vdot = paper_v, paper_vdot
-            else:
-                v, vdot = res[R_SPEED], res[R_ACCEL]  # what the default filter was given
-    if (input_lost or imu_stale) and source != 0.0:  # no estimator step: V and dV/dt as the wheels give them
-        v, vdot = q[Q_SPEED], q[Q_ACCEL_LONG]
-    if pp[C_PAPER] != 0.0:
-        roll, pitch = ekf[S_PHI], ekf[S_THETA]
-        roll_std, pitch_std = math.sqrt(ekf[S_P11]), math.sqrt(ekf[S_P22])
-        start = ekf[S_START]
-        if start != start or t_sample - start < pp[C_SETTLE]:
-            status |= CONVERGING
-        nis, e0, e1, e2 = ekf[S_NIS], ekf[S_E1], ekf[S_E2], ekf[S_E3]
+    verdict = integrity_check_imu(st[X_INTEGRITY], prm[X_INTEGRITY], t, rgx, rgy, rgz, ax, ay, az,
+                                  v_wheel if measure else 0.0, q[Q_IMU_UPDATED] != 0.0)
+    if verdict == SKIP:
+        return 0, CHECK_REPEATED, math.nan, math.nan, baseline_roll  # no new IMU data: the last estimate stands
+    if verdict != OK:
+        ps[P_REJECTED_SAMPLES] += 1.0
+        check = CHECK_FROZEN if verdict == FROZEN else CHECK_OUT_OF_RANGE
+        return INPUT_REJECTED, check, math.nan, math.nan, baseline_roll
+    status = checks = 0
+    if measure and not integrity_speed_ok(st[X_INTEGRITY], prm[X_INTEGRITY], t, v_wheel):
+        measure = False  # this sample's speed is not believable: predict only
+        status, checks = SPEED_STALE, CHECK_SPEED_JUMP
+    # the estimators' inputs: gyro less the standstill bias, V and dV/dt as the wheels give them, the source
+    # wheel's crown ratio (each filter scales V by 1 - ratio (1 - cos roll) at its own roll)
+    v, vdot = speed_at_lean(ekf[S_PHI], ekf[S_THETA], gyro, v_wheel, vdot_wheel, ratio, pp[C_LEAN_RATE_TERM] != 0.0)
+    rec[REC_FED], rec[REC_T], rec[REC_GX], rec[REC_GY], rec[REC_GZ] = 1.0, t, gyro[0], gyro[1], gyro[2]
+    rec[REC_AX], rec[REC_AY], rec[REC_AZ] = ax, ay, az
+    rec[REC_V_WHEEL], rec[REC_VDOT_WHEEL] = v_wheel, vdot_wheel
+    rec[REC_RATIO], rec[REC_MEASURE] = ratio, 1.0 if measure else 0.0
+    if paper_filter_step(ekf, prm[X_EKF], t, gyro[0], gyro[1], gyro[2], ax, ay, az, v, vdot, measure):
+        if measure:
+            kb = 1.0 - ratio * (1.0 - math.cos(baseline[BL_ROLL]))
+            baseline_roll = baseline_step(baseline, prm[X_BASELINE], t, gyro[0], gyro[2], v_wheel * kb)
     else:
-        roll, pitch = b_aux[A_OUT_ROLL], b_aux[A_OUT_PITCH]
-        floor2 = b_prm[K_FLOOR2]
-        roll_std, pitch_std = math.sqrt(b_s[P00] + floor2), math.sqrt(b_s[P11] + floor2)
+        status |= INPUT_REJECTED
+        ps[P_REJECTED_SAMPLES] += 1.0
+    checks |= _bias_filter_step(st, prm, q, v_wheel, vdot_wheel, ratio, measure, res, rec)
+    if pp[C_PAPER] == 0.0:
+        v, vdot = res[R_SPEED], res[R_ACCEL]  # what the default filter was given
+    return status, checks, v, vdot, baseline_roll
+
+
+def status_bits(st, prm, t: float, status: int, roll_std: float, pitch_std: float) -> int:
+    """The validity rule: status (the input bits so far) with CONVERGING, DEGRADED and VALID set at time t (s),
+    for the filter that drives the output (prm[X_PIPE][C_PAPER]) with the output's stds (rad).
+
+    Paper's filter: converging for settle_s after each start. Default filter: converging for settle_s
+    (resettle_s after a re-initialisation) and until its corrections are quiet once; degraded while a
+    monitor (innovations, corrections) holds, while a std exceeds max_valid_std, or through a dV/dt
+    transient a 5-axis IMU's pitch cannot be checked in. VALID: fresh, checked inputs and none of those.
+    """
+    ps, pp = st[X_PIPE], prm[X_PIPE]
+    if pp[C_PAPER] != 0.0:
+        start = st[X_EKF][S_START]
+        if start != start or t - start < pp[C_SETTLE]:
+            status |= CONVERGING
+    else:
+        b_aux = st[X_BEKF_AUX]
         settle = pp[C_SETTLE] if b_aux[A_RESETS] == 0.0 else pp[C_RESETTLE]
         start = b_aux[A_START]
-        if start != start or t_sample - start < settle:
+        if start != start or t - start < settle:
             status |= CONVERGING
         elif ps[P_SETTLED_START] != start:  # converged once the accelerometers stopped correcting it
             if st[X_CORRECTIONS][COR_QUIET] != 0.0:
                 ps[P_SETTLED_START] = start
             else:
                 status |= CONVERGING
-        if monitor_degraded(st[X_MONITOR], t_sample) or corrections_degraded(st[X_CORRECTIONS], t_sample):
+        if monitor_degraded(st[X_MONITOR], t) or corrections_degraded(st[X_CORRECTIONS], t):
             status |= DEGRADED
-        if max(roll_std, pitch_std) > pp[C_MAX_VALID_STD] or t_sample < ps[P_PITCH_UNSURE_UNTIL]:
+        if max(roll_std, pitch_std) > pp[C_MAX_VALID_STD] or t < ps[P_PITCH_UNSURE_UNTIL]:
             status |= DEGRADED
-        nis, e0, e1, e2 = b_aux[A_NIS], b_aux[A_E0], b_aux[A_E1], b_aux[A_E2]
     if not status & (IMU_STALE | SPEED_STALE | CONVERGING | INPUT_REJECTED | DEGRADED):
         status |= VALID
-    res[R_T], res[R_ROLL], res[R_PITCH], res[R_ROLL_STD], res[R_PITCH_STD] = t_sample, roll, pitch, roll_std, pitch_std
+    return status
+
+
+def sample_step(st, prm, q, input_lost: bool, res, rec) -> None:
+    """One assembled sample q (bus/sample_assembler.py's Q_* layout) through the estimators: the result in res.
+
+    ``input_lost``: an input frame of this sample was dropped (E2E): no estimator step, status
+    InputRejected. Both filters run on every sample (the paper's as the reference, beside the
+    default); prm[X_PIPE][C_PAPER] chooses the one the outputs come from. rec: what the filters got.
+    Stages: ``input_status``, ``estimators_step``, the output's filter, ``status_bits``.
+    """
+    ps, pp = st[X_PIPE], prm[X_PIPE]
+    ekf, b_s, b_aux = st[X_EKF], st[X_BEKF], st[X_BEKF_AUX]
+    ps[P_SAMPLES] += 1.0
+    t = q[Q_T]
+    status = input_status(ps, q)
+    checks = 0
+    rec[REC_FED] = 0.0
+    v = vdot = math.nan
+    baseline_roll = st[X_BASELINE][BL_ROLL]
+    if input_lost:
+        status |= INPUT_REJECTED
+        checks = CHECK_INPUT_LOST
+    elif not status & IMU_STALE:
+        more, checks, v, vdot, baseline_roll = estimators_step(st, prm, q, res, rec)
+        status |= more
+    if (input_lost or status & IMU_STALE) and q[Q_SOURCE] != 0.0:  # no estimator step: V, dV/dt of the wheels
+        v, vdot = q[Q_SPEED], q[Q_ACCEL_LONG]
+    if pp[C_PAPER] != 0.0:
+        roll, pitch = ekf[S_PHI], ekf[S_THETA]
+        roll_std, pitch_std = math.sqrt(ekf[S_P11]), math.sqrt(ekf[S_P22])
+        nis, e0, e1, e2 = ekf[S_NIS], ekf[S_E1], ekf[S_E2], ekf[S_E3]
+    else:
+        roll, pitch = b_aux[A_OUT_ROLL], b_aux[A_OUT_PITCH]
+        floor2 = prm[X_BEKF][K_FLOOR2]
+        roll_std, pitch_std = math.sqrt(b_s[P00] + floor2), math.sqrt(b_s[P11] + floor2)
+        nis, e0, e1, e2 = b_aux[A_NIS], b_aux[A_E0], b_aux[A_E1], b_aux[A_E2]
+    status = status_bits(st, prm, t, status, roll_std, pitch_std)
+    res[R_T], res[R_ROLL], res[R_PITCH], res[R_ROLL_STD], res[R_PITCH_STD] = t, roll, pitch, roll_std, pitch_std
     res[R_SPEED], res[R_ACCEL], res[R_BASELINE], res[R_STATUS], res[R_NIS] = v, vdot, baseline_roll, status, nis
     res[R_E0], res[R_E1], res[R_E2], res[R_PAPER_ROLL], res[R_PAPER_PITCH] = e0, e1, e2, ekf[S_PHI], ekf[S_THETA]
     res[R_BIAS_X], res[R_BIAS_Y], res[R_BIAS_Z], res[R_CHECKS] = b_s[2], b_s[3], b_s[4], checks
@@ -470,5 +500,6 @@ KERNEL_FUNCTIONS = tuple(dict.fromkeys((
     *paper_step_module.KERNEL_FUNCTIONS, *bias_step_module.KERNEL_FUNCTIONS, *WHEEL_FUNCTIONS, *ASSEMBLER_FUNCTIONS,
     *INTEGRITY_FUNCTIONS, *GYRO_BIAS_FUNCTIONS, *MONITOR_FUNCTIONS, *CORRECTION_FUNCTIONS, *BASELINE_FUNCTIONS,
     speed_at_lean, accel_long_variance, pipeline_restart, forget_last_time, clock_check,
-    _bias_filter_step, assumed_pitch_rate, sample_step, assemble_checked, frame_step,
+    _bias_filter_step, assumed_pitch_rate, input_status, estimators_step, status_bits, sample_step,
+    assemble_checked, frame_step,
 )))
