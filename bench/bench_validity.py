@@ -167,7 +167,33 @@ FRESH_CASES: tuple[Case, ...] = (
          held_out=True),
 )
 FRESH_SEEDS = (201, 202, 203)
-ALL_CASES = CASES + HELD_OUT_CASES + FRESH_CASES
+# A third held-out set, fixed on 2026-12-21 (fourth session) before any default of that session was chosen (the
+# fresh set above was run on the previous defaults and is now known): two more bikes, another IMU, other rates and
+# seeds. Report only.
+_THIRD_IMU = {"gyro_scale_error": 0.012, "accel_scale_error": 0.012, "gyro_misalignment_deg": 0.6,
+              "accel_misalignment_deg": 0.6, "gyro_bias_walk_dps": 0.003, "accel_lsb": 0.01, "gyro_lsb_dps": 0.01,
+              "vibration_accel": 2.5, "vibration_gyro_dps": 0.7, "gyro_bias_dps": (0.2, 0.6), "lowpass_hz": 10.0}
+_SPORT_TOURER = {"imu_pos": (0.55, 0.0, 0.70), "cog_h": 0.62, "wheelbase": 1.50, "lean_hz": 1.9, "heave_m": 0.010,
+                 "pitch_per_accel": math.radians(0.6), "sideslip_per_alat": 0.004, "front_radius": 0.305,
+                 "rear_radius": 0.32, "front_tyre_t": 0.06, "rear_tyre_t": 0.09, "tyre_t": 0.08}
+_SUPERMOTO = {"imu_pos": (0.45, 0.0, 0.90), "cog_h": 0.66, "wheelbase": 1.48, "lean_hz": 2.8, "lean_zeta": 0.6,
+              "front_radius": 0.31, "rear_radius": 0.315, "front_tyre_t": 0.05, "rear_tyre_t": 0.075, "tyre_t": 0.065}
+THIRD_CASES: tuple[Case, ...] = (
+    Case("h3_tourer", "sport-tourer (IMU 0.55 m ahead of the rear contact, 0.7 m up), IMU 1.2 %, 0.6 deg, 10 Hz "
+         "low-pass (config: 7 Hz)", {**_THIRD_IMU, **_SPORT_TOURER}, held_out=True),
+    Case("h3_tourer_measured", "the same, config told the IMU position and the radii", {**_THIRD_IMU, **_SPORT_TOURER},
+         {"vehicle": {"imu_position_m": [0.55, 0.0, 0.70], "front": {"radius_m": 0.305, "crown_radius_m": 0.06},
+                      "rear": {"radius_m": 0.32, "crown_radius_m": 0.09}}}, held_out=True),
+    Case("h3_tourer_drift", "the same, yaw-rate bias 0 -> -1.2 deg/s and pitch-rate 0 -> 0.6 deg/s over 50 s",
+         {**_THIRD_IMU, **_SPORT_TOURER, "gyro_bias_ramp_dps": (0.0, 0.6, -1.2), "gyro_bias_ramp_s": (8.0, 58.0)},
+         held_out=True),
+    Case("h3_supermoto", "supermoto (IMU 0.45 m ahead, 0.9 m up, fast roll), the same IMU",
+         {**_THIRD_IMU, **_SUPERMOTO}, held_out=True),
+    Case("h3_supermoto_50hz", "supermoto, the same IMU, 50 Hz", {**_THIRD_IMU, **_SUPERMOTO, "fs_out": 50.0},
+         held_out=True),
+)
+THIRD_SEEDS = (301, 302, 303)
+ALL_CASES = CASES + HELD_OUT_CASES + FRESH_CASES + THIRD_CASES
 CASE_NAMES = tuple(c.name for c in ALL_CASES)
 TUNING_SEEDS = (1, 2, 3)
 HELD_OUT_SEEDS = (101, 102, 103)
@@ -315,10 +341,11 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=_seeds, default=None, metavar="LIST",
                         help="simulator seeds (default: 1,2,3 for the tuning cases, 101,102,103 for the held-out, "
-                        "201,202,203 for the fresh set)")
-    parser.add_argument("--set", choices=("tuning", "held-out", "fresh", "both"), default="both",
+                        "201,202,203 for the fresh set, 301,302,303 for the third)")
+    parser.add_argument("--set", choices=("tuning", "held-out", "fresh", "third", "both"), default="both",
                         help="the tuning cases (which chose the defaults), the held-out ones, the second held-out set "
-                        "(fresh: fixed before the 2026-12-21 choices), or tuning and held-out (both, default)")
+                        "(fresh: fixed before the 2026-12-21 choices), the third (fixed before the fourth session's), "
+                        "or tuning and held-out (both, default)")
     parser.add_argument("--cases", type=parse_names(CASE_NAMES, "case"), default=None, metavar="LIST",
                         help="comma list of cases (default: those of --set: " + ",".join(CASE_NAMES).replace("%", "%%")
                         + ")")
@@ -340,13 +367,15 @@ def main() -> int:
         parser.error(f"--duration must be more than {SKIP_S + 5.0:g} s")
     if args.keep:
         os.makedirs(args.keep, exist_ok=True)
-    chosen = {"tuning": CASES, "held-out": HELD_OUT_CASES, "fresh": FRESH_CASES,
+    chosen = {"tuning": CASES, "held-out": HELD_OUT_CASES, "fresh": FRESH_CASES, "third": THIRD_CASES,
               "both": CASES + HELD_OUT_CASES}[args.set]
     cases = [c for c in chosen if args.cases is None or c.name in args.cases]
 
     def seeds(c: Case) -> list[int]:
         if args.seeds:
             return args.seeds
+        if c in THIRD_CASES:
+            return list(THIRD_SEEDS)
         return list(FRESH_SEEDS if c in FRESH_CASES else HELD_OUT_SEEDS if c.held_out else TUNING_SEEDS)
 
     # the simulator's faults assume 100 Hz: a case at another rate leaves the faults ride out
