@@ -71,3 +71,19 @@ def test_checks_messages_are_as_allocated():
         assert got == signals
         for s in m.signals:
             assert s.byte_order == "little_endian" and not s.is_signed and s.scale == 1 and s.comment, s.name
+
+
+def test_our_dbc_gives_every_periodic_message_its_cycle_time():
+    """GenMsgCycleTime (ms) for the 100 Hz inputs and the 1 Hz diagnostics; none for the attitude message, which
+    goes out at the IMU's rate, paced by outputs.attitude_cycle_s (a DBC cycle would override the config's)."""
+    from motoekf.bus.attitude_frames import AttitudeFrameEncoder
+    from motoekf.config import DEFAULT_CONFIG, load_config
+
+    db = cantools.database.load_file(str(REPO_ROOT / "dbc" / "motoekf.dbc"))
+    cycles = {m.name: m.cycle_time for m in db.messages}
+    assert {n: cycles[n] for n in ("IMU_GYRO", "IMU_ACCEL", "WHEEL_FRONT", "WHEEL_REAR")} == dict.fromkeys(
+        ("IMU_GYRO", "IMU_ACCEL", "WHEEL_FRONT", "WHEEL_REAR"), 10)
+    assert all(cycles[n] == 1000 for n in ("MOTOEKF_DIAG", "MOTOEKF_INPUT_CHECKS", "MOTOEKF_BUS_CHECKS"))
+    assert not cycles["MOTOEKF_ATTITUDE"]
+    config = load_config(DEFAULT_CONFIG)
+    assert AttitudeFrameEncoder(config.db, config.attitude_message, cycle_s=0.005).cycle_s == 0.005

@@ -135,7 +135,8 @@ def test_the_cycle_time_comes_from_the_dbc_else_the_config(tmp_path, config):
     dbc_cycle = with_cycle_time(tmp_path, 20)
     message = dbc_cycle.db.get_message_by_name("MOTOEKF_ATTITUDE")
     assert attitude_cycle_s(message, 0.04) == 0.02  # the DBC's GenMsgCycleTime wins over the config's
-    assert attitude_cycle_s(dbc_cycle.db.get_message_by_name("MOTOEKF_DIAG"), 0.04) == 0.04  # 0: none given
+    assert attitude_cycle_s(dbc_cycle.db.get_message_by_name("MOTOEKF_DIAG"), 0.04) == 1.0  # the DBC's 1 Hz
+    assert attitude_cycle_s(config.db.get_message_by_name("MOTOEKF_ATTITUDE"), 0.04) == 0.04  # none given
     path = tmp_path / "c.yaml"
     path.write_text(DEFAULT_CONFIG.read_text().replace("  diagnostics_period_s: 1.0",
                                                        "  diagnostics_period_s: 1.0\n  attitude_cycle_s: 0.02")
