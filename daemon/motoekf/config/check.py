@@ -38,6 +38,8 @@ def print_summary(c: Config) -> None:
     print(f"{c.path}: OK" + (f" ({len(c.warnings)} warning(s))" if c.warnings else ""))
     for warning in c.warnings:
         print(f"motoekf: warning: {warning}", file=sys.stderr)
+    for note in c.notes:
+        print(f"  note: {note}")
     print(f"  bus {c.interface} {c.channel}; DBC {', '.join(map(str, c.dbc_paths))}")
     five = f" (5-axis IMU: no {c.missing_gyro}, the pitch rate assumed)" if c.missing_gyro else ""
     print(f"  inputs 0x{', 0x'.join(f'{i:X}' for i in c.input_ids)}{five}; trigger {c.trigger}; wheels {wheels}")

@@ -223,6 +223,7 @@ class Config:
     missing_gyro: str | None = None  # a 5-axis IMU: the gyro input (sensor axis, body pitch) it does not have
     attitude_cycle_s: float = 0.01  # s: outputs.attitude_cycle_s, for an attitude message without GenMsgCycleTime
     warnings: list[str] = field(default_factory=list)  # what check-config prints beside OK (a likely mistake)
+    notes: list[str] = field(default_factory=list)  # what check-config advises (a default that is rarely right)
 
     @property
     def input_ids(self) -> list[int]:
@@ -520,7 +521,23 @@ def _build(rd: _Reader) -> Config:
     fields: dict[str, Any] = {"path": rd.path}
     for section in _SECTIONS:
         section(rd, fields)
+    fields["notes"] = _notes(rd, fields)
     return Config(**fields)
+
+
+# measured on the fresh held-out set's race laps (bench/RESULTS.md, 2026-12-21, fourth session)
+POSITION_NOTE = ("vehicle.imu_position_m is not set: the default [0, 0, 0.7] m puts the IMU above the rear tyre's "
+                 "contact, where few bikes have it; measure it from the rear contact (x fwd, z up) or run "
+                 "'motoekf calibrate LOG' (on a simulated race lap with the IMU 0.65 m ahead, telling it raised "
+                 "the valid share from 57 to 82 %)")
+
+
+def _notes(rd: _Reader, f: dict[str, Any]) -> list[str]:
+    """Advice on defaults that are rarely right for a real bike (check-config prints them)."""
+    notes = []
+    if f.get("model") == "extended" and "vehicle.imu_position_m" not in rd.used:
+        notes.append(POSITION_NOTE)
+    return notes
 
 
 def _bus(rd: _Reader, f: dict[str, Any]) -> None:
