@@ -7,8 +7,9 @@ code works in SI units (rad, rad/s, m/s, m/s^2).
 The package is in rooms along the data flow; a room imports only lower rooms
 (tests/test_layering.py checks it):
 
-    estimation < config < bus < pipeline < service, offline < sim < cli
+    exit_codes < estimation < config < bus < pipeline < service, offline < sim < cli
 
+- ``exit_codes``: the sysexits.h codes every command exits with (imports nothing).
 - ``estimation``: the paper's EKF, its bank, wheel speed, gyro bias, frequency
   separation, the result type; pure, SI units, no I/O.
 - ``config``: YAML file -> validated ``Config`` (EKF presets from estimation).

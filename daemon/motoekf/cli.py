@@ -14,8 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from . import __version__
-
-EX_USAGE, EX_SOFTWARE, EX_IOERR = 64, 70, 74  # sysexits.h
+from .exit_codes import EX_IOERR, EX_SOFTWARE, EX_USAGE
 
 
 class ArgumentParser(argparse.ArgumentParser):

@@ -37,11 +37,12 @@ from typing import IO, Any
 
 import can
 
+from ..exit_codes import EX_DATAERR, EX_NOINPUT, EX_UNAVAILABLE, EX_USAGE
+
 Frame = tuple[float, int, bytes, bool]
 CAN_ERR_FLAG = 0x20000000
 STDIN = "-"
 
-EX_USAGE, EX_DATAERR, EX_NOINPUT, EX_UNAVAILABLE = 64, 65, 66, 69
 
 # Longest line a CAN frame can take in candump text: plain output of a 64-byte CAN FD frame with
 # -x, -a and a -tA date is about 330 characters; anything longer is not a frame.

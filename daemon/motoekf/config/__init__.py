@@ -4,12 +4,12 @@ Sits above estimation (it takes the EKF presets from there) and below bus, which
 decodes frames as a ``Config`` describes them.
 """
 
+from ..exit_codes import EX_CONFIG
 from .loader import (
     ATTITUDE_QUANTITIES,
     ATTITUDE_VALUES,
     DEFAULT_CONFIG,
     DEFAULT_DBC,
-    EX_CONFIG,
     IMU_INPUTS,
     REPO_ROOT,
     STATUS_SIGNALS,

@@ -6,7 +6,8 @@ import argparse
 import math
 import sys
 
-from .loader import DEFAULT_CONFIG, EX_CONFIG, Config, ConfigError, load_config
+from ..exit_codes import EX_CONFIG
+from .loader import DEFAULT_CONFIG, Config, ConfigError, load_config
 
 
 def add_check_config_arguments(p: argparse.ArgumentParser) -> None:

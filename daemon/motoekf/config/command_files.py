@@ -22,8 +22,9 @@ import stat
 from collections.abc import Iterable
 from pathlib import Path
 
+from ..exit_codes import EX_CANTCREAT
+
 STDIO = "-"  # standard input or output, never a clash
-EX_CANTCREAT = 73  # sysexits.h
 
 
 class OutputError(Exception):

@@ -10,9 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ..exit_codes import EX_USAGE
 from .source_files import PACKAGED_CONFIG_DIR, packaged_names
-
-EX_USAGE = 64
 
 
 def example_names() -> list[str]:

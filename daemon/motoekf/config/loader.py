@@ -51,7 +51,6 @@ from .source_files import (
 REPO_ROOT = Path(__file__).resolve().parents[3]  # the checkout (tests, bench); not part of an installed package
 DEFAULT_CONFIG = PACKAGED_CONFIG_DIR / "motoekf.yaml"
 DEFAULT_DBC = PACKAGED_DBC_DIR / "motoekf.dbc"
-EX_CONFIG = 78  # sysexits.h: configuration error
 MAX_NESTING = 32  # YAML mappings/lists inside each other; a config needs 4
 MAX_INT_CHARS = 1000  # longer integer literals are refused before Python's int() limit (4300 digits) raises
 # YAML nodes (values, lists, mappings, keys included) of a config file: the shipped ones have about 150. Counted

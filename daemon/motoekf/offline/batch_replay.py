@@ -60,6 +60,7 @@ from ..estimation.jit_compiler import (
     kernel_in_cache,
     numba_missing_reason,
 )
+from ..exit_codes import EX_SOFTWARE, EX_UNAVAILABLE
 
 
 def batch_readable(path: str | Path) -> bool:
@@ -143,9 +144,9 @@ KERNEL_COMPILE_S = 20  # about, for the line that says it compiles
 class EngineError(ValueError):
     """``--engine numba`` asked for where the compiled kernel cannot run (the message says why, in one line)."""
 
-    def __init__(self, message: str, exit_code: int = 69) -> None:
+    def __init__(self, message: str, exit_code: int = EX_UNAVAILABLE) -> None:
         super().__init__(message)
-        self.exit_code = exit_code  # 69 unavailable (no numba), 70 internal (it failed to build)
+        self.exit_code = exit_code  # EX_UNAVAILABLE (no numba), EX_SOFTWARE (it failed to build)
 
 
 _built: list[str] = []
@@ -209,7 +210,7 @@ def choose_engine(path: str | Path, engine: str = "auto") -> tuple[str, str]:
         if numba_missing_reason():
             raise EngineError(f"--engine numba: {numba_missing_reason()}")
         if build_kernel():
-            raise EngineError(f"--engine numba: {kernel_failure()}", 70)
+            raise EngineError(f"--engine numba: {kernel_failure()}", EX_SOFTWARE)
         return "numba", ""
     if numba_missing_reason():
         return "python", ""
@@ -255,7 +256,7 @@ def run_log_kernel(pipeline: AttitudePipeline, path: str | Path, stats: LogStats
     The pipeline's state vectors are copied into arrays for the kernel and back after every block.
     """
     if kernel_failure():
-        raise EngineError(kernel_failure(), 69 if numba_missing_reason() else 70)
+        raise EngineError(kernel_failure(), EX_UNAVAILABLE if numba_missing_reason() else EX_SOFTWARE)
     kernel = replay_kernel()
     bulk = BulkDecoder(pipeline.decoder)
     frame_ids, table = pipeline.assembler.action_ids, pipeline.assembler.action_rows  # by frame key

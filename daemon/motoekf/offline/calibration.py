@@ -73,10 +73,10 @@ from ..bus.can_log import LogError, LogFormatError, LogStats, read_log
 from ..config import DEFAULT_CONFIG, Config, load_config, misalignment_angles, misalignment_matrix
 from ..config.command_files import input_problem
 from ..estimation.attitude_bias_ekf_step import A_START, lever_arm_accel, measurement
+from ..exit_codes import EX_DATAERR, EX_NOINPUT
 from .batch_replay import batch_readable, run_log_batch
 from .smoother import ForwardRecorder, backward_pass
 
-EX_DATAERR, EX_NOINPUT = 65, 66
 TRIM_S = 0.5  # left out at both ends of a standstill (the stop's pitch rebound, pulling away)
 MIN_STILL_S = 1.0  # of a standstill stretch after trimming
 QUIET_GYRO_DPS = 1.0  # per-axis standard deviation of the gyro in a usable standstill

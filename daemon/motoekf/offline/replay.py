@@ -29,6 +29,7 @@ from ..config import DEFAULT_CONFIG, Config, ConfigError, load_config
 from ..config.command_files import OutputError, OutputFile, check_outputs, input_problem
 from ..estimation.attitude_result import DEGRADED, INPUT_REJECTED
 from ..estimation.jit_compiler import numba_missing_reason
+from ..exit_codes import EX_CONFIG, EX_DATAERR, EX_IOERR, EX_SOFTWARE, EX_UNAVAILABLE, EX_USAGE
 from .accuracy import Accuracy, AccuracySums, TimeMatcher, iter_csv_rows
 from .batch_replay import (
     ENGINES,
@@ -53,7 +54,6 @@ CSV_HEADER = (
     "bias_x_dps,bias_y_dps,bias_z_dps,checks"
 )
 _DEG = 180.0 / math.pi
-EX_USAGE, EX_DATAERR, EX_UNAVAILABLE, EX_SOFTWARE, EX_IOERR, EX_CONFIG = 64, 65, 69, 70, 74, 78
 FRAME_SUFFIXES = (".log", ".blf", ".asc", ".mf4", ".trc", ".csv", ".db")
 
 

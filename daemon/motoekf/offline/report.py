@@ -37,10 +37,10 @@ from ..estimation.attitude_result import (
     INPUT_REJECTED,
     VALID,
 )
+from ..exit_codes import EX_CONFIG, EX_UNAVAILABLE
 from .accuracy import load_csv_columns
 from .laps import find_laps, lap_rows, lap_table_html
 
-EX_UNAVAILABLE, EX_CONFIG = 69, 78
 PLOT_MISSING = "motoekf report: the plots need matplotlib: pip install 'motoekf[plot]'"
 STATUS_BANDS = (  # (label, colour, test on the status bits)
     ("valid", "#2ca02c", lambda s: (s & VALID) != 0),

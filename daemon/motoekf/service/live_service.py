@@ -60,10 +60,10 @@ from ..bus.frame_keys import (
     output_messages,
 )
 from ..config import EX_CONFIG, Config, load_config
+from ..exit_codes import EX_USAGE
 from .sd_notify import SystemdNotifier
 
 log = logging.getLogger("motoekf")
-EX_USAGE = 64  # sysexits.h: a bad command-line argument
 
 BusFactory = Callable[[Config], can.BusABC]
 

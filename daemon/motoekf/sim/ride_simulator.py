@@ -37,6 +37,7 @@ from ..config import DEFAULT_DBC
 from ..config.command_files import OutputError, OutputFile, check_outputs
 from ..config.loader import load_bus_definition
 from ..config.source_files import UnreadableFile
+from ..exit_codes import EX_CONFIG, EX_USAGE
 from .ride_faults import FAULT_NAMES, FaultPlan, apply_faults, parse_faults, plan_faults
 from .ride_tracks import TRACKS, Track
 
@@ -862,8 +863,6 @@ def write_truth_csv(ride: SimulatedRide, path: str | Path, t0: float = 1_700_000
 # ---------------------------------------------------------------------------------------------
 # CLI
 
-EX_USAGE = 64  # sysexits.h
-EX_CONFIG = 78
 # --duration: from a few output samples (the 1 kHz ride needs 3 for its gradients) to an hour
 # (measured: 600 s peak RSS 715 MB, so an hour is ~4.3 GB)
 MIN_DURATION_S, MAX_DURATION_S = 0.01, 3600.0
