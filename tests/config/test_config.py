@@ -5,6 +5,8 @@ from pathlib import Path
 
 import pytest
 import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, ConfigError, load_config
 
@@ -366,3 +368,31 @@ def test_check_config_advises_measuring_the_imu_position_until_it_is_set(tmp_pat
     d["estimator"]["model"] = "paper"  # the paper's filter has no lever arm
     d["vehicle"].pop("imu_position_m")
     assert not load_config(write(tmp_path, d, "paper.yaml")).notes
+
+
+# independent mistakes (key, value, a word of the reason), for check-config's report of every error
+_MISTAKES = (
+    (("bus", "interface"), "nosuch", "unknown python-can interface"),
+    (("estimator", "settle_s"), "abc", "finite number"),
+    (("estimator", "max_gap_s"), -1, "must be > 0"),
+    (("vehicle", "imu_position_std_m"), 9, "must lie in"),
+    (("vehicle", "typo_key"), 1, "unknown key"),
+    (("baseline", "crossover_hz"), 0, "must be > 0"),
+)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(chosen=st.sets(st.sampled_from(range(len(_MISTAKES))), min_size=1))
+def test_check_config_reports_every_independent_error_one_line_each(tmp_path, capsys, chosen):
+    from motoekf.cli import main
+
+    d = default_data()
+    for i in chosen:
+        (section, key), value, _ = _MISTAKES[i]
+        d[section][key] = value
+    assert main(["check-config", str(write(tmp_path, d, "many.yaml"))]) == 78
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == len(chosen), lines
+    for i in chosen:
+        (section, key), _, reason = _MISTAKES[i]
+        assert sum(f"{section}.{key}: " in ln and reason in ln for ln in lines) == 1, (i, lines)

@@ -7,7 +7,7 @@ import math
 import sys
 
 from ..exit_codes import EX_CONFIG
-from .loader import DEFAULT_CONFIG, Config, ConfigError, load_config
+from .loader import DEFAULT_CONFIG, Config, ConfigError, config_errors, load_config
 
 
 def add_check_config_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,7 +23,8 @@ def check_config_command(args: argparse.Namespace) -> int:
         try:
             c = load_config(path)
         except ConfigError as exc:
-            print(f"motoekf: {exc}", file=sys.stderr)
+            for error in config_errors(path, exc):  # every independent error, one line each
+                print(f"motoekf: {error}", file=sys.stderr)
             bad += 1
             continue
         print_summary(c)

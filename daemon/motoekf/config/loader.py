@@ -11,8 +11,10 @@ huge integers and more than MAX_YAML_NODES nodes.
 
 from __future__ import annotations
 
+import copy
 import math
 import re
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -462,6 +464,55 @@ for _loader in {_ConfigYamlLoader, YAML_LOADER}:
 def load_config(path: str | Path) -> Config:
     """Read and validate a config file (and its bus definitions). Raises ConfigError."""
     path = Path(path)
+    return _validated(path, _parsed(path))
+
+
+MAX_REPORTED_ERRORS = 20
+REPORT_BUDGET_S = 3.0  # each further check loads the bus definitions again: a large DBC is not loaded 20 times
+
+
+def config_errors(path: str | Path, first: ConfigError) -> list[ConfigError]:
+    """Every independent error of a config file whose loading raised ``first`` (at most MAX_REPORTED_ERRORS, checked
+    for at most REPORT_BUDGET_S), for check-config: first, then those found with each erring key left out.
+
+    After an error at a key the file gives, that key is left out (as if not given: its default) and the file
+    checked again; an error that leaving a key out cannot mend (a required key, the YAML, the bus definitions, an
+    error at the same key again) ends the list.
+    """
+    errors = [first]
+    try:
+        data = _parsed(Path(path))
+    except ConfigError:
+        return errors
+    start = time.monotonic()
+    while (len(errors) < MAX_REPORTED_ERRORS and time.monotonic() - start < REPORT_BUDGET_S
+           and _drop_key(data, errors[-1].key)):
+        try:
+            _validated(Path(path), copy.deepcopy(data))
+            return errors
+        except ConfigError as exc:
+            if any(exc.key == e.key or exc.key.startswith(e.key + ".") for e in errors):
+                return errors  # a consequence of leaving an earlier key out
+            errors.append(exc)
+    return errors
+
+
+def _drop_key(data: Any, key: str) -> bool:
+    """Remove the dotted key (plain mapping keys only) from data; False where there is none to remove."""
+    parts = key.split(".") if key else []
+    node = data
+    for part in parts[:-1]:
+        if not isinstance(node, dict) or part not in node:
+            return False
+        node = node[part]
+    if not parts or not isinstance(node, dict) or parts[-1] not in node:
+        return False
+    del node[parts[-1]]
+    return True
+
+
+def _parsed(path: Path) -> dict[str, Any]:
+    """The config file's YAML mapping, read within the size cap. Raises ConfigError."""
     try:
         raw = read_regular_file(path, MAX_CONFIG_BYTES)
     except UnreadableFile as exc:
@@ -483,6 +534,11 @@ def load_config(path: str | Path) -> Config:
         raise ConfigError(path, "", f"not a usable YAML file ({type(exc).__name__})") from None
     if not isinstance(data, dict):
         raise ConfigError(path, "", "must be a YAML mapping at the top level")
+    return data
+
+
+def _validated(path: Path, data: dict[str, Any]) -> Config:
+    """The Config of a parsed file (its bus definitions loaded). Raises ConfigError."""
     for key in data:
         if key not in _KNOWN_TOP:
             raise ConfigError(path, short_key(key), f"unknown key (known: {', '.join(sorted(_KNOWN_TOP))})")
