@@ -396,3 +396,20 @@ def test_check_config_reports_every_independent_error_one_line_each(tmp_path, ca
     for i in chosen:
         (section, key), _, reason = _MISTAKES[i]
         assert sum(f"{section}.{key}: " in ln and reason in ln for ln in lines) == 1, (i, lines)
+
+
+@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(where=st.integers(0, 400), char=st.sampled_from(["\x00", "\x07", "\x1b", "\ufffe", "\r\x00\n"]))
+def test_a_control_character_anywhere_in_the_yaml_is_one_line(tmp_path, capsys, where, char):
+    """yaml's reader error carries a multi-line mark ('in "<unicode string>", position 25'): the refusal is one
+    line whatever the character and its place."""
+    from motoekf.cli import main
+
+    text = DEFAULT_CONFIG.read_text()
+    i = min(where, len(text))
+    path = tmp_path / "ctl.yaml"
+    path.write_text(text[:i] + char + text[i:], encoding="utf-8", errors="surrogatepass")
+    code = main(["check-config", str(path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code in (0, 78) and (code == 0 or len(err) >= 1), (code, err)
+    assert all(line.startswith("motoekf: ") for line in err), err  # every line is an error line, none a mark

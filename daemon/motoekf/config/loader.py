@@ -144,6 +144,7 @@ class ConfigError(ValueError):
     """A refused configuration: file, key and reason."""
 
     def __init__(self, file: str | Path, key: str, reason: str) -> None:
+        reason = " ".join(reason.split())  # one line, whatever a parser's message holds (yaml's marks, cantools')
         self.file, self.key, self.reason = str(file), key, reason
         super().__init__(f"{file}: {key}: {reason}" if key else f"{file}: {reason}")
 
