@@ -86,7 +86,9 @@ def test_what_check_config_accepts_is_served(layout, capsys):
         code = main(["check-config", str(d / "gen.yaml")])
         out, err = capsys.readouterr()
         if code != 0:
-            assert code == 78 and err.count("\n") == 1 and "internal error" not in err, err
+            lines = err.splitlines()  # one line per independent error, each naming the file
+            assert code == 78 and lines and "internal error" not in err, err
+            assert all(ln.startswith(f"motoekf: {d / 'gen.yaml'}: ") for ln in lines), err
             return
         code = main(["simulate", "--config", str(d / "gen.yaml"), "--duration", "8", "--out", str(d / "g.log")])
         out, err = capsys.readouterr()

@@ -87,3 +87,11 @@ def test_our_dbc_gives_every_periodic_message_its_cycle_time():
     assert not cycles["MOTOEKF_ATTITUDE"]
     config = load_config(DEFAULT_CONFIG)
     assert AttitudeFrameEncoder(config.db, config.attitude_message, cycle_s=0.005).cycle_s == 0.005
+
+
+@pytest.mark.parametrize("path", DBCS, ids=lambda p: p.name)
+def test_no_line_of_our_dbcs_is_there_twice(path):
+    """cantools loads a definition given twice without a word (the GenMsgCycleTime block once went in twice)."""
+    lines = [ln for ln in path.read_text(encoding="cp1252").splitlines() if ln.strip()]
+    twice = sorted({ln for ln in lines if lines.count(ln) > 1})
+    assert not twice, twice[:5]

@@ -477,8 +477,8 @@ def config_errors(path: str | Path, first: ConfigError) -> list[ConfigError]:
     for at most REPORT_BUDGET_S), for check-config: first, then those found with each erring key left out.
 
     After an error at a key the file gives, that key is left out (as if not given: its default) and the file
-    checked again; an error that leaving a key out cannot mend (a required key, the YAML, the bus definitions, an
-    error at the same key again) ends the list.
+    checked again; an error that leaving a key out cannot mend (a required key, the YAML, the bus definitions) or
+    one that may follow from an earlier one (``_related``) ends the list.
     """
     errors = [first]
     try:
@@ -492,10 +492,18 @@ def config_errors(path: str | Path, first: ConfigError) -> list[ConfigError]:
             _validated(Path(path), copy.deepcopy(data))
             return errors
         except ConfigError as exc:
-            if any(exc.key == e.key or exc.key.startswith(e.key + ".") for e in errors):
-                return errors  # a consequence of leaving an earlier key out
+            if any(_related(exc.key, e.key) for e in errors):
+                return errors  # perhaps a consequence of leaving an earlier key out: stop rather than mislead
             errors.append(exc)
     return errors
+
+
+def _related(key: str, other: str) -> bool:
+    """Whether an error at key may follow from leaving other out: one holds the other, or both lie in one
+    second-level mapping (inputs.e2e: the counters of a group must agree; a section left empty)."""
+    if key == other or key.startswith(other + ".") or other.startswith(key + "."):
+        return True
+    return key.count(".") >= 2 and other.count(".") >= 2 and key.split(".")[:2] == other.split(".")[:2]
 
 
 def _drop_key(data: Any, key: str) -> bool:
