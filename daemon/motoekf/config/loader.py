@@ -593,7 +593,7 @@ def _build(rd: _Reader) -> Config:
 POSITION_NOTE = ("vehicle.imu_position_m is not set: the default [0, 0, 0.7] m puts the IMU above the rear tyre's "
                  "contact, where few bikes have it; measure it from the rear contact (x fwd, z up) or run "
                  "'motoekf calibrate LOG' (on a simulated race lap with the IMU 0.65 m ahead, telling it raised "
-                 "the valid share from 57 to 82 %)")
+                 "the valid share from 60 to 86 %)")
 
 
 def _notes(rd: _Reader, f: dict[str, Any]) -> list[str]:
