@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from . import __version__
-from .exit_codes import EX_IOERR, EX_SOFTWARE, EX_USAGE
+from .exit_codes import EX_CONFIG, EX_IOERR, EX_SOFTWARE, EX_USAGE
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -122,7 +122,7 @@ def guard_standard_streams() -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The command line; every exit a sysexits code with one line on stderr, never a traceback."""
-    from .config import EX_CONFIG, ConfigError
+    from .config import ConfigError
 
     guard_standard_streams()
     argv = sys.argv[1:] if argv is None else list(argv)

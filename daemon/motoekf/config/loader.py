@@ -604,12 +604,19 @@ def _notes(rd: _Reader, f: dict[str, Any]) -> list[str]:
     return notes
 
 
+def interface_problem(interface: str) -> str | None:
+    """Why a python-can interface name cannot be used (unknown to python-can: the known ones listed), or None."""
+    if interface in can.VALID_INTERFACES:
+        return None
+    return f"unknown python-can interface {short(interface)} (known: {', '.join(sorted(can.VALID_INTERFACES))})"
+
+
 def _bus(rd: _Reader, f: dict[str, Any]) -> None:
     """bus.interface, bus.channel, bus.options (python-can)."""
     interface = rd.get("bus.interface", "socketcan", str)
-    if interface not in can.VALID_INTERFACES:
-        raise rd.fail("bus.interface", f"unknown python-can interface {short(interface)} (known: "
-                      + ", ".join(sorted(can.VALID_INTERFACES)) + ")")
+    problem = interface_problem(interface)
+    if problem:
+        raise rd.fail("bus.interface", problem)
     channel = rd.get("bus.channel", "can0", (str, int))
     bus_options = rd.get("bus.options", {}, dict)
     for key in bus_options:

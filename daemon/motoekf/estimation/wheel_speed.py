@@ -682,7 +682,6 @@ def vehicle_initial_state(vp: Sequence[float]) -> list[float]:
 # --- the holders (the live objects) ----------------------------------------------------------
 
 
-
 class EncoderWheel:
     """One wheel from (cumulative tooth count, latest edge time) frames.
 

@@ -59,8 +59,9 @@ from ..bus.frame_keys import (
     message_key,
     output_messages,
 )
-from ..config import EX_CONFIG, Config, load_config
-from ..exit_codes import EX_USAGE
+from ..config import Config, load_config
+from ..config.loader import interface_problem
+from ..exit_codes import EX_CONFIG, EX_USAGE
 from .sd_notify import SystemdNotifier
 
 log = logging.getLogger("motoekf")
@@ -724,9 +725,9 @@ def run_command(args: Any) -> int:
     from ..config import ConfigError
     from .service_logging import setup_logging
 
-    if args.interface and args.interface not in can.VALID_INTERFACES:  # as the config's bus.interface is checked
-        print(f"motoekf run: --interface {args.interface[:60]!r}: unknown python-can interface (known: "
-              + ", ".join(sorted(can.VALID_INTERFACES)) + ")", file=sys.stderr)
+    problem = interface_problem(args.interface) if args.interface else None  # as the config's bus.interface
+    if problem:
+        print(f"motoekf run: --interface: {problem}", file=sys.stderr)
         return EX_USAGE  # before any logging is set up: a usage error leaves nothing behind
     setup_logging(args.verbose)
     try:
