@@ -17,14 +17,12 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
-import dataclasses
 import io
+import os
 import sys
 import tempfile
 from collections import Counter
 from pathlib import Path
-
-import yaml
 
 import bench_validity as bv  # bench/ is on sys.path
 import motoekf.attitude_pipeline_step as step
@@ -33,7 +31,7 @@ from motoekf.estimation import correction_monitor as cm
 from motoekf.estimation import innovation_monitor as im
 from motoekf.estimation.attitude_result import CONVERGING, DEGRADED, IMU_STALE, INPUT_REJECTED, SPEED_STALE, VALID
 from motoekf.offline.replay import replay_log
-from motoekf.sim.ride_simulator import SCENARIOS, simulate
+from motoekf.sim.ride_simulator import SCENARIOS
 
 _CAUSE = {"monitor": "", "corrections": ""}  # the test behind each monitor's latest alarm
 _MONITOR_UPDATE, _CORRECTIONS_UPDATE = step.monitor_update, step.corrections_update
@@ -90,11 +88,7 @@ def cause_of(status: int, st, t: float, roll_std: float, pitch_std: float, max_v
 def ride_causes(case: bv.Case, scenario: str, seed: int, duration: float) -> tuple[str, Counter]:
     """Share of the samples (after bench_validity's first SKIP_S) held by each cause on one ride."""
     with tempfile.TemporaryDirectory(prefix="bench_not_valid_") as tmp:
-        work = Path(tmp)
-        ride = simulate(scenario, bv.ride_duration(scenario, duration), seed, **case.sim)
-        log = work / "ride.log"
-        bv.write_candump(ride, log)
-        config = bv.load_config(bv.write_config(work / "config.yaml", case.config))
+        log, _, config = bv.ride_inputs(case, scenario, seed, duration, tmp, Path(tmp))
         tally: Counter = Counter()
 
         def observer(pipeline):
@@ -114,7 +108,7 @@ def ride_causes(case: bv.Case, scenario: str, seed: int, duration: float) -> tup
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--set", choices=("tuning", "held-out", "fresh", "third"), default="fresh")
+    ap.add_argument("--set", choices=tuple(bv.SETS), default="fresh")
     ap.add_argument("--cases", type=parse_names(bv.CASE_NAMES, "case"), default=None, metavar="LIST")
     ap.add_argument("--scenarios", type=parse_names(SCENARIOS, "scenario"), default=["race"], metavar="LIST")
     ap.add_argument("--seeds", type=bv._seeds, default=None, metavar="LIST")
@@ -122,15 +116,10 @@ def main() -> int:
     ap.add_argument("--jobs", "-j", type=int, default=2, metavar="N")
     ap.add_argument("--base-config", metavar="YAML", help="settings merged into the default config for every case")
     args = ap.parse_args()
-    chosen = {"tuning": bv.CASES, "held-out": bv.HELD_OUT_CASES, "fresh": bv.FRESH_CASES,
-              "third": bv.THIRD_CASES}[args.set]
-    seeds = args.seeds or list({"tuning": bv.TUNING_SEEDS, "held-out": bv.HELD_OUT_SEEDS, "fresh": bv.FRESH_SEEDS,
-                                "third": bv.THIRD_SEEDS}[args.set])
-    extra = yaml.safe_load(Path(args.base_config).read_text()) or {} if args.base_config else {}
-    cases = [dataclasses.replace(c, config=bv._merge(extra, c.config)) for c in chosen
-             if args.cases is None or c.name in args.cases]
-    jobs = [(c, s, seed) for c in cases for s in args.scenarios for seed in seeds
-            if not (s == "faults" and c.sim.get("fs_out", 100.0) != 100.0)]
+    if args.base_config:  # as bench_validity --base-config: read by write_config, in the workers too
+        os.environ["MOTOEKF_BENCH_BASE"] = os.path.abspath(args.base_config)
+    cases = [c for c in bv.SETS[args.set] if args.cases is None or c.name in args.cases]
+    jobs = bv.ride_jobs(cases, args.scenarios, args.seeds)
     with cf.ProcessPoolExecutor(max(1, args.jobs)) as pool:
         for name, tally in pool.map(ride_causes, *zip(*jobs, strict=True), [args.duration] * len(jobs)):
             n = sum(tally.values()) or 1

@@ -224,6 +224,24 @@ _SUM = ("valid_wrong_s", "valid_wrong_pitch_s")
 _MAX = ("max_valid_error_deg", "max_valid_pitch_error_deg", "paper_roll_max")
 
 
+SETS = {"tuning": CASES, "held-out": HELD_OUT_CASES, "fresh": FRESH_CASES, "third": THIRD_CASES,
+        "both": CASES + HELD_OUT_CASES}
+
+
+def case_seeds(case: Case) -> list[int]:
+    """The seeds a case runs with by default: those of its set."""
+    if case in THIRD_CASES:
+        return list(THIRD_SEEDS)
+    return list(FRESH_SEEDS if case in FRESH_CASES else HELD_OUT_SEEDS if case.held_out else TUNING_SEEDS)
+
+
+def ride_jobs(cases: list[Case], scenarios: list[str], seeds: list[int] | None) -> list[tuple[Case, str, int]]:
+    """(case, scenario, seed) of every ride (seeds: instead of each case's own); the simulator's faults assume
+    100 Hz, so a case at another rate leaves the faults ride out."""
+    return [(c, s, seed) for c in cases for s in scenarios for seed in (seeds or case_seeds(c))
+            if not (s == "faults" and c.sim.get("fs_out", 100.0) != 100.0)]
+
+
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in over.items():
@@ -246,11 +264,11 @@ def ride_duration(scenario: str, duration: float) -> float:
     return duration * 4.0 / 3.0 if scenario == "faults" else duration
 
 
-def run_ride(case: Case, scenario: str, seed: int, duration: float, tmp: str, keep: str | None) -> dict[str, Any]:
-    """Simulate, replay and compare one ride; the TruthComparison values plus case, scenario, seed."""
-    start = time.process_time()
+def ride_inputs(case: Case, scenario: str, seed: int, duration: float, tmp: str, work: Path
+                ) -> tuple[Path, Path, Any]:
+    """One case's ride simulated: its log and truth in work (the IMU mounted as the case says), and the config
+    to replay it with (written to tmp)."""
     stem = f"{case.name}.{scenario}.{seed}"
-    work = Path(keep) if keep else Path(tmp)
     log, truth = work / f"{stem}.log", work / f"{stem}.truth.csv"
     ride = simulate(scenario, ride_duration(scenario, duration), seed, **case.sim)
     if case.mount_deg is not None:
@@ -261,7 +279,15 @@ def run_ride(case: Case, scenario: str, seed: int, duration: float, tmp: str, ke
     else:
         write_candump(ride, log)
     write_truth_csv(ride, truth)
-    config = load_config(write_config(Path(tmp) / f"{stem}.yaml", case.config))
+    return log, truth, load_config(write_config(Path(tmp) / f"{stem}.yaml", case.config))
+
+
+def run_ride(case: Case, scenario: str, seed: int, duration: float, tmp: str, keep: str | None) -> dict[str, Any]:
+    """Simulate, replay and compare one ride; the TruthComparison values plus case, scenario, seed."""
+    start = time.process_time()
+    stem = f"{case.name}.{scenario}.{seed}"
+    work = Path(keep) if keep else Path(tmp)
+    log, truth, config = ride_inputs(case, scenario, seed, duration, tmp, work)
     out = io.StringIO()
     summary = replay_log(str(log), config, out, "-", str(truth), SKIP_S)
     if keep:
@@ -367,20 +393,8 @@ def main() -> int:
         parser.error(f"--duration must be more than {SKIP_S + 5.0:g} s")
     if args.keep:
         os.makedirs(args.keep, exist_ok=True)
-    chosen = {"tuning": CASES, "held-out": HELD_OUT_CASES, "fresh": FRESH_CASES, "third": THIRD_CASES,
-              "both": CASES + HELD_OUT_CASES}[args.set]
-    cases = [c for c in chosen if args.cases is None or c.name in args.cases]
-
-    def seeds(c: Case) -> list[int]:
-        if args.seeds:
-            return args.seeds
-        if c in THIRD_CASES:
-            return list(THIRD_SEEDS)
-        return list(FRESH_SEEDS if c in FRESH_CASES else HELD_OUT_SEEDS if c.held_out else TUNING_SEEDS)
-
-    # the simulator's faults assume 100 Hz: a case at another rate leaves the faults ride out
-    jobs = [(c, s, seed) for c in cases for s in args.scenarios for seed in seeds(c)
-            if not (s == "faults" and c.sim.get("fs_out", 100.0) != 100.0)]
+    cases = [c for c in SETS[args.set] if args.cases is None or c.name in args.cases]
+    jobs = ride_jobs(cases, args.scenarios, args.seeds)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="bench_validity_") as tmp, cf.ProcessPoolExecutor(args.jobs) as pool:
         futures = [pool.submit(run_ride, c, s, seed, args.duration, tmp, args.keep) for c, s, seed in jobs]
