@@ -193,7 +193,35 @@ THIRD_CASES: tuple[Case, ...] = (
          held_out=True),
 )
 THIRD_SEEDS = (301, 302, 303)
-ALL_CASES = CASES + HELD_OUT_CASES + FRESH_CASES + THIRD_CASES
+# A fourth held-out set, fixed on 2026-12-21 (fifth session) before that session's candidate was measured on the
+# tuning set (the third set above was run on the previous defaults and is now known): a superbike with wide tyres
+# and a long-wheelbase classic, an IMU with more cross-axis error and bias walk, a 6 Hz low-pass the config does not
+# know, a roll- and yaw-rate bias ramp, 200 Hz; seeds 401-403. Report only.
+_FOURTH_IMU = {"gyro_scale_error": 0.008, "accel_scale_error": 0.01, "gyro_misalignment_deg": 0.7,
+               "accel_misalignment_deg": 0.5, "gyro_bias_walk_dps": 0.005, "accel_lsb": 0.02, "gyro_lsb_dps": 0.02,
+               "vibration_accel": 3.0, "vibration_gyro_dps": 0.8, "gyro_bias_dps": (0.4, 1.0), "lowpass_hz": 6.0}
+_SUPERBIKE = {"imu_pos": (0.60, 0.0, 0.65), "cog_h": 0.60, "wheelbase": 1.41, "lean_hz": 3.0, "lean_zeta": 0.7,
+              "sideslip_per_alat": 0.0045, "front_radius": 0.30, "rear_radius": 0.315, "front_tyre_t": 0.06,
+              "rear_tyre_t": 0.10, "tyre_t": 0.09}
+_CLASSIC = {"imu_pos": (0.30, 0.0, 0.60), "cog_h": 0.62, "wheelbase": 1.62, "lean_hz": 1.3, "heave_m": 0.015,
+            "pitch_per_accel": math.radians(0.8), "front_radius": 0.33, "rear_radius": 0.33, "front_tyre_t": 0.07,
+            "rear_tyre_t": 0.09, "tyre_t": 0.08}
+FOURTH_CASES: tuple[Case, ...] = (
+    Case("h4_superbike", "superbike (IMU 0.6 m ahead of the rear contact, 0.65 m up, 0.10 m rear tyre section), IMU "
+         "0.8 %, 0.7 deg, 6 Hz low-pass (config: 7 Hz)", {**_FOURTH_IMU, **_SUPERBIKE}, held_out=True),
+    Case("h4_superbike_measured", "the same, config told the IMU position and the radii", {**_FOURTH_IMU, **_SUPERBIKE},
+         {"vehicle": {"imu_position_m": [0.60, 0.0, 0.65], "front": {"radius_m": 0.30, "crown_radius_m": 0.06},
+                      "rear": {"radius_m": 0.315, "crown_radius_m": 0.10}}}, held_out=True),
+    Case("h4_superbike_drift", "the same, yaw-rate bias 0 -> 1.5 deg/s and roll-rate 0 -> 0.5 deg/s over 60 s",
+         {**_FOURTH_IMU, **_SUPERBIKE, "gyro_bias_ramp_dps": (0.5, 0.0, 1.5), "gyro_bias_ramp_s": (6.0, 66.0)},
+         held_out=True),
+    Case("h4_classic", "long-wheelbase classic (IMU 0.3 m ahead, 0.6 m up, 0.33 m wheels, slow roll), the same IMU",
+         {**_FOURTH_IMU, **_CLASSIC}, held_out=True),
+    Case("h4_classic_200hz", "the classic, the same IMU, 200 Hz", {**_FOURTH_IMU, **_CLASSIC, "fs_out": 200.0},
+         held_out=True),
+)
+FOURTH_SEEDS = (401, 402, 403)
+ALL_CASES = CASES + HELD_OUT_CASES + FRESH_CASES + THIRD_CASES + FOURTH_CASES
 CASE_NAMES = tuple(c.name for c in ALL_CASES)
 TUNING_SEEDS = (1, 2, 3)
 HELD_OUT_SEEDS = (101, 102, 103)
@@ -225,6 +253,7 @@ _MAX = ("max_valid_error_deg", "max_valid_pitch_error_deg", "paper_roll_max")
 
 
 SETS = {"tuning": CASES, "held-out": HELD_OUT_CASES, "fresh": FRESH_CASES, "third": THIRD_CASES,
+        "fourth": FOURTH_CASES,
         "both": CASES + HELD_OUT_CASES}
 
 
@@ -232,6 +261,8 @@ def case_seeds(case: Case) -> list[int]:
     """The seeds a case runs with by default: those of its set."""
     if case in THIRD_CASES:
         return list(THIRD_SEEDS)
+    if case in FOURTH_CASES:
+        return list(FOURTH_SEEDS)
     return list(FRESH_SEEDS if case in FRESH_CASES else HELD_OUT_SEEDS if case.held_out else TUNING_SEEDS)
 
 
@@ -367,11 +398,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=_seeds, default=None, metavar="LIST",
                         help="simulator seeds (default: 1,2,3 for the tuning cases, 101,102,103 for the held-out, "
-                        "201,202,203 for the fresh set, 301,302,303 for the third)")
-    parser.add_argument("--set", choices=("tuning", "held-out", "fresh", "third", "both"), default="both",
+                        "201,202,203 for the fresh set, 301,302,303 for the third, 401,402,403 for the fourth)")
+    parser.add_argument("--set", choices=tuple(SETS), default="both",
                         help="the tuning cases (which chose the defaults), the held-out ones, the second held-out set "
-                        "(fresh: fixed before the 2026-12-21 choices), the third (fixed before the fourth session's), "
-                        "or tuning and held-out (both, default)")
+                        "(fresh: fixed before the 2026-12-21 choices), the third (fixed before the fourth "
+                        "session's), the fourth (fixed before the fifth session's), or tuning and held-out (both, "
+                        "default)")
     parser.add_argument("--cases", type=parse_names(CASE_NAMES, "case"), default=None, metavar="LIST",
                         help="comma list of cases (default: those of --set: " + ",".join(CASE_NAMES).replace("%", "%%")
                         + ")")
