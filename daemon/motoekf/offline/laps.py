@@ -17,6 +17,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..estimation.attitude_ekf import euler_rates
+
 TWO_PI = 2.0 * math.pi
 
 
@@ -53,7 +55,7 @@ def log_gyro(log: str, config, channel: str | None = None) -> tuple[np.ndarray, 
 
 def yaw_rate(est: dict[str, np.ndarray], gyro_t: np.ndarray, gyro: np.ndarray, min_speed_mps: float = 0.5
              ) -> np.ndarray:
-    """psi_dot (rad/s) at the estimate times, eq. (5): (-sin(theta) wx + cos(theta) wz) / cos(phi), the body
+    """psi_dot (rad/s) at the estimate times, eq. (5) (``euler_rates``, the filters' own): the body
     rates (rad/s, interpolated onto est["t"]) less the filter's bias estimate (the smoothed one if present),
     phi and theta the estimated roll and pitch (the smoothed ones if present); 0 where no rate is known or the
     speed is below min_speed_mps (m/s: a bike at rest does not turn, its bias would)."""
@@ -66,7 +68,11 @@ def yaw_rate(est: dict[str, np.ndarray], gyro_t: np.ndarray, gyro: np.ndarray, m
     w = [np.interp(t, gyro_t, gyro[:, i]) - np.radians(np.nan_to_num(est.get(f"bias_{a}{suffix}_dps", 0.0 * t)))
          for i, a in enumerate("xyz")]
     moving = (t >= gyro_t[0]) & (t <= gyro_t[-1]) & (np.nan_to_num(est["speed_mps"]) >= min_speed_mps)
-    return np.where(moving, (-np.sin(theta) * w[0] + np.cos(theta) * w[2]) / np.cos(phi), 0.0)
+    psi_dot = _PSI_DOT(phi, theta, w[0], w[1], w[2]) if t.size else np.zeros(0)
+    return np.where(moving, psi_dot.astype(float), 0.0)
+
+
+_PSI_DOT = np.vectorize(lambda phi, theta, wx, wy, wz: euler_rates(phi, theta, wx, wy, wz)[2], otypes=[float])
 
 
 def dead_reckon(t: np.ndarray, psi_dot: np.ndarray, speed_mps: np.ndarray) -> Track:
