@@ -36,23 +36,6 @@ def _cumtrapz(y: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(0.5 * (y[1:] + y[:-1]) * np.diff(t))])
 
 
-def log_gyro(log: str, config, channel: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The body rates of a log's usable samples through the replay path (decode, E2E, assembly; no
-    estimator): times (s) and an (n, 3) array of gyro rates (rad/s)."""
-    from ..attitude_pipeline import AttitudePipeline
-    from ..bus.can_log import LogStats, read_log
-
-    assemble = AttitudePipeline(config).assemble
-    rows = []
-    for t, arb, data, ext in read_log(log, LogStats(), frozenset(config.input_ids), channel=channel):
-        got = assemble(t, arb, data, ext)
-        if got is not None and not got[1] and not got[0].imu_stale:
-            rows.append((got[0].t, *got[0].gyro))
-    a = np.array(rows, dtype=float).reshape(-1, 4)
-    a = a[np.isfinite(a).all(axis=1)]
-    return a[:, 0], a[:, 1:]
-
-
 def yaw_rate(est: dict[str, np.ndarray], gyro_t: np.ndarray, gyro: np.ndarray, min_speed_mps: float = 0.5
              ) -> np.ndarray:
     """psi_dot (rad/s) at the estimate times, eq. (5) (``euler_rates``, the filters' own): the body
@@ -152,9 +135,11 @@ def split_laps(track: Track, tol: float = 0.10, closure: float = 0.15, min_lap_m
     return ([(0, ends[0])] if out_m <= (1.0 + tol) * length else []) + laps
 
 
-def find_laps(log: str, config, est: dict[str, np.ndarray]) -> tuple[list[tuple[int, int]], Track]:
-    """The laps of a replayed log (est: its estimate CSV's columns) and the dead-reckoned track behind them."""
-    gyro_t, gyro = log_gyro(log, config)
+def find_laps(est: dict[str, np.ndarray], gyro_track: np.ndarray) -> tuple[list[tuple[int, int]], Track]:
+    """The laps of a replayed log (est: its estimate CSV's columns; gyro_track: (n, 4) rows of t in s and the
+    body rates in rad/s the filter was given, the smoothed replay's) and the dead-reckoned track behind them."""
+    ok = np.isfinite(gyro_track).all(axis=1)
+    gyro_t, gyro = gyro_track[ok, 0], gyro_track[ok, 1:]
     track = dead_reckon(est["t"], yaw_rate(est, gyro_t, gyro), est["speed_mps"])
     return split_laps(track), track
 

@@ -351,6 +351,7 @@ class ReplaySummary:
     own_frames: int = 0  # motoekf's own output frames found in the log and left out (--frames-out)
     smoothed: dict[str, Any] | None = None  # --smooth --truth: the smoothed estimate's accuracy (smoother.py)
     smoothed_counts: dict[str, int] | None = None  # --smooth: the forward pass's records by kind
+    gyro_track: Any = None  # --smooth: (n, 4) rows of t (s) and the body rates (rad/s) the filter was given
 
     def line(self) -> str:
         """One line: every frame and every step by its fate."""

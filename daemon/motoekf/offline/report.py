@@ -232,7 +232,7 @@ def report_log(log: str, config, out_dir: Path, truth: str | None, skip_s: float
         summary = replay_smoothed(log, config, out, str(csv_path), truth, skip_s)
     est = load_csv_columns(csv_path, ("t", "roll_deg", "pitch_deg", "status", "speed_mps"))
     ref = load_csv_columns(truth, ("t", "roll_deg", "pitch_deg")) if truth else None
-    laps, track = find_laps(log, config, est)
+    laps, track = find_laps(est, summary.gyro_track)
     valid = (est["status"].astype(np.int64) & VALID) != 0
     laps_html = lap_table_html(lap_rows(est, laps, valid, track, ref), ref is not None)
     return log_section(Path(log).name, summary, est, ref, laps_html)

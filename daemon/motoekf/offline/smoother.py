@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+from array import array
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
@@ -219,6 +220,7 @@ class ForwardRecorder:
         self._fed: list[float] | None = None
         self._pending: list[float] | None = None
         self._gyro = [0.0, 0.0, 0.0]
+        self.gyro_track = array("d")  # t (s), gx, gy, gz (rad/s) of every step the filter was given, flat
         self.counts = {"start": 0, "predict": 0, "hold": 0, "none": 0, "opened": 0, "anchors": 0}
 
     def attach(self, pipeline) -> None:
@@ -233,6 +235,7 @@ class ForwardRecorder:
     def _on_step(self, t, gyro, accel, _v_wheel, _vdot_wheel, _ratio, _measure, anchor) -> None:
         """The bias filter's hook: classify the step just made and build its record."""
         s, aux, before, before_aux = self.filter.s, self.filter.aux, self._before_s, self._before_aux
+        self.gyro_track.extend((t, gyro[0], gyro[1], gyro[2]))
         if anchor is not None:  # the anchor, a measurement at the previous time, goes into the pending posterior
             step.anchor_step(before, float(anchor[0]), float(anchor[1]), float(anchor[2]), self.prm[step.K_ANCHOR_VAR])
             if self._pending is not None:
@@ -383,7 +386,9 @@ def replay_smoothed(log: str, config, out, out_name: str, truth: str | None = No
     """``replay_log`` with the smoothed columns: the forward CSV goes to a temporary file (the plain replay's rows,
     byte for byte), the forward pass is spilled and smoothed backwards, then both go to ``out`` row by row.
     Stepped in Python (the recorder looks at the filter between steps); ``--engine numba``: ReplayError 64. A
-    replay that stops part-way writes its forward rows so far to ``out`` (no smoothed columns) and re-raises."""
+    replay that stops part-way writes its forward rows so far to ``out`` (no smoothed columns) and re-raises.
+    The summary's ``gyro_track`` holds (t, gx, gy, gz) of every step the filter was given (s, rad/s; 32 bytes a
+    step, in memory: the report's lap finder reads it instead of the log a second time)."""
     from .replay import EX_USAGE, ReplayError, replay_log
 
     if engine == "numba":
@@ -422,4 +427,5 @@ def replay_smoothed(log: str, config, out, out_name: str, truth: str | None = No
         except ValueError as exc:
             raise ReplayError(str(exc)) from None
     summary.smoothed_counts = recorder.counts
+    summary.gyro_track = np.frombuffer(recorder.gyro_track, dtype=float).reshape(-1, 4)
     return summary
