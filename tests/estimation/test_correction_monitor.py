@@ -90,3 +90,20 @@ def test_quiet_once_the_sums_are_back_within_a_fraction_of_the_limits():
     assert not mon.quiet and mon.alarms == 0
     _feed(mon, 0.0, 0.0, t, t + 3.0 * tau, start=0.0)
     assert mon.quiet
+
+
+def test_the_limit_keeps_the_window_s_larger_variance():
+    """A filter unsure on the straight (4 VAR, 2 x LIMIT) that becomes sure at lean (VAR) and then undoes the
+    error it had (1.4 x LIMIT within 0.3 s): the sums undo the error of the window's start, no alarm. A filter
+    sure for 10 s (five windows) before the same corrections: an alarm."""
+    def ride(mon, t_sure):
+        t = 0.0
+        while t < 20.0:
+            var = 4.0 * VAR if t < t_sure else VAR
+            d = 1.4 * LIMIT / 30.0 if 14.0 <= t < 14.3 else 0.0
+            mon.update(t, d, 0.0, t + 10.0, var, var)
+            t += 0.01
+        return mon.alarms
+
+    assert ride(CorrectionMonitor(), 14.0) == 0
+    assert ride(CorrectionMonitor(), 4.0) == 1

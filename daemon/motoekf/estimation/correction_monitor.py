@@ -40,7 +40,8 @@ S_HAS_PREV_T, S_PREV_T = 3, 4  # time (s) of the previous update since the last 
 S_DEGRADED_UNTIL, S_ALARMS = 5, 6  # s; times the output turned degraded (kept by a reset)
 S_Q_ROLL, S_Q_PITCH = 7, 8  # leaky sums of the process noise the filter added to roll and pitch, rad^2
 S_DRIFT_ROLL, S_DRIFT_PITCH = 9, 10  # leaky sums of the gyro's systematic rate error (1 sigma) times dt, rad
-STATE_SIZE = 11
+S_VAR_ROLL, S_VAR_PITCH = 11, 12  # the largest roll and pitch variance of the window (decaying over tau_s), rad^2
+STATE_SIZE = 13
 # the constants prm
 K_TAU_S, K_SIGMAS, K_HOLD, K_SETTLE_S, K_QUIET_FRACTION, K_FLOOR = range(6)  # s, 1, s, s, 1, rad
 PRM_SIZE = 6
@@ -49,9 +50,9 @@ PRM_SIZE = 6
 @dataclass(frozen=True)
 class CorrectionParams:
     tau_s: float = 2.0
-    # the test in units of the filter's own sigma: a consistent filter's corrections over tau_s undo the gyro
-    # error it predicted over tau_s, of variance (its roll or pitch variance + the process noise added over
-    # tau_s); 3 sigma is a two-sided false-alarm rate of 0.27 % per independent window (Gaussian). Chosen on
+    # the test in units of the filter's own sigma: a consistent filter's corrections over tau_s undo the error
+    # it had when the window began and the gyro error it predicted over tau_s, of variance (its largest roll or
+    # pitch variance of the window + the process noise added over tau_s); 3 sigma is a two-sided false-alarm rate of 0.27 % per independent window (Gaussian). Chosen on
     # the tuning set (bench_bias_steps, seeds 11 and 3): 4 sigma let yaw-rate bias steps through for 56 s
     # in all against 38 s at 3 sigma (and 37 s with the former fixed 3 deg)
     sigmas: float = 3.0
@@ -77,6 +78,7 @@ def corrections_restart(s) -> None:
     s[S_HAS_PREV_T], s[S_PREV_T] = 0.0, 0.0
     s[S_Q_ROLL], s[S_Q_PITCH] = 0.0, 0.0
     s[S_DRIFT_ROLL], s[S_DRIFT_PITCH] = 0.0, 0.0
+    s[S_VAR_ROLL], s[S_VAR_PITCH] = 0.0, 0.0
 
 
 def corrections_reset(s) -> None:
@@ -99,11 +101,14 @@ def corrections_degraded(s, t: float) -> bool:
 
 def corrections_limits(s, prm, var_roll: float, var_pitch: float) -> tuple[float, float]:
     """The limits (rad) of the sums: prm[K_SIGMAS] times the std of what they may hold in a consistent filter
-    with roll and pitch variances var_roll, var_pitch (rad^2, the reported ones), at least prm[K_FLOOR]."""
+    with roll and pitch variances var_roll, var_pitch (rad^2, the reported ones) or the window's larger ones
+    (S_VAR_*: the sums undo the error the filter had when the window began, not the one it is left with), at
+    least prm[K_FLOOR]."""
     k = prm[K_SIGMAS]
     d_roll, d_pitch = s[S_DRIFT_ROLL], s[S_DRIFT_PITCH]  # systematic: the amplitudes add over the window
-    v_roll = var_roll + s[S_Q_ROLL] + d_roll * d_roll
-    v_pitch = var_pitch + s[S_Q_PITCH] + d_pitch * d_pitch
+    held_roll, held_pitch = s[S_VAR_ROLL], s[S_VAR_PITCH]
+    v_roll = (var_roll if var_roll > held_roll else held_roll) + s[S_Q_ROLL] + d_roll * d_roll
+    v_pitch = (var_pitch if var_pitch > held_pitch else held_pitch) + s[S_Q_PITCH] + d_pitch * d_pitch
     v_roll = v_roll if v_roll > 0.0 else 0.0  # NaN or below 0 (never from the filter): no allowance at all
     v_pitch = v_pitch if v_pitch > 0.0 else 0.0
     floor = prm[K_FLOOR]
@@ -135,7 +140,13 @@ def corrections_update(s, prm, t: float, d_roll: float, d_pitch: float, since_st
     s[S_Q_PITCH] += q_pitch - leak * s[S_Q_PITCH]
     s[S_DRIFT_ROLL] += rate_err_roll * dt - leak * s[S_DRIFT_ROLL]
     s[S_DRIFT_PITCH] += rate_err_pitch * dt - leak * s[S_DRIFT_PITCH]
+    s[S_VAR_ROLL] -= leak * s[S_VAR_ROLL]
+    s[S_VAR_PITCH] -= leak * s[S_VAR_PITCH]
     limit_roll, limit_pitch = corrections_limits(s, prm, var_roll, var_pitch)
+    if var_roll > s[S_VAR_ROLL]:  # NaN is not held
+        s[S_VAR_ROLL] = var_roll
+    if var_pitch > s[S_VAR_PITCH]:
+        s[S_VAR_PITCH] = var_pitch
     q = prm[K_QUIET_FRACTION]
     quiet = abs(s[S_SUM_ROLL]) <= q * limit_roll and abs(s[S_SUM_PITCH]) <= q * limit_pitch
     s[S_QUIET] = 1.0 if quiet else 0.0
