@@ -52,9 +52,10 @@ class CorrectionParams:
     tau_s: float = 2.0
     # the test in units of the filter's own sigma: a consistent filter's corrections over tau_s undo the error
     # it had when the window began and the gyro error it predicted over tau_s, of variance (its largest roll or
-    # pitch variance of the window + the process noise added over tau_s); 3 sigma is a two-sided false-alarm rate of 0.27 % per independent window (Gaussian). Chosen on
-    # the tuning set (bench_bias_steps, seeds 11 and 3): 4 sigma let yaw-rate bias steps through for 56 s
-    # in all against 38 s at 3 sigma (and 37 s with the former fixed 3 deg)
+    # pitch variance of the window + the process noise added over tau_s); 3 sigma is a two-sided false-alarm
+    # rate of 0.27 % per independent window (Gaussian). Chosen on the tuning set (bench_bias_steps, seeds 11
+    # and 3): 4 sigma let yaw-rate bias steps through for 56 s in all against 38 s at 3 sigma (and 37 s with the
+    # former fixed 3 deg)
     sigmas: float = 3.0
     # rad: the limit is never below this. The held-out set (bench_validity) lost availability with the sigma
     # test alone (circuit valid 98.7 -> 71.5 %: on straights 3 sigma is about 2 deg); 3 deg is the former fixed
