@@ -76,8 +76,9 @@ estimator:
 # The IMU as its datasheet gives it (defaults: a typical automotive MEMS IMU, Bosch MM7.10 / SMI230
 # class). The default filter's noise levels and validity tests derive from these, per unit time:
 # gyro noise -> roll/pitch process noise; bias drift -> the pitch- and yaw-rate bias walks; turn-on bias
-# -> the biases' initial std; scale factor and cross-axis -> rate-proportional process noise and an
-# accelerometer term in R; accel bias -> the std floor; bandwidth -> the delay compensated in the output.
+# -> the biases' initial std; scale factor and cross-axis -> the correction test's allowance and an
+# accelerometer term in R (as process noise too with estimator.extended.rate_error_time_s); accel bias -> the
+# std floor; bandwidth -> the delay compensated in the output.
 imu_spec:
   gyro_noise_density_dps_per_rt_hz: 0.05
   gyro_bias_drift_dps_per_rt_s: 0.003
@@ -93,7 +94,7 @@ imu_spec:
 # estimator.extended (the default filter's model errors; each also settable):
 #   model_error_mps2: [1.0, 2.0, 1.0]   # misfit of eq. (6) per axis x, y, z (tyre slip, sideslip, heave)
 #   model_error_time_s: 0.01            # its correlation time: R per sample = model_error^2 * max(1, this / Ts)
-#   rate_error_time_s: 1.0              # how long a gyro scale/cross-axis error acts unseen (a roll-in)
+#   rate_error_time_s: 0.0              # > 0: gyro scale/cross-axis errors also as process noise, white over this
 #   rate_derivative_tau_s: 0.02         # low-pass of the rates' derivative for the lever arm
 #   roll_bias_walk_dps_per_rt_s: 0.02   # the roll-rate bias also takes the roll axis' model error
 #   yaw_bias_walk_dps_per_rt_s: 0.02    # unobservable on straights: must follow a thermal drift there

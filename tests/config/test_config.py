@@ -1,8 +1,10 @@
 """Config loading: the shipped files load; every kind of error names file, key and reason."""
 
+import dataclasses
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
@@ -413,3 +415,38 @@ def test_a_control_character_anywhere_in_the_yaml_is_one_line(tmp_path, capsys, 
     err = capsys.readouterr().err.strip().splitlines()
     assert code in (0, 78) and (code == 0 or len(err) >= 1), (code, err)
     assert all(line.startswith("motoekf: ") for line in err), err  # every line is an error line, none a mark
+
+
+def _commented_defaults(text: str) -> dict:
+    """The ``#   key: value`` lines under the default config's commented ``# estimator.<section>`` headings."""
+    sections: dict = {}
+    current = None
+    for line in text.splitlines():
+        heading = line[len("# estimator."):].split()[0] if line.startswith("# estimator.") else ""
+        if heading and not heading.endswith(":"):
+            current = sections.setdefault(heading, {})
+        elif current is not None and line.startswith("#   ") and ":" in line:
+            key, value = line[4:].split("#")[0].split(":", 1)
+            current[key.strip()] = yaml.safe_load(value)
+        elif not line.startswith("#"):
+            current = None
+    return sections
+
+
+def test_the_default_config_s_commented_values_are_the_defaults(tmp_path):
+    """What the shipped config shows in comments as each setting's value is what leaving it out gives: set
+    every commented value and nothing changes."""
+    text = DEFAULT_CONFIG.read_text()
+    sections = _commented_defaults(text)
+    assert set(sections) == {"extended", "validity"} and all(len(v) >= 6 for v in sections.values())
+    doc = yaml.safe_load(text)
+    doc["dbc"] = str(load_config(DEFAULT_CONFIG).dbc_path)
+    doc.setdefault("estimator", {}).update(sections)
+    told = tmp_path / "told.yaml"
+    told.write_text(yaml.safe_dump(doc))
+    default, explicit = load_config(DEFAULT_CONFIG), load_config(told)
+    for field in ("bias_ekf", "monitor", "corrections"):  # degrees to radians and back: 1 ulp apart at most
+        told_values, default_values = (dataclasses.asdict(getattr(c, field)) for c in (explicit, default))
+        for key, value in default_values.items():
+            assert np.allclose(told_values[key], value, rtol=1e-12, atol=0.0), f"{field}.{key}"
+    assert explicit.max_valid_std == pytest.approx(default.max_valid_std, rel=1e-12)
