@@ -19,9 +19,9 @@ import yaml
 from test_replay import joined
 
 from motoekf.cli import main
-from motoekf.config import REPO_ROOT, load_config, misalignment_matrix
+from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config, misalignment_matrix
 from motoekf.offline.accuracy import accuracy
-from motoekf.offline.calibration import body_samples, estimate
+from motoekf.offline.calibration import body_samples, estimate, with_calibration
 from motoekf.sim.ride_simulator import simulate, write_candump, write_candump_for_config, write_truth_csv
 
 TRUE_DEG = (1.5, -2.0, 3.0)  # roll, pitch, yaw
@@ -176,12 +176,49 @@ def test_position_recovered(raised):
     assert code == 0
     snippet = yaml.safe_load(out)
     assert set(snippet) == {"imu_misalignment_deg", "vehicle"} and set(snippet["vehicle"]) == {"imu_position_m"}
+    assert "wheel radii: the ride gives x 0.9" in out and "configured ones, within 3%" in out  # the true radii
     x, y, z = snippet["vehicle"]["imu_position_m"]
     # measured (seed 3): x 0.70, z 1.03 m, standard errors 0.05 and 0.01 m, 3 replays; seeds 1-5: x 0.63-0.79,
     # z 0.99-1.03 (x is the weaker: steady turns tell it only against the pitch, roll-ins against the sideslip)
     assert abs(z - RAISED[2]) < 0.05 and abs(x - RAISED[0]) < 0.15, (x, z)
     assert y == 0.0 and "y left at 0" in out  # on the centre line: not told apart from 0
     assert "replays" in out and "not converged" not in out
+
+
+def test_wheels_larger_than_configured_are_told(work):
+    """The same ride on wheels 10 % larger than the config's (0.33 / 0.341 m against 0.30 / 0.31 m): the snippet
+    gives radii within 3 % of them, every other key of the wheels as configured, and the position as before.
+
+    measured (seed 3): x 1.0873 +- 0.0037 (true 1.10; the true radii read x 0.9886: the fit is 1.1-1.3 % low on
+    the simulator's rides), x 0.69 m, z 1.016 m."""
+    d, _ = work
+    ride = simulate("race", duration_s=40.0, seed=3, imu_pos=RAISED, start_still_s=4.0, front_radius=0.33,
+                    rear_radius=0.341, **AUTOMOTIVE)
+    log = d / "big_wheels.log"
+    write_candump(ride, log)
+    code, out = run_calibrate(log)
+    assert code == 0
+    vehicle = yaml.safe_load(out)["vehicle"]
+    assert vehicle["front"]["radius_m"] == pytest.approx(0.33, rel=0.03)
+    assert vehicle["rear"]["radius_m"] == pytest.approx(0.341, rel=0.03)
+    assert (vehicle["front"]["teeth"], vehicle["front"]["crown_radius_m"]) == (48, 0.06)
+    assert (vehicle["rear"]["teeth"], vehicle["rear"]["crown_radius_m"]) == (48, 0.08)
+    x, _, z = vehicle["imu_position_m"]
+    assert abs(z - RAISED[2]) < 0.05 and abs(x - RAISED[0]) < 0.15, (x, z)
+
+
+def test_radius_scale_touches_encoder_wheels_only():
+    config = load_config(DEFAULT_CONFIG)
+    scaled = with_calibration(config, radius_scale=1.1)
+    for name, wheel in config.wheels.items():
+        assert scaled.wheels[name].radius_m == pytest.approx(1.1 * wheel.radius_m)
+        assert scaled.wheels[name].crown_radius_m == wheel.crown_radius_m
+    signal = load_config(REPO_ROOT / "config" / "mm710_abs.yaml")
+    assert any(w is not None and w.speed is not None for w in signal.wheels.values())
+    kept = with_calibration(signal, radius_scale=1.1)
+    for name, wheel in signal.wheels.items():
+        if wheel is not None and wheel.speed is not None:
+            assert kept.wheels[name] == wheel
 
 
 def test_position_without_turning_is_refused(work, capsys):

@@ -50,6 +50,11 @@ config's misalignment composed with it (the total, to replace the configured val
   error at most Y_MAX_SE_M, |y| at least Y_MIN_M and Y_SIGMAS of it): a bike's IMU is usually
   on its centre line, and x and z are then fitted with y = 0.
 
+- Wheel radii (``vehicle.front/rear.radius_m``), with the position when both wheels are encoders: V and dV/dt
+  scale with the rolling radius, so their relative error is one more column of the same fit
+  (``speed_scale_regressor``) and each replay runs with the radii scaled so far. Suggested only beyond
+  RADIUS_SCALE_KEPT (the fit reads 1.1-1.3 % low on the simulator's rides of known radii).
+
 Refuses (exit 65, one line) a log without a usable standstill or without straight-line
 acceleration and braking, and (the position) one with too little rotation to tell it: a
 standard error above POSITION_MAX_SE_M on x or z (``--no-position`` leaves the position out).
@@ -94,6 +99,12 @@ POSITION_MAX_SE_M = 0.15  # a larger standard error on x or z: too little rotati
 POSITION_TOL_M = 0.01  # replays stop once the fit moves r by less than this on every axis
 POSITION_MAX_REPLAYS = 5
 POSITION_MAX_RATIO = 0.9  # Aitken's extrapolation where successive steps shrink by less than this
+SPEED_SCALE_TOL = 0.002  # ... and the speed scale by less than this
+SPEED_SCALE_EPS = 1e-3  # relative step of the speed-scale regressor's central difference
+# the radii are suggested only beyond this relative difference: on the simulator's rides with known radii the fit
+# reads 1.1-1.3 % low (40 s race, seed 3; 120 s circuit, seed 1), and a radius 1.1 % short cost a race lap's
+# valid share 78 -> 62 %, so a smaller difference is not worth a change (a tape measure is better)
+RADIUS_SCALE_KEPT = 0.03
 Y_MAX_SE_M = 0.05  # y is kept (not 0) only with a standard error at most this ...
 Y_SIGMAS = 4.0  # ... |y| at least this many of it (the error is a little optimistic: 40 s rides, seeds 1-5) ...
 Y_MIN_M = 0.05  # ... and at least this: a smaller offset moves the lever arm by < 0.05 m/s^2 per rad/s^2
@@ -262,6 +273,8 @@ class PositionFit:
     sideslip_se: float
     samples: int  # moving samples of a settled filter fitted
     blocks: int  # POSITION_BLOCK_S blocks of them
+    speed_scale: float = 0.0  # relative error of the V and dV/dt the filter was given: true = given (1 + this)
+    speed_scale_se: float = math.inf  # inf: not fitted (a wheel speed from a signal, not an encoder)
 
 
 @dataclass(frozen=True)
@@ -272,6 +285,9 @@ class Position:
     configured: tuple[float, float, float]
     replayed: tuple[tuple[float, float, float], ...]  # r of each replay, the configured one first
     change_m: float  # |fit - r| of the last replay, largest axis: below POSITION_TOL_M once converged
+    radius_scale: float = 1.0  # the encoder wheels' radii over the configured ones that the ride gives
+    radius_scale_se: float = math.inf  # its standard error (inf: not fitted)
+    radii: dict = dataclasses.field(default_factory=dict)  # by wheel: configured (radius_m, teeth, crown_radius_m)
 
     @property
     def r(self) -> tuple[float, float, float]:
@@ -279,16 +295,24 @@ class Position:
 
 
 def with_calibration(config: Config, correction: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                     imu_position: tuple[float, float, float] | None = None) -> Config:
+                     imu_position: tuple[float, float, float] | None = None, radius_scale: float = 1.0) -> Config:
     """config with the misalignment correction (rad, Euler ZXY, as ``Calibration.correction``) composed
-    into its IMU mapping and, if given, ``vehicle.imu_position_m`` set to imu_position (m, body)."""
+    into its IMU mapping, if given ``vehicle.imu_position_m`` set to imu_position (m, body), and the encoder
+    wheels' radii times radius_scale (a wheel speed from a signal is left as it is)."""
     m = misalignment_matrix(*correction)
     matrix = m @ np.asarray(config.imu_matrix, dtype=float)
     total = misalignment_angles(m @ misalignment_matrix(*config.imu_misalignment))
     bias_ekf = config.bias_ekf if imu_position is None else dataclasses.replace(
         config.bias_ekf, imu_position_m=tuple(float(v) for v in imu_position))
+    wheels = {name: dataclasses.replace(w, radius_m=w.radius_m * radius_scale) if _encoder(w) else w
+              for name, w in config.wheels.items()}
     return dataclasses.replace(config, imu_matrix=tuple(tuple(float(v) for v in row) for row in matrix),
-                               imu_misalignment=total, bias_ekf=bias_ekf)
+                               imu_misalignment=total, bias_ekf=bias_ekf, wheels=wheels)
+
+
+def _encoder(wheel) -> bool:
+    """Whether a configured wheel (or None) is an encoder, whose radius turns its rate into a speed."""
+    return wheel is not None and wheel.speed is None
 
 
 def _replay_results(pipeline: AttitudePipeline, log: str | Path, channel: str | None,
@@ -415,6 +439,18 @@ def sideslip_regressor(fs: dict[str, np.ndarray], gravity: float) -> np.ndarray:
     return np.column_stack([omega * v * a_lat, -q_dot * np.cos(phi), q_dot * np.sin(phi)])
 
 
+def speed_scale_regressor(fs: dict[str, np.ndarray], gravity: float) -> np.ndarray:
+    """Specific force (m/s^2, n x 3, body) per unit relative error of V and dV/dt (both scale with a wheel's
+    radius): eq. (6) (the step's ``measurement``) at V (1 +- eps), dV/dt (1 +- eps), central difference."""
+    def at(scale: float) -> np.ndarray:
+        h = [measurement(p, q, wx, wz, v * scale, vd * scale, gravity)[:3] for p, q, wx, wz, v, vd in zip(
+            fs["roll"].tolist(), fs["pitch"].tolist(), fs["w"][:, 0].tolist(), fs["w"][:, 2].tolist(),
+            fs["v"].tolist(), fs["vdot"].tolist(), strict=True)]
+        return np.array(h, dtype=float).reshape(-1, 3)
+
+    return (at(1.0 + SPEED_SCALE_EPS) - at(1.0 - SPEED_SCALE_EPS)) / (2.0 * SPEED_SCALE_EPS)
+
+
 def _blocks(mask: np.ndarray, t: np.ndarray, arrays: list[np.ndarray]) -> list[np.ndarray]:
     """Each array (first axis: samples) averaged over blocks of POSITION_BLOCK_S of consecutive samples of
     mask: blocks x ... each."""
@@ -456,29 +492,36 @@ def _triple(v) -> tuple[float, float, float]:
     return float(v[0]), float(v[1]), float(v[2])
 
 
-def fit_position(fs: dict[str, np.ndarray], gravity: float, crown: float = 0.0) -> PositionFit:
+def fit_position(fs: dict[str, np.ndarray], gravity: float, crown: float = 0.0,
+                 speed_scale: bool = False) -> PositionFit:
     """The IMU position (m, body, from the rear contact) and the sideslip from one replay's ``filter_samples``
-    (see the module text); gravity (m/s^2); crown: the rear tyre's crown radius (m)."""
+    (see the module text); gravity (m/s^2); crown: the rear tyre's crown radius (m); speed_scale: the relative
+    error of V and dV/dt fitted too (``speed_scale_regressor``)."""
     t = fs["t"]
     use = fs["use"] & (fs["v"] > POSITION_MIN_SPEED)
     wdot = time_derivative(fs["w"], t)
     rows = np.flatnonzero(use)
     e = np.zeros((t.size, 3))
     e[rows] = model_residuals({k: v[rows] for k, v in fs.items()}, gravity)
-    x = np.concatenate([lever_arm_regressors(fs["w"], wdot), sideslip_regressor(fs, gravity)[:, :, None]], axis=2)
-    e, x = _blocks(use, t, [e - tyre_terms(fs, wdot, crown), x])
+    cols = [lever_arm_regressors(fs["w"], wdot), sideslip_regressor(fs, gravity)[:, :, None]]
+    if speed_scale:
+        k = np.zeros((t.size, 3))
+        k[rows] = speed_scale_regressor({name: v[rows] for name, v in fs.items()}, gravity)
+        cols.append(k[:, :, None])
+    e, x = _blocks(use, t, [e - tyre_terms(fs, wdot, crown), np.concatenate(cols, axis=2)])
     if e.shape[0] < 10:
         raise CalibrationError(f"too few moving samples for the IMU position ({rows.size} above "
                                f"{POSITION_MIN_SPEED:g} m/s with a settled filter)")
     b3, se3 = _weighted_fit(e, x)
     y_kept = bool(se3[1] <= Y_MAX_SE_M and abs(b3[1]) >= max(Y_SIGMAS * se3[1], Y_MIN_M))
     if y_kept:
-        r, se, k, se_k = b3[:3], se3[:3], b3[3], se3[3]
+        r, se, rest, rest_se = b3[:3], se3[:3], b3[3:], se3[3:]
     else:
-        b2, se2 = _weighted_fit(e, x[:, :, [0, 2, 3]])
-        r, se, k, se_k = (b2[0], 0.0, b2[1]), (se2[0], se3[1], se2[1]), b2[2], se2[2]
-    return PositionFit(_triple(r), _triple(se), float(b3[1]), y_kept, float(k), float(se_k), int(rows.size),
-                       int(e.shape[0]))
+        b2, se2 = _weighted_fit(e, x[:, :, [0, 2, *range(3, x.shape[2])]])
+        r, se, rest, rest_se = (b2[0], 0.0, b2[1]), (se2[0], se3[1], se2[1]), b2[2:], se2[2:]
+    scale, scale_se = (float(rest[1]), float(rest_se[1])) if speed_scale else (0.0, math.inf)
+    return PositionFit(_triple(r), _triple(se), float(b3[1]), y_kept, float(rest[0]), float(rest_se[0]),
+                       int(rows.size), int(e.shape[0]), scale, scale_se)
 
 
 def _check_determined(fit: PositionFit) -> None:
@@ -523,25 +566,30 @@ def estimate_position(config: Config, log: str | Path, channel: str | None = Non
     configured = tuple(float(v) for v in config.bias_ekf.imu_position_m)
     rear = config.wheels.get("rear")
     crown = rear.crown_radius_m if rear is not None else 0.0
-    # p = (r (m), sideslip): each replay's filter runs with r and is given the specific force less the sideslip's
-    # and the tyre's (neglected_terms at the replay before), so that its attitude is not pulled by them
-    p, replayed, less, fits = np.array([*configured, 0.0]), [], None, []
+    radii = {name: (w.radius_m, w.teeth, w.crown_radius_m) for name, w in config.wheels.items() if _encoder(w)}
+    # the source of V an encoder (the other wheel, its fallback, too: both are scaled alike)
+    scaled = bool(radii) and all(_encoder(w) for w in config.wheels.values() if w is not None)
+    # p = (r (m), sideslip, radius scale): each replay's filter runs with r and the radii scaled, and is given the
+    # specific force less the sideslip's and the tyre's (neglected_terms at the replay before), so that its
+    # attitude is not pulled by them
+    p, replayed, less, fits = np.array([*configured, 0.0, 1.0]), [], None, []
     for _ in range(POSITION_MAX_REPLAYS):
         r = _triple(p)
         replayed.append(r)
-        fs = filter_samples(with_calibration(config, imu_position=r), log, channel, less)
-        fit = fit_position(fs, config.gravity, crown)
+        fs = filter_samples(with_calibration(config, imu_position=r, radius_scale=float(p[4])), log, channel, less)
+        fit = fit_position(fs, config.gravity, crown, speed_scale=scaled)
         _check_determined(fit)
-        f = np.array([*fit.r, fit.sideslip])
+        f = np.array([*fit.r, fit.sideslip, p[4] * (1.0 + fit.speed_scale)])
         change = float(np.abs(f[:3] - p[:3]).max())
-        if change < POSITION_TOL_M:
+        scale_se = float(p[4] * fit.speed_scale_se)
+        if change < POSITION_TOL_M and abs(f[4] - p[4]) < SPEED_SCALE_TOL:
             break
         fits.append(f)
         p = _next_position(fits)
         if len(fits) == 3:  # extrapolated: the replays after it are a new run
             fits = []
         less = (fs["t"], neglected_terms(fs, float(p[3]), config.gravity, crown))
-    return Position(fit, configured, tuple(replayed), change)
+    return Position(fit, configured, tuple(replayed), change, float(f[4]), scale_se, radii if scaled else {})
 
 
 def format_position_snippet(pos: Position) -> str:
@@ -564,7 +612,23 @@ def format_position_snippet(pos: Position) -> str:
         f"  # {y_note}",
         f"  # fitted with it, as a nuisance: tyre sideslip {f.sideslip:.4f} rad per m/s^2 of lateral acceleration; "
         f"{f.samples} moving samples, {len(pos.replayed)} replays" + converged,
+        *radius_lines(pos),
     ])
+
+
+def radius_lines(pos: Position) -> list[str]:
+    """The snippet's wheel radii: the configured encoder radii times the scale the ride gives (both alike),
+    when it is more than RADIUS_SCALE_KEPT from 1; else a comment that the ride agrees with them."""
+    if not pos.radii:
+        return ["  # wheel radii: not fitted (a wheel speed comes from a signal, whose scale is its sender's)"]
+    k, se = pos.radius_scale, pos.radius_scale_se
+    fitted = f"x {k:.4f} +- {se:.4f}"
+    if abs(k - 1.0) <= RADIUS_SCALE_KEPT:
+        return [f"  # wheel radii: the ride gives {fitted} the configured ones, within {RADIUS_SCALE_KEPT:.0%} "
+                "(the fit's own error on rides of known radii): kept"]
+    return [f"  {name}: {{teeth: {teeth}, radius_m: {r * k:.4f}, crown_radius_m: {crown:g}}}  # {fitted} the "
+            f"configured {r:g} m, the radius that makes eq. (6) fit this ride (both wheels alike; good to "
+            f"{RADIUS_SCALE_KEPT:.0%}: measure it)" for name, (r, teeth, crown) in pos.radii.items()]
 
 
 def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
