@@ -356,7 +356,8 @@ def test_a_scale_far_from_the_signals_unit_is_warned_about(tmp_path, capsys, sca
 
 def test_check_config_advises_measuring_the_imu_position_until_it_is_set(tmp_path, capsys):
     """The default filter's lever arm and reference point need the IMU's place on the bike; the default (above the
-    rear contact) is rarely right, so check-config says how to get it, once, until the config has it."""
+    rear contact) is rarely right, so check-config says how to get it, once, until the config has it. The same
+    for the example's wheel radii."""
     from motoekf.cli import main
 
     d = default_data()
@@ -364,8 +365,14 @@ def test_check_config_advises_measuring_the_imu_position_until_it_is_set(tmp_pat
     assert main(["check-config", str(path)]) == 0
     out = capsys.readouterr().out
     assert out.count("note: vehicle.imu_position_m is not set") == 1 and "motoekf calibrate" in out
+    assert out.count("note: vehicle.front.radius_m and vehicle.rear.radius_m are the example's") == 1
     d["vehicle"]["imu_position_m"] = [0.6, 0.0, 0.75]
     path = write(tmp_path, d, "set.yaml")
+    assert main(["check-config", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "imu_position_m" not in out and out.count("note:") == 1  # the radii are still the example's
+    d["vehicle"]["rear"]["radius_m"] = 0.318  # a measured wheel
+    path = write(tmp_path, d, "measured.yaml")
     assert main(["check-config", str(path)]) == 0 and "note:" not in capsys.readouterr().out
     d["estimator"]["model"] = "paper"  # the paper's filter has no lever arm
     d["vehicle"].pop("imu_position_m")

@@ -596,11 +596,22 @@ POSITION_NOTE = ("vehicle.imu_position_m is not set: the default [0, 0, 0.7] m p
                  "the valid share from 60 to 86 %)")
 
 
+# the shipped example's wheel radii (config/motoekf.yaml); the note measured on simulated rides (docs/commands.md)
+EXAMPLE_RADII_M = {"front": 0.30, "rear": 0.31}
+RADII_NOTE = ("vehicle.front.radius_m and vehicle.rear.radius_m are the example's 0.30 and 0.31 m: measure yours (the "
+              "distance the bike rolls in one wheel turn, over 2 pi) or run 'motoekf calibrate LOG' (on a simulated "
+              "race ride on wheels 10 % larger, telling them raised the valid share from 18 to 64 %)")
+
+
 def _notes(rd: _Reader, f: dict[str, Any]) -> list[str]:
     """Advice on defaults that are rarely right for a real bike (check-config prints them)."""
     notes = []
     if f.get("model") == "extended" and "vehicle.imu_position_m" not in rd.used:
         notes.append(POSITION_NOTE)
+    wheels = f.get("wheels") or {}
+    encoders = {name: w.radius_m for name, w in wheels.items() if w is not None and w.speed is None}
+    if f.get("model") == "extended" and encoders and all(EXAMPLE_RADII_M.get(n) == r for n, r in encoders.items()):
+        notes.append(RADII_NOTE)
     return notes
 
 
