@@ -221,7 +221,37 @@ FOURTH_CASES: tuple[Case, ...] = (
          held_out=True),
 )
 FOURTH_SEEDS = (401, 402, 403)
-ALL_CASES = CASES + HELD_OUT_CASES + FRESH_CASES + THIRD_CASES + FOURTH_CASES
+# A fifth held-out set, fixed on 2026-12-22 (fifth session) after the fourth was run and before any later candidate
+# was measured: a middleweight sport bike on wheels 2-3 % larger than configured, and an adventure bike with the IMU
+# high and far forward; an IMU with 1.1 % scale factor, 0.6 deg cross-axis error, 4 m/s^2 vibration and an 8 Hz
+# low-pass (config: 7 Hz); a yaw-rate bias ramp; 50 Hz; seeds 501-503. Report only.
+_FIFTH_IMU = {"gyro_scale_error": 0.011, "accel_scale_error": 0.011, "gyro_misalignment_deg": 0.6,
+              "accel_misalignment_deg": 0.6, "gyro_bias_walk_dps": 0.004, "accel_lsb": 0.01, "gyro_lsb_dps": 0.01,
+              "vibration_accel": 4.0, "vibration_gyro_dps": 0.6, "gyro_bias_dps": (0.3, 0.7), "lowpass_hz": 8.0}
+_MIDDLEWEIGHT = {"imu_pos": (0.40, 0.0, 0.75), "cog_h": 0.58, "wheelbase": 1.43, "lean_hz": 2.4, "lean_zeta": 0.7,
+                 "sideslip_per_alat": 0.0035, "front_radius": 0.306, "rear_radius": 0.319, "front_tyre_t": 0.06,
+                 "rear_tyre_t": 0.085, "tyre_t": 0.08}
+_ADVENTURE_HIGH = {"imu_pos": (0.85, 0.0, 1.05), "cog_h": 0.74, "wheelbase": 1.60, "lean_hz": 1.5, "heave_m": 0.02,
+                   "pitch_per_accel": math.radians(1.1), "sideslip_per_alat": 0.005, "front_radius": 0.30,
+                   "rear_radius": 0.31, "front_tyre_t": 0.06, "rear_tyre_t": 0.08, "tyre_t": 0.08}
+FIFTH_CASES: tuple[Case, ...] = (
+    Case("h5_middleweight", "middleweight sport bike (IMU 0.4 m ahead, 0.75 m up, wheels 2-3 % larger than "
+         "configured), IMU 1.1 %, 0.6 deg, 4 m/s^2 vibration, 8 Hz low-pass (config: 7 Hz)",
+         {**_FIFTH_IMU, **_MIDDLEWEIGHT}, held_out=True),
+    Case("h5_middleweight_measured", "the same, config told the IMU position and the radii",
+         {**_FIFTH_IMU, **_MIDDLEWEIGHT},
+         {"vehicle": {"imu_position_m": [0.40, 0.0, 0.75], "front": {"radius_m": 0.306, "crown_radius_m": 0.06},
+                      "rear": {"radius_m": 0.319, "crown_radius_m": 0.085}}}, held_out=True),
+    Case("h5_middleweight_drift", "the same, yaw-rate bias 0 -> -1.5 deg/s over 60 s",
+         {**_FIFTH_IMU, **_MIDDLEWEIGHT, "gyro_bias_ramp_dps": (0.0, 0.0, -1.5), "gyro_bias_ramp_s": (4.0, 64.0)},
+         held_out=True),
+    Case("h5_adventure_high", "adventure bike (IMU 0.85 m ahead, 1.05 m up, soft: 1.1 deg of pitch per m/s^2), the "
+         "same IMU", {**_FIFTH_IMU, **_ADVENTURE_HIGH}, held_out=True),
+    Case("h5_adventure_high_50hz", "the adventure bike, the same IMU, 50 Hz",
+         {**_FIFTH_IMU, **_ADVENTURE_HIGH, "fs_out": 50.0}, held_out=True),
+)
+FIFTH_SEEDS = (501, 502, 503)
+ALL_CASES = CASES + HELD_OUT_CASES + FRESH_CASES + THIRD_CASES + FOURTH_CASES + FIFTH_CASES
 CASE_NAMES = tuple(c.name for c in ALL_CASES)
 TUNING_SEEDS = (1, 2, 3)
 HELD_OUT_SEEDS = (101, 102, 103)
@@ -253,7 +283,7 @@ _MAX = ("max_valid_error_deg", "max_valid_pitch_error_deg", "paper_roll_max")
 
 
 SETS = {"tuning": CASES, "held-out": HELD_OUT_CASES, "fresh": FRESH_CASES, "third": THIRD_CASES,
-        "fourth": FOURTH_CASES,
+        "fourth": FOURTH_CASES, "fifth": FIFTH_CASES,
         "both": CASES + HELD_OUT_CASES}
 
 
@@ -263,6 +293,8 @@ def case_seeds(case: Case) -> list[int]:
         return list(THIRD_SEEDS)
     if case in FOURTH_CASES:
         return list(FOURTH_SEEDS)
+    if case in FIFTH_CASES:
+        return list(FIFTH_SEEDS)
     return list(FRESH_SEEDS if case in FRESH_CASES else HELD_OUT_SEEDS if case.held_out else TUNING_SEEDS)
 
 
@@ -398,12 +430,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=_seeds, default=None, metavar="LIST",
                         help="simulator seeds (default: 1,2,3 for the tuning cases, 101,102,103 for the held-out, "
-                        "201,202,203 for the fresh set, 301,302,303 for the third, 401,402,403 for the fourth)")
+                        "201,202,203 for the fresh set, 301-303 for the third, 401-403 the fourth, 501-503 the fifth)")
     parser.add_argument("--set", choices=tuple(SETS), default="both",
                         help="the tuning cases (which chose the defaults), the held-out ones, the second held-out set "
                         "(fresh: fixed before the 2026-12-21 choices), the third (fixed before the fourth "
-                        "session's), the fourth (fixed before the fifth session's), or tuning and held-out (both, "
-                        "default)")
+                        "session's), the fourth and fifth (fixed before the fifth session's candidates), or tuning and "
+                        "held-out (both, default)")
     parser.add_argument("--cases", type=parse_names(CASE_NAMES, "case"), default=None, metavar="LIST",
                         help="comma list of cases (default: those of --set: " + ",".join(CASE_NAMES).replace("%", "%%")
                         + ")")
