@@ -109,6 +109,12 @@ CASES = CASES + (
          {**_AUTOMOTIVE_TUNING, "gyro_bias_ramp_dps": (0.0, 0.0, 1.5), "gyro_bias_ramp_s": (20.0, 80.0)}),
     Case("roll_drift", "automotive IMU, roll- and pitch-rate bias 0 -> -1 / 0.8 deg/s from 20 to 80 s",
          {**_AUTOMOTIVE_TUNING, "gyro_bias_ramp_dps": (-1.0, 0.8, 0.0), "gyro_bias_ramp_s": (20.0, 80.0)}),
+    # where production IMUs sit: near the centre of mass, about half the wheelbase ahead of the rear contact
+    # (added 2026-12-22: the cases above have the IMU 0.2 m ahead at most, except imu_low_fwd)
+    Case("imu_mid", "IMU near the CoG: 0.6 m ahead, 0.65 m up, automotive IMU",
+         {**_AUTOMOTIVE_TUNING, "imu_pos": (0.60, 0.0, 0.65)}),
+    Case("imu_fwd_high", "IMU 0.8 m ahead, 0.95 m up, automotive IMU",
+         {**_AUTOMOTIVE_TUNING, "imu_pos": (0.80, 0.0, 0.95)}),
 )
 
 # The held-out set: bikes, sensors and seeds that chose nothing. Every default was chosen on CASES with
