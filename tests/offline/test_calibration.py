@@ -178,7 +178,8 @@ def test_position_recovered(raised):
     assert set(snippet) == {"imu_misalignment_deg", "vehicle"} and set(snippet["vehicle"]) == {"imu_position_m"}
     assert "wheel radii: the ride gives x 0.9" in out and "configured ones, within 3%" in out  # the true radii
     x, y, z = snippet["vehicle"]["imu_position_m"]
-    # measured (seed 3): x 0.70, z 1.03 m, standard errors 0.05 and 0.01 m, 3 replays; seeds 1-5: x 0.63-0.79,
+    # measured (seed 3): x 0.69, z 1.02 m (the radii fitted with it, x 0.9886: 0.70, 1.03 without), standard
+    # errors 0.04 and 0.01 m, 3 replays; before the radii were fitted, seeds 1-5: x 0.63-0.79,
     # z 0.99-1.03 (x is the weaker: steady turns tell it only against the pitch, roll-ins against the sideslip)
     assert abs(z - RAISED[2]) < 0.05 and abs(x - RAISED[0]) < 0.15, (x, z)
     assert y == 0.0 and "y left at 0" in out  # on the centre line: not told apart from 0

@@ -53,7 +53,8 @@ config's misalignment composed with it (the total, to replace the configured val
 - Wheel radii (``vehicle.front/rear.radius_m``), with the position when both wheels are encoders: V and dV/dt
   scale with the rolling radius, so their relative error is one more column of the same fit
   (``speed_scale_regressor``) and each replay runs with the radii scaled so far. Suggested only beyond
-  RADIUS_SCALE_KEPT (the fit reads 1.1-1.3 % low on the simulator's rides of known radii).
+  RADIUS_SCALE_KEPT (the fit reads 1.1-1.3 % low on the simulator's rides of known radii); the position is the
+  one fitted with the scaled radii either way (within 1 cm of the one without, on those rides).
 
 Refuses (exit 65, one line) a log without a usable standstill or without straight-line
 acceleration and braking, and (the position) one with too little rotation to tell it: a
