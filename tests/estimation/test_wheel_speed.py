@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from motoekf.estimation.wheel_speed import EncoderWheel, SpeedEstimate, SpeedSignalWheel, VehicleSpeed
 
@@ -451,3 +453,28 @@ def test_any_object_with_speed_is_a_wheel():
         assert repr(ea) == repr(eb)  # nan too
         sources.add(ea.source)
     assert sources == {"rear", "none"}
+
+
+@settings(max_examples=60, deadline=None)
+@given(lsb=st.sampled_from([1.0 / 64.0, 0.05, 0.1, 1.0 / 3.6]), accel=st.floats(-1.5, 1.5),
+       v0=st.floats(8.0, 60.0), rate_hz=st.sampled_from([50.0, 100.0, 200.0]))
+def test_a_quantised_speed_signal_that_repeats_its_value_does_not_run_away(lsb, accel, v0, rate_hz):
+    """An ABS speed of lsb (m/s) per count, sent with every estimator sample, repeats its value for frames on end
+    when the speed changes by less than a count between them: V stays within a count of the truth and dV/dt
+    near the true one. (Extrapolating each repeat with the smoothed dV/dt fed it back into V: on the MM5.10
+    layout V ran 7 m/s off, dV/dt to the 15 m/s^2 clip and back.)"""
+    front, rear = SpeedSignalWheel(), SpeedSignalWheel()
+    vehicle = VehicleSpeed(front, rear)
+    dt = 1.0 / rate_hz
+    worst_v = worst_a = 0.0
+    for k in range(int(6.0 * rate_hz)):
+        t = k * dt
+        v = v0 + accel * t
+        for wheel in (front, rear):
+            wheel.add_speed(t - 0.2 * dt, math.floor(v / lsb) * lsb)
+        est = vehicle.update(t)
+        if t > 1.0:
+            worst_v = max(worst_v, abs(est.speed_mps - v))
+            worst_a = max(worst_a, abs(est.accel_mps2 - accel))
+    assert worst_v <= 1.5 * lsb + abs(accel) * dt, (worst_v, lsb)
+    assert worst_a <= 2.0 + 3.0 * lsb * rate_hz / 8.0, worst_a  # the count's steps through the 8 Hz filter

@@ -367,6 +367,15 @@ def wheel_reset(w, wp) -> None:
         signal_reset(w, wp)
 
 
+def wheel_value_time(w, wp) -> float:
+    """Host time (s) of a speed-signal wheel's latest value, which may repeat the one before (a value
+    quantised coarser than the speed changes between frames); -inf for an encoder (its V is new with each
+    edge) or an absent wheel."""
+    if wp[WP_KIND] == WHEEL_SIGNAL and w[W_SIG_T] == w[W_SIG_T]:
+        return w[W_SIG_T]
+    return -math.inf
+
+
 def wheel_speed_at(w, wp, t: float) -> float:
     """Speed (m/s) of any wheel kind at host time t (s); always nan for an absent wheel."""
     kind = wp[WP_KIND]
@@ -475,8 +484,10 @@ def vehicle_reset(vs, vp) -> None:
     vs[V_LOCK] = _SRC_NONE  # the wheel that drives V while the preferred one locks under braking
 
 
-def vehicle_update_speeds(vs, vp, vf: float, vr: float, t: float, out, o: int) -> None:
-    """The estimate at host time t (s) from the wheel speeds vf, vr (m/s, nan: unavailable) into out[o:o+7]."""
+def vehicle_update_speeds(vs, vp, vf: float, vr: float, t: float, out, o: int, tf: float = -math.inf,
+                          tr: float = -math.inf) -> None:
+    """The estimate at host time t (s) from the wheel speeds vf, vr (m/s, nan: unavailable) into out[o:o+7];
+    tf, tr: the host times (s) of the wheels' latest values (``wheel_value_time``; -inf: unknown)."""
     f_ok = vf == vf
     r_ok = vr == vr
     src, v = vehicle_select(vs, vp, t, vf, vr, f_ok, r_ok)
@@ -537,8 +548,11 @@ def vehicle_update_speeds(vs, vp, vf: float, vr: float, t: float, out, o: int) -
     elif v != vs[V_V_RAW] or v < _EXTRAPOLATE_MIN_MPS:
         vs[V_V_RAW] = v
         vs[V_T_NEW] = t
-    else:  # same value again: no new information, extrapolate with the smoothed dV/dt
-        age = t - vs[V_T_NEW]
+    else:  # same value again: extrapolate with the smoothed dV/dt from the later of its change and its latest
+        # frame (a frame that repeats a quantised value is news; extrapolating past it fed dV/dt back into V
+        # until V ran off by several m/s: an ABS speed of 1/64 m/s at 100 Hz repeats below 1.6 m/s^2)
+        latest = tf if src == _SRC_FRONT else tr
+        age = t - (vs[V_T_NEW] if vs[V_T_NEW] > latest else latest)
         if 0.0 < age <= vp[VP_MAX_EXTRAPOLATE]:
             v += vs[V_X2] * age
             if v < 0.0:
@@ -566,7 +580,8 @@ def vehicle_update_speeds(vs, vp, vf: float, vr: float, t: float, out, o: int) -
 
 def vehicle_update_at(vs, vp, fw, fp, rw, rp, t: float, out, o: int) -> None:
     """``vehicle_update`` into out[o:o+7]."""
-    vehicle_update_speeds(vs, vp, wheel_speed_at(fw, fp, t), wheel_speed_at(rw, rp, t), t, out, o)
+    vehicle_update_speeds(vs, vp, wheel_speed_at(fw, fp, t), wheel_speed_at(rw, rp, t), t, out, o,
+                          wheel_value_time(fw, fp), wheel_value_time(rw, rp))
 
 
 def vehicle_update(vs, vp, fw, fp, rw, rp, t: float, out) -> None:
@@ -581,8 +596,8 @@ def vehicle_update(vs, vp, fw, fp, rw, rp, t: float, out) -> None:
 # every function of the wheel speed, for jit_compiler.jit_functions
 KERNEL_FUNCTIONS = (wheel_mask, wheel_timing_reset, wheel_timing_restart, wheel_timing_add_edge, encoder_reset,
                     encoder_restart, encoder_add_frame, encoder_speed_at, signal_reset, signal_add_speed,
-                    signal_speed_at, wheel_reset, wheel_speed_at, vehicle_select, vehicle_phi, vehicle_reset,
-                    vehicle_update_speeds, vehicle_update_at, vehicle_update)
+                    signal_speed_at, wheel_reset, wheel_value_time, wheel_speed_at, vehicle_select, vehicle_phi,
+                    vehicle_reset, vehicle_update_speeds, vehicle_update_at, vehicle_update)
 
 
 # --- the constants (set-up, may raise) --------------------------------------------------------
