@@ -42,6 +42,8 @@ MM710_CONFIG = REPO / "config" / "mm710_abs.yaml"
 MM710_DBC = REPO / "dbc" / "mm710_abs.dbc"
 INPUT_IDS = frozenset({0x100, 0x101, 0x110, 0x111})
 MM710_INPUT_IDS = frozenset({0x174, 0x178, 0x17C, 0x1A0})
+MM510_CONFIG = REPO / "config" / "mm510_abs.yaml"
+MM510_INPUT_IDS = frozenset({0x070, 0x080, 0x576, 0x343})
 ATTITUDE_ID, DIAG_ID = 0x300, 0x301
 # the simulated rides start with ~14 s of straight road; a window from 11 s has 3 s to converge, then slalom
 WINDOW = (11.0, 19.0)
@@ -355,48 +357,60 @@ def test_kernel_filters_keep_other_ids_from_the_decoder(ride, tmp_path):
 
 
 # --- 4 ---------------------------------------------------------------------------------------------
-def test_mm710_bus_layout_on_vcan(tmp_path):
-    """The MM7.10-style config (IMU 0x174/0x178/0x17C, ABS 0x1A0, trigger 0x17C): a ride simulated in that
-    layout, played onto vcan0 through `motoekf run --config config/mm710_abs.yaml`, gives attitude frames
-    that decode with its DBC, become valid after settling and follow the truth's roll."""
+# the vendor layouts: (config, DBC with its MOTOEKF_* output frames, input IDs, trigger ID, share of the settled
+# half valid at least, roll RMSE bound in deg). The MM5.10 (no pitch-rate gyro) is valid less: its output is not
+# valid for 1 s after each fast dV/dt change; replayed here, the window's settled half is 69 % valid, 0.72 deg
+LAYOUTS = {
+    "mm710": (MM710_CONFIG, MM710_DBC, MM710_INPUT_IDS, 0x17C, 0.9, 6.0),
+    "mm510": (MM510_CONFIG, DBC, MM510_INPUT_IDS, 0x576, 0.5, 6.0),
+}
+
+
+@pytest.mark.parametrize("layout", sorted(LAYOUTS))
+def test_vendor_bus_layout_on_vcan(layout, tmp_path):
+    """A vendor config (MM7.10-style: IMU 0x174/0x178/0x17C, ABS 0x1A0, trigger 0x17C; cantools' MM5.10 + ABS:
+    IMU 0x070/0x080/0x576, ABS 0x343, trigger 0x576): a ride simulated in that layout, played onto vcan0 through
+    `motoekf run --config ...`, gives attitude frames that decode with its DBC, equal the replay of the recorded
+    bus, become valid after settling and follow the truth's roll."""
     import cantools
 
     from motoekf.bus.attitude_frames import AttitudeFrameEncoder
 
     need()
-    full = tmp_path / "mm710.log"
-    run([*MOTOEKF, "simulate", "--config", str(MM710_CONFIG), "--scenario", "slalom", "--duration", "20",
+    config, dbc, input_ids, trigger, min_valid, max_rmse = LAYOUTS[layout]
+    full = tmp_path / f"{layout}.log"
+    run([*MOTOEKF, "simulate", "--config", str(config), "--scenario", "slalom", "--duration", "20",
          "--seed", "3", "--out", str(full)])
-    log = tmp_path / "mm710.window.log"
+    log = tmp_path / f"{layout}.window.log"
     trim_log(full, log, *WINDOW)
-    t_triggers = [fr.t for fr in read_log_frames(log) if fr.arb == 0x17C]
+    t_triggers = [fr.t for fr in read_log_frames(log) if fr.arb == trigger]
     truth = {}
     with open(full.with_suffix(".truth.csv"), newline="") as f:
         for row in csv.DictReader(f):
             truth[round(float(row["t"]), 6)] = float(row["roll_deg"])
     truth_roll = [truth[round(t, 6)] for t in t_triggers]
-    db = cantools.database.load_file(str(MM710_DBC))
-    res = play_through_service(tmp_path, log, MM710_CONFIG, db, MM710_INPUT_IDS, "mm710")
+    db = cantools.database.load_file(str(dbc))
+    res = play_through_service(tmp_path, log, config, db, input_ids, layout)
 
-    live = attitude_signals(cantools_decode(MM710_DBC, res["recorded"]))
+    live = attitude_signals(cantools_decode(dbc, res["recorded"]))
     assert live, "cantools decode printed no MOTOEKF_ATTITUDE line"
     rec_csv = tmp_path / "recorded.csv"
-    run([*MOTOEKF, "replay", str(res["recorded"]), "--config", str(MM710_CONFIG), "--out", str(rec_csv)])
+    run([*MOTOEKF, "replay", str(res["recorded"]), "--config", str(config), "--out", str(rec_csv)])
     encoder = AttitudeFrameEncoder(db, "MOTOEKF_ATTITUDE")
     expected = quantised_replay(rec_csv, encoder, db)
     assert len(expected) + encoder.pacer.suppressed == len(t_triggers)
     answers, stats = pair_with_replay(live, expected)
-    print(f"[mm710] {stats}")
+    print(f"[{layout}] {stats}")
     settled = range(int(len(answers) * 0.5), len(answers))  # 4 s in: past the 3 s settling
     valid = [i for i in settled if answers[i]["Valid"] == 1]
     err = [answers[i]["Roll"] - truth_roll[answers[i]["_step"]] for i in valid]
     rmse = rms(err)
-    print(f"[mm710] settled half: {len(valid)}/{len(settled)} "
+    print(f"[{layout}] settled half: {len(valid)}/{len(settled)} "
           f"valid; roll RMSE vs truth {rmse:.2f} deg (truth roll up to {max(map(abs, truth_roll)):.0f} deg); "
           f"last diag {res['last_diag']}")
-    assert len(valid) >= 0.9 * len(settled)
+    assert len(valid) >= min_valid * len(settled)
     assert max(abs(truth_roll[i]) for i in settled) > 20, "the window has no lean to follow"
-    assert rmse < 6.0
+    assert rmse < max_rmse
     assert res["last_diag"]["FramesReceived"] == res["n_inputs"] and res["last_diag"]["DecodeErrors"] == 0
 
 
