@@ -35,7 +35,10 @@ def odd_log(path, seed: int = 3, n: int = 600, final_newline: bool = True):
 
 
 def stats_dict(s: LogStats) -> dict:
-    return dataclasses.asdict(s)
+    """The log's statistics, less how far a reader has read (its chunks differ where --strict stops it)."""
+    d = dataclasses.asdict(s)
+    d.pop("bytes_read")
+    return d
 
 
 def block_frames(blocks: list[FrameBlock]) -> list[tuple[float, int, bytes, bool]]:

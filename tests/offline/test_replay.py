@@ -280,3 +280,47 @@ def test_a_log_without_one_usable_timestamp_says_so(tmp_path, capsys, stamp):
     assert main(["replay", str(bad), "--out", str(tmp_path / "out.csv")]) == 65
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "has a usable timestamp" in err and "BadTimestamps" in err, err
+
+
+class _Terminal:
+    """stdout and stderr in one, as a terminal shows them (isatty True)."""
+
+    def __init__(self):
+        self.text = []
+
+    def write(self, s):
+        self.text.append(s)
+        return len(s)
+
+    def flush(self):
+        pass
+
+    def isatty(self):
+        return True
+
+
+def test_a_replay_on_a_terminal_shows_its_progress_and_clears_it(rides, tmp_path, monkeypatch):
+    """One log: a bar of the file's bytes on stderr, blanked before the summary line; several: the logs' bar is
+    blanked before each log's lines, which start a line of their own. The CSVs are the same as off a terminal."""
+    log = rides["circuit"][1]
+    quiet = tmp_path / "quiet.csv"
+    assert main(["replay", str(log), "--out", str(quiet), "--engine", "python"]) == 0
+    term = _Terminal()
+    monkeypatch.setattr(sys, "stdout", term)
+    monkeypatch.setattr(sys, "stderr", term)
+    out = tmp_path / "shown.csv"
+    assert main(["replay", str(log), "--out", str(out), "--engine", "python"]) == 0
+    text = "".join(term.text)
+    assert f"\rreplay {log.name} [" in text and "%" in text
+    summary = text.index(f"{log}: ")
+    assert text[:summary].rstrip(" ").endswith("\r")  # the bar's line blanked, the cursor at its start
+    assert out.read_bytes() == quiet.read_bytes()
+    term.text.clear()
+    other = tmp_path / "other.log"
+    other.write_bytes(log.read_bytes())
+    assert main(["replay", str(log), str(other), "--out-dir", str(tmp_path / "many"), "--engine", "python"]) == 0
+    text = "".join(term.text)
+    for path in (log, other):
+        before = text[:text.index(f"{path}: ")]
+        assert before == "" or before.rstrip(" ").endswith("\r") or before.endswith("\n"), repr(before[-80:])
+    assert "replay 2 logs [" in text

@@ -95,6 +95,7 @@ class LogStats:
     channel: str | None = None  # the interface kept (selected, or the only one), once known
     dropped: dict[str, int] = field(default_factory=dict)  # frames lost per interface (candump DROPCOUNT lines)
     notes: list[str] = field(default_factory=list)  # how the log was read, where it matters (DELTA_NOTE)
+    bytes_read: int = field(default=0, compare=False)  # how far a candump text log (decompressed) is read: progress
 
     @property
     def dropped_frames(self) -> int:
@@ -410,13 +411,15 @@ class _ChannelGate:
             raise LogError(f"{self.name}: no frame on interface {self.selected!r}; the log has {names}", EX_USAGE)
 
 
-def _bounded_lines(raw: IO[bytes], encoding: str = "ascii") -> Iterator[str | int]:
+def _bounded_lines(raw: IO[bytes], encoding: str = "ascii", stats: LogStats | None = None) -> Iterator[str | int]:
     """Lines of a binary stream (without their newline), read CHUNK_BYTES at a time; a line longer
     than MAX_LINE comes as its length (an int) instead, never held whole in memory; -1 (and the end)
-    after MAX_RUN_WITHOUT_NEWLINE bytes without a line break."""
+    after MAX_RUN_WITHOUT_NEWLINE bytes without a line break. ``stats.bytes_read`` counts the bytes read."""
     pending, skipping = "", 0  # the unfinished last line of the previous chunk; or the length of an overlong one
     while True:
         chunk = raw.read(CHUNK_BYTES)
+        if stats is not None:
+            stats.bytes_read += len(chunk)
         if not chunk:
             break
         lines = chunk.decode(encoding, errors="replace").split("\n")
@@ -462,7 +465,7 @@ def read_candump(path: str | Path, stats: LogStats | None = None, ids: frozenset
     parse = _parse_fields if clock is None else partial(_parse_fields, clock=clock)
     extras = _LineExtras(stats)
     try:
-        for line in _bounded_lines(f):
+        for line in _bounded_lines(f, stats=stats):
             number += 1
             if line.__class__ is int:
                 if line < 0:

@@ -454,6 +454,7 @@ def read_candump_blocks(path: str | Path, stats: LogStats | None = None, ids: fr
                 data = f.read(chunk_bytes)
             except OSError as exc:
                 raise LogError(f"{name}:{parser.number + 1}: read error: {exc.strerror or exc}", 74) from None
+            stats.bytes_read += len(data)
             if not data:
                 if skipping:
                     yield parser.overlong(skipping)

@@ -39,6 +39,13 @@ class ProgressBar:
                           f"{now - self.start:6.1f} s")
         self.stream.flush()
 
+    def clear(self) -> None:
+        """Blank the bar's line (before other lines are printed on the terminal); the next update redraws it."""
+        if self.enabled and self._last >= 0.0:
+            self.stream.write("\r" + " " * (len(self.label) + self.width + 20) + "\r")
+            self.stream.flush()
+            self._last = -1.0
+
     def close(self) -> None:
         if not self.enabled:
             return

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -24,7 +25,16 @@ import numpy as np
 
 from ..attitude_pipeline import VALID, AttitudePipeline, AttitudeResult
 from ..bus.attitude_frames import AttitudeFrameEncoder, DiagnosticsFrameEncoder
-from ..bus.can_log import STDIN, ExactASCWriter, Frame, LogError, LogFormatError, LogStats, read_log
+from ..bus.can_log import (
+    CANDUMP_SUFFIXES,
+    STDIN,
+    ExactASCWriter,
+    Frame,
+    LogError,
+    LogFormatError,
+    LogStats,
+    read_log,
+)
 from ..config import DEFAULT_CONFIG, Config, ConfigError, load_config
 from ..config.command_files import OutputError, OutputFile, check_outputs, input_problem
 from ..estimation.attitude_result import DEGRADED, INPUT_REJECTED
@@ -409,8 +419,8 @@ def no_step_reason(log: str, config: Config, stats: LogStats, decode_errors: int
 def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str | None = None, skip_s: float = 0.0,
                strict: bool = False, channel: str | None = None, frames_out: str | None = None,
                engine: str = "auto", frames_path: str | None = None,
-               observer: Callable[[AttitudePipeline], Callable[[AttitudeResult], None]] | None = None
-               ) -> ReplaySummary:
+               observer: Callable[[AttitudePipeline], Callable[[AttitudeResult], None]] | None = None,
+               progress: ProgressBar | None = None) -> ReplaySummary:
     """One log through a fresh pipeline: CSV rows to ``out``; ReplayError / LogError / LogFormatError on failure.
 
     ``engine`` (batch_replay.ENGINES): how a candump log's frames are stepped, the same results either way.
@@ -418,6 +428,7 @@ def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str 
     command line gives a temporary file renamed into place on success). A run that stops part-way
     has written every row so far to ``out``; its exception carries ``rows_written`` and ``stopped_at`` (s).
     ``observer(pipeline)``, when given, returns a callable that sees every result in order (``--smooth``).
+    ``progress``: a bar of the log's bytes (its total the file's size), updated as its blocks are read.
     """
     pipeline = AttitudePipeline(config)
     on_result = observer(pipeline) if observer is not None else None
@@ -488,6 +499,8 @@ def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str 
                 if len(rows) >= 4096:
                     write("".join(rows))
                     rows.clear()
+                    if progress is not None:
+                        progress.update(stats.bytes_read)
                 if comparison is not None:
                     comparison.add_result(r)
                 if recorder is not None:
@@ -568,8 +581,10 @@ def _out_path(log: str, args: argparse.Namespace) -> str:
     return str(Path(log).with_suffix(".estimate.csv"))
 
 
-def _replay_one(log: str, out_path: str, config: Config, args: argparse.Namespace) -> tuple[int, list[str], str]:
-    """(exit status, lines for stdout, lines for stderr or '') of one log; never raises.
+def _replay_one(log: str, out_path: str, config: Config, args: argparse.Namespace,
+                progress: bool = False) -> tuple[int, list[str], str]:
+    """(exit status, lines for stdout, lines for stderr or '') of one log; never raises. ``progress``: a bar on
+    stderr while a candump text file is read (on a terminal only).
 
     The CSV and the frames file are written whole or not at all (config.command_files.OutputFile):
     a replay that stops part-way keeps its rows in NAME.partial.csv and says so.
@@ -582,10 +597,12 @@ def _replay_one(log: str, out_path: str, config: Config, args: argparse.Namespac
     run = replay_log
     if getattr(args, "smooth", False):
         from .smoother import replay_smoothed as run
+    bar = _log_bar(log) if progress else None
     try:
         if csv_file is None:
             summary = run(log, config, sys.stdout, "<stdout>", args.truth, args.skip, args.strict,
-                          args.channel, args.frames_out, args.engine, frames_file.path if frames_file else None)
+                          args.channel, args.frames_out, args.engine, frames_file.path if frames_file else None,
+                          progress=bar)
         else:
             problem = input_problem(log)
             if problem:
@@ -596,7 +613,8 @@ def _replay_one(log: str, out_path: str, config: Config, args: argparse.Namespac
                 raise ReplayError(f"{out_path}: cannot write: {exc.strerror or exc}", 73) from None
             try:
                 summary = run(log, config, out, out_path, args.truth, args.skip, args.strict, args.channel,
-                              args.frames_out, args.engine, frames_file.path if frames_file else None)
+                              args.frames_out, args.engine, frames_file.path if frames_file else None,
+                              progress=bar)
             finally:
                 _close_output(out, out_path, failed=sys.exc_info()[0] is not None)
     except BrokenPipeError:
@@ -604,6 +622,9 @@ def _replay_one(log: str, out_path: str, config: Config, args: argparse.Namespac
     except (LogFormatError, LogError, ReplayError, OSError) as exc:
         code, message = _failure(exc, log)
         return code, [], message + _kept_rows(exc, out_path, csv_file, frames_file)
+    finally:
+        if bar is not None:  # the summary lines take its place
+            bar.clear()
     try:
         for output in (csv_file, frames_file):
             if output is not None:
@@ -626,6 +647,18 @@ def _replay_one(log: str, out_path: str, config: Config, args: argparse.Namespac
         lines.append(format_smoothed_rows(summary.smoothed))
     failed = args.strict and (summary.stats.malformed or summary.warning())
     return (EX_DATAERR if failed else 0), lines, "\n".join(errs)
+
+
+def _log_bar(log: str) -> ProgressBar | None:
+    """A bar of a candump text file's bytes on stderr when that is a terminal; None for other logs or a pipe."""
+    if log == STDIN or Path(log).suffix.lower() not in CANDUMP_SUFFIXES:
+        return None
+    try:
+        size = os.path.getsize(log)
+    except OSError:
+        return None
+    bar = ProgressBar(f"replay {Path(log).name}", size)
+    return bar if bar.enabled else None
 
 
 def _close_output(out: TextIO, name: str, failed: bool) -> None:
@@ -745,9 +778,14 @@ def replay_command(args: argparse.Namespace) -> int:
             status = code
 
     if not several:
-        show(*_replay_one(logs[0], outs[0], config, args))
+        show(*_replay_one(logs[0], outs[0], config, args, progress=True))
         return status
     bar = ProgressBar(f"replay {len(logs)} logs", len(logs))
+    shown = show
+
+    def show(code: int, lines: list[str], err: str) -> None:  # noqa: F811 - the same, with the bar's line blanked
+        bar.clear()
+        shown(code, lines, err)
     if args.jobs == 1:
         for i, (log, out) in enumerate(zip(logs, outs, strict=True)):
             show(*_replay_one(log, out, config, args))

@@ -382,7 +382,7 @@ def _write_merged(forward: Path, smoothed: RecordSpill, out, out_name: str, comp
 
 def replay_smoothed(log: str, config, out, out_name: str, truth: str | None = None, skip_s: float = 0.0,
                     strict: bool = False, channel: str | None = None, frames_out: str | None = None,
-                    engine: str = "auto", frames_path: str | None = None):
+                    engine: str = "auto", frames_path: str | None = None, progress=None):
     """``replay_log`` with the smoothed columns: the forward CSV goes to a temporary file (the plain replay's rows,
     byte for byte), the forward pass is spilled and smoothed backwards, then both go to ``out`` row by row.
     Stepped in Python (the recorder looks at the filter between steps); ``--engine numba``: ReplayError 64. A
@@ -406,7 +406,7 @@ def replay_smoothed(log: str, config, out, out_name: str, truth: str | None = No
             with open(forward, "w", encoding="utf-8", newline="\n") as f:
                 try:
                     summary = replay_log(log, config, f, out_name, truth, skip_s, strict, channel, frames_out,
-                                         "python", frames_path, observer=observe)
+                                         "python", frames_path, observer=observe, progress=progress)
                 except Exception:
                     f.flush()
                     with open(forward, encoding="utf-8", newline="\n") as rows:
