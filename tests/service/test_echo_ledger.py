@@ -73,12 +73,14 @@ def test_the_service_counts_a_second_sender_with_our_payload(tmp_path):
 
 
 def test_on_an_interface_that_marks_its_echoes_an_unmarked_twin_frame_is_foreign():
-    """python-can's virtual bus marks our own frames is_rx False: a frame identical to ours but unmarked is a second
-    sender's (two motoekf instances on one bus send identical payloads, counters in step)."""
+    """python-can's virtual bus, told to receive_own_messages, marks our own frames is_rx False: a frame identical
+    to ours but unmarked is a second sender's (two motoekf instances on one bus send identical payloads, counters in
+    step)."""
     from motoekf.config import DEFAULT_CONFIG, load_config
     from motoekf.service.live_service import AttitudeService
 
-    config = dataclasses.replace(load_config(DEFAULT_CONFIG), interface="virtual")
+    config = dataclasses.replace(load_config(DEFAULT_CONFIG), interface="virtual",
+                                 bus_options={"receive_own_messages": True})
     service = AttitudeService(config, bus_factory=lambda c: None, clock=lambda: 10.0)
     frame_id = config.db.get_message_by_name("MOTOEKF_ATTITUDE").frame_id
     service._echoes.sent(frame_id, b"\x00" * 8, 10.0)
@@ -86,3 +88,42 @@ def test_on_an_interface_that_marks_its_echoes_an_unmarked_twin_frame_is_foreign
     assert service.counters.foreign_output_frames == 0  # marked: ours
     service.handle_message(can.Message(arbitration_id=frame_id, data=b"\x00" * 8, is_extended_id=False, is_rx=True))
     assert service.counters.foreign_output_frames == 1
+
+
+def test_where_our_own_frames_never_come_back_every_frame_on_our_ids_is_foreign():
+    """socketcan and virtual as the service opens them (receive_own_messages off) never hand back what it sent:
+    frames on our output IDs are another sender's, is_rx False (socketcan: sent from this host) or not, even with
+    our payload; with receive_own_messages set in bus.options, is_rx False is ours again."""
+    from motoekf.config import DEFAULT_CONFIG, load_config
+    from motoekf.service.live_service import OWN_NEVER, AttitudeService, own_echo_rule
+
+    base = load_config(DEFAULT_CONFIG)
+    for interface in ("socketcan", "virtual"):
+        config = dataclasses.replace(base, interface=interface)
+        assert own_echo_rule(config) == OWN_NEVER
+        assert own_echo_rule(dataclasses.replace(config, bus_options={"receive_own_messages": True})) != OWN_NEVER
+        service = AttitudeService(config, bus_factory=lambda c: None, clock=lambda: 10.0)
+        frame_id = config.db.get_message_by_name("MOTOEKF_ATTITUDE").frame_id
+        service._echoes.sent(frame_id, b"\x00" * 8, 10.0)
+        for is_rx in (False, True):
+            service.handle_message(can.Message(arbitration_id=frame_id, data=b"\x00" * 8, is_extended_id=False,
+                                               is_rx=is_rx))
+        assert service.counters.foreign_output_frames == 2, interface
+    assert own_echo_rule(dataclasses.replace(base, interface="slcan")) != OWN_NEVER
+
+
+def test_socketcan_told_to_receive_own_messages_takes_only_what_the_ledger_holds():
+    """socketcan with receive_own_messages marks every frame from this host is_rx False, ours and a local twin's:
+    one of ours sent, its echo is ours, the same payload once more (a second motoekf on this PC) foreign."""
+    from motoekf.config import DEFAULT_CONFIG, load_config
+    from motoekf.service.live_service import AttitudeService
+
+    config = dataclasses.replace(load_config(DEFAULT_CONFIG), interface="socketcan",
+                                 bus_options={"receive_own_messages": True})
+    service = AttitudeService(config, bus_factory=lambda c: None, clock=lambda: 10.0)
+    frame_id = config.db.get_message_by_name("MOTOEKF_ATTITUDE").frame_id
+    service._echoes.sent(frame_id, b"\x00" * 8, 10.0)
+    for expected in (0, 1):
+        service.handle_message(can.Message(arbitration_id=frame_id, data=b"\x00" * 8, is_extended_id=False,
+                                           is_rx=False))
+        assert service.counters.foreign_output_frames == expected

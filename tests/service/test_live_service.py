@@ -171,7 +171,9 @@ def fuzz_frames(config, n: int, seed: int = 1234) -> tuple[list[can.Message], di
 def test_fuzz_hundred_thousand_frames_of_everything(config):
     """1e5+ frames of every kind of bad input: nothing escapes (not even into the loop's guard),
     nothing non-finite is sent, every frame is counted in exactly one outcome, and a clean ride
-    afterwards is valid again."""
+    afterwards is valid again. (On an interface that hands back our own frames, so that the fuzz's is_rx False
+    frames on our output IDs are our echoes: socketcan and virtual, as opened, never do.)"""
+    config = dataclasses.replace(config, interface="udp_multicast")
     msgs, expect = fuzz_frames(config, 100_000)
     tail = steady_turn_frames(config.db, 3.0, t0=msgs[-1].timestamp + 10.0)
     results = []
@@ -592,6 +594,9 @@ def test_a_second_instance_on_the_same_channel_is_noticed(config, caplog):
 
 
 def test_one_instance_alone_counts_no_foreign_frames(config):
+    """On an interface that echoes our frames without is_rx=False (udp_multicast does: socketcan and virtual, as
+    the service opens them, never hand our frames back), every echo is told from a foreign frame."""
+    config = dataclasses.replace(config, interface="udp_multicast")
     frames = steady_turn_frames(config.db, 1.0)
     echo = []
     bus = FakeBus(frames)
@@ -827,3 +832,19 @@ def test_run_refuses_an_unknown_interface_override_in_one_line(capsys, name):
     assert main(["run", "--interface", name, "--channel", "x"]) == 64
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "unknown python-can interface" in err and "socketcan" in err, err
+
+
+@pytest.mark.parametrize("interface,foreign", [("socketcan", 3), ("virtual", 3), ("udp_multicast", 0)])
+def test_a_frame_sent_from_this_host_on_our_output_id_is_foreign_where_our_own_never_come_back(
+        config, interface, foreign):
+    """python-can's socketcan marks every frame sent from this host is_rx False, another process's too (a second
+    motoekf on the logger PC, canplayer); the service opens it without receive_own_messages, so none of those is
+    ours: all counted as foreign. Where echoes of ours do come (udp_multicast), is_rx False still means ours."""
+    cfg = dataclasses.replace(config, interface=interface)
+    frames = steady_turn_frames(cfg.db, 0.5)
+    twin = [can.Message(arbitration_id=0x300, data=bytes(8), is_extended_id=False, is_rx=False) for _ in range(3)]
+    bus = FakeBus(frames[:40] + twin + frames[40:])
+    clock = FakeClock()
+    service = AttitudeService(cfg, bus_factory=lambda c: bus, clock=clock)
+    drive(service, clock, len(bus.items), dt=0.0025)
+    assert service.counters.foreign_output_frames == foreign

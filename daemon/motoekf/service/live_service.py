@@ -209,7 +209,21 @@ def _where(exc: BaseException) -> str:
 
 # s: an echo of one of our frames comes back within this (ms; udp_multicast under load: more), or not at all
 ECHO_WINDOW_S = 1.0
-MARKS_OWN_ECHOES = frozenset({"virtual"})  # python-can sets is_rx False on what this echoes of ours
+# How a frame on our output IDs is told from our own echo, per interface as the service opens it (python-can):
+# socketcan and virtual never hand a bus what it sent unless bus.options sets receive_own_messages; with it,
+# virtual marks exactly our own frames is_rx False, while socketcan marks every frame sent from this host so
+# (another process's too: a second motoekf on the logger PC), so there only the ledger of what we sent tells.
+# Other interfaces: python-can's is_rx False where the driver marks our frames, else the ledger.
+OWN_NEVER, OWN_MARKED, OWN_LEDGER, OWN_MARKED_OR_LEDGER = "never", "marked", "ledger", "marked or ledger"
+
+
+def own_echo_rule(config: Config) -> str:
+    """Which frames on our output IDs can be our own echoes on this config's bus (OWN_*)."""
+    if config.interface in ("socketcan", "virtual"):
+        if not config.bus_options.get("receive_own_messages"):
+            return OWN_NEVER
+        return OWN_MARKED if config.interface == "virtual" else OWN_LEDGER
+    return OWN_MARKED_OR_LEDGER
 
 
 class EchoLedger:
@@ -299,9 +313,9 @@ class AttitudeService:
         self._faults: dict[str, _Fault] = {}
         self._foreign_logged = False
         self._suppressed_logged = False
-        # what we sent lately, for telling our unmarked echoes from another sender's frames; on an interface that
-        # marks its echoes (is_rx False), an unmarked frame on our IDs is never ours
-        self._echoes = EchoLedger(0.0 if config.interface in MARKS_OWN_ECHOES else ECHO_WINDOW_S)
+        # what we sent lately, for telling our unmarked echoes from another sender's frames (not kept where
+        # nothing we send comes back: own_echo_rule, for the config running now)
+        self._echoes = EchoLedger()
         self.last_result: AttitudeResult | None = None
         self._trust_flags = 0  # DEGRADED | INPUT_REJECTED of the last result that was valid or flagged
         self._trust_since = 0.0
@@ -507,7 +521,8 @@ class AttitudeService:
             self.counters.tx_errors += 1
             self._fault("send", exc)
             return False
-        self._echoes.sent(frame_id | EXTENDED_FLAG if extended else frame_id, bytes(data), self.clock())
+        if own_echo_rule(self.config) in (OWN_LEDGER, OWN_MARKED_OR_LEDGER):
+            self._echoes.sent(frame_id | EXTENDED_FLAG if extended else frame_id, bytes(data), self.clock())
         if self._tx_trouble is not None:
             log.info("transmit recovered (%s)", self._tx_trouble)
             self._tx_trouble = None
@@ -619,7 +634,7 @@ class AttitudeService:
     # --- main loop -----------------------------------------------------------------------
     def _foreign(self, msg: can.Message, key: int) -> None:
         """A frame with one of our output keys reached us: count it unless it is our own echo."""
-        if msg.is_rx is False or self._echoes.echoed(key, bytes(msg.data), self.clock()):
+        if self._own_echo(msg, key):
             # python-can marks our own frames is_rx=False; some interfaces echo them without it
             c = self.pipeline.decoder.counters
             c.received += 1
@@ -631,6 +646,15 @@ class AttitudeService:
             log.error("another sender on our output ID %s on %s %s (a second motoekf on this bus?): "
                       "consumers see two attitude streams; counted as ForeignOutputFrames",
                       key_text(key), self.config.interface, self.config.channel)
+
+    def _own_echo(self, msg: can.Message, key: int) -> bool:
+        """Whether a frame on one of our output keys is our own echo (own_echo_rule)."""
+        rule = own_echo_rule(self.config)
+        if rule == OWN_NEVER:
+            return False
+        if rule != OWN_LEDGER and msg.is_rx is False:
+            return True
+        return rule != OWN_MARKED and self._echoes.echoed(key, bytes(msg.data), self.clock())
 
     def handle_message(self, msg: can.Message) -> AttitudeResult | None:
         """Feed one received message to the pipeline and answer its result, if any (``_answer``)."""
