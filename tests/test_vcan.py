@@ -455,3 +455,41 @@ def test_extended_ids_on_vcan(ride, tmp_path):
     assert rc == 0, f"SIGTERM: the service exited {rc}; stderr:\n{service.stderr()[-3000:]}"
     assert n_triggers > 500 and len(answers(recorded)) == n_triggers
     assert not [fr for fr in recorded if fr.arb in (ATTITUDE_ID, DIAG_ID) and not fr.extended]
+
+
+# --- 6 ---------------------------------------------------------------------------------------------
+def test_a_second_motoekf_on_the_same_pc_is_noticed_on_vcan(ride, tmp_path):
+    """Two `motoekf run` on vcan0 answer the same input frames: each sees the other's attitude frames on its own
+    output ID, which python-can's socketcan marks is_rx False (sent from this host) like an echo of its own would
+    be, and says so once (the error line, STATUS=FOREIGN)."""
+    need()
+    log = tmp_path / "window.log"
+    trim_log(ride, log, *WINDOW)
+    n_triggers = sum(1 for fr in read_log_frames(log) if fr.arb == 0x101)
+    dirs = [tmp_path / "a", tmp_path / "b"]
+    for d in dirs:
+        d.mkdir()
+    services = [Service(d, CONFIG) for d in dirs]
+    dump = None
+    try:
+        for s in services:
+            s.wait_ready()
+        dump = Candump(tmp_path / "twins.recorded.log")
+        dump.wait_ready()
+        run(["canplayer", "-I", str(log), f"{VCAN}=can0"], timeout=600)
+        answered = lambda: sum(1 for fr in dump.frames() if fr.arb == ATTITUDE_ID) >= 2 * n_triggers  # noqa: E731
+        wait_for(answered, 360, f"{2 * n_triggers} attitude frames from the two services", interval=1.0,
+                 alive=lambda: services[0].problem() or services[1].problem())
+        time.sleep(1.5)  # one more STATUS= each
+        codes = [s.stop() for s in services]
+    finally:
+        if dump is not None:
+            dump.stop()
+        for s in services:
+            s.close()
+    print(f"[twins] {n_triggers} triggers, {sum(1 for fr in dump.frames() if fr.arb == ATTITUDE_ID)} attitude frames")
+    assert codes == [0, 0]
+    for s in services:
+        assert s.stderr().count("another sender on our output ID") == 1, s.stderr()[-2000:]
+        status = [line for d in s.datagrams for line in d.splitlines() if line.startswith("STATUS=")]
+        assert any("FOREIGN" in line for line in status), status[-3:]
