@@ -346,8 +346,9 @@ class RecordingBus:
 
 
 def test_our_own_extended_frames_echoed_back_are_not_foreign(default_layouts):
-    """An interface that echoes what we sent (without is_rx=False): recognised as ours by ID, kind and payload."""
-    config = load_config(default_layouts[2])
+    """An interface that echoes what we sent (without is_rx=False; udp_multicast does, socketcan and virtual as
+    the service opens them never hand our frames back): recognised as ours by ID, kind and payload."""
+    config = dataclasses.replace(load_config(default_layouts[2]), interface="udp_multicast")
     bus = RecordingBus()
     service = AttitudeService(config, bus_factory=lambda c: bus)
     service.bus = bus
