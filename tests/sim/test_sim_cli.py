@@ -100,3 +100,27 @@ def test_simulate_writes_big_endian_inputs_and_replay_reads_them_alike(tmp_path)
         assert main(["replay", str(log), "--config", str(config), "--out", str(tmp_path / f"{name}.csv")]) == 0
         csv[name] = (tmp_path / f"{name}.csv").read_text()
     assert csv["be"] == csv["le"] and csv["be"].count("\n") > 700
+
+
+def test_demo_never_overwrites_a_file_it_did_not_write(tmp_path: Path, capsys):
+    """--out-dir pointing at a folder of the user's with a circuit.log in it: refused, one line, exit 73, the file
+    as it was; the demo's own folder is rewritten by the next demo; the config itself as an output is refused."""
+    mine = tmp_path / "rides"
+    mine.mkdir()
+    (mine / "circuit.log").write_text("my ride\n")
+    fast = ["--duration", "6", "--speedup", "1000"]
+    assert main(["demo", *fast, "--out-dir", str(mine)]) == 73
+    _one_line_error(capsys, "circuit.log", "not a folder the demo wrote")
+    assert (mine / "circuit.log").read_text() == "my ride\n"
+    assert sorted(p.name for p in mine.iterdir()) == ["circuit.log"]
+    own = tmp_path / "demo"
+    assert main(["demo", *fast, "--out-dir", str(own)]) == 0
+    assert main(["demo", *fast, "--out-dir", str(own)]) == 0  # its own files: rewritten
+    capsys.readouterr()
+    config = tmp_path / "cfg"
+    config.mkdir()
+    (config / "circuit.log").write_text((REPO_ROOT / "config" / "motoekf.yaml").read_text().replace(
+        "dbc: motoekf.dbc", f"dbc: {REPO_ROOT / 'dbc' / 'motoekf.dbc'}"))
+    (config / ".motoekf-demo").write_text("")
+    assert main(["demo", *fast, "--config", str(config / "circuit.log"), "--out-dir", str(config)]) == 73
+    _one_line_error(capsys, "is the input")

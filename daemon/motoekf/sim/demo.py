@@ -23,6 +23,8 @@ import can
 from ..attitude_pipeline import AttitudeResult
 from ..bus.can_log import read_log
 from ..config import DEFAULT_CONFIG, load_config
+from ..config.command_files import OutputError, check_outputs
+from ..exit_codes import EX_CANTCREAT
 from ..offline.replay import compare_with_truth, format_accuracy_table, results_to_columns
 from ..service.live_service import AttitudeService
 
@@ -54,6 +56,44 @@ def _truth_roll_at(truth: dict, t: float) -> tuple[float, float]:
     return float(truth["roll_deg"][i]), float(truth["pitch_deg"][i])
 
 
+DEMO_MARK = ".motoekf-demo"  # in a folder the demo wrote: its files there are the demo's own
+
+
+def demo_files(out: Path, scenario: str) -> list[Path]:
+    """Every file the demo writes into out for a scenario."""
+    return [out / f"{scenario}{suffix}" for suffix in (".log", ".truth.csv", ".live.csv", ".png", ".estimate.csv")] + [
+        out / "report.html"]
+
+
+def foreign_files(out: Path, scenario: str, inputs: list[str]) -> str | None:
+    """Why the demo must not write into out (one line), or None: one of its files is an input (the config, a
+    DBC), or already there in a folder the demo did not write (DEMO_MARK): a user's file, never overwritten."""
+    files = demo_files(out, scenario)
+    try:
+        check_outputs([("the config or DBC", p) for p in inputs], [("--out-dir's", str(f)) for f in files])
+    except OutputError as exc:
+        return str(exc)
+    if out.exists() and not (out / DEMO_MARK).exists() and not _older_demo(out, scenario):
+        there = [f for f in files if f.exists() or f.is_symlink()]
+        if there:
+            return (f"{there[0]} is already there and {out} is not a folder the demo wrote: choose another "
+                    "--out-dir (nothing was written)")
+    return None
+
+
+def _older_demo(out: Path, scenario: str) -> bool:
+    """A folder a demo wrote before DEMO_MARK existed: its truth CSV starts with the simulator's header (so does
+    a folder of ``motoekf simulate`` output: the simulator's files either way, nothing a user recorded)."""
+    from .ride_simulator import TRUTH_COLUMNS
+
+    truth = out / f"{scenario}.truth.csv"
+    try:
+        with open(truth, encoding="ascii", errors="replace") as f:
+            return truth.is_file() and f.readline(4096).strip() == ",".join(TRUTH_COLUMNS)
+    except OSError:
+        return False
+
+
 def demo_command(args: argparse.Namespace) -> int:
 
     from ..offline.accuracy import load_csv_columns
@@ -77,7 +117,16 @@ def demo_command(args: argparse.Namespace) -> int:
         return EX_USAGE
     config = load_config(args.config or DEFAULT_CONFIG)
     out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    problem = foreign_files(out, args.scenario, [str(args.config or DEFAULT_CONFIG), *map(str, config.dbc_paths)])
+    if problem:
+        print(f"motoekf: {problem}", file=sys.stderr)
+        return EX_CANTCREAT
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / DEMO_MARK).write_text("written by motoekf demo: its files here may be rewritten by the next one\n")
+    except OSError as exc:
+        print(f"motoekf: {out}: {exc.strerror or exc}", file=sys.stderr)
+        return EX_CANTCREAT
     log, truth_path = out / f"{args.scenario}.log", out / f"{args.scenario}.truth.csv"
     print(f"1/4 simulating a {args.duration:.0f} s '{args.scenario}' ride (seed {args.seed}) ...", flush=True)
     ride = simulate(args.scenario, duration_s=args.duration, seed=args.seed, faults=args.faults)
