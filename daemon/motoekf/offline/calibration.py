@@ -406,13 +406,18 @@ def lever_arm_regressors(w: np.ndarray, wdot: np.ndarray) -> np.ndarray:
     return np.stack(cols, axis=2)
 
 
-def model_residuals(fs: dict[str, np.ndarray], gravity: float) -> np.ndarray:
-    """a - h (m/s^2, n x 3, body): the specific force less eq. (6) (the step's ``measurement``) at the
-    filter's attitude, rates, V and dV/dt, without the lever arm (r = 0)."""
-    h = [measurement(p, q, wx, wz, v, vd, gravity)[:3] for p, q, wx, wz, v, vd in zip(
+def predicted_force(fs: dict[str, np.ndarray], gravity: float, speed_scale: float = 1.0) -> np.ndarray:
+    """Eq. (6) (the step's ``measurement``, m/s^2, n x 3, body) at the filter's attitude and rates, with V and
+    dV/dt times speed_scale, without the lever arm (r = 0)."""
+    h = [measurement(p, q, wx, wz, v * speed_scale, vd * speed_scale, gravity)[:3] for p, q, wx, wz, v, vd in zip(
         fs["roll"].tolist(), fs["pitch"].tolist(), fs["w"][:, 0].tolist(), fs["w"][:, 2].tolist(),
         fs["v"].tolist(), fs["vdot"].tolist(), strict=True)]
-    return fs["accel"] - np.array(h, dtype=float).reshape(-1, 3)
+    return np.array(h, dtype=float).reshape(-1, 3)
+
+
+def model_residuals(fs: dict[str, np.ndarray], gravity: float) -> np.ndarray:
+    """a - h (m/s^2, n x 3, body): the specific force less eq. (6) (``predicted_force``)."""
+    return fs["accel"] - predicted_force(fs, gravity)
 
 
 def tyre_terms(fs: dict[str, np.ndarray], wdot: np.ndarray, crown: float) -> np.ndarray:
@@ -442,14 +447,9 @@ def sideslip_regressor(fs: dict[str, np.ndarray], gravity: float) -> np.ndarray:
 
 def speed_scale_regressor(fs: dict[str, np.ndarray], gravity: float) -> np.ndarray:
     """Specific force (m/s^2, n x 3, body) per unit relative error of V and dV/dt (both scale with a wheel's
-    radius): eq. (6) (the step's ``measurement``) at V (1 +- eps), dV/dt (1 +- eps), central difference."""
-    def at(scale: float) -> np.ndarray:
-        h = [measurement(p, q, wx, wz, v * scale, vd * scale, gravity)[:3] for p, q, wx, wz, v, vd in zip(
-            fs["roll"].tolist(), fs["pitch"].tolist(), fs["w"][:, 0].tolist(), fs["w"][:, 2].tolist(),
-            fs["v"].tolist(), fs["vdot"].tolist(), strict=True)]
-        return np.array(h, dtype=float).reshape(-1, 3)
-
-    return (at(1.0 + SPEED_SCALE_EPS) - at(1.0 - SPEED_SCALE_EPS)) / (2.0 * SPEED_SCALE_EPS)
+    radius): ``predicted_force`` at V (1 +- eps), dV/dt (1 +- eps), central difference."""
+    up, down = (predicted_force(fs, gravity, 1.0 + sign * SPEED_SCALE_EPS) for sign in (1.0, -1.0))
+    return (up - down) / (2.0 * SPEED_SCALE_EPS)
 
 
 def _blocks(mask: np.ndarray, t: np.ndarray, arrays: list[np.ndarray]) -> list[np.ndarray]:
