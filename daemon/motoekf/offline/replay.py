@@ -767,9 +767,12 @@ def replay_command(args: argparse.Namespace) -> int:
     to_stdout = STDIN in outs  # the CSV goes to standard output: the summary goes to stderr
     report: TextIO = sys.stderr if to_stdout else sys.stdout
     status = 0
+    bar: ProgressBar | None = None  # several logs: their bar, blanked before each log's lines
 
     def show(code: int, lines: list[str], err: str) -> None:
         nonlocal status
+        if bar is not None:
+            bar.clear()
         if lines:
             print("\n".join(lines), file=report, flush=True)
         if err:
@@ -781,11 +784,6 @@ def replay_command(args: argparse.Namespace) -> int:
         show(*_replay_one(logs[0], outs[0], config, args, progress=True))
         return status
     bar = ProgressBar(f"replay {len(logs)} logs", len(logs))
-    shown = show
-
-    def show(code: int, lines: list[str], err: str) -> None:  # noqa: F811 - the same, with the bar's line blanked
-        bar.clear()
-        shown(code, lines, err)
     if args.jobs == 1:
         for i, (log, out) in enumerate(zip(logs, outs, strict=True)):
             show(*_replay_one(log, out, config, args))
