@@ -738,6 +738,8 @@ def replay_command(args: argparse.Namespace) -> int:
         usage = "'-' (standard input) cannot be one of several logs"
     elif args.out and args.out_dir:
         usage = "give --out or --out-dir, not both"
+    elif not all(logs):
+        usage = "a LOG is an empty name: give a log file, or '-' for standard input"
     elif args.jobs < 1:
         usage = f"--jobs must be >= 1, got {args.jobs}"
     elif args.frames_out == STDIN:

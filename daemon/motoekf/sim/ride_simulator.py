@@ -1055,6 +1055,8 @@ def simulate_command(args: argparse.Namespace) -> int:
 
     t_start = time.perf_counter()
     problem = check_ride_arguments(args)
+    if problem is None and (not args.out or args.truth == ""):
+        problem = "--out and --truth need a file name, not an empty one"
     if problem:
         print(f"motoekf: {problem}", file=sys.stderr)
         return EX_USAGE
