@@ -19,19 +19,46 @@ from __future__ import annotations
 
 import math
 
+from ..vector_layout import VectorLayout
+
 REFUSED = -1.0  # sample_interval: the sample is not taken (counted as rejected)
 
-# the flat state s of filter_step
-S_PHI, S_THETA, S_P11, S_P12, S_P22 = range(5)  # rad, rad^2
-S_PREV_T, S_PWX, S_PWY, S_PWZ, S_HAS_PREV = range(5, 10)  # the previous sample taken: t (s), gyro (rad/s), 1.0/0.0
-S_E1, S_E2, S_E3, S_NIS = range(10, 14)  # last innovation (m/s^2) and its NIS
-S_RESETS, S_REJECTED, S_START = range(14, 17)  # counters; time of the first sample since the last (re)start or NaN
+# the flat state s of filter_step (the paper's P is indexed from 1: p11 is roll's variance)
+STATE = VectorLayout("S_", "STATE_SIZE", "s", """
+    phi,theta       rad     roll and pitch
+    p11,p12,p22     rad^2   their covariance
+    prev_t          s       the previous sample taken: its time
+    pwx,pwy,pwz     rad/s   ... its body rates
+    has_prev        flag    ... there is one
+    e1,e2,e3        m/s^2   the last innovation per body axis
+    nis             1       its normalised innovation squared
+    resets          count   re-initialisations after a gap
+    rejected        count   samples refused (non-finite, time not advancing)
+    start           s       the first sample since the last (re)start (NaN: none)
+""")
+# generated from STATE by `python -m motoekf.vector_layout --write`: edit STATE, not these lines
+(S_PHI, S_THETA, S_P11, S_P12, S_P22, S_PREV_T, S_PWX, S_PWY, S_PWZ, S_HAS_PREV, S_E1, S_E2, S_E3, S_NIS, S_RESETS,
+ S_REJECTED, S_START) = range(17)
 STATE_SIZE = 17
+# end of generated STATE
+STATE.verify(globals())
+
 # the constants prm of filter_step
-K_Q11, K_Q22, K_IR1, K_IR2, K_IR3 = range(5)  # Q = diag(q11, q22) added per step (eq. 18), R^-1's diagonal
-K_GRAV, K_MAX_ROLL, K_MAX_PITCH, K_MAX_GAP = range(5, 9)  # m/s^2, rad, rad, s
-K_PHI0, K_THETA0, K_P0_11, K_P0_22 = range(9, 13)  # initial state (rad) and variances (rad^2)
+PRM = VectorLayout("K_", "PRM_SIZE", "prm", """
+    q11,q22         rad^2   Q = diag(q11, q22), added per step (eq. 18)
+    ir1,ir2,ir3     (m/s^2)^-2  R^-1's diagonal
+    grav            m/s^2   gravity
+    max_roll,max_pitch  rad  the attitude's limits
+    max_gap         s       a longer interval re-initialises
+    phi0,theta0     rad     the initial state
+    p0_11,p0_22     rad^2   its variances
+""")
+# generated from PRM by `python -m motoekf.vector_layout --write`: edit PRM, not these lines
+(K_Q11, K_Q22, K_IR1, K_IR2, K_IR3, K_GRAV, K_MAX_ROLL, K_MAX_PITCH, K_MAX_GAP, K_PHI0, K_THETA0, K_P0_11,
+ K_P0_22) = range(13)
 PRM_SIZE = 13
+# end of generated PRM
+PRM.verify(globals())
 
 
 def sample_interval(prev_t: float | None, t: float, inputs_sum: float, max_gap_s: float) -> float:

@@ -31,20 +31,41 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .state_slot import ConstantsSlot, StateSlot
+from ..vector_layout import ConstantsSlot, VectorLayout
 
 # the flat state s
-S_SUM_ROLL, S_SUM_PITCH = 0, 1  # leaky sums of the roll and pitch corrections, rad
-S_QUIET = 2  # 1.0 when the sums are within quiet_fraction of the limits, else 0.0
-S_HAS_PREV_T, S_PREV_T = 3, 4  # time (s) of the previous update since the last restart
-S_DEGRADED_UNTIL, S_ALARMS = 5, 6  # s; times the output turned degraded (kept by a reset)
-S_Q_ROLL, S_Q_PITCH = 7, 8  # leaky sums of the process noise the filter added to roll and pitch, rad^2
-S_DRIFT_ROLL, S_DRIFT_PITCH = 9, 10  # leaky sums of the gyro's systematic rate error (1 sigma) times dt, rad
-S_VAR_ROLL, S_VAR_PITCH = 11, 12  # the largest roll and pitch variance of the window (decaying over tau_s), rad^2
+STATE = VectorLayout("S_", "STATE_SIZE", "s", """
+    sum_roll,sum_pitch  rad  leaky sums of the roll and pitch corrections
+    quiet           flag    the sums are within quiet_fraction of the limits
+    has_prev_t      flag    there was an update since the last restart
+    prev_t          s       its time
+    degraded_until  s       the output is degraded until then
+    alarms          count   times the output turned degraded (kept by a reset)
+    q_roll,q_pitch  rad^2   leaky sums of the process noise the filter added to roll and pitch
+    drift_roll,drift_pitch  rad  leaky sums of the gyro's systematic rate error (1 sigma) times dt
+    var_roll,var_pitch  rad^2  the largest roll and pitch variance of the window (decaying over tau_s)
+""")
+# generated from STATE by `python -m motoekf.vector_layout --write`: edit STATE, not these lines
+(S_SUM_ROLL, S_SUM_PITCH, S_QUIET, S_HAS_PREV_T, S_PREV_T, S_DEGRADED_UNTIL, S_ALARMS, S_Q_ROLL, S_Q_PITCH,
+ S_DRIFT_ROLL, S_DRIFT_PITCH, S_VAR_ROLL, S_VAR_PITCH) = range(13)
 STATE_SIZE = 13
+# end of generated STATE
+STATE.verify(globals())
+
 # the constants prm
-K_TAU_S, K_SIGMAS, K_HOLD, K_SETTLE_S, K_QUIET_FRACTION, K_FLOOR = range(6)  # s, 1, s, s, 1, rad
+PRM = VectorLayout("K_", "PRM_SIZE", "prm", """
+    tau_s           s       the sums' leak (the window)
+    sigmas          1       the limit, in sigmas of the filter's own std
+    hold            s       how long an alarm holds
+    settle_s        s       no alarm this soon after a start
+    quiet_fraction  1       the sums within this fraction of the limits are quiet
+    floor           rad     the limit is at least this
+""")
+# generated from PRM by `python -m motoekf.vector_layout --write`: edit PRM, not these lines
+(K_TAU_S, K_SIGMAS, K_HOLD, K_SETTLE_S, K_QUIET_FRACTION, K_FLOOR) = range(6)
 PRM_SIZE = 6
+# end of generated PRM
+PRM.verify(globals())
 
 
 @dataclass(frozen=True)
@@ -170,9 +191,9 @@ class CorrectionMonitor:
     Holds the state ``s`` and constants ``prm`` of the functions above.
     """
 
-    quiet = StateSlot(S_QUIET, bool)  # the sums are back within quiet_fraction of the limits
-    degraded_until = StateSlot(S_DEGRADED_UNTIL)  # s
-    alarms = StateSlot(S_ALARMS, int)  # times the output turned degraded
+    quiet = STATE.slot("quiet")  # the sums are back within quiet_fraction of the limits
+    degraded_until = STATE.slot("degraded_until")  # s
+    alarms = STATE.slot("alarms")  # times the output turned degraded
 
     params = ConstantsSlot(corrections_parameters)  # setting them rewrites prm in place
 

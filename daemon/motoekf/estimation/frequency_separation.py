@@ -20,17 +20,36 @@ from __future__ import annotations
 
 import math
 
+from ..vector_layout import VectorLayout
 from .attitude_ekf import STANDARD_GRAVITY
-from .state_slot import StateSlot
 
 DEFAULT_CROSSOVER_HZ = 0.02
 
 # the flat state s
-S_ROLL, S_HAS_PREV_T, S_PREV_T, S_PREV_WX = range(4)  # roll (rad); the previous step: has, t (s), wx (rad/s)
+STATE = VectorLayout("S_", "STATE_SIZE", "s", """
+    roll            rad     the baseline's roll
+    has_prev_t      flag    there was a step since the reset
+    prev_t          s       its time
+    prev_wx         rad/s   its roll rate
+""")
+# generated from STATE by `python -m motoekf.vector_layout --write`: edit STATE, not these lines
+(S_ROLL, S_HAS_PREV_T, S_PREV_T, S_PREV_WX) = range(4)
 STATE_SIZE = 4
+# end of generated STATE
+STATE.verify(globals())
+
 # the constants prm
-K_CROSSOVER_HZ, K_TAU, K_GRAVITY, K_MAX_GAP_S = range(4)  # Hz, s (1 / (2 pi crossover)), m/s^2, s
+PRM = VectorLayout("K_", "PRM_SIZE", "prm", """
+    crossover_hz    Hz      the complementary filter's crossover
+    tau             s       1 / (2 pi crossover)
+    gravity         m/s^2   gravity
+    max_gap_s       s       a longer interval restarts
+""")
+# generated from PRM by `python -m motoekf.vector_layout --write`: edit PRM, not these lines
+(K_CROSSOVER_HZ, K_TAU, K_GRAVITY, K_MAX_GAP_S) = range(4)
 PRM_SIZE = 4
+# end of generated PRM
+PRM.verify(globals())
 
 
 def kinematic_roll(speed: float, yaw_rate: float, gravity: float = STANDARD_GRAVITY) -> float:
@@ -87,11 +106,11 @@ class FrequencySeparationRoll:
     Holds the state ``s`` and constants ``prm`` of the functions above.
     """
 
-    crossover_hz = StateSlot(K_CROSSOVER_HZ, float, "prm")  # Hz
-    tau = StateSlot(K_TAU, float, "prm")  # s
-    gravity = StateSlot(K_GRAVITY, float, "prm")  # m/s^2
-    max_gap_s = StateSlot(K_MAX_GAP_S, float, "prm")  # s
-    roll = StateSlot(S_ROLL)  # rad
+    crossover_hz = PRM.slot("crossover_hz")  # Hz
+    tau = PRM.slot("tau")  # s
+    gravity = PRM.slot("gravity")  # m/s^2
+    max_gap_s = PRM.slot("max_gap_s")  # s
+    roll = STATE.slot("roll")  # rad
 
     def __init__(
         self,

@@ -30,25 +30,50 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from .state_slot import StateSlot
+from ..vector_layout import VectorLayout
 
 RING_CAPACITY = 1024  # samples waiting out tail_s, at most
 
 # the flat state s
-S_BIAS_X, S_BIAS_Y, S_BIAS_Z = range(3)  # the bias to subtract, rad/s
-S_UPDATES = 3  # standstills that produced a bias estimate (a count)
-S_HAS_RATE, S_RATE_X, S_RATE_Y, S_RATE_Z, S_RATE_T = range(4, 9)  # the rates low-passed over motion_tau_s: has,
-# rad/s, time (s) of the last sample
-S_HAS_START, S_START = 9, 10  # in a standstill since S_START (s)
-S_SUM_X, S_SUM_Y, S_SUM_Z, S_N = range(11, 15)  # sum of the rates taken (rad/s) and their number
-S_HAS_FIRST, S_FIRST_USED, S_COUNTED = range(15, 18)  # time (s) of the first sample taken; counted in S_UPDATES
-S_HEAD, S_COUNT = 18, 19  # ring buffer: slot of the oldest waiting sample, the number waiting
-S_RING = 20  # RING_CAPACITY slots of (t in s, gx, gy, gz in rad/s) from here
-STATE_SIZE = S_RING + 4 * RING_CAPACITY
-# the constants prm
-K_MIN_S, K_LEAD_S, K_TAIL_S, K_MAX_RATE, K_ENABLED, K_MOTION_TAU_S = range(6)  # s, s, s, rad/s, 1.0/0.0, s
-PRM_SIZE = 6
+STATE = VectorLayout("S_", "STATE_SIZE", "s", f"""
+    bias_x,bias_y,bias_z  rad/s  the bias to subtract
+    updates         count   standstills that produced a bias estimate
+    has_rate        flag    the rates low-passed over motion_tau_s exist
+    rate_x,rate_y,rate_z  rad/s  the rates low-passed over motion_tau_s
+    rate_t          s       the time of their last sample
+    has_start       flag    in a standstill ...
+    start           s       ... since then
+    sum_x,sum_y,sum_z  rad/s  sum of the rates taken
+    n               count   their number
+    has_first       flag    a sample was taken in this standstill
+    first_used      s       the time of the first one
+    counted         flag    this standstill is counted in updates
+    head            count   ring buffer: slot of the oldest waiting sample
+    count           count   ... the number waiting
+    ring[{4 * RING_CAPACITY}]  s  RING_CAPACITY slots of (t in s, gx, gy, gz in rad/s)
+""")
+# generated from STATE by `python -m motoekf.vector_layout --write`: edit STATE, not these lines
+(S_BIAS_X, S_BIAS_Y, S_BIAS_Z, S_UPDATES, S_HAS_RATE, S_RATE_X, S_RATE_Y, S_RATE_Z, S_RATE_T, S_HAS_START, S_START,
+ S_SUM_X, S_SUM_Y, S_SUM_Z, S_N, S_HAS_FIRST, S_FIRST_USED, S_COUNTED, S_HEAD, S_COUNT) = range(20)
+S_RING = 20  # [4096]
+STATE_SIZE = 4116
+# end of generated STATE
+STATE.verify(globals())
 
+# the constants prm
+PRM = VectorLayout("K_", "PRM_SIZE", "prm", """
+    min_s           s       a standstill with at least this much usable samples gives an estimate
+    lead_s          s       the samples this soon after a standstill began are not used
+    tail_s          s       nor those this soon before it ended
+    max_rate        rad/s   a faster rate is motion, not a standstill
+    enabled         flag    the estimate is made at all
+    motion_tau_s    s       the rates' low-pass for the motion test
+""")
+# generated from PRM by `python -m motoekf.vector_layout --write`: edit PRM, not these lines
+(K_MIN_S, K_LEAD_S, K_TAIL_S, K_MAX_RATE, K_ENABLED, K_MOTION_TAU_S) = range(6)
+PRM_SIZE = 6
+# end of generated PRM
+PRM.verify(globals())
 
 def gyro_bias_parameters(min_s: float, lead_s: float, tail_s: float, max_rate: float, enabled: bool,
                          motion_tau_s: float) -> list[float]:
@@ -137,13 +162,13 @@ class StandstillGyroBias:
     Holds the state ``s`` and constants ``prm`` of the functions above.
     """
 
-    updates = StateSlot(S_UPDATES, int)  # standstills that produced a bias estimate
-    min_s = StateSlot(K_MIN_S, float, "prm")
-    lead_s = StateSlot(K_LEAD_S, float, "prm")
-    tail_s = StateSlot(K_TAIL_S, float, "prm")
-    max_rate = StateSlot(K_MAX_RATE, float, "prm")
-    enabled = StateSlot(K_ENABLED, bool, "prm")
-    motion_tau_s = StateSlot(K_MOTION_TAU_S, float, "prm")
+    updates = STATE.slot("updates")  # standstills that produced a bias estimate
+    min_s = PRM.slot("min_s")
+    lead_s = PRM.slot("lead_s")
+    tail_s = PRM.slot("tail_s")
+    max_rate = PRM.slot("max_rate")
+    enabled = PRM.slot("enabled")
+    motion_tau_s = PRM.slot("motion_tau_s")
 
     def __init__(
         self,

@@ -30,25 +30,54 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .state_slot import ConstantsSlot, StateSlot
+from ..vector_layout import ConstantsSlot, VectorLayout
 
 # the flat state s
-S_FAST = 0  # 3 slots: the innovations low-passed over tau_s (m/s^2, body x, y, z)
-S_SLOW = 3  # 3 slots: ... over open_tau_s
-S_SLIP, S_SLIP_SLOW, S_BASE, S_LONG = range(6, 10)  # roll-in allowance over tau_s, over open_tau_s; the lateral
-# misfit's long-run level; the dV/dt uncertainty over tau_s (all m/s^2)
-S_HAS_PREV_T, S_PREV_T = 10, 11  # time (s) of the previous update
-S_DEGRADED_UNTIL, S_OPEN_ROLL, S_OPEN_PITCH = range(12, 15)  # s; 1.0/0.0
-S_ALARMS = 15  # times the output turned degraded (kept by a reset)
-S_SENSOR = 16  # 3 slots: the allowance for the sensor's and the lever arm's misfit (m/s^2, x, y, z) over tau_s
+STATE = VectorLayout("S_", "STATE_SIZE", "s", """
+    fast[3]         m/s^2   the innovations low-passed over tau_s (body x, y, z)
+    slow[3]         m/s^2   ... over open_tau_s
+    slip            m/s^2   the roll-in allowance over tau_s
+    slip_slow       m/s^2   ... over open_tau_s
+    base            m/s^2   the lateral misfit's long-run level
+    long            m/s^2   the dV/dt uncertainty over tau_s
+    has_prev_t      flag    there was an update since the reset
+    prev_t          s       its time
+    degraded_until  s       the output is degraded until then
+    open_roll,open_pitch  flag  let the roll-/pitch-rate bias move fast
+    alarms          count   times the output turned degraded (kept by a reset)
+    sensor[3]       m/s^2   the allowance for the sensor's and the lever arm's misfit (x, y, z) over tau_s
+""")
+# generated from STATE by `python -m motoekf.vector_layout --write`: edit STATE, not these lines
+S_FAST = 0  # [3]
+S_SLOW = 3  # [3]
+(S_SLIP, S_SLIP_SLOW, S_BASE, S_LONG, S_HAS_PREV_T, S_PREV_T, S_DEGRADED_UNTIL, S_OPEN_ROLL, S_OPEN_PITCH,
+ S_ALARMS) = range(6, 16)
+S_SENSOR = 16  # [3]
 STATE_SIZE = 19
+# end of generated STATE
+STATE.verify(globals())
+
 # the constants prm
-K_TAU_S, K_LIMIT_X, K_LIMIT_Y, K_LIMIT_Z = range(4)  # s, m/s^2
-K_OPEN_TAU_S, K_OPEN_LIMIT_X, K_OPEN_LIMIT_Y, K_HOLD = range(4, 8)  # s, m/s^2, m/s^2, s
-K_DEGRADE_LIMIT, K_BASELINE_TAU_S, K_SLIP_GAIN = range(8, 11)  # m/s^2, s, rad per m/s^2
-K_SENSOR_SIGMAS, K_GYRO_SCALE2, K_GYRO_CROSS2, K_ACCEL_SCALE2, K_ACCEL_CROSS2 = range(11, 16)  # 1; sigma^2 (1)
-K_LEVER_SIGMAS = 16  # 1: the allowance for the lever arm's uncertainty, in its sigmas
+PRM = VectorLayout("K_", "PRM_SIZE", "prm", """
+    tau_s           s       the innovations' low-pass
+    limit_x,limit_y,limit_z  m/s^2  beyond these (low-passed) the output is degraded
+    open_tau_s      s       the slow low-pass
+    open_limit_x,open_limit_y  m/s^2  beyond these (slow) the pitch-/roll-rate bias walks open
+    hold            s       how long an alarm (and an opening) holds
+    degrade_limit   m/s^2   the lateral misfit against its long-run level that degrades
+    baseline_tau_s  s       that level's low-pass
+    slip_gain       rad/(m/s^2)  the roll-in allowance per m/s^2 of lateral misfit
+    sensor_sigmas   1       the allowance for the sensor's errors, in their sigmas
+    gyro_scale2,gyro_cross2,accel_scale2,accel_cross2  1  the sensor's scale and cross-axis errors, sigma^2
+    lever_sigmas    1       the allowance for the lever arm's uncertainty, in its sigmas
+""")
+# generated from PRM by `python -m motoekf.vector_layout --write`: edit PRM, not these lines
+(K_TAU_S, K_LIMIT_X, K_LIMIT_Y, K_LIMIT_Z, K_OPEN_TAU_S, K_OPEN_LIMIT_X, K_OPEN_LIMIT_Y, K_HOLD, K_DEGRADE_LIMIT,
+ K_BASELINE_TAU_S, K_SLIP_GAIN, K_SENSOR_SIGMAS, K_GYRO_SCALE2, K_GYRO_CROSS2, K_ACCEL_SCALE2, K_ACCEL_CROSS2,
+ K_LEVER_SIGMAS) = range(17)
 PRM_SIZE = 17
+# end of generated PRM
+PRM.verify(globals())
 
 
 @dataclass(frozen=True)
@@ -195,10 +224,10 @@ class InnovationMonitor:
     Holds the state ``s`` and constants ``prm`` of the functions above.
     """
 
-    alarms = StateSlot(S_ALARMS, int)  # times the output turned degraded
-    degraded_until = StateSlot(S_DEGRADED_UNTIL)  # s
-    open_roll = StateSlot(S_OPEN_ROLL, bool)  # let the roll-rate bias move fast
-    open_pitch = StateSlot(S_OPEN_PITCH, bool)  # let the pitch-rate bias move fast
+    alarms = STATE.slot("alarms")  # times the output turned degraded
+    degraded_until = STATE.slot("degraded_until")  # s
+    open_roll = STATE.slot("open_roll")  # let the roll-rate bias move fast
+    open_pitch = STATE.slot("open_pitch")  # let the pitch-rate bias move fast
 
     params = ConstantsSlot(monitor_parameters)  # setting them rewrites prm in place
 

@@ -31,7 +31,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .state_slot import ConstantsSlot, StateSlot
+from ..vector_layout import ConstantsSlot, VectorLayout
 
 # verdicts of check_imu
 OK = 0
@@ -40,19 +40,47 @@ FROZEN = 2
 OUT_OF_RANGE = 3
 
 # the flat state s
-S_HAS_PREV = 0  # 1.0 once a sample was seen (since the last reset), else 0.0
-S_PREV_G0, S_PREV_G1, S_PREV_G2, S_PREV_A0, S_PREV_A1, S_PREV_A2 = range(1, 7)  # the previous sample (rad/s, m/s^2)
-S_CHANGED = 7  # 6 slots from here: time (s) each of the 6 values last changed
-S_CHECKED_T = 13  # time (s) of the last sample compared with its predecessor
-S_HAS_ACC, S_ACC_T, S_ACC_G0, S_ACC_G1, S_ACC_G2 = range(14, 19)  # the last accepted sample: has, t (s), gyro (rad/s)
-S_HAS_PREV_V, S_PREV_V, S_PREV_VT = range(19, 22)  # the last accepted wheel speed: has, V (m/s), t (s)
-S_HAS_SEEN_V, S_SEEN_V = range(22, 24)  # the last wheel speed seen (m/s), accepted or not
-S_FROZEN, S_OUT_OF_RANGE, S_SPEED_JUMPS = range(24, 27)  # counters since start (kept by a reset)
+STATE = VectorLayout("S_", "STATE_SIZE", "s", """
+    has_prev        flag    a sample was seen since the last reset
+    prev[6]         -       the previous sample: gyro x, y, z (rad/s), accel x, y, z (m/s^2)
+    changed[6]      s       when each of those 6 values last changed
+    checked_t       s       the last sample compared with its predecessor
+    has_acc         flag    a sample was accepted ...
+    acc_t           s       ... at this time
+    acc_g0,acc_g1,acc_g2  rad/s  ... with this gyro
+    has_prev_v      flag    a wheel speed was accepted ...
+    prev_v          m/s     ... this one
+    prev_vt         s       ... at this time
+    has_seen_v      flag    a wheel speed was seen, accepted or not ...
+    seen_v          m/s     ... this one
+    frozen,out_of_range,speed_jumps  count  the verdicts since start (kept by a reset)
+""")
+# generated from STATE by `python -m motoekf.vector_layout --write`: edit STATE, not these lines
+S_HAS_PREV = 0
+S_PREV = 1  # [6]
+S_CHANGED = 7  # [6]
+(S_CHECKED_T, S_HAS_ACC, S_ACC_T, S_ACC_G0, S_ACC_G1, S_ACC_G2, S_HAS_PREV_V, S_PREV_V, S_PREV_VT, S_HAS_SEEN_V,
+ S_SEEN_V, S_FROZEN, S_OUT_OF_RANGE, S_SPEED_JUMPS) = range(13, 27)
 STATE_SIZE = 27
+# end of generated STATE
+STATE.verify(globals())
+
 # the constants prm
-K_MAX_RATE, K_MAX_ACCEL, K_MAX_RATE_CHANGE, K_RATE_STEP = range(4)  # rad/s, m/s^2, rad/s^2, rad/s
-K_STUCK_S, K_MOVING_MPS, K_MAX_DVDT, K_JUMP_MPS = range(4, 8)  # s, m/s, m/s^2, m/s
+PRM = VectorLayout("K_", "PRM_SIZE", "prm", """
+    max_rate        rad/s   a faster gyro value is out of range
+    max_accel       m/s^2   a larger accelerometer value is out of range
+    max_rate_change  rad/s^2  a faster change of the gyro between accepted samples is out of range ...
+    rate_step       rad/s   ... beyond this much on top, whatever the interval
+    stuck_s         s       no value changed for this long while moving: frozen
+    moving_mps      m/s     moving: faster than this
+    max_dvdt        m/s^2   a wheel speed changing faster jumped ...
+    jump_mps        m/s     ... by more than this on top
+""")
+# generated from PRM by `python -m motoekf.vector_layout --write`: edit PRM, not these lines
+(K_MAX_RATE, K_MAX_ACCEL, K_MAX_RATE_CHANGE, K_RATE_STEP, K_STUCK_S, K_MOVING_MPS, K_MAX_DVDT, K_JUMP_MPS) = range(8)
 PRM_SIZE = 8
+# end of generated PRM
+PRM.verify(globals())
 
 
 @dataclass(frozen=True)
@@ -74,14 +102,11 @@ def integrity_parameters(params: IntegrityParams) -> list[float]:
             float(params.jump_mps)]
 
 
-parameter_vector = integrity_parameters  # the name the kernel's plan gave it
-
-
 def integrity_reset(s) -> None:
     """Forget every sample seen (as after a restart); the counters are kept."""
     s[S_HAS_PREV] = 0.0
     for i in range(6):
-        s[S_PREV_G0 + i] = 0.0
+        s[S_PREV + i] = 0.0
         s[S_CHANGED + i] = -math.inf
     s[S_CHECKED_T] = -math.inf
     s[S_HAS_ACC], s[S_ACC_T], s[S_ACC_G0], s[S_ACC_G1], s[S_ACC_G2] = 0.0, 0.0, 0.0, 0.0, 0.0
@@ -106,13 +131,18 @@ def integrity_check_imu(s, prm, t: float, g0: float, g1: float, g2: float, a0: f
     has_prev = s[S_HAS_PREV] != 0.0
     if not updated and has_prev:
         return SKIP
-    p0, p1, p2, p3, p4, p5 = s[S_PREV_G0], s[S_PREV_G1], s[S_PREV_G2], s[S_PREV_A0], s[S_PREV_A1], s[S_PREV_A2]
-    s[S_PREV_G0], s[S_PREV_G1], s[S_PREV_G2], s[S_PREV_A0], s[S_PREV_A1], s[S_PREV_A2] = g0, g1, g2, a0, a1, a2
+    values = (g0, g1, g2, a0, a1, a2)
+    changed = 0  # bit i: value i is not the previous sample's (a NaN always is)
+    for i in range(6):
+        if values[i] != s[S_PREV + i]:
+            changed |= 1 << i
+        s[S_PREV + i] = values[i]
     s[S_HAS_PREV] = 1.0
     has_acc = s[S_HAS_ACC] != 0.0
-    max_rate, max_accel = prm[K_MAX_RATE], prm[K_MAX_ACCEL]
-    out = (abs(g0) > max_rate or abs(g1) > max_rate or abs(g2) > max_rate
-           or abs(a0) > max_accel or abs(a1) > max_accel or abs(a2) > max_accel)
+    out = False
+    for i in range(6):
+        if abs(values[i]) > (prm[K_MAX_RATE] if i < 3 else prm[K_MAX_ACCEL]):
+            out = True
     if not out and has_acc:
         dt = t - s[S_ACC_T]
         allowed = prm[K_MAX_RATE_CHANGE] * (dt if dt > 0.0 else 0.0) + prm[K_RATE_STEP]
@@ -133,23 +163,12 @@ def integrity_check_imu(s, prm, t: float, g0: float, g1: float, g2: float, a0: f
         s[S_CHECKED_T] = t
         s[S_HAS_ACC], s[S_ACC_T], s[S_ACC_G0], s[S_ACC_G1], s[S_ACC_G2] = 1.0, t, g0, g1, g2
         return OK
-    if t - s[S_CHECKED_T] > 0.1:  # samples missed in between: what did not change then is unknown
-        for i in range(6):
-            s[S_CHANGED + i] = t
+    missed = t - s[S_CHECKED_T] > 0.1  # samples missed in between: what did not change then is unknown
     s[S_CHECKED_T] = t
-    if g0 != p0:
-        s[S_CHANGED] = t
-    if g1 != p1:
-        s[S_CHANGED + 1] = t
-    if g2 != p2:
-        s[S_CHANGED + 2] = t
-    if a0 != p3:
-        s[S_CHANGED + 3] = t
-    if a1 != p4:
-        s[S_CHANGED + 4] = t
-    if a2 != p5:
-        s[S_CHANGED + 5] = t
-    repeated = (g0 == p0 and g1 == p1 and g2 == p2) or (a0 == p3 and a1 == p4 and a2 == p5)
+    for i in range(6):
+        if missed or changed >> i & 1:
+            s[S_CHANGED + i] = t
+    repeated = (changed & 7) == 0 or (changed & 56) == 0  # all three gyro values, or all three accel, repeated
     stuck = False
     if speed > prm[K_MOVING_MPS]:
         oldest = s[S_CHANGED]  # the earliest change, as Python's min
@@ -190,9 +209,9 @@ class InputIntegrity:
     Holds the state ``s`` and constants ``prm`` of the functions above.
     """
 
-    frozen = StateSlot(S_FROZEN, int)
-    out_of_range = StateSlot(S_OUT_OF_RANGE, int)
-    speed_jumps = StateSlot(S_SPEED_JUMPS, int)
+    frozen = STATE.slot("frozen")
+    out_of_range = STATE.slot("out_of_range")
+    speed_jumps = STATE.slot("speed_jumps")
 
     params = ConstantsSlot(integrity_parameters)  # setting them rewrites prm in place
 
