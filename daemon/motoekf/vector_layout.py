@@ -71,16 +71,17 @@ class Field:
 class VectorLayout:
     """The ordered fields of one flat vector: the constants ``<prefix><NAME>`` and ``<size_name>`` derive from it.
 
-    ``vector`` is the attribute of a holder object that keeps the vector (``slot``).
+    ``vector`` is the attribute of a holder object that keeps the vector (``slot``). ``first``: the index of
+    the first field (the slots before it are another layout's, shared: a common head).
     """
 
-    def __init__(self, prefix: str, size_name: str, vector: str, table: str) -> None:
-        self.prefix, self.size_name, self.vector = prefix, size_name, vector
+    def __init__(self, prefix: str, size_name: str, vector: str, table: str, first: int = 0) -> None:
+        self.prefix, self.size_name, self.vector, self.first = prefix, size_name, vector, first
         self.fields: list[Field] = []
         for number, line in enumerate(table.strip("\n").splitlines(), 1):
             if line.strip():
                 self._add(line.strip(), number)
-        self.size = sum(f.length for f in self.fields)
+        self.size = first + sum(f.length for f in self.fields)
         self.by_name = {f.name: f for f in self.fields}
 
     def _add(self, line: str, number: int) -> None:
@@ -92,7 +93,7 @@ class VectorLayout:
             names, n = self._covariance(names, n, number), 1
         elif n > 1 and len(names) > 1:
             raise ValueError(f"{self.size_name}: line {number}: an array is one name: {line!r}")
-        index = sum(f.length for f in self.fields)
+        index = self.first + sum(f.length for f in self.fields)
         for name in names:
             if any(f.name == name for f in self.fields):
                 raise ValueError(f"{self.size_name}: line {number}: {name} declared twice")
@@ -115,12 +116,12 @@ class VectorLayout:
         out[self.size_name] = self.size
         return out
 
-    def slot(self, name: str) -> StateSlot:
+    def slot(self, name: str, writable: bool = True) -> StateSlot:
         """A holder class's attribute for field ``name`` of the holder's ``vector``, read as the field's kind."""
         f = self.by_name[name]
         if f.length != 1:
             raise ValueError(f"{self.size_name}: {name} is an array of {f.length}, not one slot")
-        return StateSlot(f.index, f.kind, self.vector)
+        return StateSlot(f.index, f.kind, self.vector, writable)
 
     def verify(self, namespace: dict[str, Any]) -> None:
         """Refuse (at import) a module whose generated constants differ from this layout."""
@@ -175,12 +176,13 @@ def _wrapped(names: list[str], value: str) -> list[str]:
 
 
 class StateSlot:
-    """Descriptor: ``obj.<vector>[index]`` read as ``kind`` and written as float (a holder's named attribute)."""
+    """Descriptor: ``obj.<vector>[index]`` read as ``kind`` and written as float (a holder's named attribute;
+    ``writable`` False: read only, as constants set by the holder's constructor)."""
 
-    __slots__ = ("index", "kind", "vector")
+    __slots__ = ("index", "kind", "vector", "writable")
 
-    def __init__(self, index: int, kind: type = float, vector: str = "s") -> None:
-        self.index, self.kind, self.vector = index, kind, vector
+    def __init__(self, index: int, kind: type = float, vector: str = "s", writable: bool = True) -> None:
+        self.index, self.kind, self.vector, self.writable = index, kind, vector, writable
 
     def __get__(self, obj: Any, owner: type | None = None) -> Any:
         if obj is None:
@@ -188,6 +190,8 @@ class StateSlot:
         return self.kind(getattr(obj, self.vector)[self.index])
 
     def __set__(self, obj: Any, value: Any) -> None:
+        if not self.writable:
+            raise AttributeError(f"{type(obj).__name__}: this attribute is read only (a constant)")
         getattr(obj, self.vector)[self.index] = float(value)
 
 

@@ -457,12 +457,13 @@ def test_any_object_with_speed_is_a_wheel():
 
 @settings(max_examples=60, deadline=None)
 @given(lsb=st.sampled_from([1.0 / 64.0, 0.05, 0.1, 1.0 / 3.6]), accel=st.floats(-1.5, 1.5),
-       v0=st.floats(8.0, 60.0), rate_hz=st.sampled_from([50.0, 100.0, 200.0]))
+       v0=st.floats(14.0, 60.0), rate_hz=st.sampled_from([50.0, 100.0, 200.0]))
 def test_a_quantised_speed_signal_that_repeats_its_value_does_not_run_away(lsb, accel, v0, rate_hz):
     """An ABS speed of lsb (m/s) per count, sent with every estimator sample, repeats its value for frames on end
     when the speed changes by less than a count between them: V stays within a count of the truth and dV/dt
     near the true one. (Extrapolating each repeat with the smoothed dV/dt fed it back into V: on the MM5.10
-    layout V ran 7 m/s off, dV/dt to the 15 m/s^2 clip and back.)"""
+    layout V ran 7 m/s off, dV/dt to the 15 m/s^2 clip and back.) The ride stays above 5 m/s over its 6 s: v0 8 m/s
+    braking at 1.5 m/s^2 made the truth negative, a speed the wheel refuses."""
     front, rear = SpeedSignalWheel(), SpeedSignalWheel()
     vehicle = VehicleSpeed(front, rear)
     dt = 1.0 / rate_hz

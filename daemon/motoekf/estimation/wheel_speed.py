@@ -70,6 +70,8 @@ import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
+from ..vector_layout import VectorLayout
+
 __all__ = ["SpeedEstimate", "EncoderWheel", "SpeedSignalWheel", "VehicleSpeed"]
 
 _COUNT_MASK = 0xFFFF
@@ -99,42 +101,124 @@ _SRC_NONE, _SRC_FRONT, _SRC_REAR = float(SOURCE_NONE), float(SOURCE_FRONT), floa
 WHEEL_NONE, WHEEL_ENCODER, WHEEL_SIGNAL = 0, 1, 2
 
 # a wheel's constants wp (one layout for every kind; unused fields 0)
-WP_KIND, WP_STALE_S = 0, 1  # WHEEL_*; no frame for this long (s) -> unavailable
-WP_TEETH, WP_RADIUS, WP_PITCH, WP_WINDOW_S, WP_MIN_TEETH = range(2, 7)  # encoder: -, m, m, s, teeth
-WP_STANDSTILL_S, WP_JITTER_S, WP_MAX_SPEED, WP_VMAX_TOOTH_US = range(7, 11)  # s, s, m/s, us per tooth
-WP_WIN_US, WP_SPAN_US, WP_HISTORY = range(11, 14)  # edge timing: window (us), points kept (us, count)
-WP_STANDSTILL_MPS = 14  # speed signal: below this (m/s) -> 0
+WHEEL_PRM = VectorLayout("WP_", "WP_SIZE", "wp", """
+    kind            count   WHEEL_*
+    stale_s         s       no frame for this long: unavailable
+    teeth           count   encoder: teeth per revolution
+    radius          m       ... the rolling radius
+    pitch           m       ... the arc length per tooth
+    window_s        s       ... the minimum edge-timing window
+    min_teeth       count   ... the minimum teeth in the window
+    standstill_s    s       ... no edge this long: 0 m/s
+    jitter_s        s       ... the receive-time jitter slack
+    max_speed       m/s     ... a faster jump is a reset
+    vmax_tooth_us   us      ... the time per tooth at max_speed
+    win_us          us      edge timing: the window
+    span_us         us      ... the points kept span this
+    history         count   ... and are at most this many
+    standstill_mps  m/s     speed signal: below this, 0
+""")
+# generated from WHEEL_PRM by `python -m motoekf.vector_layout --write`: edit WHEEL_PRM, not these lines
+(WP_KIND, WP_STALE_S, WP_TEETH, WP_RADIUS, WP_PITCH, WP_WINDOW_S, WP_MIN_TEETH, WP_STANDSTILL_S, WP_JITTER_S,
+ WP_MAX_SPEED, WP_VMAX_TOOTH_US, WP_WIN_US, WP_SPAN_US, WP_HISTORY, WP_STANDSTILL_MPS) = range(15)
 WP_SIZE = 15
+# end of generated WHEEL_PRM
+WHEEL_PRM.verify(globals())
 
-# a wheel's state w
-W_RESETS = 0  # encoder resets (counter, every kind)
-# encoder: the newest raw frame (W_HAS_RAW 1/0), unwrapped count and edge time (us), host times (s), V (m/s)
-W_HAS_RAW, W_RAW_COUNT, W_RAW_EDGE, W_COUNT, W_EDGE_US = range(1, 6)
-W_EDGE_HOST, W_LAST_RX, W_V_EDGE = range(6, 9)
-# edge timing: window mean (m/s), its centre (us), rough acceleration (m/s^2), ring head and length
-W_V_WIN, W_C_WIN, W_A_HAT, W_HEAD, W_LEN = range(9, 14)
-W_RING = 14  # ring of points: counts at W_RING + k, edge times at W_RING + history + k
-# speed signal: held value (m/s) and its receive time (s)
-W_SIG_V, W_SIG_T = 1, 2
+# an encoder wheel's state w: the fixed part, then a ring of points (counts at W_RING + k, edge times at
+# W_RING + history + k)
+ENCODER_STATE = VectorLayout("W_", "W_RING", "w", """
+    resets          count   encoder resets (every kind of wheel has this counter first)
+    has_raw         flag    a raw frame was received: the newest ...
+    raw_count       count   ... its tooth count (mod 2^16)
+    raw_edge        us      ... its edge time (mod 2^32)
+    count           count   the unwrapped tooth count
+    edge_us         us      the unwrapped edge time
+    edge_host       s       the host time of that edge
+    last_rx         s       the last frame's host time
+    v_edge          m/s     the speed from the last two edges
+    v_win           m/s     edge timing: the window's mean speed
+    c_win           us      ... its centre
+    a_hat           m/s^2   ... a rough acceleration
+    head,len        count   the ring's head and length
+""")
+# generated from ENCODER_STATE by `python -m motoekf.vector_layout --write`: edit ENCODER_STATE, not these lines
+(W_RESETS, W_HAS_RAW, W_RAW_COUNT, W_RAW_EDGE, W_COUNT, W_EDGE_US, W_EDGE_HOST, W_LAST_RX, W_V_EDGE, W_V_WIN, W_C_WIN,
+ W_A_HAT, W_HEAD, W_LEN) = range(14)
+W_RING = 14
+# end of generated ENCODER_STATE
+ENCODER_STATE.verify(globals())
+
+# a speed signal wheel's state w (after the resets counter of every wheel, W_RESETS)
+SIGNAL_STATE = VectorLayout("W_SIG_", "_SIGNAL_STATE_SIZE", "w", """
+    v               m/s     the held value
+    t               s       its receive time
+""", first=1)
+# generated from SIGNAL_STATE by `python -m motoekf.vector_layout --write`: edit SIGNAL_STATE, not these lines
+(W_SIG_V, W_SIG_T) = range(1, 3)
 _SIGNAL_STATE_SIZE = 3
+# end of generated SIGNAL_STATE
+SIGNAL_STATE.verify(globals())
 
 # the vehicle's constants vp
-VP_SOURCE, VP_DIS_REL, VP_DIS_ABS, VP_DIS_HOLD, VP_CUTOFF_HZ = range(5)  # SOURCE_*, -, m/s, s, Hz
-VP_MAX_EXTRAPOLATE, VP_BRAKING, VP_MAX_ACCEL = range(5, 8)  # s, m/s^2, m/s^2
-VP_WN, VP_SIG, VP_WD = range(8, 11)  # low-pass natural frequency, decay rate, damped frequency, rad/s
+VEHICLE_PRM = VectorLayout("VP_", "VP_SIZE", "vp", """
+    source          count   the configured speed source, SOURCE_*
+    dis_rel         1       the wheels disagree beyond this fraction ...
+    dis_abs         m/s     ... and this much
+    dis_hold        s       ... for this long
+    cutoff_hz       Hz      dV/dt's Butterworth low-pass
+    max_extrapolate  s      a repeated speed is extrapolated at most this long
+    braking         m/s^2   braking harder than this: the faster wheel drives V
+    max_accel       m/s^2   the largest plausible dV/dt
+    wn              rad/s   the low-pass' natural frequency
+    sig             rad/s   ... its decay rate
+    wd              rad/s   ... its damped frequency
+""")
+# generated from VEHICLE_PRM by `python -m motoekf.vector_layout --write`: edit VEHICLE_PRM, not these lines
+(VP_SOURCE, VP_DIS_REL, VP_DIS_ABS, VP_DIS_HOLD, VP_CUTOFF_HZ, VP_MAX_EXTRAPOLATE, VP_BRAKING, VP_MAX_ACCEL, VP_WN,
+ VP_SIG, VP_WD) = range(11)
 VP_SIZE = 11
+# end of generated VEHICLE_PRM
+VEHICLE_PRM.verify(globals())
 
 # the vehicle's state vs
-V_T, V_X1, V_X2, V_U, V_SRC = range(5)  # last filter update (s), low-passed V (m/s), dV/dt, last input, source
-V_DIS_SINCE, V_V_RAW, V_T_NEW = range(5, 8)  # disagreement start (s), last raw V (m/s), when it changed (s)
-V_DT_C, V_P11, V_P12, V_P21, V_P22 = range(8, 13)  # cached interval (s) and its transition matrix
-V_SL_T, V_SL_VF, V_SL_VR, V_SL_AF, V_SL_AR, V_LOCK = range(13, 19)  # selection: last t, vf, vr, slopes, lock
+VEHICLE_STATE = VectorLayout("V_", "VEHICLE_STATE_SIZE", "vs", """
+    t               s       the last filter update
+    x1              m/s     the low-passed V
+    x2              m/s^2   the low-passed dV/dt
+    u               m/s     the last input
+    src             count   the source wheel, SOURCE_*
+    dis_since       s       the wheels disagree since then
+    v_raw           m/s     the last raw V
+    t_new           s       when it changed
+    dt_c            s       the cached interval ...
+    p11,p12,p21,p22  1      ... and its transition matrix
+    sl_t            s       the source selection: last time
+    sl_vf,sl_vr     m/s     ... front and rear speeds
+    sl_af,sl_ar     m/s^2   ... front and rear slopes
+    lock            count   ... the wheel that drives V while the preferred one locks under braking (SOURCE_*)
+""")
+# generated from VEHICLE_STATE by `python -m motoekf.vector_layout --write`: edit VEHICLE_STATE, not these lines
+(V_T, V_X1, V_X2, V_U, V_SRC, V_DIS_SINCE, V_V_RAW, V_T_NEW, V_DT_C, V_P11, V_P12, V_P21, V_P22, V_SL_T, V_SL_VF,
+ V_SL_VR, V_SL_AF, V_SL_AR, V_LOCK) = range(19)
 VEHICLE_STATE_SIZE = 19
+# end of generated VEHICLE_STATE
+VEHICLE_STATE.verify(globals())
 
-# out of vehicle_update: SpeedEstimate's fields in order (source as SOURCE_*, booleans 1.0/0.0)
-E_SPEED, E_ACCEL, E_FRONT, E_REAR, E_SOURCE, E_DISAGREE, E_STANDSTILL = range(7)
+# out of vehicle_update: SpeedEstimate's fields in order (booleans 1.0/0.0)
+ESTIMATE = VectorLayout("E_", "ESTIMATE_SIZE", "e", """
+    speed           m/s     V
+    accel           m/s^2   dV/dt
+    front,rear      m/s     each wheel's speed
+    source          count   SOURCE_*
+    disagree        flag    the wheels disagree
+    standstill      flag    the vehicle stands
+""")
+# generated from ESTIMATE by `python -m motoekf.vector_layout --write`: edit ESTIMATE, not these lines
+(E_SPEED, E_ACCEL, E_FRONT, E_REAR, E_SOURCE, E_DISAGREE, E_STANDSTILL) = range(7)
 ESTIMATE_SIZE = 7
-
+# end of generated ESTIMATE
+ESTIMATE.verify(globals())
 
 class SpeedEstimate(NamedTuple):
     """Speed and acceleration at one estimator sample (SI units).
@@ -730,24 +814,17 @@ class EncoderWheel:
                                      max_speed_mps, history)
         self.w = wheel_initial_state(self.wp)
 
-    teeth = property(lambda self: int(self.wp[WP_TEETH]), doc="Encoder teeth per revolution.")
-    radius_m = property(lambda self: self.wp[WP_RADIUS], doc="Rolling radius, m.")
-    pitch_m = property(lambda self: self.wp[WP_PITCH], doc="Arc length per tooth, m.")
-    window_s = property(lambda self: self.wp[WP_WINDOW_S], doc="Minimum edge-timing window, s.")
-    min_teeth = property(lambda self: int(self.wp[WP_MIN_TEETH]), doc="Minimum teeth in the window.")
-    standstill_s = property(lambda self: self.wp[WP_STANDSTILL_S], doc="No edge this long -> 0 m/s, s.")
-    stale_s = property(lambda self: self.wp[WP_STALE_S], doc="No frame this long -> unavailable, s.")
-    jitter_s = property(lambda self: self.wp[WP_JITTER_S], doc="Receive-time jitter slack, s.")
-    max_speed_mps = property(lambda self: self.wp[WP_MAX_SPEED], doc="Faster jumps are a reset, m/s.")
+    teeth = WHEEL_PRM.slot("teeth", writable=False)  # Encoder teeth per revolution.
+    radius_m = WHEEL_PRM.slot("radius", writable=False)  # Rolling radius, m.
+    pitch_m = WHEEL_PRM.slot("pitch", writable=False)  # Arc length per tooth, m.
+    window_s = WHEEL_PRM.slot("window_s", writable=False)  # Minimum edge-timing window, s.
+    min_teeth = WHEEL_PRM.slot("min_teeth", writable=False)  # Minimum teeth in the window.
+    standstill_s = WHEEL_PRM.slot("standstill_s", writable=False)  # No edge this long -> 0 m/s, s.
+    stale_s = WHEEL_PRM.slot("stale_s", writable=False)  # No frame this long -> unavailable, s.
+    jitter_s = WHEEL_PRM.slot("jitter_s", writable=False)  # Receive-time jitter slack, s.
+    max_speed_mps = WHEEL_PRM.slot("max_speed", writable=False)  # Faster jumps are a reset, m/s.
 
-    @property
-    def resets(self) -> int:
-        """Sensor resets seen (diagnostic counter, kept by reset())."""
-        return int(self.w[W_RESETS])
-
-    @resets.setter
-    def resets(self, value: int) -> None:
-        self.w[W_RESETS] = float(value)
+    resets = ENCODER_STATE.slot("resets")  # sensor resets seen (a diagnostic counter, kept by reset())
 
     def reset(self) -> None:
         """Forget all frames (the ``resets`` diagnostic counter is kept)."""
@@ -784,8 +861,8 @@ class SpeedSignalWheel:
         self.wp = signal_parameters(standstill_mps, stale_s)
         self.w = wheel_initial_state(self.wp)
 
-    standstill_mps = property(lambda self: self.wp[WP_STANDSTILL_MPS], doc="Below this -> 0, m/s.")
-    stale_s = property(lambda self: self.wp[WP_STALE_S], doc="No value this long -> unavailable, s.")
+    standstill_mps = WHEEL_PRM.slot("standstill_mps", writable=False)  # Below this -> 0, m/s.
+    stale_s = WHEEL_PRM.slot("stale_s", writable=False)  # No value this long -> unavailable, s.
 
     def reset(self) -> None:
         """Forget the held value."""
@@ -867,13 +944,13 @@ class VehicleSpeed:
     front = property(lambda self: self._front, doc="The front wheel object, or None.")
     rear = property(lambda self: self._rear, doc="The rear wheel object, or None.")
     source = property(lambda self: SOURCE_NAMES[int(self.vp[VP_SOURCE])], doc='Preferred wheel, "front" or "rear".')
-    disagree_rel = property(lambda self: self.vp[VP_DIS_REL], doc="Relative disagreement threshold.")
-    disagree_abs_mps = property(lambda self: self.vp[VP_DIS_ABS], doc="Absolute disagreement threshold, m/s.")
-    disagree_hold_s = property(lambda self: self.vp[VP_DIS_HOLD], doc="Disagreement hold time, s.")
-    accel_cutoff_hz = property(lambda self: self.vp[VP_CUTOFF_HZ], doc="dV/dt low-pass cutoff, Hz.")
-    max_extrapolate_s = property(lambda self: self.vp[VP_MAX_EXTRAPOLATE], doc="Extrapolation limit, s.")
-    braking_mps2 = property(lambda self: self.vp[VP_BRAKING], doc="Braking threshold of the lock hand-over, m/s^2.")
-    max_accel_mps2 = property(lambda self: self.vp[VP_MAX_ACCEL], doc="dV/dt clip, m/s^2.")
+    disagree_rel = VEHICLE_PRM.slot("dis_rel", writable=False)  # Relative disagreement threshold.
+    disagree_abs_mps = VEHICLE_PRM.slot("dis_abs", writable=False)  # Absolute disagreement threshold, m/s.
+    disagree_hold_s = VEHICLE_PRM.slot("dis_hold", writable=False)  # Disagreement hold time, s.
+    accel_cutoff_hz = VEHICLE_PRM.slot("cutoff_hz", writable=False)  # dV/dt low-pass cutoff, Hz.
+    max_extrapolate_s = VEHICLE_PRM.slot("max_extrapolate", writable=False)  # Extrapolation limit, s.
+    braking_mps2 = VEHICLE_PRM.slot("braking", writable=False)  # Braking threshold of the lock hand-over, m/s^2.
+    max_accel_mps2 = VEHICLE_PRM.slot("max_accel", writable=False)  # dV/dt clip, m/s^2.
 
     def reset(self) -> None:
         """Restart the dV/dt filter and the disagreement timer (the wheels are not reset)."""
