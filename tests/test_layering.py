@@ -17,8 +17,8 @@ PACKAGE = Path(motoekf.__file__).resolve().parent
 RANKS = {"base": -1, "estimation": 0, "config": 1, "bus": 2, "pipeline": 3, "service": 4, "offline": 4, "sim": 5,
          "cli": 6}
 # modules at the package root that are rooms of their own
-ROOT_MODULES = {"exit_codes": "base", "vector_layout": "base", "attitude_pipeline": "pipeline", "attitude_pipeline_step": "pipeline",
-                "cli": "cli", "__main__": "cli"}
+ROOT_MODULES = {"exit_codes": "base", "vector_layout": "base", "attitude_pipeline": "pipeline",
+                "attitude_pipeline_step": "pipeline", "cli": "cli", "__main__": "cli"}
 
 
 def room_of(module: str) -> str | None:

@@ -112,3 +112,38 @@ def test_generated_lines_define_exactly_the_layout(rows):
     ends = [f.index + f.length for f in layout.fields]
     assert [f.index for f in layout.fields] == [0, *ends[:-1]]
     assert namespace["G_SIZE"] == ends[-1]
+
+
+def test_the_pipeline_binds_every_declared_object_with_its_declared_sizes():
+    """PIPELINE_BINDINGS names every object of PIPELINE_OBJECTS, in its order, and each bound vector has the size
+    its own layout declares (a wheel encoder's state is longer: its ring follows the fixed part)."""
+    from motoekf import attitude_pipeline_step as pipe
+    from motoekf.attitude_pipeline import PIPELINE_BINDINGS, AttitudePipeline
+    from motoekf.bus import sample_assembler as assembler
+    from motoekf.config import DEFAULT_CONFIG, load_config
+    from motoekf.estimation import attitude_bias_ekf_step as bias
+    from motoekf.estimation import attitude_ekf_step as paper
+    from motoekf.estimation import correction_monitor, frequency_separation, gyro_bias, innovation_monitor
+    from motoekf.estimation import input_integrity, wheel_speed
+
+    assert list(PIPELINE_BINDINGS) == [f.name for f in pipe.PIPELINE_OBJECTS.fields]
+    layouts = {
+        "pipe": (pipe.PIPE_STATE, pipe.PIPE_PRM), "ekf": (paper.STATE, paper.PRM), "bekf": (bias.STATE, bias.PRM),
+        "bekf_aux": (bias.AUX, None), "monitor": (innovation_monitor.STATE, innovation_monitor.PRM),
+        "corrections": (correction_monitor.STATE, correction_monitor.PRM),
+        "integrity": (input_integrity.STATE, input_integrity.PRM), "gyro_bias": (gyro_bias.STATE, gyro_bias.PRM),
+        "baseline": (frequency_separation.STATE, frequency_separation.PRM),
+        "assembler": (assembler.ASSEMBLER_STATE, assembler.ASSEMBLER_PRM),
+        "front": (wheel_speed.ENCODER_STATE, wheel_speed.WHEEL_PRM),
+        "rear": (wheel_speed.ENCODER_STATE, wheel_speed.WHEEL_PRM),
+        "vehicle": (wheel_speed.VEHICLE_STATE, wheel_speed.VEHICLE_PRM),
+    }
+    pipeline = AttitudePipeline(load_config(DEFAULT_CONFIG))
+    for f, state, constants in zip(pipe.PIPELINE_OBJECTS.fields, pipeline.state_vectors, pipeline.constant_vectors,
+                                   strict=True):
+        state_layout, prm_layout = layouts[f.name]
+        if f.name in ("front", "rear"):
+            assert len(state) >= state_layout.size, f.name
+        else:
+            assert len(state) == state_layout.size, f.name
+        assert len(constants) == (prm_layout.size if prm_layout else 0), f.name

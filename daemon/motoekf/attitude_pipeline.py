@@ -7,6 +7,7 @@ replay`` from a log file; the same frames give the same results.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from operator import attrgetter
 
 from .attitude_pipeline_step import (
     C_CROWN_FRONT,
@@ -26,16 +27,14 @@ from .attitude_pipeline_step import (
     P_CLOCK_STEPS,
     P_CORRECTED_START,
     P_LAST_T,
-    P_OUTLIER_TIMES,
-    P_REJECTED_SAMPLES,
-    P_SAMPLES,
     P_SETTLED_START,
-    P_STALE_EVENTS,
     P_STEP_FRAMES,
     P_STEP_T,
     P_WAS_STALE_IMU,
     P_WAS_STALE_SPEED,
     PIPE_PRM_SIZE,
+    PIPE_STATE,
+    PIPELINE_OBJECTS,
     R_ACCEL,
     R_BASELINE,
     R_BIAS_X,
@@ -121,26 +120,25 @@ from .estimation.correction_monitor import CorrectionMonitor
 from .estimation.frequency_separation import FrequencySeparationRoll
 from .estimation.gyro_bias import StandstillGyroBias
 from .estimation.innovation_monitor import InnovationMonitor
-from .estimation.state_slot import StateSlot
 
 # a receive time beyond this (s, either sign; 1e10 s is the year 2286 as a Unix time) is no time at all
 MAX_ABS_TIMESTAMP_S = 1e10
 
 
 class PipelineStats:
-    """The pipeline's counters: a view of its state vector (attitude_pipeline_step's P_* fields)."""
+    """The pipeline's counters: a view of its state vector (attitude_pipeline_step's PIPE_STATE)."""
 
     __slots__ = ("_ps",)
 
     def __init__(self, ps: list[float]) -> None:
         self._ps = ps
 
-    samples = StateSlot(P_SAMPLES, int, "_ps")  # samples stepped
-    rejected_samples = StateSlot(P_REJECTED_SAMPLES, int, "_ps")  # samples the input checks or a filter refused
-    stale_events = StateSlot(P_STALE_EVENTS, int, "_ps")  # IMU or speed turned stale
-    clock_steps = StateSlot(P_CLOCK_STEPS, int, "_ps")  # host clock stepped backwards: estimator state restarted
-    bad_timestamps = StateSlot(P_BAD_TIMESTAMPS, int, "_ps")  # frames dropped for a non-finite or absurd time
-    outlier_times = StateSlot(P_OUTLIER_TIMES, int, "_ps")  # frames dropped for a time far from the others'
+    samples = PIPE_STATE.slot("samples")  # samples stepped
+    rejected_samples = PIPE_STATE.slot("rejected_samples")  # samples the input checks or a filter refused
+    stale_events = PIPE_STATE.slot("stale_events")  # IMU or speed turned stale
+    clock_steps = PIPE_STATE.slot("clock_steps")  # host clock stepped backwards: estimator state restarted
+    bad_timestamps = PIPE_STATE.slot("bad_timestamps")  # frames dropped for a non-finite or absurd time
+    outlier_times = PIPE_STATE.slot("outlier_times")  # frames dropped for a time far from the others'
 
     def as_dict(self) -> dict[str, int]:
         """The counters by name."""
@@ -168,6 +166,20 @@ STATE_OBJECTS: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
 PIPE_FIELDS = {"_settled_start": (P_SETTLED_START,), "_corrected_start": (P_CORRECTED_START,),
                "_anchored": (P_ANCHORED,), "_last_t": (P_LAST_T, P_STEP_T, P_STEP_FRAMES),
                "_was_stale": (P_WAS_STALE_IMU, P_WAS_STALE_SPEED)}
+
+
+# where each object of the step's tuples (attitude_pipeline_step.PIPELINE_OBJECTS, by name) keeps its vectors: the
+# pipeline's attributes holding its state and its constants ("": it has none)
+PIPELINE_BINDINGS = {
+    "pipe": ("_ps", "_pp"), "ekf": ("ekf.s", "ekf.prm"), "bekf": ("bias_ekf.s", "bias_ekf.prm"),
+    "bekf_aux": ("bias_ekf.aux", ""), "monitor": ("monitor.s", "monitor.prm"),
+    "corrections": ("corrections.s", "corrections.prm"), "integrity": ("integrity.s", "integrity.prm"),
+    "gyro_bias": ("gyro_bias.s", "gyro_bias.prm"), "baseline": ("baseline.s", "baseline.prm"),
+    "assembler": ("assembler.a", "assembler.ap"),
+    "front": ("assembler.vehicle_speed.fw", "assembler.vehicle_speed.fp"),
+    "rear": ("assembler.vehicle_speed.rw", "assembler.vehicle_speed.rp"),
+    "vehicle": ("assembler.vehicle_speed.vs", "assembler.vehicle_speed.vp"),
+}
 
 
 def result_of(r: Sequence[float]) -> AttitudeResult:
@@ -236,8 +248,8 @@ class AttitudePipeline:
         self._bind()
 
     # the objects whose vectors the step functions run on: assigning one (adopt_state, a test) rebinds them
-    _BOUND = frozenset({"assembler", "ekf", "bias_ekf", "monitor", "corrections", "integrity", "baseline",
-                        "gyro_bias"})
+    _BOUND = frozenset(path.split(".")[0] for paths in PIPELINE_BINDINGS.values() for path in paths
+                       if path and not path.startswith("_"))
 
     def __setattr__(self, name: str, value: object) -> None:
         object.__setattr__(self, name, value)
@@ -245,15 +257,12 @@ class AttitudePipeline:
             self._bind()
 
     def _bind(self) -> None:
-        """The state and constant vectors of the objects, as attitude_pipeline_step's functions take them."""
-        a, v = self.assembler, self.assembler.vehicle_speed
-        self.state_vectors = (self._ps, self.ekf.s, self.bias_ekf.s, self.bias_ekf.aux, self.monitor.s,
-                              self.corrections.s, self.integrity.s, self.gyro_bias.s, self.baseline.s, a.a,
-                              v.fw, v.rw, v.vs)
-        self.constant_vectors = (self._pp, self.ekf.prm, self.bias_ekf.prm, [], self.monitor.prm,
-                                 self.corrections.prm, self.integrity.prm, self.gyro_bias.prm, self.baseline.prm,
-                                 a.ap, v.fp, v.rp, v.vp)
-        self._rows = a.rows
+        """The state and constant vectors of the objects, as attitude_pipeline_step's functions take them: in
+        PIPELINE_OBJECTS' order, from PIPELINE_BINDINGS."""
+        bound = [PIPELINE_BINDINGS[f.name] for f in PIPELINE_OBJECTS.fields]
+        self.state_vectors = tuple(attrgetter(state)(self) for state, _ in bound)
+        self.constant_vectors = tuple(attrgetter(constants)(self) if constants else [] for _, constants in bound)
+        self._rows = self.assembler.rows
 
     @property
     def _anchored(self) -> int:

@@ -37,7 +37,7 @@ from .bus.sample_assembler import (
     Q_SPEED_STALE,
     Q_STANDSTILL,
     Q_T,
-    R_TRIGGER,
+    ROW_TRIGGER,
     assembler_add,
     assembler_reset,
     assembler_sample,
@@ -124,6 +124,7 @@ from .estimation.input_integrity import FROZEN, OK, SKIP, integrity_check_imu, i
 from .estimation.input_integrity import KERNEL_FUNCTIONS as INTEGRITY_FUNCTIONS
 from .estimation.wheel_speed import KERNEL_FUNCTIONS as WHEEL_FUNCTIONS
 from .estimation.wheel_speed import SOURCE_FRONT, SOURCE_REAR, accel_long_variance, speed_at_lean
+from .vector_layout import VectorLayout
 
 CLOCK_STEP_S = 1.0  # a frame this much older than the newest one: the host clock stepped back, or an outlier
 CLOCK_JUMP_S = 60.0  # a frame this much newer than the newest one: the clock stepped forward, or an outlier
@@ -133,22 +134,54 @@ CLOCK_JUMP_S = 60.0  # a frame this much newer than the newest one: the clock st
 CLOCK_CONFIRM_FRAMES = 8
 CLOCK_OK, CLOCK_OUTLIER, CLOCK_STEP = 0, 1, 2  # clock_check's verdicts
 
-# the tuple st (states) and prm (constants): which object's vector is where (prm has None-like
-# placeholders, an empty vector, where an object has no constants of its own)
-(X_PIPE, X_EKF, X_BEKF, X_BEKF_AUX, X_MONITOR, X_CORRECTIONS, X_INTEGRITY, X_GYRO_BIAS, X_BASELINE,
- X_ASSEMBLER, X_FRONT, X_REAR, X_VEHICLE) = range(13)
+# the tuples st (states) and prm (constants): which object's vector is where, in this order (prm has an empty
+# vector where an object has no constants of its own); AttitudePipeline binds them (PIPELINE_BINDINGS)
+PIPELINE_OBJECTS = VectorLayout("X_", "STATE_VECTORS", "state_vectors", """
+    pipe            -       the pipeline's own state (PIPE_STATE) and constants (PIPE_PRM)
+    ekf             -       the paper's filter (attitude_ekf_step)
+    bekf            -       the default filter's state and constants (attitude_bias_ekf_step)
+    bekf_aux        -       ... its other state over time (no constants)
+    monitor         -       the innovation monitor
+    corrections     -       the correction monitor
+    integrity       -       the input checks
+    gyro_bias       -       the standstill gyro bias
+    baseline        -       the frequency-separation baseline
+    assembler       -       the sample assembler
+    front,rear      -       the wheels
+    vehicle         -       the vehicle speed
+""")
+# generated from PIPELINE_OBJECTS by `python -m motoekf.vector_layout --write`: edit PIPELINE_OBJECTS, not these lines
+(X_PIPE, X_EKF, X_BEKF, X_BEKF_AUX, X_MONITOR, X_CORRECTIONS, X_INTEGRITY, X_GYRO_BIAS, X_BASELINE, X_ASSEMBLER,
+ X_FRONT, X_REAR, X_VEHICLE) = range(13)
 STATE_VECTORS = 13
+# end of generated PIPELINE_OBJECTS
+PIPELINE_OBJECTS.verify(globals())
 
 # the pipeline's own state st[X_PIPE]: its counters, then its time state by the object it goes with
-(P_SAMPLES, P_REJECTED_SAMPLES, P_STALE_EVENTS, P_CLOCK_STEPS, P_BAD_TIMESTAMPS,  # counters (PipelineStats)
- P_LAST_T, P_WAS_STALE_IMU, P_WAS_STALE_SPEED,  # with the assembler: newest frame time (s), staleness seen
- P_ANCHORED,  # with the gyro bias: standstill bias estimates given to the default filter so far
- P_SETTLED_START, P_CORRECTED_START,  # with the default filter: its start times (s, NaN: none)
- P_OUTLIER_TIMES,  # counter (PipelineStats): frames dropped for a time far from the others'
- P_STEP_T, P_STEP_FRAMES,  # with the assembler: a clock step's candidate time (s), frames agreeing
- P_PREV_VDOT, P_PREV_VDOT_T,  # with the default filter (5-axis IMU): the last dV/dt (m/s^2), its time (s)
- P_PITCH_UNSURE_UNTIL) = range(17)  # ... and until when (s) a dV/dt transient leaves its pitch unchecked
+PIPE_STATE = VectorLayout("P_", "PIPE_STATE_SIZE", "_ps", """
+    samples         count   samples stepped
+    rejected_samples  count  samples the input checks or a filter refused
+    stale_events    count   the IMU or the speed turned stale
+    clock_steps     count   the host clock stepped: the estimator state restarted
+    bad_timestamps  count   frames dropped for a non-finite or absurd time
+    last_t          s       with the assembler: the newest frame's time
+    was_stale_imu,was_stale_speed  flag  ... the last sample's staleness
+    anchored        count   with the gyro bias: standstill bias estimates given to the default filter so far
+    settled_start,corrected_start  s  with the default filter: its start times (NaN: none)
+    outlier_times   count   frames dropped for a time far from the others'
+    step_t          s       with the assembler: a clock step's candidate time ...
+    step_frames     count   ... and the frames in a row that agree on it
+    prev_vdot       m/s^2   with the default filter (5-axis IMU): the last dV/dt ...
+    prev_vdot_t     s       ... its time
+    pitch_unsure_until  s   ... until then a dV/dt transient leaves its pitch unchecked
+""")
+# generated from PIPE_STATE by `python -m motoekf.vector_layout --write`: edit PIPE_STATE, not these lines
+(P_SAMPLES, P_REJECTED_SAMPLES, P_STALE_EVENTS, P_CLOCK_STEPS, P_BAD_TIMESTAMPS, P_LAST_T, P_WAS_STALE_IMU,
+ P_WAS_STALE_SPEED, P_ANCHORED, P_SETTLED_START, P_CORRECTED_START, P_OUTLIER_TIMES, P_STEP_T, P_STEP_FRAMES,
+ P_PREV_VDOT, P_PREV_VDOT_T, P_PITCH_UNSURE_UNTIL) = range(17)
 PIPE_STATE_SIZE = 17
+# end of generated PIPE_STATE
+PIPE_STATE.verify(globals())
 # what the wheels' dV/dt lags the accelerometer by, at most (s): the derivative's 8 Hz Butterworth (28 ms) less
 # nothing of the sensor's own low-pass; its error at a jerk j is up to DVDT_LAG_S * j (a 5-axis IMU's pitch has no
 # gyro to hold it through a braking onset, so there that error goes into the longitudinal axis' R)
@@ -160,22 +193,65 @@ DVDT_LAG_LIMIT_MPS2 = 0.8
 PITCH_SETTLE_S = 1.0
 
 # the pipeline's constants prm[X_PIPE]
-(C_PAPER, C_LEAN_RATE_TERM, C_MAX_VALID_STD, C_SETTLE, C_RESETTLE, C_GRAVITY, C_CROWN_FRONT,
- C_CROWN_REAR, C_PITCH_RATE_ASSUMED) = range(9)
+PIPE_PRM = VectorLayout("C_", "PIPE_PRM_SIZE", "_pp", """
+    paper           flag    the paper's filter drives the outputs (estimator.model: paper)
+    lean_rate_term  flag    V is corrected for the lean rate's term
+    max_valid_std   rad     a larger roll or pitch std is degraded
+    settle          s       converging this long after a start
+    resettle        s       ... after a re-initialisation
+    gravity         m/s^2   gravity
+    crown_front,crown_rear  1  each wheel's crown radius / rolling radius (0: V not corrected for the lean)
+    pitch_rate_assumed  flag  a 5-axis IMU (no pitch-rate gyro): assumed_pitch_rate takes its place
+""")
+# generated from PIPE_PRM by `python -m motoekf.vector_layout --write`: edit PIPE_PRM, not these lines
+(C_PAPER, C_LEAN_RATE_TERM, C_MAX_VALID_STD, C_SETTLE, C_RESETTLE, C_GRAVITY, C_CROWN_FRONT, C_CROWN_REAR,
+ C_PITCH_RATE_ASSUMED) = range(9)
 PIPE_PRM_SIZE = 9
-# C_PITCH_RATE_ASSUMED: 1.0 for a 5-axis IMU (no pitch-rate gyro): assumed_pitch_rate takes its place
+# end of generated PIPE_PRM
+PIPE_PRM.verify(globals())
 
 # one result res (AttitudeResult's fields, flattened: innovation and gyro bias as three each)
-(R_T, R_ROLL, R_PITCH, R_ROLL_STD, R_PITCH_STD, R_SPEED, R_ACCEL, R_BASELINE, R_STATUS, R_NIS, R_E0, R_E1,
- R_E2, R_PAPER_ROLL, R_PAPER_PITCH, R_BIAS_X, R_BIAS_Y, R_BIAS_Z, R_CHECKS) = range(19)
+RESULT = VectorLayout("R_", "RESULT_SIZE", "res", """
+    t               s       the sample's time
+    roll,pitch      rad     the output attitude
+    roll_std,pitch_std  rad  its stds
+    speed           m/s     V the output's filter was given
+    accel           m/s^2   ... and dV/dt
+    baseline        rad     the frequency-separation baseline's roll
+    status          count   the status bits
+    nis             1       the output filter's NIS
+    e0,e1,e2        m/s^2   its innovation
+    paper_roll,paper_pitch  rad  the paper's filter, always
+    bias_x,bias_y,bias_z  rad/s  the default filter's gyro bias
+    checks          count   the CHECK_* bits
+""")
+# generated from RESULT by `python -m motoekf.vector_layout --write`: edit RESULT, not these lines
+(R_T, R_ROLL, R_PITCH, R_ROLL_STD, R_PITCH_STD, R_SPEED, R_ACCEL, R_BASELINE, R_STATUS, R_NIS, R_E0, R_E1, R_E2,
+ R_PAPER_ROLL, R_PAPER_PITCH, R_BIAS_X, R_BIAS_Y, R_BIAS_Z, R_CHECKS) = range(19)
 RESULT_SIZE = 19
+# end of generated RESULT
+RESULT.verify(globals())
 
 # what the filters were given in this sample (rec), for the tuner's hooks (AttitudePipeline.paper_ekf_inputs,
 # bias_ekf_inputs): the paper filter's inputs (gyro less the standstill bias), the default filter's anchor
-# (both filters are given a sample, or neither: REC_FED)
-(REC_FED, REC_T, REC_GX, REC_GY, REC_GZ, REC_AX, REC_AY, REC_AZ, REC_V_WHEEL, REC_VDOT_WHEEL, REC_RATIO,
- REC_MEASURE, REC_ANCHORED, REC_ANCHOR_X, REC_ANCHOR_Y, REC_ANCHOR_Z) = range(16)
+RECORD = VectorLayout("REC_", "RECORD_SIZE", "rec", """
+    fed             flag    both filters were given this sample (or neither)
+    t               s       its time
+    gx,gy,gz        rad/s   the gyro less the standstill bias
+    ax,ay,az        m/s^2   the specific force
+    v_wheel         m/s     V of the wheels
+    vdot_wheel      m/s^2   dV/dt of the wheels
+    ratio           1       the source wheel's crown ratio
+    measure         flag    a measurement update (else predict only)
+    anchored        flag    the default filter was given a standstill bias before this step ...
+    anchor_x,anchor_y,anchor_z  rad/s  ... this one
+""")
+# generated from RECORD by `python -m motoekf.vector_layout --write`: edit RECORD, not these lines
+(REC_FED, REC_T, REC_GX, REC_GY, REC_GZ, REC_AX, REC_AY, REC_AZ, REC_V_WHEEL, REC_VDOT_WHEEL, REC_RATIO, REC_MEASURE,
+ REC_ANCHORED, REC_ANCHOR_X, REC_ANCHOR_Y, REC_ANCHOR_Z) = range(16)
 RECORD_SIZE = 16
+# end of generated RECORD
+RECORD.verify(globals())
 
 # a frame's E2E verdict (bus/e2e.py, run in Python before frame_step): bits of ``code``
 E2E_DROPPED = 1  # the frame failed its E2E checks: its values are not used
@@ -468,7 +544,7 @@ def assemble_checked(st, prm, row, t: float, values, q, dropped: bool) -> bool:
     if not dropped:
         return assembler_add(st[X_ASSEMBLER], prm[X_ASSEMBLER], row, st[X_FRONT], prm[X_FRONT], st[X_REAR],
                              prm[X_REAR], st[X_VEHICLE], prm[X_VEHICLE], t, values, q)
-    if row[R_TRIGGER] == 0.0:
+    if row[ROW_TRIGGER] == 0.0:
         return False  # dropped (counted by the E2E checks) before it reaches the assembler
     assembler_sample(st[X_ASSEMBLER], prm[X_ASSEMBLER], st[X_FRONT], prm[X_FRONT], st[X_REAR], prm[X_REAR],
                      st[X_VEHICLE], prm[X_VEHICLE], t, q)

@@ -34,36 +34,81 @@ from ..estimation.wheel_speed import (
     vehicle_update_at,
     wheel_reset,
 )
+from ..vector_layout import VectorLayout
 from .frame_keys import trigger_key
 
-# the flat sample written by assembler_sample: t (s), gyro (rad/s), accel (m/s^2), the 7 fields of
-# SpeedEstimate (wheel_speed.E_* order: source as SOURCE_*, booleans 1.0/0.0), the staleness flags (1.0/0.0)
-Q_T, Q_GX, Q_GY, Q_GZ, Q_AX, Q_AY, Q_AZ = range(7)
-Q_SPEED, Q_ACCEL_LONG, Q_FRONT, Q_REAR, Q_SOURCE, Q_DISAGREE, Q_STANDSTILL = range(7, 14)
-Q_IMU_STALE, Q_SPEED_STALE, Q_IMU_UPDATED = range(14, 17)
+# the flat sample written by assembler_sample (the SpeedEstimate fields in wheel_speed.ESTIMATE's order)
+SAMPLE = VectorLayout("Q_", "SAMPLE_SIZE", "q", """
+    t               s       the sample's host time
+    gx,gy,gz        rad/s   the body rates
+    ax,ay,az        m/s^2   the body specific force
+    speed           m/s     V
+    accel_long      m/s^2   dV/dt
+    front,rear      m/s     each wheel's speed
+    source          count   the wheel that drives V, SOURCE_*
+    disagree        flag    the wheels disagree
+    standstill      flag    the vehicle stands
+    imu_stale,speed_stale  flag  an IMU value, the speed is stale
+    imu_updated     flag    every IMU value was received again since the last sample
+""")
+# generated from SAMPLE by `python -m motoekf.vector_layout --write`: edit SAMPLE, not these lines
+(Q_T, Q_GX, Q_GY, Q_GZ, Q_AX, Q_AY, Q_AZ, Q_SPEED, Q_ACCEL_LONG, Q_FRONT, Q_REAR, Q_SOURCE, Q_DISAGREE, Q_STANDSTILL,
+ Q_IMU_STALE, Q_SPEED_STALE, Q_IMU_UPDATED) = range(17)
 SAMPLE_SIZE = 17
+# end of generated SAMPLE
+SAMPLE.verify(globals())
 
 # the assembler's constants ap
-AP_STALE_IMU, AP_STALE_WHEEL, AP_PERMUTED = range(3)  # s, s, 1.0 when the mounting is a signed permutation
-AP_PERM = 3  # (sensor axis, sign) of body x, y, z: 6 values
-AP_MATRIX = 9  # body = matrix @ sensor, row-major: 9 values
-AP_MISSING_GYRO = 18  # the sensor gyro axis (0, 1, 2) a 5-axis IMU does not have, read as 0 and never stale; -1: none
+ASSEMBLER_PRM = VectorLayout("AP_", "AP_SIZE", "ap", """
+    stale_imu       s       an IMU value older than this is stale
+    stale_wheel     s       a wheel frame older than this is stale
+    permuted        flag    the mounting is a signed permutation (perm), else a matrix
+    perm[6]         -       (sensor axis, sign) of body x, y, z
+    matrix[9]       1       body = matrix @ sensor, row-major
+    missing_gyro    count   the sensor gyro axis (0, 1, 2) a 5-axis IMU does not have, read as 0; -1: none
+""")
+# generated from ASSEMBLER_PRM by `python -m motoekf.vector_layout --write`: edit ASSEMBLER_PRM, not these lines
+(AP_STALE_IMU, AP_STALE_WHEEL, AP_PERMUTED) = range(3)
+AP_PERM = 3  # [6]
+AP_MATRIX = 9  # [9]
+AP_MISSING_GYRO = 18
 AP_SIZE = 19
+# end of generated ASSEMBLER_PRM
+ASSEMBLER_PRM.verify(globals())
 
 # the assembler's state a
-A_VALUES = 0  # latest IMU values, IMU_INPUTS order (sensor axes): 6 values
-A_TIMES = 6  # their receive times, s: 6 values
-A_LAST_SAMPLE_T, A_WHEEL_T_FRONT, A_WHEEL_T_REAR = range(12, 15)  # s
+ASSEMBLER_STATE = VectorLayout("AS_", "ASSEMBLER_STATE_SIZE", "a", """
+    values[6]       -       the latest IMU values, IMU_INPUTS order (sensor axes; rad/s, m/s^2)
+    times[6]        s       their receive times
+    last_sample_t   s       the last sample's time
+    wheel_t_front,wheel_t_rear  s  each wheel's last frame
+""")
+# generated from ASSEMBLER_STATE by `python -m motoekf.vector_layout --write`: edit ASSEMBLER_STATE, not these lines
+AS_VALUES = 0  # [6]
+AS_TIMES = 6  # [6]
+(AS_LAST_SAMPLE_T, AS_WHEEL_T_FRONT, AS_WHEEL_T_REAR) = range(12, 15)
 ASSEMBLER_STATE_SIZE = 15
+# end of generated ASSEMBLER_STATE
+ASSEMBLER_STATE.verify(globals())
 
 # one row of the action table (one input frame ID)
 OP_NONE, OP_SPEED, OP_EDGE = 0, 1, 2  # what a frame gives a wheel: nothing, a speed, a tooth count and edge time
-R_IMU_N = 0  # number of IMU values in the frame
-R_IMU = 1  # (value position, IMU slot) pairs: 6 x 2
-R_FRONT_OP, R_FRONT_A, R_FRONT_B = range(13, 16)  # OP_*, position of the speed or tooth count, of the edge time
-R_REAR_OP, R_REAR_A, R_REAR_B = range(16, 19)
-R_TRIGGER = 19  # 1.0 on the trigger frame
+ROW = VectorLayout("ROW_", "ROW_SIZE", "row", """
+    imu_n           count   the number of IMU values in the frame
+    imu[12]         count   (value position, IMU slot) pairs, 6 at most
+    front_op        count   what the frame gives the front wheel, OP_*
+    front_a,front_b  count  the position of its speed or tooth count, of its edge time
+    rear_op         count   the same for the rear wheel
+    rear_a,rear_b   count   ...
+    trigger         flag    the trigger frame
+""")
+# generated from ROW by `python -m motoekf.vector_layout --write`: edit ROW, not these lines
+ROW_IMU_N = 0
+ROW_IMU = 1  # [12]
+(ROW_FRONT_OP, ROW_FRONT_A, ROW_FRONT_B, ROW_REAR_OP, ROW_REAR_A, ROW_REAR_B, ROW_TRIGGER) = range(13, 20)
 ROW_SIZE = 20
+# end of generated ROW
+ROW.verify(globals())
 
 
 class Sample(NamedTuple):
@@ -84,11 +129,11 @@ class Sample(NamedTuple):
 def assembler_reset(a, fw, fp, rw, rp, vs, vp) -> None:
     """Forget every value and time, restart the vehicle speed and both wheels (their counters kept)."""
     for k in range(6):
-        a[A_VALUES + k] = math.nan
-        a[A_TIMES + k] = -math.inf
-    a[A_LAST_SAMPLE_T] = -math.inf
-    a[A_WHEEL_T_FRONT] = -math.inf
-    a[A_WHEEL_T_REAR] = -math.inf
+        a[AS_VALUES + k] = math.nan
+        a[AS_TIMES + k] = -math.inf
+    a[AS_LAST_SAMPLE_T] = -math.inf
+    a[AS_WHEEL_T_FRONT] = -math.inf
+    a[AS_WHEEL_T_REAR] = -math.inf
     vehicle_reset(vs, vp)
     wheel_reset(fw, fp)
     wheel_reset(rw, rp)
@@ -99,32 +144,32 @@ def assembler_sample(a, ap, fw, fp, rw, rp, vs, vp, t: float, out) -> None:
     limit = t - ap[AP_STALE_IMU]
     missing = int(ap[AP_MISSING_GYRO])
     if missing >= 0:  # no such gyro: 0 (the pipeline puts the assumed pitch rate in its place), always fresh
-        a[A_VALUES + missing] = 0.0
-        a[A_TIMES + missing] = t
-    oldest = a[A_TIMES]
+        a[AS_VALUES + missing] = 0.0
+        a[AS_TIMES + missing] = t
+    oldest = a[AS_TIMES]
     for k in range(1, 6):
-        if a[A_TIMES + k] < oldest:
-            oldest = a[A_TIMES + k]
+        if a[AS_TIMES + k] < oldest:
+            oldest = a[AS_TIMES + k]
     imu_stale = oldest < limit
-    imu_updated = oldest > a[A_LAST_SAMPLE_T]
-    a[A_LAST_SAMPLE_T] = t
+    imu_updated = oldest > a[AS_LAST_SAMPLE_T]
+    a[AS_LAST_SAMPLE_T] = t
     out[Q_T] = t
     if ap[AP_PERMUTED] != 0.0:
         gx, sx = int(ap[AP_PERM]), ap[AP_PERM + 1]
         gy, sy = int(ap[AP_PERM + 2]), ap[AP_PERM + 3]
         gz, sz = int(ap[AP_PERM + 4]), ap[AP_PERM + 5]
-        out[Q_GX] = sx * a[A_VALUES + gx]
-        out[Q_GY] = sy * a[A_VALUES + gy]
-        out[Q_GZ] = sz * a[A_VALUES + gz]
-        out[Q_AX] = sx * a[A_VALUES + 3 + gx]
-        out[Q_AY] = sy * a[A_VALUES + 3 + gy]
-        out[Q_AZ] = sz * a[A_VALUES + 3 + gz]
+        out[Q_GX] = sx * a[AS_VALUES + gx]
+        out[Q_GY] = sy * a[AS_VALUES + gy]
+        out[Q_GZ] = sz * a[AS_VALUES + gz]
+        out[Q_AX] = sx * a[AS_VALUES + 3 + gx]
+        out[Q_AY] = sy * a[AS_VALUES + 3 + gy]
+        out[Q_AZ] = sz * a[AS_VALUES + 3 + gz]
     else:
         m00, m01, m02 = ap[AP_MATRIX], ap[AP_MATRIX + 1], ap[AP_MATRIX + 2]
         m10, m11, m12 = ap[AP_MATRIX + 3], ap[AP_MATRIX + 4], ap[AP_MATRIX + 5]
         m20, m21, m22 = ap[AP_MATRIX + 6], ap[AP_MATRIX + 7], ap[AP_MATRIX + 8]
-        va, vb, vc = a[A_VALUES], a[A_VALUES + 1], a[A_VALUES + 2]
-        vd, ve, vf = a[A_VALUES + 3], a[A_VALUES + 4], a[A_VALUES + 5]
+        va, vb, vc = a[AS_VALUES], a[AS_VALUES + 1], a[AS_VALUES + 2]
+        vd, ve, vf = a[AS_VALUES + 3], a[AS_VALUES + 4], a[AS_VALUES + 5]
         out[Q_GX] = m00 * va + m01 * vb + m02 * vc
         out[Q_GY] = m10 * va + m11 * vb + m12 * vc
         out[Q_GZ] = m20 * va + m21 * vb + m22 * vc
@@ -134,9 +179,9 @@ def assembler_sample(a, ap, fw, fp, rw, rp, vs, vp, t: float, out) -> None:
     vehicle_update_at(vs, vp, fw, fp, rw, rp, t, out, Q_SPEED)
     source = out[Q_SOURCE]
     if source == SOURCE_FRONT:
-        wheel_t = a[A_WHEEL_T_FRONT]
+        wheel_t = a[AS_WHEEL_T_FRONT]
     elif source == SOURCE_REAR:
-        wheel_t = a[A_WHEEL_T_REAR]
+        wheel_t = a[AS_WHEEL_T_REAR]
     else:
         wheel_t = -math.inf
     speed_stale = (
@@ -155,25 +200,25 @@ def assembler_add(a, ap, row, fw, fp, rw, rp, vs, vp, t: float, values, out) -> 
 
     True, with the sample in out (Q_*), on the trigger frame.
     """
-    for k in range(int(row[R_IMU_N])):
-        slot = int(row[R_IMU + 2 * k + 1])
-        a[A_VALUES + slot] = values[int(row[R_IMU + 2 * k])]
-        a[A_TIMES + slot] = t
-    op = row[R_FRONT_OP]
+    for k in range(int(row[ROW_IMU_N])):
+        slot = int(row[ROW_IMU + 2 * k + 1])
+        a[AS_VALUES + slot] = values[int(row[ROW_IMU + 2 * k])]
+        a[AS_TIMES + slot] = t
+    op = row[ROW_FRONT_OP]
     if op == OP_SPEED:
-        signal_add_speed(fw, fp, t, values[int(row[R_FRONT_A])])
-        a[A_WHEEL_T_FRONT] = t
+        signal_add_speed(fw, fp, t, values[int(row[ROW_FRONT_A])])
+        a[AS_WHEEL_T_FRONT] = t
     elif op == OP_EDGE:
-        encoder_add_frame(fw, fp, t, values[int(row[R_FRONT_A])], values[int(row[R_FRONT_B])])
-        a[A_WHEEL_T_FRONT] = t
-    op = row[R_REAR_OP]
+        encoder_add_frame(fw, fp, t, values[int(row[ROW_FRONT_A])], values[int(row[ROW_FRONT_B])])
+        a[AS_WHEEL_T_FRONT] = t
+    op = row[ROW_REAR_OP]
     if op == OP_SPEED:
-        signal_add_speed(rw, rp, t, values[int(row[R_REAR_A])])
-        a[A_WHEEL_T_REAR] = t
+        signal_add_speed(rw, rp, t, values[int(row[ROW_REAR_A])])
+        a[AS_WHEEL_T_REAR] = t
     elif op == OP_EDGE:
-        encoder_add_frame(rw, rp, t, values[int(row[R_REAR_A])], values[int(row[R_REAR_B])])
-        a[A_WHEEL_T_REAR] = t
-    if row[R_TRIGGER] == 0.0:
+        encoder_add_frame(rw, rp, t, values[int(row[ROW_REAR_A])], values[int(row[ROW_REAR_B])])
+        a[AS_WHEEL_T_REAR] = t
+    if row[ROW_TRIGGER] == 0.0:
         return False
     assembler_sample(a, ap, fw, fp, rw, rp, vs, vp, t, out)
     return True
@@ -237,17 +282,17 @@ def assembler_action_table(config: Config, keys: dict[int, tuple[str, ...]]) -> 
     for frame_id, names in keys.items():
         row = [0.0] * ROW_SIZE
         imu = [(pos, index[k]) for pos, k in enumerate(names) if k in index]
-        row[R_IMU_N] = float(len(imu))
+        row[ROW_IMU_N] = float(len(imu))
         for k, (pos, slot) in enumerate(imu):
-            row[R_IMU + 2 * k], row[R_IMU + 2 * k + 1] = float(pos), float(slot)
-        for wheel, op_at in (("front", R_FRONT_OP), ("rear", R_REAR_OP)):
+            row[ROW_IMU + 2 * k], row[ROW_IMU + 2 * k + 1] = float(pos), float(slot)
+        for wheel, op_at in (("front", ROW_FRONT_OP), ("rear", ROW_REAR_OP)):
             parts = {k.split(".")[1]: pos for pos, k in enumerate(names) if k.startswith(wheel + ".")}
             if "speed" in parts:
                 row[op_at], row[op_at + 1] = float(OP_SPEED), float(parts["speed"])
             elif parts:
                 row[op_at], row[op_at + 1], row[op_at + 2] = (float(OP_EDGE), float(parts["tooth_count"]),
                                                               float(parts["edge_time"]))
-        row[R_TRIGGER] = 1.0 if frame_id == trigger else 0.0
+        row[ROW_TRIGGER] = 1.0 if frame_id == trigger else 0.0
         ids.append(frame_id)
         rows.append(row)
     return ids, rows
@@ -257,9 +302,9 @@ def assembler_initial_state() -> list[float]:
     """A fresh state a: no values (nan), no times (-inf)."""
     a = [0.0] * ASSEMBLER_STATE_SIZE
     for k in range(6):
-        a[A_VALUES + k] = math.nan
-        a[A_TIMES + k] = -math.inf
-    a[A_LAST_SAMPLE_T] = a[A_WHEEL_T_FRONT] = a[A_WHEEL_T_REAR] = -math.inf
+        a[AS_VALUES + k] = math.nan
+        a[AS_TIMES + k] = -math.inf
+    a[AS_LAST_SAMPLE_T] = a[AS_WHEEL_T_FRONT] = a[AS_WHEEL_T_REAR] = -math.inf
     return a
 
 

@@ -31,7 +31,7 @@ from ..attitude_pipeline import AttitudePipeline
 from ..attitude_pipeline_step import RECORD_SIZE, RESULT_SIZE, STATE_VECTORS
 from ..bus.bulk_decoder import BulkDecoder
 from ..bus.can_log import LogStats
-from ..bus.sample_assembler import R_TRIGGER, SAMPLE_SIZE
+from ..bus.sample_assembler import ROW_TRIGGER, SAMPLE_SIZE
 from ..estimation.attitude_bias_ekf import BiasEkfParams
 from ..estimation.jit_compiler import compile_kernel, jit_functions, kernel_in_cache, numba_missing_reason
 from .batch_replay import _e2e_codes, _timed_blocks, log_blocks
@@ -91,7 +91,7 @@ def decode_log(config: Any, path: str | Path, stats: LogStats | None = None) -> 
     if not parts:
         parts.append((np.zeros(0, np.int64), np.zeros(0), np.zeros((0, width)), np.zeros(0, np.int64)))
     rows, t, values, codes = (np.concatenate([p[k] for p in parts]) for k in range(4))
-    samples = int(np.count_nonzero(table[rows, R_TRIGGER] != 0.0)) if len(rows) else 0
+    samples = int(np.count_nonzero(table[rows, ROW_TRIGGER] != 0.0)) if len(rows) else 0
     return DecodedLog(table, rows.astype(np.int64), t, np.ascontiguousarray(values), codes.astype(np.int64), samples)
 
 
@@ -185,7 +185,7 @@ class PipelineBank:
             sl = slice(start, min(log.frames, start + chunk))
             rows, t, values, codes = log.rows[sl], log.t[sl], log.values[sl], log.codes[sl]
             # a result per trigger frame at most, and a spare row: the kernel names out[j][n] at every frame
-            n_out = int(np.count_nonzero(log.table[rows, R_TRIGGER] != 0.0)) + 1
+            n_out = int(np.count_nonzero(log.table[rows, ROW_TRIGGER] != 0.0)) + 1
             if python:
                 out: Any = [[[0.0] * RESULT_SIZE for _ in range(n_out)] for _ in range(self.size)]
                 _python_kernel(states, constants, table, rows.tolist(), t.tolist(), values.tolist(), codes.tolist(),
