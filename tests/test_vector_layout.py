@@ -123,8 +123,14 @@ def test_the_pipeline_binds_every_declared_object_with_its_declared_sizes():
     from motoekf.config import DEFAULT_CONFIG, load_config
     from motoekf.estimation import attitude_bias_ekf_step as bias
     from motoekf.estimation import attitude_ekf_step as paper
-    from motoekf.estimation import correction_monitor, frequency_separation, gyro_bias, innovation_monitor
-    from motoekf.estimation import input_integrity, wheel_speed
+    from motoekf.estimation import (
+        correction_monitor,
+        frequency_separation,
+        gyro_bias,
+        innovation_monitor,
+        input_integrity,
+        wheel_speed,
+    )
 
     assert list(PIPELINE_BINDINGS) == [f.name for f in pipe.PIPELINE_OBJECTS.fields]
     layouts = {

@@ -65,11 +65,16 @@ from .estimation.attitude_bias_ekf_step import (
     A_RATE_ERR_ROLL,
     A_RESETS,
     A_START,
+    BIAS_X,
+    BIAS_Y,
+    BIAS_Z,
     K_ANCHOR_VAR,
     K_FLOOR2,
     K_R_LEVER,
     P00,
     P11,
+    PITCH,
+    ROLL,
     anchor_step,
     lever_arm_variance,
     reset_aux,
@@ -339,8 +344,8 @@ def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: floa
         rec[REC_ANCHORED], rec[REC_ANCHOR_X], rec[REC_ANCHOR_Y], rec[REC_ANCHOR_Z] = 1.0, bx, by, bz
     t, gx, gy, gz = q[Q_T], q[Q_GX], q[Q_GY], q[Q_GZ]
     ax, ay, az = q[Q_AX], q[Q_AY], q[Q_AZ]
-    v, vdot = speed_at_lean(b_s[0], b_s[1], (gx - b_s[2], gy - b_s[3], gz - b_s[4]), v_wheel, vdot_wheel, ratio,
-                            prm[X_PIPE][C_LEAN_RATE_TERM] != 0.0)
+    w = (gx - b_s[BIAS_X], gy - b_s[BIAS_Y], gz - b_s[BIAS_Z])  # the bias-corrected rates
+    v, vdot = speed_at_lean(b_s[ROLL], b_s[PITCH], w, v_wheel, vdot_wheel, ratio, prm[X_PIPE][C_LEAN_RATE_TERM] != 0.0)
     res[R_SPEED], res[R_ACCEL] = v, vdot
     vdot_var = accel_long_variance(vdot, vdot_wheel)
     if prm[X_PIPE][C_PITCH_RATE_ASSUMED] != 0.0:
@@ -359,8 +364,8 @@ def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: floa
         checks = (CHECK_GATED_X if gated & 1 else 0) | (CHECK_GATED_Y if gated & 2 else 0) | (
             CHECK_GATED_Z if gated & 4 else 0)
         mon, mon_prm = st[X_MONITOR], prm[X_MONITOR]
-        roll_rate = euler_rates(b_s[0], b_s[1], gx - b_s[2], gy - b_s[3], gz - b_s[4])[0]
-        wcx, wcy, wcz = gx - b_s[2], gy - b_s[3], gz - b_s[4]
+        roll_rate = euler_rates(b_s[ROLL], b_s[PITCH], gx - b_s[BIAS_X], gy - b_s[BIAS_Y], gz - b_s[BIAS_Z])[0]
+        wcx, wcy, wcz = gx - b_s[BIAS_X], gy - b_s[BIAS_Y], gz - b_s[BIAS_Z]
         lx, ly, lz = lever_arm_variance(wcx, wcy, wcz, b_aux[A_DWX], b_aux[A_DWY], b_aux[A_DWZ], b_prm[K_R_LEVER])
         sx, sy, sz = monitor_allowance(mon_prm, ax, ay, az, wcx, wcy, wcz, v, math.sqrt(lx), math.sqrt(ly),
                                        math.sqrt(lz))
@@ -386,8 +391,8 @@ def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: floa
 def assumed_pitch_rate(s, gx: float, gz: float) -> float:
     """The body pitch rate (rad/s) that keeps the pitch constant (theta_dot = 0 in eq. 5) at the default filter's
     roll and pitch in ``s``, with its bias-corrected roll and yaw rates: the pitch-rate input of a 5-axis IMU."""
-    phi, theta = s[0], s[1]
-    return math.tan(phi) * (math.cos(theta) * (gz - s[4]) - math.sin(theta) * (gx - s[2]))
+    phi, theta = s[ROLL], s[PITCH]
+    return math.tan(phi) * (math.cos(theta) * (gz - s[BIAS_Z]) - math.sin(theta) * (gx - s[BIAS_X]))
 
 
 def input_status(ps, q) -> int:
@@ -534,7 +539,7 @@ def sample_step(st, prm, q, input_lost: bool, res, rec) -> None:
     res[R_T], res[R_ROLL], res[R_PITCH], res[R_ROLL_STD], res[R_PITCH_STD] = t, roll, pitch, roll_std, pitch_std
     res[R_SPEED], res[R_ACCEL], res[R_BASELINE], res[R_STATUS], res[R_NIS] = v, vdot, baseline_roll, status, nis
     res[R_E0], res[R_E1], res[R_E2], res[R_PAPER_ROLL], res[R_PAPER_PITCH] = e0, e1, e2, ekf[S_PHI], ekf[S_THETA]
-    res[R_BIAS_X], res[R_BIAS_Y], res[R_BIAS_Z], res[R_CHECKS] = b_s[2], b_s[3], b_s[4], checks
+    res[R_BIAS_X], res[R_BIAS_Y], res[R_BIAS_Z], res[R_CHECKS] = b_s[BIAS_X], b_s[BIAS_Y], b_s[BIAS_Z], checks
 
 
 def assemble_checked(st, prm, row, t: float, values, q, dropped: bool) -> bool:

@@ -37,13 +37,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import attitude_bias_ekf_step as step
+from .attitude_bias_ekf_step import BIAS_X, BIAS_Y, BIAS_Z, PITCH, ROLL
 from .attitude_ekf import STANDARD_GRAVITY, euler_rates
 
 UNMEASURED_PITCH_RATE_TIME_S = 0.2  # s: correlation time of a bike's pitch rate (suspension pitch ~1.5 Hz, the
 #                                     simulator's pitch_hz), for BiasEkfParams.unmeasured_pitch_rate
 
-N_STATES = 5
-ROLL, PITCH, BIAS_X, BIAS_Y, BIAS_Z = range(N_STATES)
+N_STATES = step.P00  # x's size: the states before their covariance in step.STATE
 
 
 @dataclass(frozen=True)
@@ -199,15 +199,9 @@ class AttitudeBiasEKF:
         p[np.triu_indices(N_STATES)] = self.s[N_STATES:]
         return p + np.triu(p, 1).T
 
-    @property
-    def roll(self) -> float:
-        """Roll at the current time (the IMU delay compensated), rad."""
-        return self.aux[step.A_OUT_ROLL]
+    roll = step.AUX.slot("out_roll", writable=False)  # roll at the current time (the IMU delay compensated), rad
 
-    @property
-    def pitch(self) -> float:
-        """Pitch at the current time (the IMU delay compensated), rad."""
-        return self.aux[step.A_OUT_PITCH]
+    pitch = step.AUX.slot("out_pitch", writable=False)  # pitch at the current time (the IMU delay compensated), rad
 
     @property
     def roll_std(self) -> float:
@@ -231,10 +225,7 @@ class AttitudeBiasEKF:
         a = self.aux
         return a[step.A_E0], a[step.A_E1], a[step.A_E2]
 
-    @property
-    def nis(self) -> float:
-        """Normalised innovation squared of the axes used in the last update."""
-        return self.aux[step.A_NIS]
+    nis = step.AUX.slot("nis", writable=False)  # normalised innovation squared of the axes used in the last update
 
     @property
     def gated_now(self) -> tuple[bool, bool, bool]:
@@ -248,15 +239,9 @@ class AttitudeBiasEKF:
         a = self.aux
         return [int(a[step.A_GATED_X]), int(a[step.A_GATED_Y]), int(a[step.A_GATED_Z])]
 
-    @property
-    def resets(self) -> int:
-        """Re-initialisations (gaps and requests)."""
-        return int(self.aux[step.A_RESETS])
+    resets = step.AUX.slot("resets", writable=False)  # re-initialisations (gaps and requests)
 
-    @property
-    def rejected(self) -> int:
-        """Refused samples (non-finite input, time not advancing)."""
-        return int(self.aux[step.A_REJECTED])
+    rejected = step.AUX.slot("rejected", writable=False)  # refused samples (non-finite input, time not advancing)
 
     @property
     def start_time(self) -> float | None:

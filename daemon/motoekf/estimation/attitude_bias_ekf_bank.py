@@ -22,7 +22,19 @@ import numpy as np
 
 from . import attitude_bias_ekf_step as step
 from .attitude_bias_ekf import BiasEkfParams, initial_state, parameter_vector
-from .attitude_bias_ekf_step import A_OPEN_PITCH, A_OPEN_ROLL, A_OUT_PITCH, A_OUT_ROLL, A_RESETS, K_ANCHOR_VAR
+from .attitude_bias_ekf_step import (
+    A_OPEN_PITCH,
+    A_OPEN_ROLL,
+    A_OUT_PITCH,
+    A_OUT_ROLL,
+    A_RESETS,
+    BIAS_X,
+    BIAS_Y,
+    BIAS_Z,
+    K_ANCHOR_VAR,
+    PITCH,
+    ROLL,
+)
 from .attitude_ekf import STANDARD_GRAVITY
 from .jit_compiler import compile_kernel, jit_functions, numba_missing_reason
 from .wheel_speed import accel_long_variance, speed_at_lean
@@ -60,7 +72,8 @@ def make_bias_bank_kernel(f: dict[str, Callable[..., Any]], prange: Callable[...
                 g, acc = gyro[i], accel[i]
                 gx, gy, gz = g[0], g[1], g[2]
                 vw, vdw = v_wheel[i], vdot_wheel[i]
-                v, vd = lean(s[0], s[1], (gx - s[2], gy - s[3], gz - s[4]), vw, vdw, crown[i], lean_rate)
+                v, vd = lean(s[ROLL], s[PITCH], (gx - s[BIAS_X], gy - s[BIAS_Y], gz - s[BIAS_Z]), vw, vdw, crown[i],
+                             lean_rate)
                 ok = filter_step(s, a, p, t[i], gx, gy, gz, acc[0], acc[1], acc[2], v, vd, measure[i],
                                  vdot_variance(vd, vdw))
                 if ok:  # the monitor's windows of the pipeline's run (open_bias)

@@ -222,20 +222,11 @@ class AttitudeEKF:
         s = self.s
         return s[step.S_E1], s[step.S_E2], s[step.S_E3]
 
-    @property
-    def nis(self) -> float:
-        """Normalised innovation squared of the last update."""
-        return self.s[step.S_NIS]
+    nis = step.STATE.slot("nis", writable=False)  # normalised innovation squared of the last update
 
-    @property
-    def roll(self) -> float:
-        """Roll estimate, rad."""
-        return self.s[step.S_PHI]
+    roll = step.STATE.slot("phi", writable=False)  # roll estimate, rad
 
-    @property
-    def pitch(self) -> float:
-        """Pitch estimate, rad."""
-        return self.s[step.S_THETA]
+    pitch = step.STATE.slot("theta", writable=False)  # pitch estimate, rad
 
     @property
     def roll_std(self) -> float:
@@ -247,15 +238,9 @@ class AttitudeEKF:
         """Posterior standard deviation of pitch, rad."""
         return math.sqrt(self.s[step.S_P22])
 
-    @property
-    def resets(self) -> int:
-        """Re-initialisations (gaps, requests)."""
-        return int(self.s[step.S_RESETS])
+    resets = step.STATE.slot("resets", writable=False)  # re-initialisations (gaps, requests)
 
-    @property
-    def rejected(self) -> int:
-        """Refused samples (non-finite input, time not advancing)."""
-        return int(self.s[step.S_REJECTED])
+    rejected = step.STATE.slot("rejected", writable=False)  # refused samples (non-finite input, time not advancing)
 
     @property
     def start_time(self) -> float | None:
@@ -279,8 +264,9 @@ class AttitudeEKF:
     def predict(self, wx: float, wy: float, wz: float, ts: float) -> None:
         """A priori step over ts seconds with the body rates of the previous sample (eq. 12, 14, 15)."""
         s, prm = self.s, self.prm
-        s[0], s[1], s[2], s[3], s[4] = predict_step(
-            s[0], s[1], s[2], s[3], s[4], wx, wy, wz, ts, prm[step.K_Q11], prm[step.K_Q22],
+        phi, theta, p11, p12, p22 = s[step.S_PHI], s[step.S_THETA], s[step.S_P11], s[step.S_P12], s[step.S_P22]
+        s[step.S_PHI], s[step.S_THETA], s[step.S_P11], s[step.S_P12], s[step.S_P22] = predict_step(
+            phi, theta, p11, p12, p22, wx, wy, wz, ts, prm[step.K_Q11], prm[step.K_Q22],
             prm[step.K_MAX_ROLL], prm[step.K_MAX_PITCH])
 
     def update(
@@ -289,12 +275,12 @@ class AttitudeEKF:
         """A posteriori step with the measured specific force and this sample's inputs (eq. 12, 13, 15)."""
         s, prm = self.s, self.prm
         (phi, theta, p11, p12, p22, e1, e2, e3, nis, restarted) = update_step(
-            s[0], s[1], s[2], s[3], s[4], ax, ay, az, wx, wz, vdot, v, prm[step.K_GRAV], prm[step.K_IR1],
-            prm[step.K_IR2], prm[step.K_IR3], prm[step.K_P0_11], prm[step.K_P0_22], prm[step.K_MAX_ROLL],
-            prm[step.K_MAX_PITCH])
+            s[step.S_PHI], s[step.S_THETA], s[step.S_P11], s[step.S_P12], s[step.S_P22], ax, ay, az, wx, wz, vdot, v,
+            prm[step.K_GRAV], prm[step.K_IR1], prm[step.K_IR2], prm[step.K_IR3], prm[step.K_P0_11], prm[step.K_P0_22],
+            prm[step.K_MAX_ROLL], prm[step.K_MAX_PITCH])
         if restarted:
             self.reinitialise()
-        s[0], s[1], s[2], s[3], s[4] = phi, theta, p11, p12, p22
+        s[step.S_PHI], s[step.S_THETA], s[step.S_P11], s[step.S_P12], s[step.S_P22] = phi, theta, p11, p12, p22
         s[step.S_E1], s[step.S_E2], s[step.S_E3], s[step.S_NIS] = e1, e2, e3, nis
 
     def step(

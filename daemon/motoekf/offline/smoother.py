@@ -38,12 +38,32 @@ from typing import BinaryIO
 import numpy as np
 
 from ..estimation import attitude_bias_ekf_step as step
+from ..vector_layout import VectorLayout
 
 KIND_NONE, KIND_START, KIND_PREDICT, KIND_HOLD = 0.0, 1.0, 2.0, 3.0
-# the record's layout
-I_KIND, I_T, I_STATUS = 0, 1, 2
-X_POST, P_POST, X_PRIOR, P_PRIOR, F_ROWS, GYRO = 3, 8, 23, 28, 43, 51
+# one step's record, for the backward pass
+RECORD = VectorLayout("", "RECORD_WIDTH", "record", """
+    i_kind          count   KIND_*: what the step did
+    i_t             s       its time
+    i_status        count   its status bits
+    x_post[5]       -       the default filter's x after the step (attitude_bias_ekf_step.STATE)
+    p_post[15]      -       ... and its covariance's upper triangle
+    x_prior[5]      -       x predicted to this step, before the update
+    p_prior[15]     -       ... and its covariance
+    f_rows[8]       1       the prediction's transition, attitude rows (aux A_F*)
+    gyro[3]         rad/s   the raw rates of the step
+""")
+# generated from RECORD by `python -m motoekf.vector_layout --write`: edit RECORD, not these lines
+(I_KIND, I_T, I_STATUS) = range(3)
+X_POST = 3  # [5]
+P_POST = 8  # [15]
+X_PRIOR = 23  # [5]
+P_PRIOR = 28  # [15]
+F_ROWS = 43  # [8]
+GYRO = 51  # [3]
 RECORD_WIDTH = 54
+# end of generated RECORD
+RECORD.verify(globals())
 RECORD_BYTES = RECORD_WIDTH * 8
 BLOCK_ROWS = 8192  # records per block written or read (3.5 MB)
 F_SLOTS = (step.A_F01, step.A_F10, step.A_F11, step.A_F02, step.A_F04, step.A_F12, step.A_F13, step.A_F14)
