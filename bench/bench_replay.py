@@ -41,8 +41,8 @@ import can
 from motoekf.attitude_pipeline import AttitudePipeline
 from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, load_config
-from motoekf.estimation.jit_compiler import numba_missing_reason
 from motoekf.offline.batch_replay import replay_kernel_cached, run_log_batch, run_log_kernel
+from motoekf.offline.jit_compiler import numba_missing_reason
 from motoekf.offline.replay import run_frames, write_results
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 

@@ -34,10 +34,9 @@ import numpy as np
 
 from motoekf.config import DEFAULT_CONFIG, load_config
 from motoekf.estimation.attitude_bias_ekf import AttitudeBiasEKF
-from motoekf.estimation.attitude_bias_ekf_bank import AttitudeBiasEKFBank
 from motoekf.estimation.attitude_ekf import AttitudeEKF
-from motoekf.estimation.attitude_ekf_bank import AttitudeEKFBank
-from motoekf.estimation.jit_compiler import numba_missing_reason, set_kernel_threads
+from motoekf.offline.attitude_bias_ekf_bank import AttitudeBiasEKFBank
+from motoekf.offline.attitude_ekf_bank import AttitudeEKFBank
 from motoekf.offline.bias_tuning import (
     INPUT_KEYS,
     extract_bias_run,
@@ -47,6 +46,7 @@ from motoekf.offline.bias_tuning import (
     tune_bias_ekf,
     tune_run,
 )
+from motoekf.offline.jit_compiler import numba_missing_reason, set_kernel_threads
 from motoekf.offline.tuning import Evaluator, RunSpec, estimate_imu_delay, load_runs, log_grid
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 

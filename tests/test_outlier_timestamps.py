@@ -97,7 +97,7 @@ def test_replay_engines_agree_on_outliers(ride_log, tmp_path):
 
 @pytest.mark.numba
 def test_the_compiled_kernel_agrees_on_outliers(ride_log, tmp_path):
-    from motoekf.estimation.jit_compiler import numba_missing_reason
+    from motoekf.offline.jit_compiler import numba_missing_reason
 
     if numba_missing_reason():
         pytest.skip(numba_missing_reason())

@@ -38,7 +38,7 @@ _EXPORTS = {
     "EkfParams": ".estimation.attitude_ekf",
     "PRESETS": ".estimation.attitude_ekf",
     "STANDARD_GRAVITY": ".estimation.attitude_ekf",
-    "AttitudeEKFBank": ".estimation.attitude_ekf_bank",
+    "AttitudeEKFBank": ".offline.attitude_ekf_bank",
     "AttitudeResult": ".estimation.attitude_result",
     "STATUS_BITS": ".estimation.attitude_result",
     "FrequencySeparationRoll": ".estimation.frequency_separation",

@@ -22,7 +22,7 @@ from motoekf.attitude_pipeline import AttitudePipeline
 from motoekf.bus.frame_decoder import FrameDecoder
 from motoekf.cli import main
 from motoekf.config import REPO_ROOT, load_config
-from motoekf.estimation.jit_compiler import numba_missing_reason
+from motoekf.offline.jit_compiler import numba_missing_reason
 from motoekf.service.live_service import AttitudeService, bus_filters
 from motoekf.sim.ride_simulator import simulate, write_candump, write_candump_for_config
 from synthetic_frames import steady_turn_frames

@@ -24,8 +24,8 @@ from motoekf.bus.sample_assembler import (
     SampleAssembler,
 )
 from motoekf.config import REPO_ROOT, load_config
-from motoekf.estimation import jit_compiler
 from motoekf.estimation.wheel_speed import SOURCE_NAMES
+from motoekf.offline import jit_compiler
 from motoekf.sim.ride_simulator import simulate, write_candump_for_config
 
 pytestmark = [pytest.mark.numba,  # .ci/run runs these again with the fast extra installed

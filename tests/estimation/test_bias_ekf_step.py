@@ -155,7 +155,7 @@ def _bias_step_functions():
 @pytest.mark.numba
 def test_numba_compiles_the_same_step(tmp_path):
     """filter_step compiled by numba (the offline kernels) = the Python the live filter runs, to 1e-12."""
-    from motoekf.estimation.jit_compiler import jit_functions, numba_missing_reason
+    from motoekf.offline.jit_compiler import jit_functions, numba_missing_reason
 
     if numba_missing_reason():
         pytest.skip(numba_missing_reason())

@@ -1,4 +1,4 @@
-"""A corrupt on-disk kernel cache is discarded and the kernel rebuilt once (estimation/jit_compiler.py).
+"""A corrupt on-disk kernel cache is discarded and the kernel rebuilt once (offline/jit_compiler.py).
 
 Garbage in the ``.nbi``/``.nbc`` files of numba's cache for the replay kernel made every later
 ``replay --engine numba`` fail (exit 70, a header-only CSV), for good. Here a small kernel goes through
@@ -15,7 +15,7 @@ import textwrap
 
 import pytest
 
-from motoekf.estimation.jit_compiler import numba_missing_reason
+from motoekf.offline.jit_compiler import numba_missing_reason
 
 pytestmark = pytest.mark.numba
 
@@ -23,7 +23,7 @@ KERNEL_MODULE = textwrap.dedent('''
     """A kernel that calls a compiled helper, as the replay kernel calls the pipeline step."""
     import numpy as np
 
-    from motoekf.estimation.jit_compiler import compile_kernel
+    from motoekf.offline.jit_compiler import compile_kernel
 
 
     def double(x):

@@ -22,7 +22,7 @@ from motoekf.estimation import frequency_separation as fsep
 from motoekf.estimation import gyro_bias as gb
 from motoekf.estimation import innovation_monitor as im
 from motoekf.estimation import input_integrity as ii
-from motoekf.estimation.jit_compiler import jit_functions, numba_missing_reason
+from motoekf.offline.jit_compiler import jit_functions, numba_missing_reason
 
 MODULES = (ii, gb, im, cm, fsep)
 

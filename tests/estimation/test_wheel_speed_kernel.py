@@ -14,9 +14,9 @@ import random
 import numpy as np
 import pytest
 
-from motoekf.estimation import jit_compiler
 from motoekf.estimation import wheel_speed as ws
 from motoekf.estimation.wheel_speed import EncoderWheel, SpeedSignalWheel, VehicleSpeed
+from motoekf.offline import jit_compiler
 
 pytestmark = [pytest.mark.numba,  # .ci/run runs these again with the fast extra installed
               pytest.mark.skipif(bool(jit_compiler.numba_missing_reason()), reason=jit_compiler.numba_missing_reason()

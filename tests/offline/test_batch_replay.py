@@ -11,8 +11,8 @@ from motoekf.attitude_pipeline import AttitudePipeline
 from motoekf.bus.can_log import LogError, LogFormatError, LogStats, read_log
 from motoekf.cli import main
 from motoekf.config import REPO_ROOT, load_config
-from motoekf.estimation.jit_compiler import numba_missing_reason
 from motoekf.offline.batch_replay import run_log_batch, run_log_kernel
+from motoekf.offline.jit_compiler import numba_missing_reason
 from motoekf.offline.replay import write_results
 from motoekf.sim.ride_simulator import SCENARIOS, simulate, write_candump, write_candump_for_config
 from odd_candump_lines import ODD_LINES

@@ -1,4 +1,4 @@
-"""The default filter's bank (estimation/attitude_bias_ekf_bank.py) and ``motoekf tune --model extended``."""
+"""The default filter's bank (offline/attitude_bias_ekf_bank.py) and ``motoekf tune --model extended``."""
 
 from __future__ import annotations
 
@@ -17,10 +17,9 @@ from motoekf.attitude_pipeline_step import R_CHECKS, R_STATUS
 from motoekf.bus.can_log import read_log
 from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
 from motoekf.estimation.attitude_bias_ekf import AttitudeBiasEKF
-from motoekf.estimation.attitude_bias_ekf_bank import AttitudeBiasEKFBank
 from motoekf.estimation.attitude_result import CHECK_GATED_X, CHECK_GATED_Y, CHECK_GATED_Z, CHECK_REPEATED, VALID
-from motoekf.estimation.jit_compiler import numba_missing_reason
 from motoekf.estimation.wheel_speed import accel_long_variance, speed_at_lean
+from motoekf.offline.attitude_bias_ekf_bank import AttitudeBiasEKFBank
 from motoekf.offline.batch_replay import run_log_batch
 from motoekf.offline.bias_tuning import (
     INPUT_KEYS,
@@ -37,6 +36,7 @@ from motoekf.offline.bias_tuning import (
     widen_edges,
     widened,
 )
+from motoekf.offline.jit_compiler import numba_missing_reason
 from motoekf.offline.pipeline_bank import PipelineBank, decode_log
 from motoekf.offline.tuning import RunSpec, add_tune_arguments, extract_run, log_grid, tune_command
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv

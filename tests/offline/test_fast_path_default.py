@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 
 from motoekf.cli import main
-from motoekf.estimation.jit_compiler import numba_missing_reason
 from motoekf.offline import batch_replay
+from motoekf.offline.jit_compiler import numba_missing_reason
 from motoekf.sim.ride_simulator import simulate, write_candump
 
 COMPILING = "motoekf: compiling the replay kernel once for this version"

@@ -302,8 +302,8 @@ def test_each_log_kind_takes_the_batch_path_with_the_streaming_results(ride, kin
     import io
 
     from motoekf.attitude_pipeline import AttitudePipeline
-    from motoekf.estimation.jit_compiler import numba_missing_reason
     from motoekf.offline.batch_replay import batch_readable, run_log_batch, run_log_kernel
+    from motoekf.offline.jit_compiler import numba_missing_reason
     from motoekf.offline.replay import write_results
 
     if kind == "mf4" and not HAS_ASAMMDF:

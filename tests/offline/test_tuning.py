@@ -17,9 +17,9 @@ from motoekf.bus.can_log import read_log
 from motoekf.cli import main
 from motoekf.config import DEFAULT_CONFIG, REPO_ROOT, load_config
 from motoekf.estimation.attitude_ekf import AttitudeEKF, EkfParams
-from motoekf.estimation.attitude_ekf_bank import MEMBER_BLOCK, AttitudeEKFBank
-from motoekf.estimation.jit_compiler import numba_missing_reason
 from motoekf.estimation.wheel_speed import speed_at_lean
+from motoekf.offline.attitude_ekf_bank import MEMBER_BLOCK, AttitudeEKFBank
+from motoekf.offline.jit_compiler import numba_missing_reason
 from motoekf.offline.progress_bar import ProgressBar
 from motoekf.offline.tuning import (
     RunArgumentError,

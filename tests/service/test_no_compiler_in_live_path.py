@@ -13,7 +13,7 @@ import sys
 
 import pytest
 
-from motoekf.estimation.jit_compiler import numba_missing_reason
+from motoekf.offline.jit_compiler import numba_missing_reason
 
 LIVE = """
 import sys
@@ -33,7 +33,7 @@ assert steps > 200, steps
 {extra}
 print(sorted(m for m in ("numba", "llvmlite") if m in sys.modules))
 """
-BANK = ("from motoekf.estimation.attitude_ekf_bank import AttitudeEKFBank\n"
+BANK = ("from motoekf.offline.attitude_ekf_bank import AttitudeEKFBank\n"
         "AttitudeEKFBank([1e-6], [1.0]).step(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 9.8), 1.0, 0.0)")
 
 

@@ -10,7 +10,7 @@ initialisation, prediction, update, output) that ``AttitudeBiasEKF.step`` and th
 
 The functions change ``s`` and ``aux`` in place and use nothing but ``math``, arithmetic and indexing, so
 that the live service runs them as ordinary Python, fast on floats (no 5x5 numpy calls), and
-numba's ``njit`` compiles the very same source for the offline kernels (jit_compiler.py).
+numba's ``njit`` compiles the very same source for the offline kernels (offline/jit_compiler.py).
 Do not call numpy here, do not raise, do not allocate.
 
 The covariance propagation uses the block structure of the transition F = I + Fc ts =

@@ -21,7 +21,7 @@ symmetric positive definite 2x2 matrix built symmetrically, so it stays symmetri
 positive definite by construction (no Joseph form needed), and the whole step is a
 few hundred float operations with no numpy call. The step itself is defined once, in
 attitude_ekf_step.py, as plain functions on floats that numba can also compile for the
-filter bank (attitude_ekf_bank.py).
+filter bank (offline/attitude_ekf_bank.py).
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ a gap; predict-only samples; the counters) on a flat state vector ``s`` (S_* ind
 constants ``prm`` (K_* indices). They use nothing but ``math`` and arithmetic, so that:
 
 - the live filter (``AttitudeEKF``, a holder of ``s`` and ``prm``) runs them as ordinary Python, and
-- numba's ``njit`` compiles the very same source into the bank kernel (attitude_ekf_bank.py,
+- numba's ``njit`` compiles the very same source into the bank kernel (offline/attitude_ekf_bank.py,
   through jit_compiler.jit_functions), when numba (the ``motoekf[fast]`` extra) is installed.
 
 Do not call numpy here, do not raise, do not allocate: numba must type every line, and the

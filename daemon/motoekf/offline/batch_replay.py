@@ -53,14 +53,14 @@ from ..bus.can_log import CANDUMP_SUFFIXES, PYTHON_CAN_SUFFIXES, STDIN, LogStats
 from ..bus.candump_bulk import FrameBlock, frames_to_blocks, read_candump_blocks
 from ..bus.frame_keys import frame_key
 from ..bus.sample_assembler import SAMPLE_SIZE
-from ..estimation.jit_compiler import (
+from ..exit_codes import EX_SOFTWARE, EX_UNAVAILABLE
+from .jit_compiler import (
     compile_kernel,
     jit_functions,
     kernel_cache_location,
     kernel_in_cache,
     numba_missing_reason,
 )
-from ..exit_codes import EX_SOFTWARE, EX_UNAVAILABLE
 
 
 def batch_readable(path: str | Path) -> bool:

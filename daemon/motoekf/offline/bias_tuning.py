@@ -55,10 +55,10 @@ import numpy as np
 
 from ..attitude_pipeline_step import R_CHECKS, R_NIS, R_PITCH, R_ROLL, R_ROLL_STD, R_STATUS, R_T
 from ..estimation.attitude_bias_ekf import BiasEkfParams
-from ..estimation.attitude_bias_ekf_bank import A_OPEN_PITCH, A_OPEN_ROLL
+from ..estimation.attitude_bias_ekf_step import A_OPEN_PITCH, A_OPEN_ROLL
 from ..estimation.attitude_result import CHECK_GATED_X, CHECK_GATED_Y, CHECK_GATED_Z, CHECK_REPEATED, VALID
-from ..estimation.jit_compiler import set_kernel_threads
 from .accuracy import match_times
+from .jit_compiler import set_kernel_threads
 from .pipeline_bank import DecodedLog, PipelineBank, compile_pays, decode_log
 from .progress_bar import ProgressBar
 from .replay import TruthComparison
@@ -73,7 +73,7 @@ UNITS = {"gyro_noise": "deg/sqrt(s)", "accel_scale": "x model_error", "roll_bias
 MAX_WIDEN = 3  # default: widenings of the grids whose pick lies on an edge
 
 
-# --- the default filter's own inputs (for its bank, estimation/attitude_bias_ekf_bank.py) ---------------------
+# --- the default filter's own inputs (for its bank, offline/attitude_bias_ekf_bank.py) ---------------------
 
 
 @dataclass

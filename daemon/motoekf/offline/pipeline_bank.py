@@ -33,8 +33,8 @@ from ..bus.bulk_decoder import BulkDecoder
 from ..bus.can_log import LogStats
 from ..bus.sample_assembler import ROW_TRIGGER, SAMPLE_SIZE
 from ..estimation.attitude_bias_ekf import BiasEkfParams
-from ..estimation.jit_compiler import compile_kernel, jit_functions, kernel_in_cache, numba_missing_reason
 from .batch_replay import _e2e_codes, _timed_blocks, log_blocks
+from .jit_compiler import compile_kernel, jit_functions, kernel_in_cache, numba_missing_reason
 
 ChunkCallback = Callable[[int, np.ndarray], None]
 # below this many member-samples the Python step beats loading (~2-9 s) or compiling (~60 s) the kernel

@@ -38,7 +38,6 @@ from ..bus.can_log import (
 from ..config import DEFAULT_CONFIG, Config, ConfigError, load_config
 from ..config.command_files import OutputError, OutputFile, check_outputs, input_problem
 from ..estimation.attitude_result import DEGRADED, INPUT_REJECTED
-from ..estimation.jit_compiler import numba_missing_reason
 from ..exit_codes import EX_CONFIG, EX_DATAERR, EX_IOERR, EX_SOFTWARE, EX_UNAVAILABLE, EX_USAGE
 from .accuracy import Accuracy, AccuracySums, TimeMatcher, iter_csv_rows
 from .batch_replay import (
@@ -55,6 +54,7 @@ from .batch_replay import (
     run_log_batch,
     run_log_kernel,
 )
+from .jit_compiler import numba_missing_reason
 from .progress_bar import ProgressBar
 from .smoother import SMOOTH_COLUMNS
 

@@ -43,12 +43,12 @@ from ..bus.frame_keys import message_key
 from ..config import DEFAULT_CONFIG, ConfigError, load_config
 from ..config.command_files import OutputError, check_outputs, input_problem
 from ..estimation.attitude_ekf import STANDARD_GRAVITY, EkfParams
-from ..estimation.attitude_ekf_bank import AttitudeEKFBank
-from ..estimation.jit_compiler import numba_missing_reason, set_kernel_threads
 from ..exit_codes import EX_CANTCREAT, EX_CONFIG, EX_DATAERR, EX_NOINPUT, EX_USAGE
 from .accuracy import load_csv_columns, match_times
+from .attitude_ekf_bank import AttitudeEKFBank
 from .batch_replay import decoded_frames
 from .delay_estimation import DEFAULT_LAG_STEP_S, DEFAULT_MAX_LAG_S, LagFit, pooled_best_fit_lag
+from .jit_compiler import numba_missing_reason, set_kernel_threads
 from .progress_bar import ProgressBar
 
 DEFAULT_TELEMETER_LEFT = "OPTICAL_TELEMETER.DistLeft"

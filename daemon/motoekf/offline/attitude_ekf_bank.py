@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from . import attitude_ekf_step as step
-from .attitude_ekf import STANDARD_GRAVITY, EkfParams, parameter_vector
+from ..estimation import attitude_ekf_step as step
+from ..estimation.attitude_ekf import STANDARD_GRAVITY, EkfParams, parameter_vector
+from ..estimation.wheel_speed import speed_at_lean
 from .jit_compiler import compile_kernel, jit_functions, numba_missing_reason
-from .wheel_speed import speed_at_lean
 
 ChunkCallback = Callable[[int, int, np.ndarray, np.ndarray], None]
 

@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from . import attitude_bias_ekf_step as step
-from .attitude_bias_ekf import BiasEkfParams, initial_state, parameter_vector
-from .attitude_bias_ekf_step import (
+from ..estimation import attitude_bias_ekf_step as step
+from ..estimation.attitude_bias_ekf import BiasEkfParams, initial_state, parameter_vector
+from ..estimation.attitude_bias_ekf_step import (
     A_OPEN_PITCH,
     A_OPEN_ROLL,
     A_OUT_PITCH,
@@ -35,9 +35,9 @@ from .attitude_bias_ekf_step import (
     PITCH,
     ROLL,
 )
-from .attitude_ekf import STANDARD_GRAVITY
+from ..estimation.attitude_ekf import STANDARD_GRAVITY
+from ..estimation.wheel_speed import accel_long_variance, speed_at_lean
 from .jit_compiler import compile_kernel, jit_functions, numba_missing_reason
-from .wheel_speed import accel_long_variance, speed_at_lean
 
 ChunkCallback = Callable[[int, int, np.ndarray, np.ndarray], None]
 KERNEL_FUNCTIONS = (*step.KERNEL_FUNCTIONS, speed_at_lean, accel_long_variance)
