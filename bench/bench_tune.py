@@ -38,7 +38,6 @@ from motoekf.estimation.attitude_ekf import AttitudeEKF
 from motoekf.offline.attitude_bias_ekf_bank import AttitudeBiasEKFBank
 from motoekf.offline.attitude_ekf_bank import AttitudeEKFBank
 from motoekf.offline.bias_tuning import (
-    INPUT_KEYS,
     extract_bias_run,
     format_point,
     format_summary,
@@ -47,7 +46,7 @@ from motoekf.offline.bias_tuning import (
     tune_run,
 )
 from motoekf.offline.jit_compiler import numba_missing_reason, set_kernel_threads
-from motoekf.offline.tuning import Evaluator, RunSpec, estimate_imu_delay, load_runs, log_grid
+from motoekf.offline.tuning import INPUT_KEYS, Evaluator, RunSpec, estimate_imu_delay, load_runs, log_grid
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
 
@@ -93,7 +92,7 @@ def bias_bank_steps_per_s(run, n: int, params, m: int, compiled: bool) -> float:
     return m * n / (time.perf_counter() - t0)
 
 
-# tune --model extended's default grids (offline/tuning.py's add_tune_arguments)
+# tune --model extended's default grids (offline/tune_command.py's add_tune_arguments)
 DEFAULT_GRIDS = ((0.005, 0.5, 11), (0.25, 4.0, 9), (0.002, 0.2, 9), (0.0003, 0.03, 9))
 
 

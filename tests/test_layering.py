@@ -125,3 +125,42 @@ def test_import_motoekf_stays_light():
             "sub = [m for m in sys.modules if m.startswith('motoekf.')]; print(heavy, sub)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert r.stdout.strip() == "[] []"
+
+
+def runtime_imports(path: Path) -> set[str]:
+    """The motoekf modules a module imports at run time (at its top or inside a function; not those under
+    ``if TYPE_CHECKING:``), each resolved to a module of the package."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING":
+            node.body = [ast.Pass()]
+    source = ast.unparse(tree)
+    known = {module_name(p) for p in MODULES}
+    found = set()
+    for _, target in imports_in(source, module_name(path), path.name == "__init__.py"):
+        while target and target not in known:
+            target = target.rpartition(".")[0]
+        if target and target != "motoekf":
+            found.add(target)
+    return found
+
+
+def test_no_import_loops():
+    """No module imports, at run time and however late, one that imports it back (directly or round a loop):
+    each room's modules form a tree, so any of them can be read, tested and moved on its own."""
+    graph = {module_name(p): runtime_imports(p) - {module_name(p)} for p in MODULES}
+    loops = []
+
+    def visit(node: str, trail: list[str], done: set[str]) -> None:
+        for nxt in sorted(graph.get(node, ())):
+            if nxt in trail:
+                loops.append(" -> ".join([*trail[trail.index(nxt):], nxt]))
+            elif nxt not in done:
+                visit(nxt, [*trail, nxt], done)
+        done.add(node)
+
+    done: set[str] = set()
+    for start in sorted(graph):
+        if start not in done:
+            visit(start, [start], done)
+    assert loops == []

@@ -30,7 +30,8 @@ class ArgumentParser(argparse.ArgumentParser):
 COMMANDS = (
     ("simulate", "simulate a ride: candump log + truth CSV",
      ".sim.ride_simulator", "add_simulate_arguments", "simulate_command"),
-    ("replay", "run a recorded log through the estimator", ".offline.replay", "add_replay_arguments", "replay_command"),
+    ("replay", "run a recorded log through the estimator",
+     ".offline.replay_command", "add_replay_arguments", "replay_command"),
     ("report", "a self-contained HTML page of a ride: plots, status, counters, accuracy (motoekf[plot])",
      ".offline.report", "add_report_arguments", "report_command"),
     ("run", "the live service: CAN in, roll and pitch out",
@@ -43,13 +44,13 @@ COMMANDS = (
      ".sim.demo", "add_demo_arguments", "demo_command"),
     ("tune", "noise levels from recorded runs: the default filter's for accuracy, an honest sigma and the valid "
      "share, or the paper's q, r, Kq, Kr (section 4)",
-     ".offline.tuning", "add_tune_arguments", "tune_command"),
+     ".offline.tune_command", "add_tune_arguments", "tune_command"),
     ("calibrate", "IMU misalignment (roll, pitch, yaw) and position (vehicle.imu_position_m) from a ride: "
      "config snippets", ".offline.calibration", "add_calibrate_arguments", "calibrate_command"),
     ("unit", "print the systemd unit (motoekf@.service) for this installation, or its drop-in",
      ".service.systemd_unit", "add_unit_arguments", "unit_command"),
     ("warm", "compile replay's kernel into its on-disk cache ahead of the first replay (motoekf[fast])",
-     ".offline.replay", "add_warm_arguments", "warm_command"),
+     ".offline.replay_command", "add_warm_arguments", "warm_command"),
 )
 
 

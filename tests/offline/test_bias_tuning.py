@@ -22,14 +22,12 @@ from motoekf.estimation.wheel_speed import accel_long_variance, speed_at_lean
 from motoekf.offline.attitude_bias_ekf_bank import AttitudeBiasEKFBank
 from motoekf.offline.batch_replay import run_log_batch
 from motoekf.offline.bias_tuning import (
-    INPUT_KEYS,
     TIE_TOLERANCE,
     Score,
     Targets,
     edge_side,
     format_summary,
     pick,
-    record_bias_ekf_inputs,
     score_members,
     tune_bias_ekf,
     tune_run,
@@ -38,7 +36,14 @@ from motoekf.offline.bias_tuning import (
 )
 from motoekf.offline.jit_compiler import numba_missing_reason
 from motoekf.offline.pipeline_bank import PipelineBank, decode_log
-from motoekf.offline.tuning import RunSpec, add_tune_arguments, extract_run, log_grid, tune_command
+from motoekf.offline.tune_command import add_tune_arguments, tune_command
+from motoekf.offline.tuning import (
+    INPUT_KEYS,
+    RunSpec,
+    extract_run,
+    log_grid,
+    record_bias_ekf_inputs,
+)
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
 pytestmark = pytest.mark.numba  # the bank runs compiled where numba is installed

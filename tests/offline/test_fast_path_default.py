@@ -129,7 +129,7 @@ def test_warm_without_numba_is_one_line_exit_69(tmp_path, long_log):
 def test_jobs_build_the_kernel_once_before_forking_the_workers(tmp_path, monkeypatch):
     """``replay --jobs N`` asks for the kernel in the parent, for its largest log, so that the workers forked
     from it do not each compile it; not with ``--engine python``."""
-    import motoekf.offline.replay as replay
+    import motoekf.offline.replay_command as replay
 
     asked = []
     monkeypatch.setattr(replay, "choose_engine", lambda log, engine: asked.append((log, engine)) or ("python", ""))

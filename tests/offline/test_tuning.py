@@ -21,17 +21,16 @@ from motoekf.estimation.wheel_speed import speed_at_lean
 from motoekf.offline.attitude_ekf_bank import MEMBER_BLOCK, AttitudeEKFBank
 from motoekf.offline.jit_compiler import numba_missing_reason
 from motoekf.offline.progress_bar import ProgressBar
+from motoekf.offline.tune_command import add_tune_arguments, tune_command
 from motoekf.offline.tuning import (
     RunArgumentError,
     RunSpec,
-    add_tune_arguments,
     estimate_imu_delay,
     extract_run,
     log_grid,
     parse_run,
     telemeter_roll,
     tune,
-    tune_command,
 )
 from motoekf.sim.ride_simulator import simulate, write_candump, write_truth_csv
 
@@ -426,3 +425,23 @@ def test_tune_refuses_runs_with_nothing_to_tune_on(tmp_path, capsys):
     assert _cli([f"{log}:{truth}", "-o", str(tmp_path / "t"), "--no-plots", "--quiet"]) == 65
     err = capsys.readouterr().err
     assert "nothing to tune on" in err and "riding" in err and not (tmp_path / "t" / "tune.yaml").exists()
+
+
+@pytest.mark.parametrize("model", ["paper", "extended"])
+def test_a_truth_file_with_a_header_and_no_rows_is_refused_in_one_line(tmp_path, capsys, model):
+    """A run whose truth CSV has its header but no row gives nothing to tune on: exit 65 and one line (it was an
+    IndexError from matching against an empty reference, exit 70)."""
+    log = tmp_path / "r.log"
+    write_candump(simulate("circuit", duration_s=4.0, seed=2), log)
+    truth = tmp_path / "header.csv"
+    truth.write_text("t,roll_deg,pitch_deg\n")
+    assert _cli([f"{log}:{truth}", "--out-dir", str(tmp_path / "out"), "--model", model]) == 65
+    err = capsys.readouterr().err
+    assert "no truth sample matches" in err and "internal error" not in err and len(err.splitlines()) == 1, err
+
+
+def test_matching_against_an_empty_reference_gives_no_pairs():
+    from motoekf.offline.accuracy import match_times
+
+    i, j = match_times(np.array([0.0, 0.01]), np.array([]))
+    assert i.size == 0 and j.size == 0

@@ -133,8 +133,10 @@ def load_csv_columns(path: str | Path, required: tuple[str, ...]) -> dict[str, n
 
 
 def match_times(t_est: np.ndarray, t_ref: np.ndarray, tolerance_s: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs (i_est, i_ref) of samples whose times agree within tolerance_s."""
+    """Index pairs (i_est, i_ref) of samples whose times agree within tolerance_s (none with an empty reference)."""
     t_ref = np.asarray(t_ref, dtype=float)
+    if t_ref.size == 0:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
     order = np.argsort(t_ref)
     sorted_ref = t_ref[order]
     pos = np.clip(np.searchsorted(sorted_ref, t_est), 1, max(len(sorted_ref) - 1, 1))

@@ -55,18 +55,15 @@ import numpy as np
 
 from ..attitude_pipeline_step import R_CHECKS, R_NIS, R_PITCH, R_ROLL, R_ROLL_STD, R_STATUS, R_T
 from ..estimation.attitude_bias_ekf import BiasEkfParams
-from ..estimation.attitude_bias_ekf_step import A_OPEN_PITCH, A_OPEN_ROLL
 from ..estimation.attitude_result import CHECK_GATED_X, CHECK_GATED_Y, CHECK_GATED_Z, CHECK_REPEATED, VALID
 from .accuracy import match_times
 from .jit_compiler import set_kernel_threads
 from .pipeline_bank import DecodedLog, PipelineBank, compile_pays, decode_log
 from .progress_bar import ProgressBar
 from .replay import TruthComparison
-from .tuning import RunData, StageResult, _yaml_float
+from .tuning import INPUT_KEYS, RunData, StageResult, _yaml_float
 
 _DEG = 180.0 / math.pi
-INPUT_KEYS = ("t", "gyro", "accel", "v_wheel", "vdot_wheel", "crown", "measure", "anchor_bias", "open_until",
-              "restart")
 PARAMETERS = ("gyro_noise", "accel_scale", "roll_bias_walk", "bias_walk")
 UNITS = {"gyro_noise": "deg/sqrt(s)", "accel_scale": "x model_error", "roll_bias_walk": "deg/s/sqrt(s)",
          "bias_walk": "deg/s/sqrt(s)"}
@@ -93,30 +90,6 @@ class BiasRunData:
     @property
     def n(self) -> int:
         return len(self.inputs["t"])
-
-
-def record_bias_ekf_inputs(pipeline: Any) -> dict[str, list[Any]]:
-    """Attach a recorder to ``pipeline.bias_ekf_inputs``; returns the lists it fills, one row per step of
-    the default filter: the bank's ``run`` inputs (INPUT_KEYS) and the filter's output roll and pitch."""
-    rows: dict[str, list[Any]] = {k: [] for k in (*INPUT_KEYS, "roll", "pitch")}
-    nan3 = (math.nan, math.nan, math.nan)
-    bekf = pipeline.bias_ekf
-    aux = bekf.aux
-    stats = pipeline.stats
-    clock_steps = [stats.clock_steps]
-
-    def record(t: float, raw: Sequence[float], accel: Sequence[float], v_wheel: float, vdot_wheel: float,
-               ratio: float, measure: bool, anchor: Sequence[float] | None) -> None:
-        for key, value in (("t", t), ("gyro", tuple(raw)), ("accel", tuple(accel)), ("v_wheel", v_wheel),
-                           ("vdot_wheel", vdot_wheel), ("crown", ratio), ("measure", measure),
-                           ("anchor_bias", nan3 if anchor is None else tuple(anchor)),
-                           ("open_until", (aux[A_OPEN_ROLL], aux[A_OPEN_PITCH])), ("roll", bekf.roll),
-                           ("pitch", bekf.pitch), ("restart", stats.clock_steps != clock_steps[0])):
-            rows[key].append(value)
-        clock_steps[0] = stats.clock_steps
-
-    pipeline.bias_ekf_inputs = record
-    return rows
 
 
 def extract_bias_run(run: RunData) -> BiasRunData:

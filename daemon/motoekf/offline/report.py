@@ -225,7 +225,7 @@ def log_section(name: str, summary, est: dict[str, np.ndarray], truth: dict[str,
 
 def report_log(log: str, config, out_dir: Path, truth: str | None, skip_s: float) -> str:
     """Replay one log with the smoother into out_dir/NAME.estimate.csv; its section of the page."""
-    from .smoother import replay_smoothed
+    from .smoothed_replay import replay_smoothed
 
     csv_path = out_dir / (Path(log).stem + ".estimate.csv")
     with open(csv_path, "w", encoding="utf-8", newline="\n") as out:
