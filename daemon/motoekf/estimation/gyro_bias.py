@@ -118,14 +118,12 @@ def gyro_bias_take_oldest(s, prm) -> None:
             s[S_UPDATES] += 1.0
 
 
-def gyro_bias_step(s, prm, t: float, g0: float, g1: float, g2: float, standstill: bool) -> None:
-    """One sample: t (s), gyro (rad/s), the wheel standstill flag; the bias (S_BIAS_*) moves at a standstill's end."""
-    if prm[K_ENABLED] == 0.0:
-        return
+def motion_rates(s, prm, t: float, g0: float, g1: float, g2: float) -> tuple[float, float, float]:
+    """The rates (rad/s) low-passed over motion_tau_s to t (s) with this sample's gyro g, kept in s (started afresh
+    at the first sample, a time that does not advance, no low-pass, or a non-finite one in it)."""
     r0, r1, r2, tau = s[S_RATE_X], s[S_RATE_Y], s[S_RATE_Z], prm[K_MOTION_TAU_S]
-    if (s[S_HAS_RATE] == 0.0 or not t > s[S_RATE_T] or tau <= 0.0  # first sample, time not advancing,
-            or not math.isfinite(r0 + r1 + r2)):  # no low-pass, or a non-finite sample in it
-        r0, r1, r2 = g0, g1, g2  # start afresh
+    if s[S_HAS_RATE] == 0.0 or not t > s[S_RATE_T] or tau <= 0.0 or not math.isfinite(r0 + r1 + r2):
+        r0, r1, r2 = g0, g1, g2
     else:
         a = (t - s[S_RATE_T]) / tau
         a = a if a < 1.0 else 1.0
@@ -133,6 +131,14 @@ def gyro_bias_step(s, prm, t: float, g0: float, g1: float, g2: float, standstill
         r1 = r1 + a * (g1 - r1)
         r2 = r2 + a * (g2 - r2)
     s[S_HAS_RATE], s[S_RATE_X], s[S_RATE_Y], s[S_RATE_Z], s[S_RATE_T] = 1.0, r0, r1, r2, t
+    return r0, r1, r2
+
+
+def gyro_bias_step(s, prm, t: float, g0: float, g1: float, g2: float, standstill: bool) -> None:
+    """One sample: t (s), gyro (rad/s), the wheel standstill flag; the bias (S_BIAS_*) moves at a standstill's end."""
+    if prm[K_ENABLED] == 0.0:
+        return
+    r0, r1, r2 = motion_rates(s, prm, t, g0, g1, g2)
     m = prm[K_MAX_RATE]
     if not (standstill and abs(r0) < m and abs(r1) < m and abs(r2) < m):
         s[S_HAS_START] = 0.0
@@ -153,7 +159,7 @@ def gyro_bias_step(s, prm, t: float, g0: float, g1: float, g2: float, standstill
 
 
 # every function of the estimate, for jit_compiler.jit_functions
-KERNEL_FUNCTIONS = (gyro_bias_reset, gyro_bias_take_oldest, gyro_bias_step)
+KERNEL_FUNCTIONS = (gyro_bias_reset, gyro_bias_take_oldest, motion_rates, gyro_bias_step)
 
 
 class StandstillGyroBias:

@@ -173,6 +173,29 @@ def monitor_allowance(prm, ax: float, ay: float, az: float, wx: float, wy: float
     return k * sx + kl * lever_x, k * sy + kl * lever_y, k * sz + kl * lever_z
 
 
+def axes_alarm(s, prm, e0: float, e1: float, e2: float, gated_x: bool, gated_y: bool, gated_z: bool,
+               a_fast: float, a_slow: float) -> bool:
+    """Each axis not gated low-passed (``monitor_axis``; weights a_fast, a_slow); True when one is beyond its limit:
+    x's widened by the dV/dt uncertainty, y's by the roll-in allowance, each by the sensor's allowance (m/s^2)."""
+    alarm = False
+    if not gated_x and monitor_axis(s, 0, e0, a_fast, a_slow, prm[K_LIMIT_X] + s[S_LONG] + s[S_SENSOR]):
+        alarm = True
+    if not gated_y and monitor_axis(s, 1, e1, a_fast, a_slow, prm[K_LIMIT_Y] + s[S_SLIP] + s[S_SENSOR + 1]):
+        alarm = True
+    if not gated_z and monitor_axis(s, 2, e2, a_fast, a_slow, prm[K_LIMIT_Z] + s[S_SENSOR + 2]):
+        alarm = True
+    return alarm
+
+
+def lateral_drift(s, prm, t: float, e1: float, gated_y: bool, dt: float) -> bool:
+    """The slow lateral innovation (m/s^2) off its long-run level by more than degrade_limit and the slow roll-in
+    allowance; the level learned (over baseline_tau_s) only from trusted stretches (y not gated, not degraded)."""
+    if not gated_y and not monitor_degraded(s, t):
+        a_base = dt / prm[K_BASELINE_TAU_S]
+        s[S_BASE] += (a_base if a_base < 1.0 else 1.0) * (e1 - s[S_BASE])
+    return abs(s[S_SLOW + 1] - s[S_BASE]) > prm[K_DEGRADE_LIMIT] + s[S_SLIP_SLOW]
+
+
 def monitor_update(s, prm, t: float, e0: float, e1: float, e2: float, gated_x: bool, gated_y: bool,
                    gated_z: bool, speed: float, roll_rate: float, gravity: float, accel_long_std: float,
                    allow_x: float, allow_y: float, allow_z: float) -> None:
@@ -193,19 +216,10 @@ def monitor_update(s, prm, t: float, e0: float, e1: float, e2: float, gated_x: b
     s[S_SENSOR] += a_fast * (allow_x - s[S_SENSOR])
     s[S_SENSOR + 1] += a_fast * (allow_y - s[S_SENSOR + 1])
     s[S_SENSOR + 2] += a_fast * (allow_z - s[S_SENSOR + 2])
-    alarm = False
-    if not gated_x and monitor_axis(s, 0, e0, a_fast, a_slow, prm[K_LIMIT_X] + s[S_LONG] + s[S_SENSOR]):
-        alarm = True
-    if not gated_y and monitor_axis(s, 1, e1, a_fast, a_slow, prm[K_LIMIT_Y] + s[S_SLIP] + s[S_SENSOR + 1]):
-        alarm = True
-    if not gated_z and monitor_axis(s, 2, e2, a_fast, a_slow, prm[K_LIMIT_Z] + s[S_SENSOR + 2]):
-        alarm = True
+    alarm = axes_alarm(s, prm, e0, e1, e2, gated_x, gated_y, gated_z, a_fast, a_slow)
     s[S_OPEN_PITCH] = 1.0 if abs(s[S_SLOW]) > prm[K_OPEN_LIMIT_X] else 0.0
     s[S_OPEN_ROLL] = 1.0 if abs(s[S_SLOW + 1]) > prm[K_OPEN_LIMIT_Y] else 0.0
-    if not gated_y and not monitor_degraded(s, t):  # learn the long-run level only from trusted stretches
-        a_base = dt / prm[K_BASELINE_TAU_S]
-        s[S_BASE] += (a_base if a_base < 1.0 else 1.0) * (e1 - s[S_BASE])
-    if abs(s[S_SLOW + 1] - s[S_BASE]) > prm[K_DEGRADE_LIMIT] + s[S_SLIP_SLOW]:
+    if lateral_drift(s, prm, t, e1, gated_y, dt):
         alarm = True  # a roll-rate bias moving outside a roll-in: roll itself is moving
     if alarm:
         if not monitor_degraded(s, t):
@@ -214,8 +228,8 @@ def monitor_update(s, prm, t: float, e0: float, e1: float, e2: float, gated_x: b
 
 
 # every function of the monitor, for jit_compiler.jit_functions
-KERNEL_FUNCTIONS = (monitor_reset, monitor_degraded, monitor_axis, sensor_misfit, monitor_allowance,
-                    monitor_update)
+KERNEL_FUNCTIONS = (monitor_reset, monitor_degraded, monitor_axis, axes_alarm, lateral_drift, sensor_misfit,
+                    monitor_allowance, monitor_update)
 
 
 class InnovationMonitor:

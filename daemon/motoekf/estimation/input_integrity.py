@@ -121,6 +121,58 @@ def integrity_initial_state() -> list[float]:
     return s
 
 
+def imu_values_taken(s, values) -> int:
+    """The sample's 6 values (gyro rad/s, accel m/s^2) kept as the previous ones; returns the bits (bit i) of
+    those that are not the previous sample's (a NaN never is)."""
+    changed = 0
+    for i in range(6):
+        if values[i] != s[S_PREV + i]:
+            changed |= 1 << i
+        s[S_PREV + i] = values[i]
+    s[S_HAS_PREV] = 1.0
+    return changed
+
+
+def imu_out_of_range(s, prm, t: float, values) -> bool:
+    """A value beyond its limit, or a gyro change since the last accepted sample faster than the rate change
+    allows (the largest of the three; NaN if the first is, as Python's max)."""
+    for i in range(6):
+        if abs(values[i]) > (prm[K_MAX_RATE] if i < 3 else prm[K_MAX_ACCEL]):
+            return True
+    if s[S_HAS_ACC] == 0.0:
+        return False
+    dt = t - s[S_ACC_T]
+    allowed = prm[K_MAX_RATE_CHANGE] * (dt if dt > 0.0 else 0.0) + prm[K_RATE_STEP]
+    change = abs(values[0] - s[S_ACC_G0])
+    d = abs(values[1] - s[S_ACC_G1])
+    if d > change:
+        change = d
+    d = abs(values[2] - s[S_ACC_G2])
+    if d > change:
+        change = d
+    return change > allowed
+
+
+def imu_frozen(s, prm, t: float, changed: int, speed: float) -> bool:
+    """Each value's last change (``changed``: this sample's bits) brought up to t (s); frozen: all three gyro or all
+    three accel values repeated, or (moving faster than moving_mps) one value unchanged for stuck_s."""
+    missed = t - s[S_CHECKED_T] > 0.1  # samples missed in between: what did not change then is unknown
+    s[S_CHECKED_T] = t
+    for i in range(6):
+        if missed or changed >> i & 1:
+            s[S_CHANGED + i] = t
+    if (changed & 7) == 0 or (changed & 56) == 0:
+        return True
+    if not speed > prm[K_MOVING_MPS]:
+        return False
+    oldest = s[S_CHANGED]  # the earliest change, as Python's min
+    for i in range(1, 6):
+        c = s[S_CHANGED + i]
+        if c < oldest:
+            oldest = c
+    return oldest < t - prm[K_STUCK_S]
+
+
 def integrity_check_imu(s, prm, t: float, g0: float, g1: float, g2: float, a0: float, a1: float, a2: float,
                         speed: float, updated: bool) -> int:
     """Verdict for the sample at t (s), gyro g (rad/s), accel a (m/s^2), V (m/s): OK, SKIP, FROZEN, OUT_OF_RANGE.
@@ -132,52 +184,15 @@ def integrity_check_imu(s, prm, t: float, g0: float, g1: float, g2: float, a0: f
     if not updated and has_prev:
         return SKIP
     values = (g0, g1, g2, a0, a1, a2)
-    changed = 0  # bit i: value i is not the previous sample's (a NaN always is)
-    for i in range(6):
-        if values[i] != s[S_PREV + i]:
-            changed |= 1 << i
-        s[S_PREV + i] = values[i]
-    s[S_HAS_PREV] = 1.0
-    has_acc = s[S_HAS_ACC] != 0.0
-    out = False
-    for i in range(6):
-        if abs(values[i]) > (prm[K_MAX_RATE] if i < 3 else prm[K_MAX_ACCEL]):
-            out = True
-    if not out and has_acc:
-        dt = t - s[S_ACC_T]
-        allowed = prm[K_MAX_RATE_CHANGE] * (dt if dt > 0.0 else 0.0) + prm[K_RATE_STEP]
-        change = abs(g0 - s[S_ACC_G0])  # the largest of the three, NaN if the first is (as Python's max)
-        d = abs(g1 - s[S_ACC_G1])
-        if d > change:
-            change = d
-        d = abs(g2 - s[S_ACC_G2])
-        if d > change:
-            change = d
-        out = change > allowed
-    if out:
+    changed = imu_values_taken(s, values)
+    if imu_out_of_range(s, prm, t, values):
         s[S_OUT_OF_RANGE] += 1.0
         return OUT_OF_RANGE
     if not has_prev:
         for i in range(6):
             s[S_CHANGED + i] = t
         s[S_CHECKED_T] = t
-        s[S_HAS_ACC], s[S_ACC_T], s[S_ACC_G0], s[S_ACC_G1], s[S_ACC_G2] = 1.0, t, g0, g1, g2
-        return OK
-    missed = t - s[S_CHECKED_T] > 0.1  # samples missed in between: what did not change then is unknown
-    s[S_CHECKED_T] = t
-    for i in range(6):
-        if missed or changed >> i & 1:
-            s[S_CHANGED + i] = t
-    repeated = (changed & 7) == 0 or (changed & 56) == 0  # all three gyro values, or all three accel, repeated
-    stuck = False
-    if speed > prm[K_MOVING_MPS]:
-        oldest = s[S_CHANGED]  # the earliest change, as Python's min
-        for i in range(1, 6):
-            c = s[S_CHANGED + i]
-            if c < oldest:
-                oldest = c
-        stuck = oldest < t - prm[K_STUCK_S]
-    if repeated or stuck:
+    elif imu_frozen(s, prm, t, changed, speed):
         s[S_FROZEN] += 1.0
         return FROZEN
     s[S_HAS_ACC], s[S_ACC_T], s[S_ACC_G0], s[S_ACC_G1], s[S_ACC_G2] = 1.0, t, g0, g1, g2
@@ -200,7 +215,8 @@ def integrity_speed_ok(s, prm, t: float, speed: float) -> bool:
 
 
 # every function of the checks, for jit_compiler.jit_functions
-KERNEL_FUNCTIONS = (integrity_reset, integrity_check_imu, integrity_speed_ok)
+KERNEL_FUNCTIONS = (integrity_reset, imu_values_taken, imu_out_of_range, imu_frozen, integrity_check_imu,
+                    integrity_speed_ok)
 
 
 class InputIntegrity:

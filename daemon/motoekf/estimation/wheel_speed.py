@@ -264,13 +264,9 @@ def wheel_timing_restart(w, wp, count: float, edge_us: float) -> None:
     w[W_A_HAT] = 0.0
 
 
-def wheel_timing_add_edge(w, wp, c_n: float, e_n: float) -> float:
-    """Add a newer point (unwrapped tooth count, edge time in us); the speed at that edge (m/s, >= 0).
-
-    The speed is the mean over the newest window of at least WP_WIN_US and WP_MIN_TEETH,
-    referred to the newest edge with a rough acceleration. Points older than WP_SPAN_US are
-    dropped; at most WP_HISTORY points are kept (the oldest is overwritten).
-    """
+def ring_push(w, wp, c_n: float, e_n: float) -> tuple[int, int]:
+    """Append a point (unwrapped tooth count, edge time in us) to the ring (the oldest is overwritten when it holds
+    WP_HISTORY) and drop the points older than WP_SPAN_US (2 are always kept); returns (head, length)."""
     hist = int(wp[WP_HISTORY])
     ring_e = W_RING + hist
     head = int(w[W_HEAD])
@@ -295,7 +291,14 @@ def wheel_timing_add_edge(w, wp, c_n: float, e_n: float) -> float:
         n -= 1
     w[W_HEAD] = head
     w[W_LEN] = n
-    # newest older point at least window_s and min_teeth back (else the oldest kept)
+    return head, n
+
+
+def window_start(w, wp, c_n: float, e_n: float, head: int, n: int) -> int:
+    """The ring slot of the newest older point at least WP_WIN_US and WP_MIN_TEETH back from the newest (c_n, e_n),
+    else the oldest kept."""
+    hist = int(wp[WP_HISTORY])
+    ring_e = W_RING + hist
     win = wp[WP_WIN_US]
     mt = wp[WP_MIN_TEETH]
     j = n - 2
@@ -307,15 +310,15 @@ def wheel_timing_add_edge(w, wp, c_n: float, e_n: float) -> float:
         k -= 1
         if k < 0:
             k += hist
-    span = e_n - w[ring_e + k]
-    v_win = (c_n - w[W_RING + k]) * wp[WP_PITCH] * 1e6 / span
-    centre = e_n - 0.5 * span
-    # The window mean is the speed at the window centre, whose age varies from frame to frame;
-    # refer it to the newest edge with a rough acceleration (EMA over ~30 ms of window-to-window
-    # slopes, clamped to +-15 m/s^2), which removes that jitter and most of the window delay.
+    return k
+
+
+def window_acceleration(w, v_win: float, centre: float, span: float) -> float:
+    """A rough acceleration (m/s^2) from window to window: the EMA over ~30 ms of their slopes (the window means
+    v_win in m/s at their centres in us), clamped to +-15 m/s^2; 0 for a window over 0.1 s (low speed, restart)."""
     v_prev = w[W_V_WIN]
     a_hat = w[W_A_HAT]
-    if span > 100_000:  # > 0.1 s: low speed / restart, no correction
+    if span > 100_000:
         a_hat = 0.0
         w[W_A_HAT] = 0.0
     elif v_prev == v_prev:
@@ -327,6 +330,23 @@ def wheel_timing_add_edge(w, wp, c_n: float, e_n: float) -> float:
             w[W_A_HAT] = a_hat
     w[W_V_WIN] = v_win
     w[W_C_WIN] = centre
+    return a_hat
+
+
+def wheel_timing_add_edge(w, wp, c_n: float, e_n: float) -> float:
+    """Add a newer point (unwrapped tooth count, edge time in us); the speed at that edge (m/s, >= 0).
+
+    The speed is the mean over the newest window of at least WP_WIN_US and WP_MIN_TEETH,
+    referred to the newest edge with a rough acceleration. Points older than WP_SPAN_US are
+    dropped; at most WP_HISTORY points are kept (the oldest is overwritten).
+    """
+    head, n = ring_push(w, wp, c_n, e_n)
+    k = window_start(w, wp, c_n, e_n, head, n)
+    span = e_n - w[W_RING + int(wp[WP_HISTORY]) + k]
+    v_win = (c_n - w[W_RING + k]) * wp[WP_PITCH] * 1e6 / span
+    # The window mean is the speed at the window centre, whose age varies from frame to frame; referred to the
+    # newest edge with the rough acceleration, which removes that jitter and most of the window delay.
+    a_hat = window_acceleration(w, v_win, e_n - 0.5 * span, span)
     v = v_win + a_hat * 0.5 * span * 1e-6
     return v if v > 0.0 else 0.0
 
@@ -470,6 +490,53 @@ def wheel_speed_at(w, wp, t: float) -> float:
     return _NAN
 
 
+def preferred_source(vp, vf: float, vr: float, f_ok: bool, r_ok: bool) -> tuple[float, float]:
+    """(source as SOURCE_*, V in m/s): VP_SOURCE while it is available (f_ok/r_ok: not nan), else the other."""
+    if vp[VP_SOURCE] == _SRC_FRONT:
+        if f_ok:
+            return _SRC_FRONT, vf
+        if r_ok:
+            return _SRC_REAR, vr
+        return _SRC_NONE, _NAN
+    if r_ok:
+        return _SRC_REAR, vr
+    if f_ok:
+        return _SRC_FRONT, vf
+    return _SRC_NONE, _NAN
+
+
+def wheel_slopes(vs, t: float, vf: float, vr: float) -> None:
+    """Each wheel's own slope (m/s^2), smoothed over _SLOPE_TAU_S, to host time t (s) with both wheels' speeds."""
+    dt = t - vs[V_SL_T]
+    if 0.0 < dt < 0.2 and vs[V_SL_VF] == vs[V_SL_VF] and vs[V_SL_VR] == vs[V_SL_VR]:
+        a = dt / (dt + _SLOPE_TAU_S)
+        vs[V_SL_AF] += a * ((vf - vs[V_SL_VF]) / dt - vs[V_SL_AF])
+        vs[V_SL_AR] += a * ((vr - vs[V_SL_VR]) / dt - vs[V_SL_AR])
+    else:
+        vs[V_SL_AF] = 0.0
+        vs[V_SL_AR] = 0.0
+    vs[V_SL_T] = t
+    vs[V_SL_VF] = vf
+    vs[V_SL_VR] = vr
+
+
+def locked_wheel(vs, vp, src: float, v: float, vf: float, vr: float) -> float:
+    """The wheel (SOURCE_*) that drives V while the preferred one (src, v in m/s) locks under braking, or
+    SOURCE_NONE: both slow down harder than VP_BRAKING and the other reads clearly faster; it stays on the faster
+    wheel until the two agree again (also while the other spins up)."""
+    lock = vs[V_LOCK]
+    if lock == _SRC_NONE:
+        other, vo = (_SRC_REAR, vr) if src == _SRC_FRONT else (_SRC_FRONT, vf)
+        braking = vp[VP_BRAKING]
+        if vs[V_SL_AF] < -braking and vs[V_SL_AR] < -braking and vo > v * (1.0 + _LOCK_MARGIN) + _LOCK_MARGIN_MPS:
+            lock = other
+    else:
+        vl, vn = (vf, vr) if lock == _SRC_FRONT else (vr, vf)
+        if vl <= vn * (1.0 + 0.5 * _LOCK_MARGIN) + 0.5 * _LOCK_MARGIN_MPS:
+            lock = _SRC_NONE
+    return lock
+
+
 def vehicle_select(vs, vp, t: float, vf: float, vr: float, f_ok: bool, r_ok: bool) -> tuple[float, float]:
     """(source as SOURCE_*, V in m/s) at host time t (s) from the wheel speeds vf, vr (m/s; f_ok/r_ok: not nan).
 
@@ -478,56 +545,16 @@ def vehicle_select(vs, vp, t: float, vf: float, vr: float, f_ok: bool, r_ok: boo
     wheel reads clearly faster, the preferred one is locking: the other drives V (the lock
     hand-over, V_LOCK) until the two agree again.
     """
-    if vp[VP_SOURCE] == _SRC_FRONT:
-        if f_ok:
-            src, v = _SRC_FRONT, vf
-        elif r_ok:
-            src, v = _SRC_REAR, vr
-        else:
-            src, v = _SRC_NONE, _NAN
-    elif r_ok:
-        src, v = _SRC_REAR, vr
-    elif f_ok:
-        src, v = _SRC_FRONT, vf
-    else:
-        src, v = _SRC_NONE, _NAN
-    if f_ok and r_ok:
-        dt = t - vs[V_SL_T]
-        if 0.0 < dt < 0.2 and vs[V_SL_VF] == vs[V_SL_VF] and vs[V_SL_VR] == vs[V_SL_VR]:
-            a = dt / (dt + _SLOPE_TAU_S)
-            vs[V_SL_AF] += a * ((vf - vs[V_SL_VF]) / dt - vs[V_SL_AF])
-            vs[V_SL_AR] += a * ((vr - vs[V_SL_VR]) / dt - vs[V_SL_AR])
-        else:
-            vs[V_SL_AF] = 0.0
-            vs[V_SL_AR] = 0.0
-        vs[V_SL_T] = t
-        vs[V_SL_VF] = vf
-        vs[V_SL_VR] = vr
-        lock = vs[V_LOCK]
-        if lock == _SRC_NONE:
-            # both wheels slowing down and the other one clearly faster: the preferred one locks
-            if src == _SRC_FRONT:
-                other, vo = _SRC_REAR, vr
-            else:
-                other, vo = _SRC_FRONT, vf
-            braking = vp[VP_BRAKING]
-            if vs[V_SL_AF] < -braking and vs[V_SL_AR] < -braking \
-                    and vo > v * (1.0 + _LOCK_MARGIN) + _LOCK_MARGIN_MPS:
-                lock = other
-        else:  # stay on the faster wheel until the two agree again (also while the other spins up)
-            if lock == _SRC_FRONT:
-                vl, vn = vf, vr
-            else:
-                vl, vn = vr, vf
-            if vl <= vn * (1.0 + 0.5 * _LOCK_MARGIN) + 0.5 * _LOCK_MARGIN_MPS:
-                lock = _SRC_NONE
-        vs[V_LOCK] = lock
-        if lock != _SRC_NONE:
-            src = lock
-            v = vf if lock == _SRC_FRONT else vr
-    else:
+    src, v = preferred_source(vp, vf, vr, f_ok, r_ok)
+    if not (f_ok and r_ok):
         vs[V_SL_T] = _NAN
         vs[V_LOCK] = _SRC_NONE
+        return src, v
+    wheel_slopes(vs, t, vf, vr)
+    lock = locked_wheel(vs, vp, src, v, vf, vr)
+    vs[V_LOCK] = lock
+    if lock != _SRC_NONE:
+        return lock, (vf if lock == _SRC_FRONT else vr)
     return src, v
 
 
@@ -568,16 +595,9 @@ def vehicle_reset(vs, vp) -> None:
     vs[V_LOCK] = _SRC_NONE  # the wheel that drives V while the preferred one locks under braking
 
 
-def vehicle_update_speeds(vs, vp, vf: float, vr: float, t: float, out, o: int, tf: float = -math.inf,
-                          tr: float = -math.inf) -> None:
-    """The estimate at host time t (s) from the wheel speeds vf, vr (m/s, nan: unavailable) into out[o:o+7];
-    tf, tr: the host times (s) of the wheels' latest values (``wheel_value_time``; -inf: unknown)."""
-    f_ok = vf == vf
-    r_ok = vr == vr
-    src, v = vehicle_select(vs, vp, t, vf, vr, f_ok, r_ok)
-
-    # front/rear disagreement, held for disagree_hold_s
-    disagree = False
+def wheels_disagree(vs, vp, vf: float, vr: float, t: float, f_ok: bool, r_ok: bool) -> bool:
+    """Front and rear (m/s) differ by more than disagree_rel of the faster and disagree_abs_mps, for disagree_hold_s
+    or longer by host time t (s); the start of the disagreement in vs[V_DIS_SINCE] (NaN: none)."""
     if f_ok and r_ok:
         hi = vf if vf > vr else vr
         thr = vp[VP_DIS_REL] * hi
@@ -586,28 +606,87 @@ def vehicle_update_speeds(vs, vp, vf: float, vr: float, t: float, out, o: int, t
         if abs(vf - vr) > thr:
             if vs[V_DIS_SINCE] != vs[V_DIS_SINCE]:
                 vs[V_DIS_SINCE] = t
-            disagree = t - vs[V_DIS_SINCE] >= vp[VP_DIS_HOLD]
-        else:
-            vs[V_DIS_SINCE] = _NAN
+            return t - vs[V_DIS_SINCE] >= vp[VP_DIS_HOLD]
+    vs[V_DIS_SINCE] = _NAN
+    return False
+
+
+def vehicle_forget(vs, out, o: int) -> None:
+    """No wheel drives V: the low-pass forgets everything and out[o:o+7] says unknown."""
+    vs[V_T] = _NAN
+    vs[V_X1] = _NAN
+    vs[V_X2] = 0.0
+    vs[V_U] = _NAN
+    vs[V_SRC] = _SRC_NONE
+    vs[V_V_RAW] = _NAN
+    out[o + E_SPEED] = _NAN
+    out[o + E_ACCEL] = _NAN
+    out[o + E_SOURCE] = _SRC_NONE
+    out[o + E_STANDSTILL] = 0.0
+
+
+def speed_input(vs, vp, v: float, src: float, t: float, tf: float, tr: float, x1: float) -> tuple[float, float]:
+    """The input V (m/s) the low-pass takes at t (s) from the source wheel's v, and its state x1 (m/s) for it.
+
+    A source switch shifts x1 so that it is not seen as acceleration. The same value again (at least
+    _EXTRAPOLATE_MIN_MPS) is extrapolated with the smoothed dV/dt from the later of its change and its
+    latest frame (tf, tr: each wheel's; a frame that repeats a quantised value is news: extrapolating past it fed
+    dV/dt back into V until V ran off by several m/s; an ABS speed of 1/64 m/s at 100 Hz repeats below 1.6 m/s^2).
+    """
+    if src != vs[V_SRC]:
+        x1 += v - vs[V_U]
+        vs[V_U] = v
+        vs[V_SRC] = src
+        vs[V_V_RAW] = v
+        vs[V_T_NEW] = t
+    elif v != vs[V_V_RAW] or v < _EXTRAPOLATE_MIN_MPS:
+        vs[V_V_RAW] = v
+        vs[V_T_NEW] = t
     else:
-        vs[V_DIS_SINCE] = _NAN
+        latest = tf if src == _SRC_FRONT else tr
+        age = t - (vs[V_T_NEW] if vs[V_T_NEW] > latest else latest)
+        if 0.0 < age <= vp[VP_MAX_EXTRAPOLATE]:
+            v += vs[V_X2] * age
+            if v < 0.0:
+                v = 0.0
+    return v, x1
+
+
+def vehicle_low_pass(vs, vp, v: float, x1: float, t: float) -> float:
+    """The Butterworth low-pass of V advanced to t (s) with the input v (m/s; first-order hold over the
+    interval); returns its dV/dt (m/s^2) clipped to +-max_accel_mps2 (no motorcycle changes speed faster: a wheel
+    that locks or spins up faster than that is not the vehicle)."""
+    dt = t - vs[V_T]
+    if dt > 0.0:
+        p11, p12, p21, p22 = vehicle_phi(vs, vp, dt)
+        u = 0.5 * (vs[V_U] + v)
+        d1 = x1 - u
+        x2 = vs[V_X2]
+        vs[V_X1] = u + p11 * d1 + p12 * x2
+        vs[V_X2] = p21 * d1 + p22 * x2
+        vs[V_T] = t
+        vs[V_U] = v
+    else:
+        vs[V_X1] = x1
+    a = vs[V_X2]
+    amax = vp[VP_MAX_ACCEL]
+    return -amax if a < -amax else (amax if a > amax else a)
+
+
+def vehicle_update_speeds(vs, vp, vf: float, vr: float, t: float, out, o: int, tf: float = -math.inf,
+                          tr: float = -math.inf) -> None:
+    """The estimate at host time t (s) from the wheel speeds vf, vr (m/s, nan: unavailable) into out[o:o+7];
+    tf, tr: the host times (s) of the wheels' latest values (``wheel_value_time``; -inf: unknown)."""
+    f_ok = vf == vf
+    r_ok = vr == vr
+    src, v = vehicle_select(vs, vp, t, vf, vr, f_ok, r_ok)
+    disagree = wheels_disagree(vs, vp, vf, vr, t, f_ok, r_ok)
     out[o + E_FRONT] = vf
     out[o + E_REAR] = vr
     out[o + E_DISAGREE] = 1.0 if disagree else 0.0
-
     if src == _SRC_NONE:
-        vs[V_T] = _NAN
-        vs[V_X1] = _NAN
-        vs[V_X2] = 0.0
-        vs[V_U] = _NAN
-        vs[V_SRC] = _SRC_NONE
-        vs[V_V_RAW] = _NAN
-        out[o + E_SPEED] = _NAN
-        out[o + E_ACCEL] = _NAN
-        out[o + E_SOURCE] = _SRC_NONE
-        out[o + E_STANDSTILL] = 0.0
+        vehicle_forget(vs, out, o)
         return
-
     standstill = (not f_ok or vf == 0.0) and (not r_ok or vr == 0.0)
     out[o + E_SOURCE] = src
     out[o + E_STANDSTILL] = 1.0 if standstill else 0.0
@@ -623,43 +702,9 @@ def vehicle_update_speeds(vs, vp, vf: float, vr: float, t: float, out, o: int, t
         out[o + E_SPEED] = v
         out[o + E_ACCEL] = 0.0
         return
-    if src != vs[V_SRC]:  # shift the filter so a source switch is not seen as acceleration
-        x1 += v - vs[V_U]
-        vs[V_U] = v
-        vs[V_SRC] = src
-        vs[V_V_RAW] = v
-        vs[V_T_NEW] = t
-    elif v != vs[V_V_RAW] or v < _EXTRAPOLATE_MIN_MPS:
-        vs[V_V_RAW] = v
-        vs[V_T_NEW] = t
-    else:  # same value again: extrapolate with the smoothed dV/dt from the later of its change and its latest
-        # frame (a frame that repeats a quantised value is news; extrapolating past it fed dV/dt back into V
-        # until V ran off by several m/s: an ABS speed of 1/64 m/s at 100 Hz repeats below 1.6 m/s^2)
-        latest = tf if src == _SRC_FRONT else tr
-        age = t - (vs[V_T_NEW] if vs[V_T_NEW] > latest else latest)
-        if 0.0 < age <= vp[VP_MAX_EXTRAPOLATE]:
-            v += vs[V_X2] * age
-            if v < 0.0:
-                v = 0.0
-    dt = t - vs[V_T]
-    if dt > 0.0:
-        p11, p12, p21, p22 = vehicle_phi(vs, vp, dt)
-        u = 0.5 * (vs[V_U] + v)  # input averaged over the interval (first-order hold)
-        d1 = x1 - u
-        x2 = vs[V_X2]
-        vs[V_X1] = u + p11 * d1 + p12 * x2
-        vs[V_X2] = p21 * d1 + p22 * x2
-        vs[V_T] = t
-        vs[V_U] = v
-    else:
-        vs[V_X1] = x1
-    # no motorcycle changes speed faster than max_accel_mps2: a wheel that locks or spins up
-    # faster than that is not the vehicle, so dV/dt is clipped to the physical range
-    a = vs[V_X2]
-    amax = vp[VP_MAX_ACCEL]
-    a = -amax if a < -amax else (amax if a > amax else a)
+    v, x1 = speed_input(vs, vp, v, src, t, tf, tr, x1)
+    out[o + E_ACCEL] = vehicle_low_pass(vs, vp, v, x1, t)
     out[o + E_SPEED] = v
-    out[o + E_ACCEL] = a
 
 
 def vehicle_update_at(vs, vp, fw, fp, rw, rp, t: float, out, o: int) -> None:
@@ -678,10 +723,12 @@ def vehicle_update(vs, vp, fw, fp, rw, rp, t: float, out) -> None:
 
 
 # every function of the wheel speed, for jit_compiler.jit_functions
-KERNEL_FUNCTIONS = (wheel_mask, wheel_timing_reset, wheel_timing_restart, wheel_timing_add_edge, encoder_reset,
-                    encoder_restart, encoder_add_frame, encoder_speed_at, signal_reset, signal_add_speed,
-                    signal_speed_at, wheel_reset, wheel_value_time, wheel_speed_at, vehicle_select, vehicle_phi,
-                    vehicle_reset, vehicle_update_speeds, vehicle_update_at, vehicle_update)
+KERNEL_FUNCTIONS = (wheel_mask, wheel_timing_reset, wheel_timing_restart, ring_push, window_start, window_acceleration,
+                    wheel_timing_add_edge, encoder_reset, encoder_restart, encoder_add_frame, encoder_speed_at,
+                    signal_reset, signal_add_speed, signal_speed_at, wheel_reset, wheel_value_time, wheel_speed_at,
+                    preferred_source, wheel_slopes, locked_wheel, vehicle_select, vehicle_phi, vehicle_reset,
+                    wheels_disagree, vehicle_forget, speed_input, vehicle_low_pass, vehicle_update_speeds,
+                    vehicle_update_at, vehicle_update)
 
 
 # --- the constants (set-up, may raise) --------------------------------------------------------
