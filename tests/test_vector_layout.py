@@ -71,7 +71,7 @@ def test_stale_constants_are_refused_at_import(tmp_path):
     ''')
     path = tmp_path / "stale_module.py"
     path.write_text(source, encoding="utf-8")
-    with pytest.raises(ImportError, match="stale"):
+    with pytest.raises(ImportError, match="differ from their layout"):
         exec(compile(source, str(path), "exec"), {"__name__": "stale_module"})
     assert vector_layout.stale_files([path]) == [path]
     assert vector_layout.main([str(path)]) == 65  # EX_DATAERR: stale, nothing written

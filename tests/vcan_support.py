@@ -131,7 +131,7 @@ class Candump:
         cmd = ["candump", "-L", "-r", str(1 << 22), *extra, iface]
         if shutil.which("stdbuf"):
             cmd = ["stdbuf", "-oL", *cmd]  # line-buffered, so the file can be watched while recording
-        self._out = open(path, "wb")
+        self._out = open(path, "wb")  # noqa: SIM115 - closed by stop()
         self.proc = subprocess.Popen(cmd, stdout=self._out, stderr=subprocess.PIPE)
 
     def text(self) -> str:
@@ -186,7 +186,7 @@ class Service:
         self._drain = threading.Thread(target=self._read_notify, daemon=True)
         self._drain.start()
         self.stderr_path = workdir / "service.stderr"
-        self._stderr = open(self.stderr_path, "wb")
+        self._stderr = open(self.stderr_path, "wb")  # noqa: SIM115 - closed by stop()
         env = dict(os.environ, NOTIFY_SOCKET=str(self.notify_path), PYTHONUNBUFFERED="1")
         self.cmd = [*MOTOEKF, "run", "--config", str(config), "--channel", channel]
         self.started = time.monotonic()

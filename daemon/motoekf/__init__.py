@@ -67,7 +67,7 @@ _EXPORTS = {
     "write_truth_csv": ".sim.ride_simulator",
 }
 
-__all__ = ["__version__", *_EXPORTS]
+__all__ = ["__version__", *_EXPORTS]  # noqa: PLE0604 - the lazy exports' names (strings)
 
 
 def __getattr__(name: str) -> Any:

@@ -146,7 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except MemoryError:
         print("motoekf: out of memory", file=sys.stderr)
         return EX_SOFTWARE
-    except Exception as exc:  # noqa: BLE001 - a defect: one line that says where, not a traceback
+    except Exception as exc:  # a defect: one line that says where, not a traceback
         if os.environ.get("MOTOEKF_TRACEBACK"):
             raise
         frame = traceback.extract_tb(exc.__traceback__)[-1]

@@ -130,8 +130,8 @@ class VectorLayout:
         stale = [k for k, v in self.constants().items() if namespace.get(k) != v or type(namespace.get(k)) is not int]
         if stale:
             module = namespace.get("__name__", "?")
-            raise ImportError(f"{module}: the constants generated from {self.size_name}'s layout are stale "
-                              f"({', '.join(stale[:4])}): run python -m motoekf.vector_layout --write")
+            raise ImportError(f"{module}: the generated constants {', '.join(stale[:4])} differ from their layout "
+                              f"(the one of {self.size_name}): run python -m motoekf.vector_layout --write")
 
     def generated_lines(self, name: str) -> list[str]:
         """The module lines generated from this layout, bound to the module variable ``name``."""
@@ -261,7 +261,7 @@ def _declared(path: Path, source: str, name: str) -> VectorLayout:
                                  "__file__": str(path)}
     generating = True
     try:
-        exec(compile(source, str(path), "exec"), namespace)  # noqa: S102 - our own package's source
+        exec(compile(source, str(path), "exec"), namespace)  # our own package's source
     finally:
         generating = False
     layout = namespace.get(name)

@@ -67,11 +67,11 @@ def test_strict_stops_at_the_same_line(tmp_path, chunk_bytes):
     ref: list = []
     with pytest.raises(LogFormatError) as ref_err:
         for f in read_candump(log, ref_stats, strict=True):
-            ref.append(f)
+            ref.append(f)  # noqa: PERF402 - the frames before the error are kept
     blocks: list[FrameBlock] = []
     with pytest.raises(LogFormatError) as err:
         for b in read_candump_blocks(log, stats, strict=True, chunk_bytes=chunk_bytes):
-            blocks.append(b)
+            blocks.append(b)  # noqa: PERF402 - the blocks before the error are kept
     assert str(err.value) == str(ref_err.value)
     assert block_frames(blocks) == ref
     assert stats_dict(stats) == stats_dict(ref_stats)

@@ -27,7 +27,7 @@ def _frames(tmp_path, scenario, duration, seed):
     log = tmp_path / f"{scenario}.log"
     config = load_config(DEFAULT_CONFIG)
     write_candump(simulate(scenario, duration_s=duration, seed=seed), log, config.dbc_path)
-    return config, [f for f in read_log(log)]
+    return config, list(read_log(log))
 
 
 @pytest.mark.parametrize(("scenario", "duration", "seed"), [("faults", 150.0, 11), ("mountain", 90.0, 4),

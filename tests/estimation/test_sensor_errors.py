@@ -9,6 +9,7 @@ term of attitude_bias_ekf.lever_arm_accel and the Euler rates of eq. (5) with sa
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,7 +88,7 @@ def test_imu_spec_defaults_become_the_filter_s_constants():
 def test_imu_spec_is_read_and_refused_with_its_key(tmp_path):
     from motoekf.config import ConfigError
 
-    text = open(DEFAULT_CONFIG).read().replace("gyro_scale_error_pct: 1.0", "gyro_scale_error_pct: 2.5")
+    text = Path(DEFAULT_CONFIG).read_text().replace("gyro_scale_error_pct: 1.0", "gyro_scale_error_pct: 2.5")
     text = text.replace("dbc: motoekf.dbc", f"dbc: {load_config(DEFAULT_CONFIG).dbc_path}")
     good = tmp_path / "good.yaml"
     good.write_text(text)

@@ -145,13 +145,8 @@ CASES = [("encoder", "encoder", "front", True), ("encoder", "encoder", "rear", F
          ("none", "encoder", "front", False), ("none", "none", "front", False)]
 
 
-@pytest.mark.parametrize("seed", range(3))
-@pytest.mark.parametrize(("front", "rear", "source", "lock"), CASES)
-def test_compiled_wheels_match_the_holders(kernel, front, rear, source, lock, seed):
-    rnd = random.Random(f"{front}{rear}{source}{lock}{seed}")
-    tend = 12.0
-    t, vf, vr = speed_profile(rnd, tend, lock)
-    wheels = [Pair(front, 0.30), Pair(rear, 0.31)]
+def wheel_events(rnd, t, wheels, vf, vr) -> list:
+    """Every wheel's frames (time, wheel index, frame), in time order."""
     events = []
     for k, (pair, v) in enumerate(zip(wheels, (vf, vr), strict=True)):
         if pair.kind == "encoder":
@@ -162,6 +157,17 @@ def test_compiled_wheels_match_the_holders(kernel, front, rear, source, lock, se
             frames = []
         events += [(f[0] if f[0] == f[0] else 0.0, k, f) for f in frames]
     events.sort(key=lambda e: e[0])
+    return events
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize(("front", "rear", "source", "lock"), CASES)
+def test_compiled_wheels_match_the_holders(kernel, front, rear, source, lock, seed):
+    rnd = random.Random(f"{front}{rear}{source}{lock}{seed}")
+    tend = 12.0
+    t, vf, vr = speed_profile(rnd, tend, lock)
+    wheels = [Pair(front, 0.30), Pair(rear, 0.31)]
+    events = wheel_events(rnd, t, wheels, vf, vr)
     vs = VehicleSpeed(wheels[0].holder, wheels[1].holder, source=source)
     vp, vstate = np.array(vs.vp), np.array(vs.vs)
     out = np.zeros(ws.ESTIMATE_SIZE)

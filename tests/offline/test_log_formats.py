@@ -11,6 +11,7 @@ import sys
 import time
 import tracemalloc
 from datetime import datetime
+from pathlib import Path
 
 import can
 import numpy as np
@@ -135,8 +136,9 @@ def test_multi_interface_log_needs_a_channel(ride, tmp_path, capsys):
 
 def test_stdin_and_stdout(ride, tmp_path):
     root, log, _, est = ride
-    r = subprocess.run([sys.executable, "-m", "motoekf", "replay", "-", "--out", "-"], stdin=open(log, "rb"),
-                       capture_output=True, check=True)
+    with open(log, "rb") as stdin:
+        r = subprocess.run([sys.executable, "-m", "motoekf", "replay", "-", "--out", "-"], stdin=stdin,
+                           capture_output=True, check=True)
     assert r.stdout == est.read_bytes()
     assert b"<stdin>:" in r.stderr and b"estimator steps -> <stdout>" in r.stderr
     assert not (tmp_path / "-").exists()
@@ -240,7 +242,7 @@ def test_frames_out_merges_our_frames_in_time_order(ride, tmp_path):
     att = config.db.get_message_by_name(config.attitude_message)
     diag = config.db.get_message_by_name(config.diagnostics_messages[0])
     other_diag = {config.db.get_message_by_name(n).frame_id for n in config.diagnostics_messages[1:]}
-    n_in = sum(1 for _ in open(log))
+    n_in = len(Path(log).read_text().splitlines())
     rows = load_csv_columns(est, ("t", "roll_deg", "pitch_deg"))
     formats = [".log", ".blf", ".asc"] + ([".mf4"] if HAS_ASAMMDF else [])
     for suffix in formats:

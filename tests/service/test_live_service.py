@@ -386,7 +386,7 @@ def test_host_clock_stepped_back_restarts_the_estimator(config):
     service = AttitudeService(config, bus_factory=lambda c: bus, clock=clock, on_result=results.append)
     drive(service, clock, len(before) + len(after))
     assert service.pipeline.stats.clock_steps == 1
-    late = [r for r in results[-100:]]
+    late = results[-100:]
     assert all(r.status & VALID for r in late)  # settled again (settle_s = 1 s in this fixture)
     assert service.pipeline.stats.rejected_samples == 0
     assert abs(math.degrees(late[-1].roll) - 30.0) < 3.0

@@ -105,7 +105,7 @@ def test_journald_priority_prefixes(tmp_path):
             if proc.poll() is None:
                 proc.kill()
     lines = err.read_text().splitlines()
-    assert lines and all(line.startswith("<6>") or line.startswith("<4>") for line in lines), lines
+    assert lines and all(line.startswith(("<6>", "<4>")) for line in lines), lines
 
 
 @pytest.mark.parametrize(

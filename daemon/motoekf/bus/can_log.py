@@ -20,6 +20,7 @@ with ``strict`` it raises ``LogFormatError``. A log that cannot be read at all r
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import gc
 import gzip
@@ -446,6 +447,29 @@ def _bounded_lines(raw: IO[bytes], encoding: str = "ascii", stats: LogStats | No
         yield pending
 
 
+def _overlong_line(stats: LogStats, name: str, number: int, length: int, strict: bool) -> None:
+    """A line of ``length`` characters, too long for a frame, counted (with ``strict``: LogFormatError); a
+    negative length: the file has no newline at all (LogError)."""
+    if length < 0:
+        raise no_newline_error(name, number)
+    stats.note(f"{name}:{number}", f"line of {length} characters: not a CAN frame")
+    if strict:
+        raise LogFormatError(stats.first_errors[-1])
+
+
+def _unparsed_line(stats: LogStats, extras: _LineExtras, exc: LogFormatError, line: str, parts: list[str],
+                   name: str, number: int, first: bool, strict: bool) -> None:
+    """A line that is no frame: another tool's extra line (taken by ``extras``), or counted as malformed (with
+    ``strict``: LogFormatError); LogError for a log without timestamps (``first``: no frame before it)."""
+    if extras.absorb(line, parts, number):
+        return
+    if first and str(exc) == NO_TIMESTAMPS:
+        raise LogError(f"{name}:{number}: {NO_TIMESTAMPS}") from None
+    stats.note(f"{name}:{number}", f"{exc}: {line.strip()[:80]!r}")
+    if strict:
+        raise LogFormatError(stats.first_errors[-1]) from None
+
+
 def read_candump(path: str | Path, stats: LogStats | None = None, ids: frozenset[int] | None = None,
                  strict: bool = False, channel: str | None = None) -> Iterator[Frame]:
     """Frames of a candump text log (``-`` for standard input); only those on ``ids`` if given.
@@ -468,11 +492,7 @@ def read_candump(path: str | Path, stats: LogStats | None = None, ids: frozenset
         for line in _bounded_lines(f, stats=stats):
             number += 1
             if line.__class__ is int:
-                if line < 0:
-                    raise no_newline_error(name, number)
-                stats.note(f"{name}:{number}", f"line of {line} characters: not a CAN frame")
-                if strict:
-                    raise LogFormatError(stats.first_errors[-1])
+                _overlong_line(stats, name, number, line, strict)
                 continue
             parts = line.split()
             if not parts or parts[0][:1] == "#":
@@ -480,13 +500,7 @@ def read_candump(path: str | Path, stats: LogStats | None = None, ids: frozenset
             try:
                 ch, frame = parse(parts, ids)
             except LogFormatError as exc:
-                if extras.absorb(line, parts, number):
-                    continue
-                if frames == 0 and str(exc) == NO_TIMESTAMPS:
-                    raise LogError(f"{name}:{number}: {NO_TIMESTAMPS}") from None
-                stats.note(f"{name}:{number}", f"{exc}: {line.strip()[:80]!r}")
-                if strict:
-                    raise LogFormatError(stats.first_errors[-1]) from None
+                _unparsed_line(stats, extras, exc, line, parts, name, number, frames == 0, strict)
                 continue
             if ch != current:
                 if current is None:
@@ -587,6 +601,22 @@ class _ReaderWarnings(logging.Handler):
         self.stats.note(self.where(), record.getMessage()[:120])
 
 
+def _reader_of(path: Path, suffix: str, stats: LogStats, strict: bool, gzipped: bool
+               ) -> tuple[Any, dict[str, Any], Any, _BoundedLines | None]:
+    """(python-can reader class, its keyword arguments, its source, the bounded lines of a text format or None)."""
+    name = str(path)
+    if suffix in _TEXT_SUFFIXES:
+        lines = _BoundedLines(_open_source(path, name), name, stats, strict)
+        reader_class = _asc_reader_class() if suffix == ".asc" else can.TRCReader
+        return reader_class, ({"relative_timestamp": False} if suffix == ".asc" else {}), lines, lines
+    reader_class = {".blf": can.BLFReader, ".csv": can.CSVReader, ".db": can.SqliteReader,
+                    ".mf4": can.MF4Reader}[suffix]
+    source: Any = name
+    if gzipped:  # python-can's own way for .blf.gz / .csv.gz
+        source = gzip.open(name, "rb" if suffix == ".blf" else "rt")  # noqa: SIM115 - the reader owns it
+    return reader_class, {}, source, None
+
+
 def _python_can_messages(path: Path, suffix: str, stats: LogStats, strict: bool, gzipped: bool = False
                          ) -> Iterator[can.Message]:
     """Messages of a python-can format; bad lines counted (text formats resume after them), a corrupt
@@ -596,18 +626,7 @@ def _python_can_messages(path: Path, suffix: str, stats: LogStats, strict: bool,
         raise LogError(f"{name}: reading MF4 needs asammdf: install motoekf[mf4]", EX_UNAVAILABLE)
     if not path.is_file():
         raise LogError(f"{name}: no such log file", EX_NOINPUT)
-    lines: _BoundedLines | None = None
-    if suffix in _TEXT_SUFFIXES:
-        lines = _BoundedLines(_open_source(path, name), name, stats, strict)
-        reader_class = _asc_reader_class() if suffix == ".asc" else can.TRCReader
-        kwargs = {"relative_timestamp": False} if suffix == ".asc" else {}
-        source: Any = lines
-    else:
-        reader_class = {".blf": can.BLFReader, ".csv": can.CSVReader, ".db": can.SqliteReader,
-                        ".mf4": can.MF4Reader}[suffix]
-        kwargs, source = {}, name
-        if gzipped:  # python-can's own way for .blf.gz / .csv.gz
-            source = gzip.open(name, "rb" if suffix == ".blf" else "rt")
+    reader_class, kwargs, source, lines = _reader_of(path, suffix, stats, strict, gzipped)
     count = [0]
     last_t: list[float | None] = [None]
     reader: Any = None
@@ -660,10 +679,8 @@ def _python_can_messages(path: Path, suffix: str, stats: LogStats, strict: bool,
                     raise LogFormatError(stats.first_errors[-1])
                 yield msg
         finally:
-            try:
+            with contextlib.suppress(Exception):  # closing a corrupt file must not hide the real error
                 reader.stop()
-            except Exception:  # noqa: BLE001 - closing a corrupt file must not hide the real error
-                pass
     finally:
         can_log.removeHandler(watcher)
         can_log.propagate = propagate

@@ -178,7 +178,7 @@ class FrameDecoder:
         else:
             try:
                 decoded = plan.message.decode(data, decode_choices=False, scaling=False)
-            except Exception as exc:  # cantools raises DecodeError and others on bad payloads
+            except Exception as exc:  # noqa: BLE001 - cantools raises DecodeError and others on bad payloads
                 c.undecodable += 1
                 self.last_error = f"{plan.message.name}: {exc}"
                 return None

@@ -531,7 +531,7 @@ def _parsed(path: Path) -> dict[str, Any]:
     except UnicodeDecodeError as exc:
         raise ConfigError(path, "", f"not UTF-8 text (byte {exc.start})") from None
     try:
-        data = yaml.load(text, Loader=YAML_LOADER)  # noqa: S506 (a SafeLoader)
+        data = yaml.load(text, Loader=YAML_LOADER)  # a SafeLoader
     except _RefusedYaml as exc:
         raise ConfigError(path, exc.key, exc.reason) from None
     except yaml.YAMLError as exc:
@@ -678,7 +678,7 @@ def load_bus_definition(path: Path, before: list[DefinitionSize] | None = None) 
     refuse_oversized(path, so_far + counted, bool(sizes))
     try:
         db = cantools.database.load_string(text, database_format=fmt, strict=True)
-    except Exception as exc:  # cantools raises several kinds on a bad file
+    except Exception as exc:  # noqa: BLE001 - cantools raises several kinds on a bad file
         raise UnreadableFile(f"cannot load {path}: {str(exc)[:200]}") from None
     if not isinstance(db, cantools.database.can.Database):
         raise UnreadableFile(f"cannot load {path}: not a CAN database")

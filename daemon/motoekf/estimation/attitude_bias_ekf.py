@@ -193,7 +193,7 @@ class AttitudeBiasEKF:
         return np.array(self.s[:N_STATES])
 
     @property
-    def P(self) -> np.ndarray:  # noqa: N802 (filterpy's name)
+    def P(self) -> np.ndarray:  # filterpy's name
         """State covariance (5x5), a copy."""
         p = np.zeros((N_STATES, N_STATES))
         p[np.triu_indices(N_STATES)] = self.s[N_STATES:]

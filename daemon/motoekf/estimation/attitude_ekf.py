@@ -208,7 +208,7 @@ class AttitudeEKF:
         return np.array(self.s[step.S_PHI:step.S_THETA + 1])
 
     @property
-    def P(self) -> np.ndarray:  # noqa: N802 (filterpy's name)
+    def P(self) -> np.ndarray:  # filterpy's name
         s = self.s
         return np.array([[s[step.S_P11], s[step.S_P12]], [s[step.S_P12], s[step.S_P22]]])
 
@@ -254,7 +254,7 @@ class AttitudeEKF:
         step.reset_state(self.s, self.prm, p.initial_roll if roll is None else float(roll),
                          p.initial_pitch if pitch is None else float(pitch))
 
-    def set_state(self, x: Sequence[float], P: Sequence[Sequence[float]]) -> None:  # noqa: N803
+    def set_state(self, x: Sequence[float], P: Sequence[Sequence[float]]) -> None:  # P: filterpy's name
         """Set state and covariance directly (tests, benchmarks)."""
         s = self.s
         s[step.S_PHI], s[step.S_THETA] = float(x[0]), float(x[1])

@@ -104,10 +104,10 @@ def predict_step(
     # A = I + M + M^2/2 with M = Ac ts
     m12, m21, m22 = a12 * ts, a21 * ts, a22 * ts
     b = 0.5 * m12 * m21
-    A11 = 1.0 + b  # noqa: N806
-    A12 = m12 + 0.5 * m12 * m22  # noqa: N806
-    A21 = m21 + 0.5 * m22 * m21  # noqa: N806
-    A22 = 1.0 + m22 + b + 0.5 * m22 * m22  # noqa: N806
+    A11 = 1.0 + b
+    A12 = m12 + 0.5 * m12 * m22
+    A21 = m21 + 0.5 * m22 * m21
+    A22 = 1.0 + m22 + b + 0.5 * m22 * m22
     # P = A P A^T + Q
     t11 = A11 * p11 + A12 * p12
     t12 = A11 * p12 + A12 * p22

@@ -86,7 +86,7 @@ def iter_csv_rows(path: str | Path, required: tuple[str, ...]) -> tuple[list[str
     The header is checked at once (missing columns); the rows are read lazily, one at a time.
     """
     path = Path(path)
-    f = open(path, newline="", encoding="utf-8-sig", errors="replace")  # -sig: a spreadsheet's BOM is no name
+    f = open(path, newline="", encoding="utf-8-sig", errors="replace")  # noqa: SIM115 - read lazily, closed below
     reader = csv.reader(_bounded_lines(f, path))
     try:
         header = [h.strip() for h in next(reader)]

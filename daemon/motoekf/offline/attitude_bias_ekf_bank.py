@@ -57,7 +57,7 @@ def make_bias_bank_kernel(f: dict[str, Callable[..., Any]], prange: Callable[...
     filter_step, anchor_step, reset_aux = f["filter_step"], f["anchor_step"], f["reset_aux"]
     lean, vdot_variance = f["speed_at_lean"], f["accel_long_variance"]
 
-    def bias_bank_chunk(i0, i1, t, gyro, accel, v_wheel, vdot_wheel, crown, measure, anchor,  # noqa: PLR0913
+    def bias_bank_chunk(i0, i1, t, gyro, accel, v_wheel, vdot_wheel, crown, measure, anchor,
                         anchor_bias, open_until, restart, lean_rate, prm, state, aux, out, accepted):
         for j in prange(len(prm)):
             s, a, p = state[j], aux[j], prm[j]

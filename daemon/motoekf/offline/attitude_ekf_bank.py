@@ -61,7 +61,7 @@ def make_bank_kernel(filter_step: Callable[..., Any], reinitialise: Callable[...
     """
     phi_i, theta_i = step.S_PHI, step.S_THETA
 
-    def bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown, restart,  # noqa: PLR0913
+    def bank_chunk(i0, i1, t, gyro, accel, speed, accel_long, measure, feed, crown, restart,
                    prm, lean_rate, state, out, accepted):
         m = len(prm)
         for b in prange((m + block - 1) // block):

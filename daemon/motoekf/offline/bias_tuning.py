@@ -639,8 +639,7 @@ def format_summary(result: BiasTuneResult, valid_margin_pct: float, truth: bool)
     if not result.met:
         lines.append(f"  note: no candidate meets the targets; the pick misses them least "
                      f"({result.targets.shortfall(result.pick):.1f} points)")
-    for w in result.widenings:
-        lines.append(f"  edge: {w.line()}")
+    lines.extend(f"  edge: {w.line()}" for w in result.widenings)
     return "\n".join(lines)
 
 

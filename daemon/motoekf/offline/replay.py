@@ -402,6 +402,122 @@ def no_step_reason(log: str, config: Config, stats: LogStats, decode_errors: int
     return f"{log}: no estimator step: {expected}{where}; {seen}"
 
 
+def _truth_comparison(truth: str | None, skip_s: float, model: str) -> TruthComparison | None:
+    """The comparison with a truth CSV (None without one); ReplayError 65 for a bad file, 66 for an unreadable one."""
+    if truth is None:
+        return None
+    try:
+        return TruthComparison(truth, skip_s, model=model)
+    except (OSError, ValueError) as exc:
+        raise ReplayError(str(exc) if isinstance(exc, ValueError) else f"{truth}: {exc.strerror or exc}",
+                          EX_DATAERR if isinstance(exc, ValueError) else 66) from None
+
+
+def _frame_results(pipeline: AttitudePipeline, log: str, stats: LogStats, ids: frozenset[int], strict: bool,
+                   channel: str | None, recorder: FrameRecorder | None) -> Iterator[AttitudeResult]:
+    """The log frame by frame through the pipeline. The live service's kernel filters pass only the input IDs, and
+    so does replay; with a recorder (--frames-out: every frame of the interface) the filter is here."""
+    process = pipeline.process
+    for t, arb, data, ext in read_log(log, stats, None if recorder else ids, strict, channel):
+        if recorder is not None:
+            if recorder.channel is None:
+                recorder.channel = stats.channel
+            recorder.frame(t, arb, data, ext)
+            if arb not in ids:
+                stats.filtered += 1
+                continue
+        r = process(t, arb, data, ext)
+        if r is not None:
+            yield r
+
+
+def _log_results(pipeline: AttitudePipeline, log: str, stats: LogStats, ids: frozenset[int], strict: bool,
+                 channel: str | None, recorder: FrameRecorder | None, engine: str) -> Iterator[AttitudeResult]:
+    """The results of the log: candump text by the batch path or the compiled kernel (offline/batch_replay.py, the
+    same results as frame by frame), anything else (and --frames-out) frame by frame."""
+    if recorder is None and batch_readable(log):
+        try:
+            chosen, note = choose_engine(log, engine)
+        except EngineError as exc:
+            raise ReplayError(str(exc), exc.exit_code) from None
+        if note:
+            print(f"motoekf: {note}", file=sys.stderr)
+        return (run_log_kernel if chosen == "numba" else run_log_batch)(pipeline, log, stats, ids, strict, channel)
+    if engine == "numba":
+        raise ReplayError("--engine numba: standard input and --frames-out are replayed frame by frame, "
+                          "without the compiled kernel", EX_USAGE)
+    return _frame_results(pipeline, log, stats, ids, strict, channel, recorder)
+
+
+class _RowWriter:
+    """The CSV rows to ``out`` in blocks of 4096; the steps and their fates counted, the last time kept."""
+
+    def __init__(self, out: TextIO, out_name: str) -> None:
+        self.out, self.out_name = out, out_name
+        self.rows: list[str] = []
+        self.steps = 0
+        self.last_t = math.nan
+        self.fates = StepFates()
+
+    def write(self, text: str) -> None:
+        try:
+            self.out.write(text)
+        except BrokenPipeError:  # `replay --out - | head`: the reader left; cli.main exits quietly
+            raise
+        except OSError as exc:  # a full disk, a closed stream: the output's fault, not the log's
+            raise ReplayError(f"{self.out_name}: cannot write: {exc.strerror or exc}", EX_IOERR) from None
+
+    def count(self, r: AttitudeResult) -> None:
+        """One more step: its time and fate."""
+        self.steps += 1
+        self.last_t = r.t
+        self.fates.add(r.status)
+
+    def add(self, r: AttitudeResult) -> bool:
+        """One result's row; True when a block was written."""
+        self.rows.append(format_row(r))
+        if len(self.rows) < 4096:
+            return False
+        self.write_rows()
+        return True
+
+    def write_rows(self) -> None:
+        self.write("".join(self.rows))
+        self.rows.clear()
+
+    def finish(self) -> None:
+        self.write_rows()
+        try:
+            self.out.flush()
+        except OSError as exc:
+            raise ReplayError(f"{self.out_name}: cannot write: {exc.strerror or exc}", EX_IOERR) from None
+
+
+def _write_results(results: Iterator[AttitudeResult], writer: _RowWriter, on_result, comparison, recorder,
+                   progress: ProgressBar | None, stats: LogStats) -> None:
+    """Every result to the CSV, the observer, the comparison and the recorder. Stopped part-way (a bad frame with
+    --strict, a corrupt block, the truth file): the rows so far are written and the exception carries
+    ``rows_written`` and ``stopped_at`` (s)."""
+    try:
+        for r in results:
+            writer.count(r)
+            if on_result is not None:
+                on_result(r)
+            if writer.add(r) and progress is not None:
+                progress.update(stats.bytes_read)
+            if comparison is not None:
+                comparison.add_result(r)
+            if recorder is not None:
+                recorder.result(r)
+    except (ValueError, OSError, LogError, ReplayError) as exc:
+        writer.write_rows()
+        plain_value_error = isinstance(exc, ValueError) and not isinstance(exc, LogFormatError)
+        stopped = ReplayError(str(exc)) if plain_value_error else exc  # the truth file went wrong mid-way
+        stopped.rows_written, stopped.stopped_at = writer.steps, writer.last_t  # type: ignore[union-attr]
+        raise stopped from None
+    writer.finish()
+
+
 def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str | None = None, skip_s: float = 0.0,
                strict: bool = False, channel: str | None = None, frames_out: str | None = None,
                engine: str = "auto", frames_path: str | None = None,
@@ -420,97 +536,23 @@ def replay_log(log: str, config: Config, out: TextIO, out_name: str, truth: str 
     on_result = observer(pipeline) if observer is not None else None
     stats = LogStats()
     ids = frozenset(config.input_ids)
-    comparison = None
-    if truth is not None:
-        try:
-            comparison = TruthComparison(truth, skip_s, model=config.model)
-        except (OSError, ValueError) as exc:
-            raise ReplayError(str(exc) if isinstance(exc, ValueError) else f"{truth}: {exc.strerror or exc}",
-                              EX_DATAERR if isinstance(exc, ValueError) else 66) from None
+    comparison = _truth_comparison(truth, skip_s, config.model)
     recorder = FrameRecorder(frames_path or frames_out, config, pipeline) if frames_out else None
-    process = pipeline.process
-    steps = 0
-    fates = StepFates()
-    last_t = math.nan
-    rows: list[str] = []
     name = "<stdin>" if log == STDIN else log
-
-    def write(text: str) -> None:
-        try:
-            out.write(text)
-        except BrokenPipeError:  # `replay --out - | head`: the reader left; cli.main exits quietly
-            raise
-        except OSError as exc:  # a full disk, a closed stream: the output's fault, not the log's
-            raise ReplayError(f"{out_name}: cannot write: {exc.strerror or exc}", EX_IOERR) from None
-
+    writer = _RowWriter(out, out_name)
     try:
-        write(CSV_HEADER + "\n")
-        # the live service's kernel filters pass only the input IDs; so does replay (the frames
-        # written to --frames-out are all the log's frames on the interface, so filter here)
-        def frame_results() -> Iterator[AttitudeResult]:
-            for t, arb, data, ext in read_log(log, stats, None if recorder else ids, strict, channel):
-                if recorder is not None:
-                    if recorder.channel is None:
-                        recorder.channel = stats.channel
-                    recorder.frame(t, arb, data, ext)
-                    if arb not in ids:
-                        stats.filtered += 1
-                        continue
-                r = process(t, arb, data, ext)
-                if r is not None:
-                    yield r
-
-        # candump text: the batch path (offline/batch_replay.py), the same results as frame by frame
-        results = frame_results()
-        if recorder is None and batch_readable(log):
-            try:
-                chosen, note = choose_engine(log, engine)
-            except EngineError as exc:
-                raise ReplayError(str(exc), exc.exit_code) from None
-            if note:
-                print(f"motoekf: {note}", file=sys.stderr)
-            kernel = chosen == "numba"
-            results = (run_log_kernel if kernel else run_log_batch)(pipeline, log, stats, ids, strict, channel)
-        elif engine == "numba":
-            raise ReplayError("--engine numba: standard input and --frames-out are replayed frame by frame, "
-                              "without the compiled kernel", EX_USAGE)
-        try:
-            for r in results:
-                steps += 1
-                last_t = r.t
-                fates.add(r.status)
-                if on_result is not None:
-                    on_result(r)
-                rows.append(format_row(r))
-                if len(rows) >= 4096:
-                    write("".join(rows))
-                    rows.clear()
-                    if progress is not None:
-                        progress.update(stats.bytes_read)
-                if comparison is not None:
-                    comparison.add_result(r)
-                if recorder is not None:
-                    recorder.result(r)
-        except (ValueError, OSError, LogError, ReplayError) as exc:  # stopped part-way: keep the rows so far
-            write("".join(rows))
-            plain_value_error = isinstance(exc, ValueError) and not isinstance(exc, LogFormatError)
-            stopped = ReplayError(str(exc)) if plain_value_error else exc  # the truth file went wrong mid-way
-            stopped.rows_written, stopped.stopped_at = steps, last_t  # type: ignore[union-attr]
-            raise stopped from None
-        write("".join(rows))
-        try:
-            out.flush()
-        except OSError as exc:
-            raise ReplayError(f"{out_name}: cannot write: {exc.strerror or exc}", EX_IOERR) from None
+        writer.write(CSV_HEADER + "\n")
+        results = _log_results(pipeline, log, stats, ids, strict, channel, recorder, engine)
+        _write_results(results, writer, on_result, comparison, recorder, progress, stats)
     finally:
         if recorder is not None:
             recorder.close()
     c = pipeline.decoder.counters
-    if steps == 0:
+    if writer.steps == 0:
         raise ReplayError(no_step_reason(name, config, stats, c.decode_errors, channel or stats.channel,
                                          pipeline.stats.bad_timestamps, c.received))
-    summary = ReplaySummary(name, out_name, steps, stats, c.decode_errors, pipeline.stats.rejected_samples,
-                            pipeline.resets, frames_out, recorder.written if recorder else 0, fates=fates,
+    summary = ReplaySummary(name, out_name, writer.steps, stats, c.decode_errors, pipeline.stats.rejected_samples,
+                            pipeline.resets, frames_out, recorder.written if recorder else 0, fates=writer.fates,
                             bad_timestamps=pipeline.stats.bad_timestamps, outlier_times=pipeline.stats.outlier_times,
                             own_frames=recorder.own_dropped if recorder else 0)
     if config.e2e:

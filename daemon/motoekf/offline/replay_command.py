@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import contextlib
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TextIO
 
@@ -101,7 +103,7 @@ def _replay_one(log: str, out_path: str, config: Config, args: argparse.Namespac
             if problem:
                 raise LogError(problem, 66)
             try:
-                out = open(csv_file.path, "w", encoding="utf-8", newline="\n")
+                out = open(csv_file.path, "w", encoding="utf-8", newline="\n")  # noqa: SIM115 - closed by _close_output
             except OSError as exc:
                 raise ReplayError(f"{out_path}: cannot write: {exc.strerror or exc}", 73) from None
             try:
@@ -206,10 +208,8 @@ def _kernel_before_workers(logs: list[str], engine: str) -> None:
     readable = [log for log in logs if batch_readable(log)]
     if engine == "python" or not readable:
         return
-    try:
+    with contextlib.suppress(EngineError):  # each worker reports it, log by log
         choose_engine(max(readable, key=_file_size), engine)
-    except EngineError:
-        pass
 
 
 def _file_size(path: str) -> int:
@@ -219,44 +219,75 @@ def _file_size(path: str) -> int:
         return -1
 
 
-def replay_command(args: argparse.Namespace) -> int:
+def _usage_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with the command line as such (exit 64), or None."""
     logs: list[str] = args.logs
     several = len(logs) > 1
-    usage = None
     if several and (args.out or args.truth or args.frames_out):
-        usage = "--out, --truth and --frames-out take one LOG; with several, use --out-dir"
-    elif several and STDIN in logs:
-        usage = "'-' (standard input) cannot be one of several logs"
-    elif args.out and args.out_dir:
-        usage = "give --out or --out-dir, not both"
-    elif not all(logs):
-        usage = "a LOG is an empty name: give a log file, or '-' for standard input"
-    elif args.jobs < 1:
-        usage = f"--jobs must be >= 1, got {args.jobs}"
-    elif args.frames_out == STDIN:
-        usage = "--frames-out needs a file name (its extension chooses the format)"
+        return "--out, --truth and --frames-out take one LOG; with several, use --out-dir"
+    if several and STDIN in logs:
+        return "'-' (standard input) cannot be one of several logs"
+    if args.out and args.out_dir:
+        return "give --out or --out-dir, not both"
+    if not all(logs):
+        return "a LOG is an empty name: give a log file, or '-' for standard input"
+    if args.jobs < 1:
+        return f"--jobs must be >= 1, got {args.jobs}"
+    if args.frames_out == STDIN:
+        return "--frames-out needs a file name (its extension chooses the format)"
+    return None
+
+
+def _outputs_problem(args: argparse.Namespace, config: Config, outs: list[str]) -> tuple[int, str] | None:
+    """(exit code, reason) when the outputs cannot be written or would overwrite an input; the --out-dir made."""
+    dupes = sorted({o for o in outs if outs.count(o) > 1})
+    if dupes:
+        return EX_USAGE, f"several logs would write {dupes[0]}: rename them or replay them apart"
+    try:
+        check_outputs(_replay_inputs(args.logs, config, args),
+                      [("--out" if args.out else "the CSV", o) for o in outs]
+                      + ([("--frames-out", args.frames_out)] if args.frames_out else []))
+    except OutputError as exc:
+        return exc.exit_code, str(exc)
+    if args.out_dir:
+        try:
+            Path(args.out_dir).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            return 73, f"{args.out_dir}: {exc.strerror or exc}"  # EX_CANTCREAT
+    return None
+
+
+def _replay_several(logs: list[str], outs: list[str], config: Config, args: argparse.Namespace,
+                    show: Callable[..., None], bar: ProgressBar) -> None:
+    """Several logs, one after the other or in --jobs worker processes, each one's lines shown in the order given."""
+    if args.jobs == 1:
+        for i, (log, out) in enumerate(zip(logs, outs, strict=True)):
+            show(*_replay_one(log, out, config, args))
+            bar.update(i + 1)
+        return
+    _kernel_before_workers(logs, args.engine)
+    with cf.ProcessPoolExecutor(min(args.jobs, len(logs))) as pool:
+        futures = [pool.submit(_replay_job, log, out, args) for log, out in zip(logs, outs, strict=True)]
+        for i, fut in enumerate(futures):  # in the order given, so the report reads like one by one
+            try:
+                show(*fut.result())
+            except Exception as exc:  # noqa: BLE001 - a worker that died: say which log, go on
+                show(EX_SOFTWARE, [], f"motoekf: {logs[i]}: replay failed: {exc}")
+            bar.update(i + 1)
+
+
+def replay_command(args: argparse.Namespace) -> int:
+    logs: list[str] = args.logs
+    usage = _usage_problem(args)
     if usage:
         print(f"motoekf replay: {usage}", file=sys.stderr)
         return EX_USAGE
     config = load_config(args.config)
     outs = [_out_path(log, args) for log in logs]
-    dupes = sorted({o for o in outs if outs.count(o) > 1})
-    if dupes:
-        print(f"motoekf replay: several logs would write {dupes[0]}: rename them or replay them apart", file=sys.stderr)
-        return EX_USAGE
-    try:
-        check_outputs(_replay_inputs(logs, config, args),
-                      [("--out" if args.out else "the CSV", o) for o in outs]
-                      + ([("--frames-out", args.frames_out)] if args.frames_out else []))
-    except OutputError as exc:
-        print(f"motoekf replay: {exc}", file=sys.stderr)
-        return exc.exit_code
-    if args.out_dir:
-        try:
-            Path(args.out_dir).mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            print(f"motoekf replay: {args.out_dir}: {exc.strerror or exc}", file=sys.stderr)
-            return 73  # EX_CANTCREAT
+    problem = _outputs_problem(args, config, outs)
+    if problem:
+        print(f"motoekf replay: {problem[1]}", file=sys.stderr)
+        return problem[0]
     to_stdout = STDIN in outs  # the CSV goes to standard output: the summary goes to stderr
     report: TextIO = sys.stderr if to_stdout else sys.stdout
     status = 0
@@ -273,27 +304,13 @@ def replay_command(args: argparse.Namespace) -> int:
         if code and not status:
             status = code
 
-    if not several:
+    if len(logs) == 1:
         show(*_replay_one(logs[0], outs[0], config, args, progress=True))
         return status
     bar = ProgressBar(f"replay {len(logs)} logs", len(logs))
-    if args.jobs == 1:
-        for i, (log, out) in enumerate(zip(logs, outs, strict=True)):
-            show(*_replay_one(log, out, config, args))
-            bar.update(i + 1)
-    else:
-        _kernel_before_workers(logs, args.engine)
-        with cf.ProcessPoolExecutor(min(args.jobs, len(logs))) as pool:
-            futures = [pool.submit(_replay_job, log, out, args) for log, out in zip(logs, outs, strict=True)]
-            for i, fut in enumerate(futures):  # in the order given, so the report reads like one by one
-                try:
-                    show(*fut.result())
-                except Exception as exc:  # noqa: BLE001 - a worker that died: say which log, go on
-                    show(EX_SOFTWARE, [], f"motoekf: {logs[i]}: replay failed: {exc}")
-                bar.update(i + 1)
+    _replay_several(logs, outs, config, args, show, bar)
     bar.close()
     return status
-
 
 
 def add_warm_arguments(parser: argparse.ArgumentParser) -> None:

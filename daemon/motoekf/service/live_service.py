@@ -30,6 +30,7 @@ only owns the bus, time, signals, systemd notification and bus-trouble recovery.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
 import gc
@@ -446,10 +447,8 @@ class AttitudeService:
     # --- bus -----------------------------------------------------------------------------
     def _close_bus(self) -> None:
         if self.bus is not None:
-            try:
+            with contextlib.suppress(Exception):  # closing a broken bus must not stop us
                 self.bus.shutdown()
-            except Exception:  # noqa: BLE001 - closing a broken bus must not stop us
-                pass
             self.bus = None
 
     def _open_bus(self) -> bool:

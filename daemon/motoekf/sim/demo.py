@@ -94,12 +94,113 @@ def _older_demo(out: Path, scenario: str) -> bool:
         return False
 
 
-def demo_command(args: argparse.Namespace) -> int:
+def _demo_usage(args: argparse.Namespace) -> str | None:
+    """What is wrong with the command line (exit 64), or None."""
+    from .ride_simulator import check_ride_arguments
 
+    problem = check_ride_arguments(args)
+    if problem is None and not args.duration > SKIP_S:
+        problem = f"--duration must be more than {SKIP_S:g} s (the accuracy leaves out the first {SKIP_S:g} s)"
+    if problem is None and not (MIN_SPEEDUP <= args.speedup <= MAX_SPEEDUP):
+        problem = f"--speedup must be {MIN_SPEEDUP:g} to {MAX_SPEEDUP:g} (times real time), not {args.speedup:g}"
+    return problem
+
+
+def _demo_folder(out: Path, args: argparse.Namespace, config) -> str | None:
+    """The output folder made and marked as the demo's, or why not (a user's file in it, an unwritable place)."""
+    problem = foreign_files(out, args.scenario, [str(args.config or DEFAULT_CONFIG), *map(str, config.dbc_paths)])
+    if problem:
+        return problem
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / DEMO_MARK).write_text("written by motoekf demo: its files here may be rewritten by the next one\n")
+    except OSError as exc:
+        return f"{out}: {exc.strerror or exc}"
+    return None
+
+
+class _LiveLine:
+    """The running line of the demo: the newest attitude frame the service sent, against the truth, every 0.1 s
+    (on a terminal, in place; in a log, one line a second)."""
+
+    def __init__(self, config, truth: dict, watcher: can.BusABC) -> None:
+        self.attitude = config.db.get_message_by_name(config.attitude_message)
+        self.names = config.attitude_signals  # angles in the signals' own units (deg in our DBC)
+        self.truth, self.watcher = truth, watcher
+        self.tty = sys.stdout.isatty()
+        self.last_shown = self.last_printed = 0.0
+
+    def show(self, sent_t: float, t_first: float) -> None:
+        now = time.monotonic()
+        if now - self.last_shown < 0.1:
+            return
+        self.last_shown = now
+        frame = None
+        attitude = self.attitude
+        while (m := self.watcher.recv(0)) is not None:
+            if m.arbitration_id == attitude.frame_id and m.is_extended_id == attitude.is_extended_frame:
+                frame = m
+        if frame is None:
+            return
+        d = attitude.decode(frame.data, decode_choices=False)
+        roll, pitch, valid = (d.get(self.names.get(q, ""), math.nan) for q in ("roll", "pitch", "valid"))
+        tr, tp = _truth_roll_at(self.truth, sent_t)
+        line = (f"  t {sent_t - t_first:6.1f} s | roll {roll:+6.1f} deg (truth {tr:+6.1f}) | "
+                f"pitch {pitch:+5.1f} (truth {tp:+5.1f}) | {'valid' if valid == 1 else 'NOT valid'}  ")
+        if self.tty:
+            print("\r" + line, end="", flush=True)
+        elif now - self.last_printed >= 1.0:
+            self.last_printed = now
+            print(line, flush=True)
+
+
+def _play_live(log: Path, config, truth: dict, n_frames: int, speedup: float
+               ) -> tuple[list[AttitudeResult], AttitudeService]:
+    """The log played at ``speedup`` times real time on a virtual bus into a live service; its results."""
+    channel = f"motoekf-demo-{time.time_ns()}"
+    live_config = dataclasses.replace(config, interface="virtual", channel=channel, bus_options={})
+    results: list[AttitudeResult] = []
+    service = AttitudeService(live_config, on_result=results.append)
+    thread = threading.Thread(target=service.run, kwargs={"install_signals": False}, daemon=True)
+    print(f"2/4 live service on virtual bus '{channel}'; playing {n_frames} frames at {speedup:g}x ...", flush=True)
+    thread.start()
+    deadline = time.monotonic() + 10
+    while service.bus is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    player = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    # no receive filter here: with a filter, recv(0) gives up at the first non-matching frame
+    watcher = can.Bus(interface="virtual", channel=channel)
+    live = _LiveLine(config, truth, watcher)
+    start_wall = time.monotonic()
+    t_first: float | None = None
+    sent_t = 0.0
+    try:
+        for t, arb, data, ext in read_log(log):
+            if t_first is None:
+                t_first = t
+            delay = start_wall + (t - t_first) / speedup - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            player.send(can.Message(timestamp=t, arbitration_id=arb, data=data, is_extended_id=ext))
+            sent_t = t
+            live.show(sent_t, t_first)
+        drain_end = time.monotonic() + 2.0  # let the service drain what is queued
+        while time.monotonic() < drain_end and (not results or results[-1].t < sent_t):
+            time.sleep(0.01)
+    finally:
+        service.request_stop()
+        thread.join(5)
+        player.shutdown()
+        watcher.shutdown()
+    if live.tty:
+        print()
+    return results, service
+
+
+def demo_command(args: argparse.Namespace) -> int:
     from ..offline.accuracy import load_csv_columns
     from .ride_simulator import (
         EX_USAGE,
-        check_ride_arguments,
         describe_faults,
         simulate,
         write_candump,
@@ -107,25 +208,15 @@ def demo_command(args: argparse.Namespace) -> int:
         write_truth_csv,
     )
 
-    problem = check_ride_arguments(args)
-    if problem is None and not args.duration > SKIP_S:
-        problem = f"--duration must be more than {SKIP_S:g} s (the accuracy leaves out the first {SKIP_S:g} s)"
-    if problem is None and not (MIN_SPEEDUP <= args.speedup <= MAX_SPEEDUP):
-        problem = f"--speedup must be {MIN_SPEEDUP:g} to {MAX_SPEEDUP:g} (times real time), not {args.speedup:g}"
+    problem = _demo_usage(args)
     if problem:
         print(f"motoekf: {problem}", file=sys.stderr)
         return EX_USAGE
     config = load_config(args.config or DEFAULT_CONFIG)
     out = Path(args.out_dir)
-    problem = foreign_files(out, args.scenario, [str(args.config or DEFAULT_CONFIG), *map(str, config.dbc_paths)])
+    problem = _demo_folder(out, args, config)
     if problem:
         print(f"motoekf: {problem}", file=sys.stderr)
-        return EX_CANTCREAT
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / DEMO_MARK).write_text("written by motoekf demo: its files here may be rewritten by the next one\n")
-    except OSError as exc:
-        print(f"motoekf: {out}: {exc.strerror or exc}", file=sys.stderr)
         return EX_CANTCREAT
     log, truth_path = out / f"{args.scenario}.log", out / f"{args.scenario}.truth.csv"
     print(f"1/4 simulating a {args.duration:.0f} s '{args.scenario}' ride (seed {args.seed}) ...", flush=True)
@@ -138,72 +229,17 @@ def demo_command(args: argparse.Namespace) -> int:
         n_frames = write_candump_for_config(ride, log, config)
     write_truth_csv(ride, truth_path)
     truth = load_csv_columns(truth_path, ("t", "roll_deg", "pitch_deg"))
+    results, service = _play_live(log, config, truth, n_frames, args.speedup)
+    return _demo_results(args, config, out, log, truth_path, truth, results, service)
 
-    channel = f"motoekf-demo-{time.time_ns()}"
-    live_config = dataclasses.replace(config, interface="virtual", channel=channel, bus_options={})
-    results: list[AttitudeResult] = []
-    service = AttitudeService(live_config, on_result=results.append)
-    thread = threading.Thread(target=service.run, kwargs={"install_signals": False}, daemon=True)
-    print(f"2/4 live service on virtual bus '{channel}'; playing {n_frames} frames at {args.speedup:g}x ...",
-          flush=True)
-    thread.start()
-    deadline = time.monotonic() + 10
-    while service.bus is None and time.monotonic() < deadline:
-        time.sleep(0.01)
 
-    attitude = config.db.get_message_by_name(config.attitude_message)
-    names = config.attitude_signals  # angles in the signals' own units (deg in our DBC)
-    player = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
-    # no receive filter here: with a filter, recv(0) gives up at the first non-matching frame
-    watcher = can.Bus(interface="virtual", channel=channel)
-    tty = sys.stdout.isatty()
-    start_wall = time.monotonic()
-    t_first: float | None = None
-    last_shown = last_printed = 0.0
-    sent_t = 0.0
-    try:
-        for t, arb, data, ext in read_log(log):
-            if t_first is None:
-                t_first = t
-            due = start_wall + (t - t_first) / args.speedup
-            delay = due - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            player.send(can.Message(timestamp=t, arbitration_id=arb, data=data, is_extended_id=ext))
-            sent_t = t
-            now = time.monotonic()
-            if now - last_shown >= 0.1:
-                last_shown = now
-                frame = None
-                while (m := watcher.recv(0)) is not None:
-                    if m.arbitration_id == attitude.frame_id and m.is_extended_id == attitude.is_extended_frame:
-                        frame = m
-                if frame is not None:
-                    d = attitude.decode(frame.data, decode_choices=False)
-                    roll, pitch, valid = (d.get(names.get(q, ""), math.nan) for q in ("roll", "pitch", "valid"))
-                    tr, tp = _truth_roll_at(truth, sent_t)
-                    line = (f"  t {sent_t - t_first:6.1f} s | roll {roll:+6.1f} deg (truth {tr:+6.1f}) | "
-                            f"pitch {pitch:+5.1f} (truth {tp:+5.1f}) | "
-                            f"{'valid' if valid == 1 else 'NOT valid'}  ")
-                    if tty:
-                        print("\r" + line, end="", flush=True)
-                    elif now - last_printed >= 1.0:  # a log, not a terminal: one line a second
-                        last_printed = now
-                        print(line, flush=True)
-        # let the service drain what is queued
-        drain_end = time.monotonic() + 2.0
-        while time.monotonic() < drain_end and (not results or results[-1].t < sent_t):
-            time.sleep(0.01)
-    finally:
-        service.request_stop()
-        thread.join(5)
-        player.shutdown()
-        watcher.shutdown()
-    if tty:
-        print()
-    est_csv = out / f"{args.scenario}.live.csv"
+def _demo_results(args: argparse.Namespace, config, out: Path, log: Path, truth_path: Path, truth: dict,
+                  results: list[AttitudeResult], service: AttitudeService) -> int:
+    """Steps 3 and 4: the live estimates' CSV, the service's counters, the accuracy, the plot and the report."""
     from ..offline.replay import write_results
+    from ..offline.report import write_report
 
+    est_csv = out / f"{args.scenario}.live.csv"
     with open(est_csv, "w") as f:
         write_results(results, f)
     totals = service.counter_totals()
@@ -217,13 +253,10 @@ def demo_command(args: argparse.Namespace) -> int:
     print(f"4/4 accuracy against the simulator's truth (first {SKIP_S:g} s left out):")
     print(format_accuracy_table(acc))
     png = out / f"{args.scenario}.png"
-    if write_plot(results, truth, png):
-        print(f"plot: {png}")
-    else:
+    if not write_plot(results, truth, png):
         print("plot skipped: matplotlib is not installed (pip install 'motoekf[plot]')")
         return 0
-    from ..offline.report import write_report
-
+    print(f"plot: {png}")
     # the same log replayed with the smoother: the page a race engineer reads (motoekf report)
     print(f"report: {write_report([str(log)], config, out, str(truth_path), SKIP_S)}")
     return 0

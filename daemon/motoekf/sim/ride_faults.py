@@ -158,90 +158,117 @@ def _rng(seed: int, bit: Fault) -> np.random.Generator:
     return np.random.default_rng([seed, 0xFA0175, int(bit)])
 
 
-def plan_faults(names: Iterable[str], seed: int, speed: np.ndarray, roll: np.ndarray) -> FaultPlan:
-    """Where each named fault goes in a ride with these 100 Hz truth arrays (m/s, rad)."""
-    k = len(speed)
-    n_of = lambda seconds: max(1, int(round(seconds * FS)))  # noqa: E731
+class _Placement:
+    """Where in a ride (its 100 Hz truth: speed m/s, roll rad) a fault goes: cycles by fraction of the ride."""
 
-    def at(frac: float, v_min: float = 0.0) -> int:
+    def __init__(self, speed: np.ndarray, roll: np.ndarray) -> None:
+        self.k = len(speed)
+        self.speed, self.roll = speed, roll
+        self.roll_rate = np.gradient(roll, 1.0 / FS) if self.k > 1 else np.zeros(self.k)
+
+    @staticmethod
+    def n_of(seconds: float) -> int:
+        return max(1, int(round(seconds * FS)))
+
+    def at(self, frac: float, v_min: float = 0.0) -> int:
         """First cycle at or after frac * d with speed >= v_min (else at frac * d)."""
+        k = self.k
         i = min(max(1, int(round(frac * (k - 1)))), k - 1)
-        moving = np.nonzero(speed[i:] >= v_min)[0]
+        moving = np.nonzero(self.speed[i:] >= v_min)[0]
         return i + int(moving[0]) if moving.size else i
 
-    def span(start: int, n: int) -> tuple[int, int]:
-        start = min(max(1, start), k - 1)
-        return start, min(k, start + n)
+    def span(self, start: int, n: int) -> tuple[int, int]:
+        start = min(max(1, start), self.k - 1)
+        return start, min(self.k, start + n)
 
-    def centred_on_peak(x: np.ndarray, lo: float, hi: float, n: int) -> tuple[int, int]:
-        a, b = at(lo), max(at(lo) + 1, min(k, int(round(hi * (k - 1)))))
+    def centred_on_peak(self, x: np.ndarray, lo: float, hi: float, n: int) -> tuple[int, int]:
+        a, b = self.at(lo), max(self.at(lo) + 1, min(self.k, int(round(hi * (self.k - 1)))))
         centre = a + int(np.argmax(np.abs(x[a:b])))
-        return span(centre - n // 2, n)
+        return self.span(centre - n // 2, n)
 
+
+def _imu_fault_events(name: str, bit: Fault, place: _Placement, rng: np.random.Generator) -> list[FaultEvent]:
+    """The events of one IMU fault (frozen, bias step, spikes, dropout, gaps)."""
+    b, at, span, n_of = int(bit), place.at, place.span, place.n_of
+    if bit is Fault.IMU_FROZEN:
+        s0, s1 = place.centred_on_peak(place.roll, 0.14, 0.20, n_of(FROZEN_S))
+        return [FaultEvent(name, b, s0, s1, "IMU_GYRO, IMU_ACCEL payload and counters frozen "
+                           f"(mid-corner, roll {math.degrees(place.roll[(s0 + s1) // 2]):+.1f} deg)")]
+    if bit is Fault.IMU_FROZEN_COUNTING:
+        s0, s1 = place.centred_on_peak(place.roll_rate, 0.54, 0.60, n_of(FROZEN_S))
+        return [FaultEvent(name, b, s0, s1, "IMU_GYRO, IMU_ACCEL values frozen, counters counting "
+                           f"(roll reversal, {math.degrees(place.roll_rate[(s0 + s1) // 2]):+.0f} deg/s)")]
+    if bit in (Fault.GYRO_BIAS_X, Fault.GYRO_BIAS_Y):
+        axis = "x" if bit is Fault.GYRO_BIAS_X else "y"
+        s0 = at(0.74 if axis == "x" else 0.87)
+        return [FaultEvent(name, b, s0, place.k, f"+{GYRO_STEP_DPS:g} deg/s on gyro {axis} to the end")]
+    if bit is Fault.ACCEL_SPIKES:
+        return _spike_events(name, b, place, rng)
+    if bit is Fault.ACCEL_DROPOUT:
+        s0, s1 = span(at(0.31), 1)
+        return [FaultEvent(name, b, s0, s1, "az reads 0 for one cycle")]
+    if bit is Fault.IMU_GAP:
+        return [FaultEvent(name, b, *span(at(frac), n_of(length)),
+                           f"IMU_GYRO and IMU_ACCEL lost for {length * 1e3:.0f} ms", lost=(COL_GYRO, COL_ACCEL))
+                for frac, length in IMU_GAPS]
+    return [FaultEvent(name, b, *span(at(frac), n_of(length)),
+                       f"only {'IMU_GYRO' if col == COL_GYRO else 'IMU_ACCEL'} lost for {length * 1e3:.0f} ms",
+                       lost=(col,))
+            for frac, col, length in IMU_GAP_ONE]
+
+
+def _spike_events(name: str, b: int, place: _Placement, rng: np.random.Generator) -> list[FaultEvent]:
+    """Kerb strikes: 1-3 cycles of large lateral and vertical specific force at SPIKE_AT, moving."""
+    events = []
+    for frac in SPIKE_AT:
+        s0 = place.at(frac, 5.0)
+        n = int(rng.integers(1, 4))
+        axes = ((1,), (2,), (1, 2))[int(rng.integers(0, 3))]
+        sign = float(rng.choice([-1.0, 1.0]))
+        size = rng.uniform(*SPIKE_MPS2, (n, 2))
+        s0, s1 = place.span(s0, n)
+        samples = tuple((s0 + j, ax, sign * (-1.0) ** j * float(size[j, c]))
+                        for j in range(s1 - s0) for c, ax in enumerate(axes))
+        desc = ", ".join(f"a{'xyz'[ax]} {v:+.1f}" for _, ax, v in samples)
+        events.append(FaultEvent(name, b, s0, s1, f"kerb strike, {s1 - s0} cycle(s): {desc} m/s^2", samples=samples))
+    return events
+
+
+def _bus_fault_events(name: str, bit: Fault, place: _Placement) -> list[FaultEvent]:
+    """The events of one bus or wheel fault (time jitter, encoder reset, a wheel lost)."""
+    b, at, span, n_of = int(bit), place.at, place.span, place.n_of
+    if bit is Fault.TIME_JITTER:
+        s0 = at(JITTER_WINDOW[0])
+        s1 = max(s0 + 1, min(place.k, int(round(JITTER_WINDOW[1] * (place.k - 1)))))
+        return [FaultEvent(name, b, s0, s1, f"receive time +0...{JITTER_MAX_US / 1e3:g} ms, "
+                           f"~1/{1 / LATE_FRACTION:.0f} frames +{LATE_US / 1e3:g} ms late")]
+    front = bit in (Fault.ENCODER_RESET_FRONT, Fault.WHEEL_LOST_FRONT)
+    wheel, col = ("FRONT", COL_FRONT) if front else ("REAR", COL_REAR)
+    if bit in (Fault.ENCODER_RESET_FRONT, Fault.ENCODER_RESET_REAR):
+        s0, s1 = span(at(0.52 if front else 0.66, 8.0), n_of(ENCODER_OFF_S) + 1)
+        power_up = (s1 - 1 - 0.5) / FS
+        return [FaultEvent(name, b, s0, s1, f"WHEEL_{wheel} lost {ENCODER_OFF_S * 1e3:.0f} ms, count and edge time "
+                           f"restart from 0 at {power_up:.3f} s", power_up_s=power_up, lost=(col,))]
+    s0, s1 = span(at(0.62 if front else 0.69, 5.0), n_of(WHEEL_LOST_S))
+    return [FaultEvent(name, b, s0, s1, f"WHEEL_{wheel} lost for {WHEEL_LOST_S:g} s", lost=(col,))]
+
+
+_BUS_FAULTS = (Fault.TIME_JITTER, Fault.ENCODER_RESET_FRONT, Fault.ENCODER_RESET_REAR, Fault.WHEEL_LOST_FRONT,
+               Fault.WHEEL_LOST_REAR)
+
+
+def plan_faults(names: Iterable[str], seed: int, speed: np.ndarray, roll: np.ndarray) -> FaultPlan:
+    """Where each named fault goes in a ride with these 100 Hz truth arrays (m/s, rad)."""
+    place = _Placement(speed, roll)
     events: list[FaultEvent] = []
     wanted = set(names)
-    roll_rate = np.gradient(roll, 1.0 / FS) if k > 1 else np.zeros(k)
     for name, bit in FAULT_NAMES.items():
         if name not in wanted:
             continue
-        rng = _rng(seed, bit)
-        b = int(bit)
-        if bit is Fault.IMU_FROZEN:
-            s0, s1 = centred_on_peak(roll, 0.14, 0.20, n_of(FROZEN_S))
-            events.append(FaultEvent(name, b, s0, s1, "IMU_GYRO, IMU_ACCEL payload and counters frozen "
-                                     f"(mid-corner, roll {math.degrees(roll[(s0 + s1) // 2]):+.1f} deg)"))
-        elif bit is Fault.IMU_FROZEN_COUNTING:
-            s0, s1 = centred_on_peak(roll_rate, 0.54, 0.60, n_of(FROZEN_S))
-            events.append(FaultEvent(name, b, s0, s1, "IMU_GYRO, IMU_ACCEL values frozen, counters counting "
-                                     f"(roll reversal, {math.degrees(roll_rate[(s0 + s1) // 2]):+.0f} deg/s)"))
-        elif bit in (Fault.GYRO_BIAS_X, Fault.GYRO_BIAS_Y):
-            axis = "x" if bit is Fault.GYRO_BIAS_X else "y"
-            s0 = at(0.74 if axis == "x" else 0.87)
-            events.append(FaultEvent(name, b, s0, k, f"+{GYRO_STEP_DPS:g} deg/s on gyro {axis} to the end"))
-        elif bit is Fault.ACCEL_SPIKES:
-            for frac in SPIKE_AT:
-                s0 = at(frac, 5.0)
-                n = int(rng.integers(1, 4))
-                axes = ((1,), (2,), (1, 2))[int(rng.integers(0, 3))]
-                sign = float(rng.choice([-1.0, 1.0]))
-                size = rng.uniform(*SPIKE_MPS2, (n, 2))
-                s0, s1 = span(s0, n)
-                samples = tuple((s0 + j, ax, sign * (-1.0) ** j * float(size[j, c]))
-                                for j in range(s1 - s0) for c, ax in enumerate(axes))
-                desc = ", ".join(f"a{'xyz'[ax]} {v:+.1f}" for _, ax, v in samples)
-                events.append(FaultEvent(name, b, s0, s1, f"kerb strike, {s1 - s0} cycle(s): {desc} m/s^2",
-                                         samples=samples))
-        elif bit is Fault.ACCEL_DROPOUT:
-            s0, s1 = span(at(0.31), 1)
-            events.append(FaultEvent(name, b, s0, s1, "az reads 0 for one cycle"))
-        elif bit is Fault.IMU_GAP:
-            for frac, length in IMU_GAPS:
-                s0, s1 = span(at(frac), n_of(length))
-                events.append(FaultEvent(name, b, s0, s1, f"IMU_GYRO and IMU_ACCEL lost for {length * 1e3:.0f} ms",
-                                         lost=(COL_GYRO, COL_ACCEL)))
-        elif bit is Fault.IMU_GAP_ONE:
-            for frac, col, length in IMU_GAP_ONE:
-                s0, s1 = span(at(frac), n_of(length))
-                msg = "IMU_GYRO" if col == COL_GYRO else "IMU_ACCEL"
-                events.append(FaultEvent(name, b, s0, s1, f"only {msg} lost for {length * 1e3:.0f} ms", lost=(col,)))
-        elif bit is Fault.TIME_JITTER:
-            s0 = at(JITTER_WINDOW[0])
-            s1 = max(s0 + 1, min(k, int(round(JITTER_WINDOW[1] * (k - 1)))))
-            events.append(FaultEvent(name, b, s0, s1, f"receive time +0...{JITTER_MAX_US / 1e3:g} ms, "
-                                     f"~1/{1 / LATE_FRACTION:.0f} frames +{LATE_US / 1e3:g} ms late"))
-        elif bit in (Fault.ENCODER_RESET_FRONT, Fault.ENCODER_RESET_REAR):
-            front = bit is Fault.ENCODER_RESET_FRONT
-            s0, s1 = span(at(0.52 if front else 0.66, 8.0), n_of(ENCODER_OFF_S) + 1)
-            power_up = (s1 - 1 - 0.5) / FS
-            events.append(FaultEvent(name, b, s0, s1, f"WHEEL_{'FRONT' if front else 'REAR'} lost "
-                                     f"{ENCODER_OFF_S * 1e3:.0f} ms, count and edge time restart from 0 "
-                                     f"at {power_up:.3f} s", power_up_s=power_up,
-                                     lost=(COL_FRONT if front else COL_REAR,)))
-        elif bit in (Fault.WHEEL_LOST_FRONT, Fault.WHEEL_LOST_REAR):
-            front = bit is Fault.WHEEL_LOST_FRONT
-            s0, s1 = span(at(0.62 if front else 0.69, 5.0), n_of(WHEEL_LOST_S))
-            events.append(FaultEvent(name, b, s0, s1, f"WHEEL_{'FRONT' if front else 'REAR'} lost for "
-                                     f"{WHEEL_LOST_S:g} s", lost=(COL_FRONT if front else COL_REAR,)))
+        if bit in _BUS_FAULTS:
+            events += _bus_fault_events(name, bit, place)
+        else:
+            events += _imu_fault_events(name, bit, place, _rng(seed, bit))
     events.sort(key=lambda e: (e.start, e.bit))
     return FaultPlan(events)
 

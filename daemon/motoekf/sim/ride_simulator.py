@@ -292,15 +292,9 @@ def _speed_profile(track: Track, n_laps: int, ds: float, start_still: float):
 # the simulation
 
 
-def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: int = 1,
-             faults: str | Iterable[str] = (), **options) -> SimulatedRide:
-    """Simulate a ride of duration_s seconds (default per scenario) with seed; see SimOptions.
-
-    faults: names from ride_faults.FAULT_NAMES (a comma list, or 'all'); the `faults`
-    scenario has them all. Without faults the ride is exactly the same as before. The optional
-    sensor errors of SimOptions draw from their own generator (seed, _IMU_ERROR_STREAM), so with
-    them off a ride is bit for bit the same as without them. Faults need fs_out = 100 Hz.
-    """
+def _ride_settings(scenario: str, duration_s: float | None, faults: str | Iterable[str], options: dict
+                   ) -> tuple[tuple[str, ...], SimOptions, int, float]:
+    """(fault names, options, decimation to fs_out, duration in s) of a ride; ValueError for a bad one."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known scenarios: {', '.join(SCENARIOS)}")
     fault_names = parse_faults([*_SCENARIO_FAULTS.get(scenario, ()), *parse_faults(faults)])
@@ -315,6 +309,19 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
     duration = DEFAULT_DURATION_S[scenario] if duration_s is None else float(duration_s)
     if not (duration > 0 and math.isfinite(duration)):
         raise ValueError("duration_s must be positive")
+    return fault_names, opt, dec, duration
+
+
+def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: int = 1,
+             faults: str | Iterable[str] = (), **options) -> SimulatedRide:
+    """Simulate a ride of duration_s seconds (default per scenario) with seed; see SimOptions.
+
+    faults: names from ride_faults.FAULT_NAMES (a comma list, or 'all'); the `faults`
+    scenario has them all. Without faults the ride is exactly the same as before. The optional
+    sensor errors of SimOptions draw from their own generator (seed, _IMU_ERROR_STREAM), so with
+    them off a ride is bit for bit the same as without them. Faults need fs_out = 100 Hz.
+    """
+    fault_names, opt, dec, duration = _ride_settings(scenario, duration_s, faults, options)
     rng = np.random.default_rng(seed)
     track = TRACKS[_SCENARIO_TRACK.get(scenario, scenario)]()
     dt = 1.0 / FS_SIM
@@ -740,6 +747,29 @@ def ground_speed_ratio(ride: SimulatedRide, wheel: str) -> np.ndarray:
     return 1.0 - profile / radius * (1.0 - np.cos(ride.roll_road))
 
 
+def _wheel_signals(ride: SimulatedRide, config, per_message: dict[int, dict[str, np.ndarray]],
+                   sources: dict[int, set[int]]) -> None:
+    """Each configured wheel's signals (a speed, or a tooth count and edge time) into ``per_message`` by frame ID,
+    its FRAME_ORDER column into ``sources``."""
+    for name, spec in config.wheels.items():
+        if spec is None:
+            continue
+        col = FRAME_ORDER.index("WHEEL_FRONT" if name == "front" else "WHEEL_REAR")
+        if spec.speed is not None:
+            wheel_mps = ride.front_wheel_mps if name == "front" else ride.rear_wheel_mps
+            if not spec.lean_corrected:  # a unit that sends the ground speed: its wheel rate x the radius at lean
+                wheel_mps = wheel_mps * ground_speed_ratio(ride, name)
+            per_message.setdefault(spec.speed.frame_id, {})[spec.speed.signal] = wheel_mps / spec.speed.factor
+            sources.setdefault(spec.speed.frame_id, set()).add(col)
+            continue
+        count, edge = (ride.front_count, ride.front_edge_us) if name == "front" else (
+            ride.rear_count, ride.rear_edge_us)
+        per_message.setdefault(spec.tooth_count.frame_id, {})[spec.tooth_count.signal] = count
+        per_message.setdefault(spec.edge_time.frame_id, {})[spec.edge_time.signal] = edge
+        sources.setdefault(spec.tooth_count.frame_id, set()).add(col)
+        sources.setdefault(spec.edge_time.frame_id, set()).add(col)
+
+
 def write_candump_for_config(ride: SimulatedRide, path: str | Path, config, channel: str = "can0",
                              t0: float = 1_700_000_000.0) -> int:
     """Write the ride in the bus layout of any motoekf config (its DBC and input mapping).
@@ -765,23 +795,7 @@ def write_candump_for_config(ride: SimulatedRide, path: str | Path, config, chan
         kind, axis = key.split("_")
         per_message.setdefault(ref.frame_id, {})[ref.signal] = sensor[kind][:, "xyz".index(axis)] / ref.factor
         sources.setdefault(ref.frame_id, set()).add(i_gyro if kind == "gyro" else i_accel)
-    for name, spec in config.wheels.items():
-        if spec is None:
-            continue
-        col = FRAME_ORDER.index("WHEEL_FRONT" if name == "front" else "WHEEL_REAR")
-        if spec.speed is not None:
-            wheel_mps = ride.front_wheel_mps if name == "front" else ride.rear_wheel_mps
-            if not spec.lean_corrected:  # a unit that sends the ground speed: its wheel rate x the radius at lean
-                wheel_mps = wheel_mps * ground_speed_ratio(ride, name)
-            per_message.setdefault(spec.speed.frame_id, {})[spec.speed.signal] = wheel_mps / spec.speed.factor
-            sources.setdefault(spec.speed.frame_id, set()).add(col)
-        else:
-            count, edge = (ride.front_count, ride.front_edge_us) if name == "front" else (
-                ride.rear_count, ride.rear_edge_us)
-            per_message.setdefault(spec.tooth_count.frame_id, {})[spec.tooth_count.signal] = count
-            per_message.setdefault(spec.edge_time.frame_id, {})[spec.edge_time.signal] = edge
-            sources.setdefault(spec.tooth_count.frame_id, set()).add(col)
-            sources.setdefault(spec.edge_time.frame_id, set()).add(col)
+    _wheel_signals(ride, config, per_message, sources)
     e2e = {s.frame_id: s for s in config.e2e.values()}  # inputs.e2e: alive counters, OK status, CRC
     message_of = _messages_by_frame_id(config)
     for frame_id, spec in e2e.items():
