@@ -24,7 +24,6 @@ from .attitude_pipeline_step import (
     CLOCK_STEP_S,  # noqa: F401  (re-exported)
     P_ANCHORED,
     P_BAD_TIMESTAMPS,
-    P_CLOCK_STEPS,
     P_CORRECTED_START,
     P_LAST_T,
     P_SETTLED_START,
@@ -73,7 +72,7 @@ from .attitude_pipeline_step import (
     RECORD_SIZE,
     RESULT_SIZE,
     assemble_checked,
-    clock_check,
+    frame_clock,
     frame_step,
     initial_pipe_state,
     pipeline_restart,
@@ -370,13 +369,12 @@ class AttitudePipeline:
     def _assemble_checked(self, t: float, frame_id: int, values: Sequence[float], data: bytes) -> bool | None:
         """The clock check, the E2E checks and the assembly of one frame into ``self._q``: None without a sample,
         else whether an input frame of the sample was lost (dropped by the E2E checks or its group disagrees)."""
-        clock = clock_check(self._ps, t)
+        clock = frame_clock(self.state_vectors, self.constant_vectors, t)
         if clock == CLOCK_OUTLIER:
             return None  # a time far from the others' (counted): dropped before the E2E checks see it
-        if clock == CLOCK_STEP:
-            self.restart()  # the host clock stepped (NTP, RTC): old times mean nothing now
-            self._ps[P_CLOCK_STEPS] += 1.0
         e2e = self.e2e
+        if clock == CLOCK_STEP and e2e is not None:
+            e2e.reset()  # the pipeline restarted (frame_clock): the E2E checks' history goes too
         dropped = e2e is not None and not e2e.check(frame_id, data)
         if not assemble_checked(self.state_vectors, self.constant_vectors, self._rows[frame_id], t, values, self._q,
                                 dropped):

@@ -542,6 +542,18 @@ def sample_step(st, prm, q, input_lost: bool, res, rec) -> None:
     res[R_BIAS_X], res[R_BIAS_Y], res[R_BIAS_Z], res[R_CHECKS] = b_s[BIAS_X], b_s[BIAS_Y], b_s[BIAS_Z], checks
 
 
+def frame_clock(st, prm, t: float) -> int:
+    """``clock_check`` of a frame at host time t (s), with the pipeline restarted (and the clock step counted) on
+    CLOCK_STEP: the one handling of the verdict, live and in the kernel; returns it (CLOCK_OUTLIER: drop the frame).
+    """
+    ps = st[X_PIPE]
+    clock = clock_check(ps, t)
+    if clock == CLOCK_STEP:
+        pipeline_restart(st, prm)  # the host clock stepped (NTP, RTC): old times mean nothing now
+        ps[P_CLOCK_STEPS] += 1.0
+    return clock
+
+
 def assemble_checked(st, prm, row, t: float, values, q, dropped: bool) -> bool:
     """One frame at host time t (s) into the assembly, after the clock check and its E2E verdict (``dropped``):
     True with the sample in q on the trigger frame (a dropped one too: its values are not used, but the step
@@ -563,13 +575,8 @@ def frame_step(st, prm, row, t: float, values, q, res, rec, code: int) -> bool:
     E2E verdict (E2E_* bits; 0 without E2E checks), which the caller worked out for this frame after the
     same clock check (a restart resets the E2E checks' history; an outlier time never reaches them).
     """
-    ps = st[X_PIPE]
-    clock = clock_check(ps, t)
-    if clock == CLOCK_OUTLIER:
+    if frame_clock(st, prm, t) == CLOCK_OUTLIER:
         return False
-    if clock == CLOCK_STEP:
-        pipeline_restart(st, prm)  # the host clock stepped (NTP, RTC): old times mean nothing now
-        ps[P_CLOCK_STEPS] += 1.0
     if not assemble_checked(st, prm, row, t, values, q, (code & E2E_DROPPED) != 0):
         return False
     sample_step(st, prm, q, (code & E2E_LOST) != 0, res, rec)
@@ -582,5 +589,5 @@ KERNEL_FUNCTIONS = tuple(dict.fromkeys((
     *INTEGRITY_FUNCTIONS, *GYRO_BIAS_FUNCTIONS, *MONITOR_FUNCTIONS, *CORRECTION_FUNCTIONS, *BASELINE_FUNCTIONS,
     speed_at_lean, accel_long_variance, pipeline_restart, forget_last_time, clock_check,
     _bias_filter_step, assumed_pitch_rate, input_status, estimators_step, status_bits, sample_step,
-    assemble_checked, frame_step,
+    frame_clock, assemble_checked, frame_step,
 )))
