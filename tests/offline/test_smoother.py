@@ -182,3 +182,17 @@ def test_smooth_refuses_the_compiled_engine(ride, capsys):
     log = ride[0]
     assert main(["replay", str(log), "--smooth", "--engine", "numba", "--out", str(log.with_suffix(".x.csv"))]) == 64
     assert "--smooth" in capsys.readouterr().err
+
+
+def test_a_ride_with_nothing_smoothed_to_compare_still_replays(tmp_path, capsys):
+    """The faults scenario's first 6 s: after --skip 5 every step is rejected, so the smoothed estimate has nothing to
+    compare with the truth. The replay (and the report and demo built on it) says so in a note and succeeds; it was
+    a ReplayError, and inside ``motoekf demo`` an internal error (found by the argument fuzz test)."""
+    ride = simulate("faults", duration_s=6.0, seed=1)
+    log, truth = tmp_path / "f.log", tmp_path / "f.truth.csv"
+    write_candump(ride, log)
+    write_truth_csv(ride, truth)
+    code = main(["replay", str(log), "--truth", str(truth), "--skip", "5", "--smooth", "--out", str(tmp_path / "e.csv")])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "no smoothed accuracy" in err and "no estimate to compare with the truth after the first 5 s" in err, err

@@ -168,6 +168,9 @@ class TruthComparison:
 
     def result(self) -> dict[str, Any]:
         """The accuracy table's values; ValueError if no truth sample matched."""
+        if self.n and self.sums["output_roll"].n == 0:  # the times match, but no step there has an estimate
+            raise ValueError(f"{self.path}: no estimate to compare with the truth after the first {self.skip_s:g} s "
+                             f"(all {self.n} matching steps without a roll)")
         if self.matcher.prev is None and self.matcher.next is None or self.sums["output_roll"].n == 0:
             raise ValueError(f"{self.path}: no truth sample matches the log's times (within 1 ms)")
         out: dict[str, Any] = {k: v.result() for k, v in self.sums.items()}

@@ -109,8 +109,8 @@ def replay_smoothed(log: str, config, out, out_name: str, truth: str | None = No
     if comparison is not None:
         try:
             summary.smoothed = comparison.result()
-        except ValueError as exc:
-            raise ReplayError(str(exc)) from None
+        except ValueError as exc:  # the forward pass matched the truth (replay_log checked): nothing smoothed there
+            summary.stats.notes.append(f"no smoothed accuracy: {exc}")
     summary.smoothed_counts = recorder.counts
     summary.gyro_track = np.frombuffer(recorder.gyro_track, dtype=float).reshape(-1, 4)
     return summary

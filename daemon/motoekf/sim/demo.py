@@ -236,7 +236,8 @@ def demo_command(args: argparse.Namespace) -> int:
 def _demo_results(args: argparse.Namespace, config, out: Path, log: Path, truth_path: Path, truth: dict,
                   results: list[AttitudeResult], service: AttitudeService) -> int:
     """Steps 3 and 4: the live estimates' CSV, the service's counters, the accuracy, the plot and the report."""
-    from ..offline.replay import write_results
+    from ..bus.can_log import LogError
+    from ..offline.replay import ReplayError, write_results
     from ..offline.report import write_report
 
     est_csv = out / f"{args.scenario}.live.csv"
@@ -258,7 +259,11 @@ def _demo_results(args: argparse.Namespace, config, out: Path, log: Path, truth_
         return 0
     print(f"plot: {png}")
     # the same log replayed with the smoother: the page a race engineer reads (motoekf report)
-    print(f"report: {write_report([str(log)], config, out, str(truth_path), SKIP_S)}")
+    try:
+        print(f"report: {write_report([str(log)], config, out, str(truth_path), SKIP_S)}")
+    except (ReplayError, LogError) as exc:
+        print(f"motoekf: demo: no report: {exc}", file=sys.stderr)
+        return exc.exit_code
     return 0
 
 
