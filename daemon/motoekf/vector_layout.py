@@ -22,8 +22,9 @@ module, right below the declaration, between two marker lines, as PX4 generates 
 
 A line of the table is ``names unit description``: one name, several with the same unit joined by
 commas, or ``name[n]`` for n slots from one index. The unit ``flag`` (1.0 / 0.0) reads as bool,
-``count`` as int, any other as float; ``cov`` with ``P[n]`` is the upper triangle of the covariance of
-the layout's first n fields, row by row (P00 P01 ... P11 ...). ``verify`` (at import) refuses a module
+``count`` as int, any other as float; ``p[n]  cov`` is the upper triangle of the covariance of the
+layout's first n fields, row by row (constants P00 P01 ... P11 ...); ``first=k`` starts the fields at index k
+(a head shared with another layout of the same vector). ``verify`` (at import) refuses a module
 whose generated lines are stale; ``python -m motoekf.vector_layout`` checks every module of the package
 and ``--write`` regenerates them (the test suite fails on a stale one). ``layout.slot(name)`` is a
 holder class's attribute for one field (``StateSlot``).

@@ -4,7 +4,8 @@
 one CSV row per estimator step; with a truth file, RMSE / max error / ESR of roll and pitch
 for the EKF and the frequency-separation baseline, side by side; with ``--frames-out``, the
 log's frames with our attitude and diagnostics frames merged in, in any python-can format.
-Streams: memory stays constant whatever the log's length.
+Streams: memory stays constant whatever the log's length. This module replays one log (``replay_log``); the
+command line (several logs, --jobs, the outputs) is replay_command.py, ``--smooth`` smoothed_replay.py.
 """
 
 from __future__ import annotations

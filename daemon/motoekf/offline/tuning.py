@@ -1,4 +1,5 @@
-"""``motoekf tune``: the paper's two-stage tuning of the EKF (section 4, eq. 16-18, Fig. 6).
+"""``motoekf tune``: the paper's two-stage tuning of the EKF (section 4, eq. 16-18, Fig. 6); its command line is
+tune_command.py, the default filter's tuning bias_tuning.py.
 
 Each RUN is a recorded log and a reference roll: ``LOG:TRUTH.csv`` (a simulator truth CSV,
 joined on the sample times) or just ``LOG``, in which case the reference is the optical
