@@ -192,7 +192,8 @@ def test_a_ride_with_nothing_smoothed_to_compare_still_replays(tmp_path, capsys)
     log, truth = tmp_path / "f.log", tmp_path / "f.truth.csv"
     write_candump(ride, log)
     write_truth_csv(ride, truth)
-    code = main(["replay", str(log), "--truth", str(truth), "--skip", "5", "--smooth", "--out", str(tmp_path / "e.csv")])
+    code = main(["replay", str(log), "--truth", str(truth), "--skip", "5", "--smooth",
+                 "--out", str(tmp_path / "e.csv")])
     err = capsys.readouterr().err
     assert code == 0, err
     assert "no smoothed accuracy" in err and "no estimate to compare with the truth after the first 5 s" in err, err
