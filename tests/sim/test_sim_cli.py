@@ -5,6 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from motoekf.cli import main
 from motoekf.config import REPO_ROOT
@@ -124,3 +126,17 @@ def test_demo_never_overwrites_a_file_it_did_not_write(tmp_path: Path, capsys):
     (config / ".motoekf-demo").write_text("")
     assert main(["demo", *fast, "--config", str(config / "circuit.log"), "--out-dir", str(config)]) == 73
     _one_line_error(capsys, "is the input")
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(duration=st.sampled_from([0.01, 0.05, 0.1, 0.5, 2.0]),
+       rate=st.one_of(st.sampled_from([1e-300, 1e-9, 0.5, 5.0, 10.0, 20.0, 50.0, 100.0, 1000.0, 2000.0, 3.0]),
+                      st.floats(1e-300, 1e4)))
+def test_any_duration_and_rate_simulate_or_give_one_usage_line(tmp_path: Path, capsys, duration, rate):
+    """`simulate --duration D --rate R`: a ride, or exit 64 and one line (a rate of 1e-300 Hz left fewer than two
+    samples and died in numpy's gradient, exit 70; found by the argument fuzz test at 1000 examples)."""
+    code = main(["simulate", "--duration", str(duration), "--rate", repr(rate), "--out", str(tmp_path / "r.log")])
+    err = capsys.readouterr().err
+    assert code in (0, 64), (code, err)
+    if code:
+        assert len(err.strip().splitlines()) == 1 and "internal error" not in err, err

@@ -49,6 +49,8 @@ _SCENARIO_TRACK = {"faults": "circuit"}
 _SCENARIO_FAULTS = {"faults": tuple(FAULT_NAMES)}
 G = 9.80665
 FS_SIM = 1000.0  # internal simulation rate, Hz
+# the slowest ECU rate simulated, Hz: the estimators re-initialise after a gap of 0.1 s (estimator max_gap_s)
+MIN_FS_OUT_HZ = 10.0
 FS_OUT = 100.0  # default ECU sampling rate, Hz (SimOptions.fs_out)
 _DEC = int(FS_SIM / FS_OUT)
 _TWO_PI = 2.0 * math.pi
@@ -309,7 +311,17 @@ def _ride_settings(scenario: str, duration_s: float | None, faults: str | Iterab
     duration = DEFAULT_DURATION_S[scenario] if duration_s is None else float(duration_s)
     if not (duration > 0 and math.isfinite(duration)):
         raise ValueError("duration_s must be positive")
+    too_short = too_short_for_rate(duration, opt.fs_out)
+    if too_short:
+        raise ValueError(too_short)
     return fault_names, opt, dec, duration
+
+
+def too_short_for_rate(duration_s: float, fs_out: float) -> str | None:
+    """Why a ride of duration_s (s) at fs_out (Hz) is too short to simulate (fewer than two samples), or None."""
+    if round(duration_s * fs_out) >= 1:
+        return None
+    return f"a ride of {duration_s:g} s at {fs_out:g} Hz has fewer than two samples: at least {1.0 / fs_out:g} s"
 
 
 def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: int = 1,
@@ -517,10 +529,11 @@ def simulate(scenario: str = "circuit", duration_s: float | None = None, seed: i
 def check_options(opt: SimOptions) -> int:
     """The decimation 1000 Hz / fs_out of valid options; ValueError saying what is wrong."""
     fs = opt.fs_out
-    dec = FS_SIM / fs if isinstance(fs, (int, float)) and math.isfinite(fs) and 0 < fs <= FS_SIM else 0.0
+    ok = isinstance(fs, (int, float)) and math.isfinite(fs) and MIN_FS_OUT_HZ <= fs <= FS_SIM
+    dec = FS_SIM / fs if ok else 0.0
     if dec < 1 or abs(dec - round(dec)) > 1e-9:
-        raise ValueError(f"fs_out must divide {FS_SIM:g} Hz into an integer decimation (e.g. 50, 100, 200), "
-                         f"not {fs!r}")
+        raise ValueError(f"fs_out must be {MIN_FS_OUT_HZ:g} to {FS_SIM:g} Hz and divide {FS_SIM:g} Hz into an integer "
+                         f"decimation (e.g. 50, 100, 200), not {fs!r}")
     for name in ("gyro_scale_error", "accel_scale_error", "gyro_misalignment_deg", "accel_misalignment_deg",
                  "gyro_bias_walk_dps", "accel_lsb", "gyro_lsb_dps"):
         value = getattr(opt, name)
@@ -930,6 +943,9 @@ def check_ride_arguments(args: argparse.Namespace) -> str | None:
     except ValueError as exc:
         return f"{exc}"
     scenario = getattr(args, "scenario", None)
+    too_short = too_short_for_rate(args.duration, FS_SIM / dec) if args.duration is not None else None
+    if too_short:
+        return f"--duration: {too_short}"
     if dec != _DEC and (names or scenario in _SCENARIO_FAULTS):
         return f"faults are simulated at {FS_OUT:g} Hz only: leave out --faults (and the faults scenario) " \
                f"at {options.get('fs_out'):g} Hz"
