@@ -101,7 +101,6 @@ def test_generated_lines_define_exactly_the_layout(rows):
             continue
         seen.update(group)
         lines.append(f"{','.join(group[:1] if n > 1 else group)}{f'[{n}]' if n > 1 else ''} {unit} generated")
-        seen.update(group[:1] if n > 1 else group)
     layout = VectorLayout("G_", "G_SIZE", "s", "\n".join(lines))
     generated = layout.generated_lines("G")
     assert all(len(line) <= vector_layout.LINE_LENGTH for line in generated)

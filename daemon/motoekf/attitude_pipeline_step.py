@@ -364,8 +364,8 @@ def _bias_filter_step(st, prm, q, v_wheel: float, vdot_wheel: float, ratio: floa
         checks = (CHECK_GATED_X if gated & 1 else 0) | (CHECK_GATED_Y if gated & 2 else 0) | (
             CHECK_GATED_Z if gated & 4 else 0)
         mon, mon_prm = st[X_MONITOR], prm[X_MONITOR]
-        roll_rate = euler_rates(b_s[ROLL], b_s[PITCH], gx - b_s[BIAS_X], gy - b_s[BIAS_Y], gz - b_s[BIAS_Z])[0]
-        wcx, wcy, wcz = gx - b_s[BIAS_X], gy - b_s[BIAS_Y], gz - b_s[BIAS_Z]
+        wcx, wcy, wcz = gx - b_s[BIAS_X], gy - b_s[BIAS_Y], gz - b_s[BIAS_Z]  # with the biases after the step
+        roll_rate = euler_rates(b_s[ROLL], b_s[PITCH], wcx, wcy, wcz)[0]
         lx, ly, lz = lever_arm_variance(wcx, wcy, wcz, b_aux[A_DWX], b_aux[A_DWY], b_aux[A_DWZ], b_prm[K_R_LEVER])
         sx, sy, sz = monitor_allowance(mon_prm, ax, ay, az, wcx, wcy, wcz, v, math.sqrt(lx), math.sqrt(ly),
                                        math.sqrt(lz))

@@ -70,40 +70,30 @@ def _grid_arg(name: str) -> Callable[[str], tuple[float, float, int]]:
     return parse
 
 
-def _percent_arg(name: str) -> Callable[[str], float]:
-    def parse(text: str) -> float:
+def _bounded_arg(name: str, convert: Callable[[str], Any], ok: Callable[[Any], bool], expected: str
+                 ) -> Callable[[str], Any]:
+    """An argparse type: ``convert(text)`` where ``ok`` of it, else '{name}: expected {expected}, got {text!r}'."""
+    def parse(text: str) -> Any:
         try:
-            value = float(text)
-            if not 0.0 <= value <= 100.0:
+            value = convert(text)
+            if not ok(value):
                 raise ValueError
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected a number in [0, 100], got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"{name}: expected {expected}, got {text!r}") from None
         return value
 
     return parse
 
 
-def _nis_band_arg(text: str) -> float:
-    try:
-        value = float(text)
-        if not (value == 0.0 or 1.0 < value < math.inf):
-            raise ValueError
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--nis-band: expected 0 or a number > 1, got {text!r}") from None
-    return value
+def _percent_arg(name: str) -> Callable[[str], float]:
+    return _bounded_arg(name, float, lambda v: 0.0 <= v <= 100.0, "a number in [0, 100]")
+
+
+_nis_band_arg = _bounded_arg("--nis-band", float, lambda v: v == 0.0 or 1.0 < v < math.inf, "0 or a number > 1")
 
 
 def _count_arg(name: str) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-            if not 0 <= value <= 20:
-                raise ValueError
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected a whole number in [0, 20], got {text!r}") from None
-        return value
-
-    return parse
+    return _bounded_arg(name, int, lambda v: 0 <= v <= 20, "a whole number in [0, 20]")
 
 
 TUNE_EPILOG = (
